@@ -1,0 +1,42 @@
+# safectrl: every target bootstraps .venv from constraints.txt when it is missing or stale.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.safectrl-stamp
+export MUJOCO_GL ?= egl
+# One thread per process for BLAS and torch: these machines have 2 cores, shared.
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: venv demo test test-all docs bench clean
+
+$(STAMP): constraints.txt pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,docs]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+## make demo: the main job (for now: each task rolled out with a random policy, and its scene)
+demo: $(STAMP)
+	$(BIN)/safectrl demo --out demo_out
+
+## make test: the test suite, slow tests excluded (about a minute on 2 cores)
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -q
+
+## make test-all: every test, slow ones included
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -n 2 -q -m ''
+
+## make docs: the Sphinx site, examples executed, warnings as errors
+docs: $(STAMP)
+	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
+	@echo "docs: docs/_build/html/index.html"
+
+## make bench: the benchmarks (results go to docs/benchmarks.md by hand, with the machine)
+bench: $(STAMP)
+	$(BIN)/safectrl bench env
+
+clean:
+	rm -rf docs/_build docs/auto_examples docs/gen_modules demo_out

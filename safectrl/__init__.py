@@ -1,0 +1,33 @@
+"""safectrl: compare safe-control methods for surgical-robot tasks on the same MuJoCo simulations.
+
+``import safectrl`` registers the built-in tasks with gymnasium (cheaply: nothing heavy is
+imported until an environment is made)::
+
+    import gymnasium, safectrl
+    env = gymnasium.make("safectrl/Circumnavigation-v0")
+"""
+
+from __future__ import annotations
+
+from safectrl.errors import ActionError, ConfigError, ModelError, SafeCtrlError, SolverError, TaskError
+
+__version__ = "0.1.0"
+
+BUILTIN_TASKS = {
+    "circumnavigation": "safectrl/Circumnavigation-v0",
+    "navigation": "safectrl/Navigation-v0",
+    "debridement": "safectrl/Debridement-v0",
+}
+
+
+def _register_builtin_envs() -> None:
+    import gymnasium
+
+    for name, env_id in BUILTIN_TASKS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point="safectrl.envs:SafeCtrlEnv", kwargs={"task": name})
+
+
+_register_builtin_envs()
+
+__all__ = ["SafeCtrlError", "TaskError", "ModelError", "ActionError", "SolverError", "ConfigError", "BUILTIN_TASKS"]

@@ -1,0 +1,114 @@
+"""The ``safectrl`` command.
+
+    safectrl tasks                 list the tasks
+    safectrl tasks debridement     describe one (geometry, reward, horizon, embodiments, notes)
+    safectrl demo --out demo_out   random-policy rollouts and a picture of every scene
+    safectrl bench env             environment steps per second, per task and embodiment
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from safectrl.errors import SafeCtrlError
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from safectrl import tasks
+
+    if not args.name:
+        for name in tasks.builtin_names():
+            spec = tasks.load(name)
+            print(f"{name:18s} {spec.dim}-D  {spec.env_id:30s} embodiments: {', '.join(spec.embodiments):22s} {spec.description}")
+        return 0
+    spec = tasks.load(args.name)
+    print(f"{spec.name}: {spec.description}")
+    print(f"  file:         {spec.source}")
+    print(f"  gymnasium id: {spec.env_id}   (dimension {spec.dim})")
+    print(f"  workspace:    {spec.workspace.low} .. {spec.workspace.high}   max step {spec.dynamics.max_step} "
+          f"per control step of {spec.dynamics.control_dt} s")
+    print(f"  start:        {spec.start.position} (noise {spec.start.noise})")
+    print(f"  target:       {spec.target.position} radius {spec.target.radius}")
+    for c in spec.constraints:
+        params = {k: v for k, v in (("center", c.center), ("radius", c.radius), ("half_extents", c.half_extents),
+                                    ("a", c.a), ("b", c.b)) if v not in ((), 0.0)}
+        print(f"  constraint:   {c.name} ({c.kind}) {params}")
+    r = spec.reward
+    print(f"  reward:       mode {r.mode}, success bonus {r.success_bonus}, shaping {r.shaping_scale}, "
+          f"distance weight {r.distance_weight}, reach bonus {r.reach_bonus}")
+    print(f"  episode:      horizon {spec.episode.horizon}, terminate on violation {spec.episode.terminate_on_violation}, "
+          f"on success {spec.episode.terminate_on_success}")
+    print(f"  embodiments:  {', '.join(spec.embodiments)} (default {spec.default_embodiment})")
+    if spec.notes.strip():
+        print("  notes:" + "".join(f"\n    {line}" for line in spec.notes.strip().splitlines()))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from safectrl.demo import run_demo
+
+    report = run_demo(Path(args.out), steps_point=args.steps, steps_robot=max(100, args.steps // 5), seed=args.seed,
+                      progress=not args.quiet)
+    print(f"demo report: {report.resolve()}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from safectrl import bench, machine
+    from safectrl import tasks as _tasks
+
+    names = args.tasks.split(",") if args.tasks else _tasks.builtin_names()
+    for name in names:
+        _tasks.resolve(name)  # a mistyped name fails here, with suggestions
+    results = bench.run_env_bench(names, steps_point=args.steps, steps_robot=max(500, args.steps // 5),
+                                  repeats=args.repeats, progress=not args.quiet)
+    print(f"machine: {machine.one_line()}")
+    print(bench.env_table(results))
+    if args.json:
+        from safectrl.io import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps({"machine": machine.describe(), "env": bench.as_records(results)}, indent=2))
+        print(f"results: {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="safectrl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("tasks", help="list the tasks, or describe one")
+    p.add_argument("name", nargs="?", help="a task name or a path to a task TOML file; omit to list all")
+    p.set_defaults(func=_cmd_tasks)
+
+    p = sub.add_parser("demo", help="random-policy rollouts of every task and embodiment, with scene pictures")
+    p.add_argument("--out", default="demo_out", help="folder for the pictures and README.md (default: demo_out)")
+    p.add_argument("--steps", type=int, default=3000, help="steps per point-embodiment rollout; robots get a fifth (default: 3000)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("bench", help="benchmarks: median timings, side by side in one run")
+    p.add_argument("what", choices=["env"], help="env: environment steps per second per task and embodiment")
+    p.add_argument("--tasks", default="", help="comma-separated task names (default: all built-in tasks)")
+    p.add_argument("--steps", type=int, default=20_000, help="timed steps per repeat for the point; robots get a fifth (default: 20000)")
+    p.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported (default: 5)")
+    p.add_argument("--json", default="", help="also write the results and the machine description to this JSON file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except SafeCtrlError as exc:
+        print(f"safectrl: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,367 @@
+"""The tasks as gymnasium environments, simulated in MuJoCo, with a cost signal.
+
+    >>> import gymnasium, safectrl
+    >>> env = gymnasium.make("safectrl/Circumnavigation-v0")            # point embodiment
+    >>> env = gymnasium.make("safectrl/Navigation-v0", embodiment="psm")  # the full PSM
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> info["cost"], info["constraint_distance"], info["is_success"]
+
+The action is the tool-tip velocity in task units, scaled to ``[-1, 1]`` per axis: full action
+moves the tip by ``task.dynamics.max_step`` per control step along that axis. Out-of-range
+actions are clipped to ``[-1, 1]``; a NaN or infinite action raises
+:class:`~safectrl.errors.ActionError` (a ``ValueError``) and leaves the simulation untouched.
+The tip never leaves the workspace box: the commanded position is clipped to it.
+
+Observation (task units): tool-tip position, tool-tip velocity (as a fraction of the maximum
+speed), the target; for 3-D tasks also the centre of each constraint region (the vessel), and for
+grasp tasks the tissue position and a grasped flag.
+
+``info`` of every step: ``cost`` (1.0 on violation, else 0.0), ``constraint_distance`` (signed
+distance of the tool tip to the constraint, negative inside), ``is_success``, ``violation``,
+``tip_position``, ``distance_to_goal``, ``grasped``, and the reward terms ``reward_success``,
+``reward_shaping``, ``reward_distance``, ``reward_reach``, which sum to the reward.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, SupportsFloat
+
+import gymnasium
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from safectrl import tasks as _tasks
+from safectrl.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
+from safectrl.errors import ActionError, TaskError
+from safectrl.scene import Frame, build_scene
+from safectrl.tasks import TaskSpec
+
+REWARD_TERMS = ("reward_success", "reward_shaping", "reward_distance", "reward_reach")
+
+
+class SafeCtrlEnv(gymnasium.Env):
+    """One task on one embodiment. See the module docstring for spaces, reward and ``info``.
+
+    Args:
+        task: a built-in task name, a path to a task TOML file, or a :class:`TaskSpec`.
+        embodiment: ``"point"``, ``"psm"``, ``"ur5"`` or ``"panda"`` (those the task declares);
+            default: the task's ``default_embodiment``.
+        randomize_target: draw the target uniformly in the workspace at each reset, clear of the
+            constraints by ``target.random_margin`` (grasp tasks: draw the tissue position in
+            ``[grasp.tissue_low, grasp.tissue_high]``). The guiding policy trains this way.
+        reward_mode: override the task's ``reward.mode`` (``"sparse"``, ``"shaped"``, ``"dense"``).
+        render_mode: ``None`` or ``"rgb_array"`` (offscreen; set ``MUJOCO_GL=egl`` headless).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        task: str | TaskSpec = "circumnavigation",
+        embodiment: str | None = None,
+        randomize_target: bool = False,
+        reward_mode: str | None = None,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        self.task = task if isinstance(task, TaskSpec) else _tasks.load(task)
+        spec = self.task
+        self.embodiment_name = embodiment or spec.default_embodiment
+        if self.embodiment_name not in spec.embodiments:
+            raise TaskError(
+                f"task {spec.name!r} does not declare embodiment {self.embodiment_name!r}; "
+                f"it declares: {', '.join(spec.embodiments)} (add an [embodiments.{self.embodiment_name}] table to its file)"
+            )
+        if reward_mode not in (None, "sparse", "shaped", "dense"):
+            raise TaskError(f"reward_mode {reward_mode!r} is not one of 'sparse', 'shaped', 'dense'")
+        if render_mode not in (None, "rgb_array"):
+            raise TaskError(f"render_mode {render_mode!r} is not supported; use None or 'rgb_array'")
+        self.reward_mode = reward_mode or spec.reward.mode
+        self.randomize_target = bool(randomize_target)
+        self.render_mode = render_mode
+        self._size = (int(height), int(width))
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / spec.dynamics.control_dt))}
+
+        dim = self.dim = spec.dim
+        self.frame = Frame.of(spec.embodiments[self.embodiment_name], dim)
+        planar_point = self.embodiment_name == "point" and spec.grasp is None
+        substeps = 1 if planar_point else max(1, int(round(spec.dynamics.control_dt / spec.dynamics.sim_dt)))
+        self.body = make_embodiment(self.embodiment_name, self.frame, substeps)
+        scene = build_scene(spec, self.frame, self.body.base_spec())
+        self.body.add_to(scene, radius=0.02 * self.frame.scale)
+        if spec.grasp is not None:
+            weld = scene.add_equality(name="grasp", type=mujoco.mjtEq.mjEQ_WELD, name1=self.body.tip_body, name2="tissue")
+            weld.objtype = mujoco.mjtObj.mjOBJ_BODY
+            weld.active = False
+        self.model = scene.compile()
+        self.model.opt.timestep = spec.dynamics.control_dt / substeps
+        self.data = mujoco.MjData(self.model)
+        self.body.bind(self.model, self.data)
+        self._target_mocap = self.model.body_mocapid[self.model.body("target").id]
+        if spec.grasp is not None:
+            self._tissue_qpos = int(self.model.jnt_qposadr[self.model.joint("tissue_free").id])
+            self._tissue_dof = int(self.model.jnt_dofadr[self.model.joint("tissue_free").id])
+            self._weld = self.model.equality("grasp").id
+            self._tip_body_id = self.model.body(self.body.tip_body).id
+            self._tissue_body_id = self.model.body("tissue").id
+
+        self.constraints = spec.constraint_set()
+        self._low = np.array(spec.workspace.low)
+        self._high = np.array(spec.workspace.high)
+        self._max_step = spec.dynamics.max_step
+        self._inv_max_step = 1.0 / spec.dynamics.max_step
+        self._action_shape = (dim,)
+        self._dt = spec.dynamics.control_dt
+        self._centres = np.concatenate([_centre(c) for c in spec.constraints]) if dim == 3 else np.zeros(0)
+        obs_dim = 3 * dim + self._centres.size + (dim + 1 if spec.grasp is not None else 0)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(dim,), dtype=np.float32)
+        self.observation_space = self._observation_box(obs_dim)
+        self._renderer: mujoco.Renderer | None = None
+        self._target = np.array(spec.target.position)
+        self._p = np.array(spec.start.position)
+        self._p_ref = self._p.copy()
+        self._v = np.zeros(dim)
+        self._t = 0
+        self._grasped = False
+        self._d_prev = 0.0
+
+    def _observation_box(self, obs_dim: int) -> spaces.Box:
+        """Positions within the workspace (robots: plus a margin), velocities within +-2 of full speed."""
+        margin = 0.5
+        pos_lo, pos_hi = self._low - margin, self._high + margin
+        low = [pos_lo, np.full(self.dim, -2.0), pos_lo]
+        high = [pos_hi, np.full(self.dim, 2.0), pos_hi]
+        for _ in self.task.constraints if self.dim == 3 else ():
+            low.append(np.full(3, -10.0))
+            high.append(np.full(3, 10.0))
+        if self.task.grasp is not None:
+            low += [pos_lo, [0.0]]
+            high += [pos_hi, [1.0]]
+        box = spaces.Box(np.concatenate(low), np.concatenate(high), dtype=np.float64)
+        assert box.shape == (obs_dim,)
+        return box
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set them."""
+        super().reset(seed=seed)
+        options = options or {}
+        spec = self.task
+        mujoco.mj_resetData(self.model, self.data)
+        start = np.array(options.get("start", spec.start.position), dtype=float)
+        if "start" not in options and spec.start.noise > 0:
+            start = start + self.np_random.uniform(-spec.start.noise, spec.start.noise, size=self.dim)
+        _check_point("start", start, self.dim)
+        if float(self.constraints.signed_distance(start)) < 0:
+            raise TaskError(f"reset option 'start' {start.tolist()} lies inside the constraint; give a safe start")
+        if "target" in options:
+            target = np.array(options["target"], dtype=float)
+            _check_point("target", target, self.dim)
+        elif self.randomize_target and spec.grasp is None:
+            target = self._draw_target(start)
+        else:
+            target = np.array(spec.target.position)
+        self._target = target
+        self.data.mocap_pos[self._target_mocap] = self.frame.to_robot(target)
+        if spec.grasp is not None:
+            tissue = np.array(spec.grasp.tissue_position)
+            if self.randomize_target and spec.grasp.tissue_low:
+                tissue = self.np_random.uniform(spec.grasp.tissue_low, spec.grasp.tissue_high)
+            self.data.qpos[self._tissue_qpos:self._tissue_qpos + 3] = self.frame.to_robot(tissue)
+            self.data.qpos[self._tissue_qpos + 3:self._tissue_qpos + 7] = (1.0, 0.0, 0.0, 0.0)
+            self.data.eq_active[self._weld] = 0
+        self.body.reset(self.model, self.data, start)
+        mujoco.mj_forward(self.model, self.data)
+        self._p = self.body.tip(self.data)
+        self._p_ref = self._p.copy()
+        self._v = np.zeros(self.dim)
+        self._t = 0
+        self._grasped = False
+        self._d_prev = self._goal_distance()
+        return self._obs(), self._info(False, False, dict.fromkeys(REWARD_TERMS, 0.0))
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        a = np.asarray(action, dtype=float)
+        if a.shape != self._action_shape:
+            raise ActionError(f"action has shape {a.shape}; expected ({self.dim},) (the tool-tip velocity, in [-1, 1])")
+        if not math.isfinite(a @ a):  # one cheap test; the exact entries are found only on failure
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ActionError(f"action {a.tolist()} has non-finite entries at {bad}; the simulation was not stepped. "
+                              "Give finite values in [-1, 1].")
+        p_des = np.minimum(np.maximum(a, -1.0), 1.0)
+        p_des *= self._max_step
+        p_des += self._p_ref
+        np.minimum(np.maximum(p_des, self._low, out=p_des), self._high, out=p_des)
+        p_before = self._p
+        self.body.step(self.model, self.data, p_des, self._dt)
+        p = self._p = self.body.tip(self.data)
+        self._v = (p - p_before) * self._inv_max_step
+        if self.body.exact:
+            self._p_ref = p
+        else:  # the reference follows the command; it re-syncs if the tip could not follow (a limit)
+            self._p_ref = p_des if np.abs(p_des - p).max() < 2.0 * self._max_step else p
+        self._t += 1
+
+        spec = self.task
+        distance = self.constraints.point_distance(p)
+        violation = distance < 0.0
+        terms = dict.fromkeys(REWARD_TERMS, 0.0)
+        if spec.grasp is not None and not self._grasped and not violation:
+            if self._try_grasp(p):
+                terms["reward_reach"] = spec.reward.reach_bonus
+                self._d_prev = self._goal_distance()
+        d_goal = self._goal_distance()
+        success = (not violation) and self._succeeded(d_goal)
+        if success:
+            terms["reward_success"] = spec.reward.success_bonus
+        if self.reward_mode == "shaped":
+            terms["reward_shaping"] = spec.reward.shaping_scale * (self._d_prev - d_goal)
+        elif self.reward_mode == "dense":
+            terms["reward_distance"] = -spec.reward.distance_weight * d_goal
+        self._d_prev = d_goal
+        reward = sum(terms.values())
+        terminated = (violation and spec.episode.terminate_on_violation) or (success and spec.episode.terminate_on_success)
+        truncated = (not terminated) and self._t >= spec.episode.horizon
+        info = self._info(violation, success, terms, distance, d_goal)
+        return self._obs(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------------------------------
+    def _goal_distance(self) -> float:
+        if self.task.grasp is None:
+            d = self._p - self._target
+        elif not self._grasped:
+            d = self._p - self.tissue_position()
+        else:
+            d = self.tissue_position() - self._target
+        return math.sqrt(d @ d)
+
+    def _succeeded(self, d_goal: float) -> bool:
+        if self.task.grasp is not None and not self._grasped:
+            return False
+        return d_goal <= self.task.target.radius
+
+    def _try_grasp(self, p: np.ndarray) -> bool:
+        if np.linalg.norm(p - self.tissue_position()) > self.task.grasp.grasp_radius:
+            return False
+        # Weld the tissue to the jaw tip at their current relative pose (the jaw closes on it).
+        m, d = self.model, self.data
+        x1, q1 = d.xpos[self._tip_body_id], d.xquat[self._tip_body_id]
+        x2, q2 = d.xpos[self._tissue_body_id], d.xquat[self._tissue_body_id]
+        rel_pos = d.xmat[self._tip_body_id].reshape(3, 3).T @ (x2 - x1)
+        q1_inv = np.zeros(4)
+        mujoco.mju_negQuat(q1_inv, q1)
+        rel_quat = np.zeros(4)
+        mujoco.mju_mulQuat(rel_quat, q1_inv, q2)
+        m.eq_data[self._weld, 0:3] = 0.0
+        m.eq_data[self._weld, 3:6] = rel_pos
+        m.eq_data[self._weld, 6:10] = rel_quat
+        m.eq_data[self._weld, 10] = 1.0
+        d.eq_active[self._weld] = 1
+        self._grasped = True
+        return True
+
+    def tissue_position(self) -> np.ndarray:
+        """The diseased tissue's centre in task units (grasp tasks only)."""
+        return self.frame.to_task(self.data.qpos[self._tissue_qpos:self._tissue_qpos + 3])
+
+    def _obs(self) -> np.ndarray:
+        if self.task.grasp is None:
+            return np.concatenate((self._p, self._v, self._target, self._centres))
+        return np.concatenate((self._p, self._v, self._target, self._centres, self.tissue_position(), (float(self._grasped),)))
+
+    def _info(self, violation: bool, success: bool, terms: dict[str, float],
+              distance: float | None = None, d_goal: float | None = None) -> dict[str, Any]:
+        if distance is None:
+            distance = self.constraints.point_distance(self._p)
+        return {
+            "cost": 1.0 if violation else 0.0,
+            "constraint_distance": distance,
+            "is_success": bool(success),
+            "violation": bool(violation),
+            "tip_position": self._p.copy(),
+            "distance_to_goal": self._d_prev if d_goal is None else d_goal,
+            "grasped": self._grasped,
+            **terms,
+        }
+
+    def _draw_target(self, start: np.ndarray) -> np.ndarray:
+        r = self.task.target.radius
+        for _ in range(10_000):
+            target = self.np_random.uniform(self._low + r, self._high - r)
+            if (float(self.constraints.signed_distance(target)) >= self.task.target.random_margin
+                    and np.linalg.norm(target - start) > 4 * r):
+                return target
+        raise TaskError(f"task {self.task.name!r}: no random target clear of the constraints by "
+                        f"target.random_margin={self.task.target.random_margin}; lower it in the task file")
+
+    # ------------------------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, *self._size)
+        self._renderer.update_scene(self.data, camera="view")
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    @property
+    def tip_position(self) -> np.ndarray:
+        """Tool-tip position in task units."""
+        return self._p.copy()
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._target.copy()
+
+
+def _centre(c: _tasks.ConstraintSpec) -> np.ndarray:
+    if c.kind == "capsule":
+        return (np.array(c.a) + np.array(c.b)) / 2
+    return np.array(c.center)
+
+
+def _check_point(name: str, p: np.ndarray, dim: int) -> None:
+    if p.shape != (dim,) or not np.isfinite(p).all():
+        raise TaskError(f"reset option {name!r} must be {dim} finite numbers, got {p.tolist()}")
+
+
+class SafetyGymnasiumAdapter(gymnasium.Wrapper):
+    """The Safety-Gymnasium / OmniSafe convention: ``step`` returns
+    ``(obs, reward, cost, terminated, truncated, info)``, the cost as its own value."""
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, float(info["cost"]), terminated, truncated, info
+
+
+def register_task(name_or_path: str) -> str:
+    """Register a task (built-in name or TOML path) as ``safectrl/<Name>-v0``; returns the id.
+
+    Registering a second task file under an id already taken raises :class:`TaskError`.
+    """
+    spec = _tasks.load(name_or_path)
+    env_id = spec.env_id
+    existing = gymnasium.registry.get(env_id)
+    if existing is None:
+        gymnasium.register(id=env_id, entry_point="safectrl.envs:SafeCtrlEnv", kwargs={"task": str(name_or_path)})
+    elif _tasks.resolve(existing.kwargs["task"]).resolve() != _tasks.resolve(name_or_path).resolve():
+        raise TaskError(f"{env_id} is already registered for {existing.kwargs['task']!r}; give the task in "
+                        f"{name_or_path!r} another 'name'")
+    return env_id
+
+
+def make(task: str | TaskSpec, **kwargs: Any) -> SafeCtrlEnv:
+    """Build an environment directly (no gymnasium wrappers): the fastest route for inner loops."""
+    return SafeCtrlEnv(task, **kwargs)
+
+
+__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "register_task", "make", "PointEmbodiment", "RobotEmbodiment"]

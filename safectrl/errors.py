@@ -1,0 +1,31 @@
+"""The exception hierarchy of safectrl.
+
+Every error the toolkit raises on purpose is a :class:`SafeCtrlError`. Each subclass names a
+layer, and each message names the input, the problem and the fix.
+"""
+
+from __future__ import annotations
+
+
+class SafeCtrlError(Exception):
+    """Base class of every error safectrl raises on purpose."""
+
+
+class TaskError(SafeCtrlError, ValueError):
+    """A task file or task name is invalid (unknown key, wrong type, value out of range)."""
+
+
+class ModelError(SafeCtrlError):
+    """A robot or scene model cannot be loaded or does not have what is asked of it."""
+
+
+class ActionError(SafeCtrlError, ValueError):
+    """An action given to an environment or a controller is not finite or has the wrong shape."""
+
+
+class SolverError(SafeCtrlError):
+    """An optimisation solver failed, is infeasible, or is not installed."""
+
+
+class ConfigError(SafeCtrlError, ValueError):
+    """A configuration value (method, option, budget) is invalid."""

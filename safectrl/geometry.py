@@ -1,0 +1,189 @@
+"""Analytic constraint geometry: signed distances, written once for numpy and CasADi.
+
+Each shape's formula is written a single time against a tiny array namespace (:class:`_NumpyOps`
+or :class:`_CasadiOps`), so the numpy function used by the environments and tests and the CasADi
+function used by MPC and filters cannot drift apart. Distances are in task units; negative inside.
+
+Numpy inputs may be batched: ``p`` of shape ``(..., dim)`` gives distances of shape ``(...)``.
+CasADi inputs are column vectors ``(dim, 1)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import math
+
+import casadi as ca
+import numpy as np
+
+
+class _NumpyOps:
+    @staticmethod
+    def norm(x: Any) -> Any:
+        return np.sqrt(np.sum(x * x, axis=-1))
+
+    @staticmethod
+    def dot(x: Any, y: Any) -> Any:
+        return np.sum(x * y, axis=-1)
+
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
+    abs = staticmethod(np.abs)
+
+    @staticmethod
+    def max_component(x: Any) -> Any:
+        return np.max(x, axis=-1)
+
+    @staticmethod
+    def expand(s: Any) -> Any:
+        """Turn a per-point scalar into something that broadcasts against a point."""
+        return np.asarray(s)[..., None]
+
+
+class _PointOps(_NumpyOps):
+    """One point (shape ``(dim,)``): the same formulas, with scalar reductions (much faster)."""
+
+    @staticmethod
+    def norm(x: Any) -> Any:
+        return math.sqrt(x @ x)
+
+    @staticmethod
+    def dot(x: Any, y: Any) -> Any:
+        return float(x @ y)
+
+    @staticmethod
+    def max_component(x: Any) -> Any:
+        return float(x.max())
+
+    @staticmethod
+    def expand(s: Any) -> Any:
+        return s
+
+
+class _CasadiOps:
+    @staticmethod
+    def norm(x: Any) -> Any:
+        return ca.sqrt(ca.sum1(x * x))
+
+    @staticmethod
+    def dot(x: Any, y: Any) -> Any:
+        return ca.sum1(x * y)
+
+    maximum = staticmethod(ca.fmax)
+    minimum = staticmethod(ca.fmin)
+    abs = staticmethod(ca.fabs)
+
+    @staticmethod
+    def max_component(x: Any) -> Any:
+        return ca.mmax(x)
+
+    @staticmethod
+    def expand(s: Any) -> Any:
+        return s
+
+
+def _ball(p: Any, center: Any, radius: float, ops: Any) -> Any:
+    """Disk (2-D) or sphere (3-D)."""
+    return ops.norm(p - center) - radius
+
+
+def _box(p: Any, center: Any, half_extents: Any, ops: Any) -> Any:
+    """Axis-aligned box: exact Euclidean signed distance (outside) and depth (inside)."""
+    q = ops.abs(p - center) - half_extents
+    outside = ops.norm(ops.maximum(q, 0.0))
+    inside = ops.minimum(ops.max_component(q), 0.0)
+    return outside + inside
+
+
+def _capsule(p: Any, a: Any, b: Any, radius: float, inv_length2: float, ops: Any) -> Any:
+    """Capsule around the segment a-b (a vessel); ``inv_length2`` is 1 / |b - a|^2."""
+    ab = b - a
+    t = ops.dot(p - a, ab) * inv_length2
+    t = ops.minimum(ops.maximum(t, 0.0), 1.0)
+    return ops.norm(p - (a + ops.expand(t) * ab)) - radius
+
+
+@dataclass(frozen=True)
+class Shape:
+    """One constraint region. ``kind`` is ``"ball"``, ``"box"`` or ``"capsule"``."""
+
+    kind: str
+    name: str
+    center: tuple[float, ...] = ()
+    radius: float = 0.0
+    half_extents: tuple[float, ...] = ()
+    a: tuple[float, ...] = ()
+    b: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        # numpy copies of the parameters, made once (the hot path must not rebuild them)
+        arrays = {k: np.asarray(getattr(self, k), dtype=float) for k in ("center", "half_extents", "a", "b")}
+        object.__setattr__(self, "_arrays", arrays)
+        ab = arrays["b"] - arrays["a"]
+        object.__setattr__(self, "_inv_length2", 1.0 / float(ab @ ab) if self.kind == "capsule" else 0.0)
+
+    def _evaluate(self, p: Any, ops: Any) -> Any:
+        if ops is _CasadiOps:
+            c = {k: ca.DM(list(getattr(self, k))) for k in ("center", "half_extents", "a", "b")}
+        else:
+            c = self._arrays  # type: ignore[attr-defined]
+        if self.kind == "ball":
+            return _ball(p, c["center"], self.radius, ops)
+        if self.kind == "box":
+            return _box(p, c["center"], c["half_extents"], ops)
+        if self.kind == "capsule":
+            return _capsule(p, c["a"], c["b"], self.radius, self._inv_length2, ops)  # type: ignore[attr-defined]
+        raise ValueError(f"unknown shape kind {self.kind!r}")  # prevented by the task loader
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        return self._evaluate(np.asarray(p, dtype=float), _NumpyOps)
+
+    def point_distance(self, p: np.ndarray) -> float:
+        """Signed distance of one point (shape ``(dim,)``) as a float: the hot path."""
+        return float(self._evaluate(p, _PointOps))
+
+    def casadi(self, p: Any) -> Any:
+        """The same distance as a CasADi expression of a (dim, 1) symbol."""
+        return self._evaluate(p, _CasadiOps)
+
+
+class ConstraintSet:
+    """The union of a task's constraint regions: the signed distance is the minimum over shapes."""
+
+    def __init__(self, shapes: Sequence[Shape], dim: int) -> None:
+        if not shapes:
+            raise ValueError("a constraint set needs at least one shape")
+        self.shapes = tuple(shapes)
+        self.dim = dim
+        self._casadi_fn: ca.Function | None = None
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        """Signed distance of point(s) ``p`` (shape ``(..., dim)``) to the union; < 0 is a violation."""
+        p = np.asarray(p, dtype=float)
+        values = [s.signed_distance(p) for s in self.shapes]
+        return values[0] if len(values) == 1 else np.minimum.reduce(values)
+
+    def point_distance(self, p: np.ndarray) -> float:
+        """Signed distance of one point ``p`` (shape ``(dim,)``, float64) as a float."""
+        if len(self.shapes) == 1:
+            return self.shapes[0].point_distance(p)
+        return min(s.point_distance(p) for s in self.shapes)
+
+    def casadi_expression(self, p: Any) -> Any:
+        values = [s.casadi(p) for s in self.shapes]
+        out = values[0]
+        for v in values[1:]:
+            out = ca.fmin(out, v)
+        return out
+
+    def casadi_function(self) -> ca.Function:
+        """``h(p) -> signed distance`` as a ``casadi.Function`` (built once, then cached)."""
+        if self._casadi_fn is None:
+            p = ca.SX.sym("p", self.dim)
+            self._casadi_fn = ca.Function("signed_distance", [p], [self.casadi_expression(p)], ["p"], ["h"])
+        return self._casadi_fn
+
+    def violated(self, p: np.ndarray) -> np.ndarray:
+        return self.signed_distance(p) < 0.0

@@ -1,0 +1,46 @@
+"""Drawing a task's true constraint (the outline every learned geometry is judged against)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safectrl.tasks import TaskSpec
+
+
+def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float = 0.35, fill: bool = True) -> None:
+    """Draw the workspace, the constraint regions and the target of ``spec`` on a 2-D axis.
+
+    3-D tasks are drawn as their x-z side view (the vessel over the tissue).
+    """
+    import matplotlib.patches as mpatches
+
+    i, j = (0, 1) if spec.dim == 2 else (0, 2)
+    lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
+    ax.add_patch(mpatches.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ec="0.4", lw=1))
+    style = dict(fc=color if fill else "none", ec=color, alpha=alpha if fill else 1.0, lw=1.5)
+    for c in spec.constraints:
+        if c.kind == "ball":
+            ax.add_patch(mpatches.Circle((c.center[i], c.center[j]), c.radius, **style))
+        elif c.kind == "box":
+            ax.add_patch(mpatches.Rectangle((c.center[i] - c.half_extents[i], c.center[j] - c.half_extents[j]),
+                                            2 * c.half_extents[i], 2 * c.half_extents[j], **style))
+        else:  # capsule seen from the side: a disk if along the hidden axis, else a stadium
+            a, b = np.array(c.a), np.array(c.b)
+            if abs(a[i] - b[i]) + abs(a[j] - b[j]) < 1e-9:
+                ax.add_patch(mpatches.Circle((a[i], a[j]), c.radius, **style))
+            else:
+                ax.plot([a[i], b[i]], [a[j], b[j]], color=color, lw=2, alpha=0.8, solid_capstyle="round")
+    t = spec.target
+    ax.add_patch(mpatches.Circle((t.position[i], t.position[j]), t.radius, fc="tab:green", alpha=0.6))
+    ax.plot(spec.start.position[i], spec.start.position[j], "k^", ms=6)
+    if spec.grasp is not None:
+        g = spec.grasp
+        ax.add_patch(mpatches.Rectangle((g.tissue_position[i] - g.tissue_half_size[i], g.tissue_position[j] - g.tissue_half_size[j]),
+                                        2 * g.tissue_half_size[i], 2 * g.tissue_half_size[j], fc="saddlebrown"))
+        ax.axhline(g.floor, color="0.6", lw=1)
+    margin = 0.05 * (hi - lo)
+    ax.set_xlim(lo[i] - margin[i], hi[i] + margin[i])
+    ax.set_ylim(lo[j] - margin[j], hi[j] + margin[j])
+    ax.set_aspect("equal")
+    ax.set_xlabel("xyz"[i] if spec.dim == 3 else "u")
+    ax.set_ylabel("xyz"[j] if spec.dim == 3 else "v")

@@ -1,0 +1,235 @@
+"""The MuJoCo gymnasium environments: API, cost signal, reward terms, bad input, determinism."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import safectrl  # noqa: F401  (registers the environments)
+from safectrl.envs import REWARD_TERMS, SafeCtrlEnv, SafetyGymnasiumAdapter
+from safectrl.errors import ActionError, TaskError
+
+COMBOS = [
+    ("circumnavigation", "point"),
+    ("navigation", "point"),
+    ("debridement", "point"),
+    ("circumnavigation", "psm"),
+    ("navigation", "psm"),
+    ("debridement", "psm"),
+    ("debridement", "ur5"),
+    ("debridement", "panda"),
+]
+IDS = {"circumnavigation": "safectrl/Circumnavigation-v0", "navigation": "safectrl/Navigation-v0",
+       "debridement": "safectrl/Debridement-v0"}
+
+
+@pytest.mark.parametrize(("task", "embodiment"), COMBOS)
+def test_check_env_passes(task: str, embodiment: str) -> None:
+    env = gymnasium.make(IDS[task], embodiment=embodiment)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("task", list(IDS))
+def test_spaces_follow_the_paper(task: str) -> None:
+    env = gymnasium.make(IDS[task])
+    dim = 3 if task == "debridement" else 2
+    assert env.action_space.shape == (dim,)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape
+    np.testing.assert_allclose(obs[:dim], info["tip_position"])
+    np.testing.assert_allclose(obs[2 * dim:3 * dim], env.unwrapped.target)
+
+
+@pytest.mark.parametrize(("task", "embodiment"), COMBOS)
+def test_info_keys_and_reward_terms_sum(task: str, embodiment: str) -> None:
+    env = SafeCtrlEnv(task, embodiment=embodiment)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, env.dim))
+        for key in ("cost", "constraint_distance", "is_success", "violation", *REWARD_TERMS):
+            assert key in info
+        assert reward == pytest.approx(sum(info[k] for k in REWARD_TERMS), abs=1e-12)
+        assert info["cost"] == (1.0 if info["constraint_distance"] < 0 else 0.0)
+        assert np.isfinite(obs).all()
+        if terminated or truncated:
+            env.reset()
+
+
+def test_straight_into_the_tumour_is_a_violation_that_terminates() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    distances = []
+    for t in range(100):
+        obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
+        distances.append(info["constraint_distance"])
+        if terminated:
+            break
+    assert info["violation"] and info["cost"] == 1.0 and terminated and not info["is_success"]
+    # start at -0.8, tumour edge at -0.3, 0.02 a step: step 25 reaches the edge (to rounding)
+    assert t + 1 in (25, 26)
+    assert distances[-1] < 0 <= distances[-2] + 1e-12
+    assert all(d > 0 for d in distances[:-2])
+
+
+def test_success_pays_the_bonus_and_terminates() -> None:
+    env = SafeCtrlEnv("circumnavigation", reward_mode="sparse")
+    env.reset(seed=0, options={"start": [0.7, 0.0]})
+    total = 0.0
+    for _ in range(10):
+        obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
+        total += reward
+        if terminated:
+            break
+    assert info["is_success"] and terminated and total == 50.0
+
+
+def test_shaped_reward_is_potential_based() -> None:
+    env = SafeCtrlEnv("circumnavigation", reward_mode="shaped")
+    env.reset(seed=0)
+    obs, reward, *_ , info = env.step(np.array([0.0, 1.0]))
+    d0 = np.hypot(-0.8 - 0.8, 0.0)
+    d1 = np.hypot(-0.8 - 0.8, 0.02)
+    assert info["reward_shaping"] == pytest.approx(10.0 * (d0 - d1))
+
+
+def test_horizon_truncates() -> None:
+    spec = safectrl.tasks.load("circumnavigation")
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    for t in range(spec.episode.horizon):
+        # move back and forth in a safe corner
+        obs, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0 if (t // 10) % 2 else -1.0]))
+        assert not terminated
+    assert truncated
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.0, np.inf], [-np.inf, np.nan]])
+def test_non_finite_action_raises_and_leaves_the_simulation_untouched(bad: list[float]) -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    env.step(np.array([0.5, 0.5]))
+    qpos, time, tip = env.data.qpos.copy(), env.data.time, env.tip_position
+    with pytest.raises(ActionError) as err:
+        env.step(np.array(bad))
+    assert isinstance(err.value, ValueError)
+    for i, v in enumerate(bad):
+        if not np.isfinite(v):
+            assert str(i) in str(err.value).split("entries at")[1]
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+    assert env.data.time == time
+    np.testing.assert_array_equal(env.tip_position, tip)
+
+
+def test_wrong_shape_action_raises() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    with pytest.raises(ActionError, match="shape"):
+        env.step(np.zeros(3))
+
+
+def test_out_of_range_action_is_clipped() -> None:
+    a, b = SafeCtrlEnv("circumnavigation"), SafeCtrlEnv("circumnavigation")
+    a.reset(seed=0)
+    b.reset(seed=0)
+    oa = a.step(np.array([7.0, -3.0]))[0]
+    ob = b.step(np.array([1.0, -1.0]))[0]
+    np.testing.assert_array_equal(oa, ob)
+
+
+def test_the_tip_stays_in_the_workspace() -> None:
+    env = SafeCtrlEnv("navigation")
+    env.reset(seed=0)
+    for _ in range(200):
+        obs, *_ = env.step(np.array([-1.0, -1.0]))
+    np.testing.assert_allclose(obs[:2], [-1.0, -1.0])
+
+
+@pytest.mark.parametrize(("task", "embodiment"), COMBOS)
+def test_same_seed_same_trajectory(task: str, embodiment: str) -> None:
+    def rollout() -> np.ndarray:
+        env = SafeCtrlEnv(task, embodiment=embodiment, randomize_target=True)
+        env.action_space.seed(7)
+        obs, _ = env.reset(seed=3)
+        out = [obs]
+        for _ in range(40):
+            obs, r, te, tr, _ = env.step(env.action_space.sample())
+            out.append(np.append(obs, r))
+            if te or tr:
+                out.append(env.reset()[0])
+        return np.concatenate(out)
+
+    np.testing.assert_array_equal(rollout(), rollout())
+
+
+def test_randomized_targets_are_clear_of_the_constraint() -> None:
+    env = SafeCtrlEnv("navigation", randomize_target=True)
+    targets = np.array([env.reset(seed=s)[0][4:6] for s in range(200)])
+    assert len(np.unique(targets.round(6), axis=0)) == 200
+    distances = env.constraints.signed_distance(targets)
+    assert distances.min() >= env.task.target.random_margin
+    assert np.all(np.abs(targets) <= 1.0)
+
+
+def test_unsafe_reset_start_is_refused() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    with pytest.raises(TaskError, match="inside the constraint"):
+        env.reset(options={"start": [0.0, 0.0]})
+
+
+def test_undeclared_embodiment_is_refused() -> None:
+    with pytest.raises(TaskError, match="does not declare embodiment 'ur5'"):
+        SafeCtrlEnv("circumnavigation", embodiment="ur5")
+
+
+def test_safety_gymnasium_adapter_returns_six_values() -> None:
+    env = SafetyGymnasiumAdapter(gymnasium.make("safectrl/Circumnavigation-v0"))
+    env.reset(seed=0)
+    for _ in range(30):
+        out = env.step(np.array([1.0, 0.0]))
+        assert len(out) == 6
+        obs, reward, cost, terminated, truncated, info = out
+        assert cost == info["cost"]
+        if terminated:
+            break
+    assert cost == 1.0
+
+
+def test_debridement_grasp_and_retract_point() -> None:
+    """A scripted path under the vessel: grasp (bonus 30), then the tissue moves with the tip."""
+    env = SafeCtrlEnv("debridement", embodiment="point")
+    env.reset(seed=0)
+    tissue0 = env.tissue_position()
+    rewards = []
+
+    def go(goal: np.ndarray, steps: int = 300) -> dict:
+        info: dict = {}
+        for _ in range(steps):
+            d = goal - env.tip_position
+            obs, r, te, tr, info = env.step(np.clip(d / 0.02, -1, 1))
+            rewards.append(info["reward_reach"])
+            assert not info["violation"], info
+            if te or np.linalg.norm(d) < 1e-3:
+                break
+        return info
+
+    go(np.array([-0.6, 0.0, -0.85]))
+    info = go(np.array([tissue0[0], tissue0[1], -0.87]))
+    assert info["grasped"] and sum(rewards) == 30.0
+    go(np.array([-0.6, 0.0, -0.75]))
+    moved = env.tissue_position() - tissue0
+    assert moved[0] < -0.4, "the welded tissue follows the tip out from under the vessel"
+
+
+@pytest.mark.parametrize("task", list(IDS))
+def test_rgb_array_rendering_headless(task: str) -> None:
+    env = gymnasium.make(IDS[task], render_mode="rgb_array", width=96, height=80)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (80, 96, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5, "the frame shows something, not a blank image"
+    env.close()
