@@ -80,10 +80,12 @@ class PointEmbodiment:
 class RobotEmbodiment:
     """A Pinocchio arm in the MuJoCo scene, driven by differential IK and joint position servos."""
 
-    #: Servo bandwidth (rad/s). The set-point leads by ``qdot * kv / kp`` so a ramp is tracked without lag.
+    #: Servo bandwidth (rad/s), the same for every joint: each joint's gains are scaled by its
+    #: inertia (the mass-matrix diagonal at home, plus the armature): ``kp = I w^2, kv = 2 I w``.
+    #: The set-point leads by ``qdot * kv / kp`` so a ramp is tracked without lag.
     omega = 120.0
-    #: Effective joint inertia given to MuJoCo (armature) so the servo gains do not depend on link masses.
-    armature = 0.05
+    #: Rotor inertia added to each joint (kg m^2 or kg): regularises the PSM's tiny wrist links.
+    armature = 1e-4
 
     exact = False  # servo-driven: ends each step near, not exactly at, the command
 
@@ -95,9 +97,7 @@ class RobotEmbodiment:
         self.kin = load_embodiment(name)
         self.substeps = substeps
         self.tip_body = self.kin.tip_frame
-        self._kp = self.armature * self.omega**2
-        self._kv = 2.0 * self.armature * self.omega
-        self._lead = self._kv / self._kp
+        self._lead = 2.0 / self.omega  # kv / kp
 
     def base_spec(self) -> mujoco.MjSpec:
         """The robot's URDF compiled by MuJoCo: the scene is built on it (base frame = world).
@@ -121,13 +121,10 @@ class RobotEmbodiment:
         for joint in spec.joints:
             if joint.name in names or joint.name == "jaw":
                 joint.armature = self.armature
-        for jname in self.kin.joint_names:
-            act = spec.add_actuator(name=f"servo_{jname}", target=jname, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            act.set_to_position(kp=self._kp, kv=self._kv)
-        for joint in spec.joints:
-            if joint.name not in names and joint.name not in ("tissue_free",) and not joint.name.startswith("tip_"):
-                act = spec.add_actuator(name=f"hold_{joint.name}", target=joint.name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-                act.set_to_position(kp=self._kp, kv=self._kv)
+        held = [j.name for j in spec.joints if j.name not in names and j.name != "tissue_free"]
+        for prefix, jname in [("servo", n) for n in self.kin.joint_names] + [("hold", n) for n in held]:
+            act = spec.add_actuator(name=f"{prefix}_{jname}", target=jname, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            act.set_to_position(kp=1.0, kv=0.0)  # gains set in bind(), from the compiled inertia
         tip = spec.body(self.tip_body)
         if tip is None:
             raise ModelError(f"the {self.name} model has no body {self.tip_body!r} in MuJoCo; keep fixed links (fusestatic=false)")
@@ -141,6 +138,21 @@ class RobotEmbodiment:
         self._qvel = np.array([model.jnt_dofadr[model.joint(n).id] for n in self.kin.joint_names])
         self._act = np.array([model.actuator(f"servo_{n}").id for n in self.kin.joint_names])
         self._tip_id = model.body(self.tip_body).id
+        self._set_servo_gains(model)
+
+    def _set_servo_gains(self, model: mujoco.MjModel) -> None:
+        """kp = I w^2 and kv = 2 I w per joint, I the joint's inertia at home (critically damped)."""
+        data = mujoco.MjData(model)
+        data.qpos[self._qpos] = self.kin.home
+        mujoco.mj_forward(model, data)
+        full = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, data, full)
+        for act in range(model.nu):
+            dof = model.jnt_dofadr[model.actuator_trnid[act, 0]]
+            inertia = full[dof, dof]  # includes the armature
+            kp, kv = inertia * self.omega**2, 2.0 * inertia * self.omega
+            model.actuator_gainprm[act, 0] = kp
+            model.actuator_biasprm[act, :3] = (0.0, -kp, -kv)
 
     def solve_position(self, p: np.ndarray, q0: np.ndarray | None = None, iterations: int = 200) -> np.ndarray:
         """Joint positions that put the tool tip at ``p`` (robot frame), by iterated DLS from home."""

@@ -58,6 +58,14 @@ class _PointOps(_NumpyOps):
         return float(x.max())
 
     @staticmethod
+    def maximum(x: Any, y: float) -> Any:
+        return max(x, y) if isinstance(x, float) else np.maximum(x, y)
+
+    @staticmethod
+    def minimum(x: Any, y: float) -> Any:
+        return min(x, y) if isinstance(x, float) else np.minimum(x, y)
+
+    @staticmethod
     def expand(s: Any) -> Any:
         return s
 

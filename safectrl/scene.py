@@ -98,8 +98,9 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None)
     if task.grasp is not None:
         g = task.grasp
         floor_z = frame.origin[2] + s * g.floor
-        bed = world.add_geom(name="tissue_bed", type=mujoco.mjtGeom.mjGEOM_BOX,
-                             pos=[centre[0], centre[1], floor_z - 0.002], size=[half[0], half[1], 0.002], rgba=BED)
+        # a plane (drawn over the workspace): plane-box contact is far cheaper than box-box
+        bed = world.add_geom(name="tissue_bed", type=mujoco.mjtGeom.mjGEOM_PLANE,
+                             pos=[centre[0], centre[1], floor_z], size=[half[0], half[1], 0.001], rgba=BED)
         bed.friction = [1.0, 0.005, 0.0001]
         tissue = world.add_body(name="tissue", pos=frame.to_robot(g.tissue_position))
         tissue.add_freejoint(name="tissue_free")
