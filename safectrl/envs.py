@@ -91,8 +91,8 @@ class SafeCtrlEnv(gymnasium.Env):
         planar_point = self.embodiment_name == "point" and spec.grasp is None
         substeps = 1 if planar_point else max(1, int(round(spec.dynamics.control_dt / spec.dynamics.sim_dt)))
         self.body = make_embodiment(self.embodiment_name, self.frame, substeps)
-        scene = build_scene(spec, self.frame, self.body.base_spec())
-        self.body.add_to(scene, radius=0.02 * self.frame.scale)
+        scene = build_scene(spec, self.frame, self.body.base_spec(), top_view=self.embodiment_name == "point")
+        self.body.add_to(scene, radius=0.03 * self.frame.scale)
         if spec.grasp is not None:
             weld = scene.add_equality(name="grasp", type=mujoco.mjtEq.mjEQ_WELD, name1=self.body.tip_body, name2="tissue")
             weld.objtype = mujoco.mjtObj.mjOBJ_BODY
@@ -191,6 +191,11 @@ class SafeCtrlEnv(gymnasium.Env):
         return self._obs(), self._info(False, False, dict.fromkeys(REWARD_TERMS, 0.0))
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Advance one control step; returns ``(obs, reward, terminated, truncated, info)``.
+
+        ``action`` is clipped to ``[-1, 1]``; a non-finite one raises
+        :class:`~safectrl.errors.ActionError` and nothing is simulated.
+        """
         a = np.asarray(action, dtype=float)
         if a.shape != self._action_shape:
             raise ActionError(f"action has shape {a.shape}; expected ({self.dim},) (the tool-tip velocity, in [-1, 1])")
@@ -309,6 +314,7 @@ class SafeCtrlEnv(gymnasium.Env):
 
     # ------------------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
+        """An RGB frame (height, width, 3) from the scene's camera, with ``render_mode="rgb_array"``."""
         if self.render_mode is None:
             gymnasium.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
@@ -318,6 +324,7 @@ class SafeCtrlEnv(gymnasium.Env):
         return self._renderer.render()
 
     def close(self) -> None:
+        """Release the offscreen renderer, if one was made."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -55,10 +55,20 @@ def _visual(body: mujoco.MjsBody, **kwargs: object) -> mujoco.MjsGeom:
     return geom
 
 
-def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None) -> mujoco.MjSpec:
-    """Add the task's part of the scene to ``spec`` (a robot's own spec, or a new one)."""
+def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None, *,
+                top_view: bool = True) -> mujoco.MjSpec:
+    """Add the task's part of the scene to ``spec`` (a robot's own spec, or a new one).
+
+    ``top_view``: planar tasks get a camera straight above the plane (for a bare tool tip);
+    otherwise an oblique one.
+    """
     spec = mujoco.MjSpec() if spec is None else spec
     spec.modelname = task.name
+    # Every drawing (constraints, target, robot links) is a non-colliding geom: keep them all
+    # (a URDF's discardvisual would otherwise drop them at compile time).
+    spec.compiler.discardvisual = False
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 1280
@@ -110,9 +120,9 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None)
 
     extent = float(np.max(half)) * 2.2
     world.add_light(name="top", pos=[centre[0], centre[1], centre[2] + 3 * extent], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
-    if dim == 2:
+    if dim == 2 and top_view:
         world.add_camera(name="view", pos=[centre[0], centre[1], centre[2] + 1.9 * extent], quat=[1, 0, 0, 0], fovy=45)
-    else:
+    else:  # oblique, so that a robot above the task plane does not hide it
         eye = centre + extent * np.array([0.9, -1.5, 0.9])
         world.add_camera(name="view", pos=eye, quat=look_at(eye, centre), fovy=45)
     return spec

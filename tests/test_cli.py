@@ -1,0 +1,61 @@
+"""The safectrl command: tasks, demo and bench on small real runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from safectrl.cli import main
+
+
+def test_tasks_lists_and_describes(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    for name in ("circumnavigation", "navigation", "debridement"):
+        assert name in out
+    assert main(["tasks", "debridement"]) == 0
+    out = capsys.readouterr().out
+    assert "vessel (capsule)" in out and "psm" in out and "notes:" in out
+
+
+def test_mistyped_task_suggests_the_closest(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["tasks", "debridment"]) == 2
+    err = capsys.readouterr().err
+    assert "Did you mean 'debridement'" in err
+
+
+def test_help_explains_every_subcommand(capsys: pytest.CaptureFixture[str]) -> None:
+    for cmd in ("tasks", "demo", "bench"):
+        with pytest.raises(SystemExit) as exit_:
+            main([cmd, "--help"])
+        assert exit_.value.code == 0
+        assert "usage: safectrl" in capsys.readouterr().out
+
+
+def test_demo_writes_pictures_and_a_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--out", str(tmp_path), "--steps", "300", "--quiet"]) == 0
+    assert str(tmp_path / "README.md") in capsys.readouterr().out
+    report = (tmp_path / "README.md").read_text()
+    for combo in ("circumnavigation_point", "circumnavigation_psm", "navigation_psm", "debridement_psm", "debridement_ur5"):
+        assert (tmp_path / f"scene_{combo}.png").stat().st_size > 1000
+        assert (tmp_path / f"paths_{combo}.png").stat().st_size > 1000
+        assert f"scene_{combo}.png" in report
+    assert not list(tmp_path.glob(".*.tmp")), "no temporary file left behind"
+
+
+def test_bench_env_reports_steps_per_second(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out_json = tmp_path / "bench.json"
+    assert main(["bench", "env", "--tasks", "circumnavigation", "--steps", "500", "--repeats", "1", "--quiet",
+                 "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert "| circumnavigation | point | SafeCtrlEnv |" in out and "machine:" in out
+    data = json.loads(out_json.read_text())
+    assert {r["embodiment"] for r in data["env"]} == {"point", "psm"}
+    assert all(r["median_steps_per_s"] > 0 for r in data["env"])
+
+
+def test_bench_env_refuses_an_unknown_task(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "env", "--tasks", "circumnav"]) == 2
+    assert "Did you mean" in capsys.readouterr().err
