@@ -19,10 +19,15 @@ import casadi as ca
 import numpy as np
 
 
+# Norms are floored at sqrt(1e-30) = 1e-15: the value moves by at most that, and the gradient
+# of a norm at zero (the box's outside part for a point inside it) is 0 instead of NaN.
+_TINY = 1e-30
+
+
 class _NumpyOps:
     @staticmethod
     def norm(x: Any) -> Any:
-        return np.sqrt(np.sum(x * x, axis=-1))
+        return np.sqrt(np.maximum(np.sum(x * x, axis=-1), _TINY))
 
     @staticmethod
     def dot(x: Any, y: Any) -> Any:
@@ -47,7 +52,7 @@ class _PointOps(_NumpyOps):
 
     @staticmethod
     def norm(x: Any) -> Any:
-        return math.sqrt(x @ x)
+        return math.sqrt(max(x @ x, _TINY))
 
     @staticmethod
     def dot(x: Any, y: Any) -> Any:
@@ -73,7 +78,7 @@ class _PointOps(_NumpyOps):
 class _CasadiOps:
     @staticmethod
     def norm(x: Any) -> Any:
-        return ca.sqrt(ca.sum1(x * x))
+        return ca.sqrt(ca.fmax(ca.sum1(x * x), _TINY))
 
     @staticmethod
     def dot(x: Any, y: Any) -> Any:

@@ -42,3 +42,14 @@ def test_casadi_gradient_of_ball_is_the_unit_normal() -> None:
     p = ca.SX.sym("p", 2)
     grad = ca.Function("g", [p], [ca.gradient(cs.casadi_expression(p), p)])
     np.testing.assert_allclose(np.array(grad([0.6, 0.8])).ravel(), [0.6, 0.8], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["circumnavigation", "navigation", "debridement"])
+def test_casadi_gradient_is_finite_everywhere(name: str, rng: np.random.Generator) -> None:
+    """Inside the box the outside-norm is zero: its gradient must be 0, never NaN."""
+    cs = tasks.load(name).constraint_set()
+    p = ca.SX.sym("p", cs.dim)
+    grad = ca.Function("g", [p], [ca.gradient(cs.casadi_expression(p), p)])
+    points = np.vstack([rng.uniform(-1, 1, size=(3000, cs.dim)), np.zeros((1, cs.dim))])
+    g = np.array(grad(points.T))
+    assert np.isfinite(g).all()
