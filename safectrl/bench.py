@@ -107,3 +107,149 @@ def run_env_bench(tasks: list[str], steps_point: int = 20_000, steps_robot: int 
 
 def as_records(results: list[EnvTiming]) -> list[dict]:
     return [asdict(r) for r in results]
+
+
+# ---------------------------------------------------------------------------------------------
+# bench filter: the whole filter step, side by side with the naive route
+
+FILTER_TARGET_US = {"ser": 50.0, "cbf": 30.0, "safety_layer": 30.0}
+
+
+@dataclass
+class FilterTiming:
+    route: str
+    median_us: float
+    p90_us: float
+    calls: int
+    interventions: int
+    target_us: float | None
+
+    @property
+    def met(self) -> bool | None:
+        return None if self.target_us is None else self.median_us <= self.target_us
+
+
+def _naive_ser_step(critic: object, p: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """The obvious route: torch autograd for the gradient, then a fresh OSQP problem."""
+    import qpsolvers
+    import torch
+
+    x = torch.tensor(p, dtype=torch.float64, requires_grad=True)
+    value = critic(x.unsqueeze(0))[0]
+    (grad,) = torch.autograd.grad(value, x)
+    n = grad.numpy().reshape(1, -1)
+    dim = len(a)
+    return qpsolvers.solve_qp(np.eye(dim), -a, A=n, b=np.zeros(1), lb=-np.ones(dim), ub=np.ones(dim),
+                              solver="osqp", verbose=False)
+
+
+def _median_p90(samples: list[float]) -> tuple[float, float]:
+    arr = np.array(samples) * 1e6
+    return float(np.median(arr)), float(np.percentile(arr, 90))
+
+
+def _quick_sensitivity(spec: object, seed: int) -> object:
+    """A safety-layer model fitted on random transitions of the task (for realistic timing)."""
+    from safectrl.envs import SafeCtrlEnv
+    from safectrl.safety_layer import SafetyLayerConfig, fit_sensitivity
+
+    env = SafeCtrlEnv(spec)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    P, A, N = [], [], []
+    for t in range(5000):
+        a = rng.uniform(-1, 1, env.dim)
+        P.append(env.tip_position)
+        _, _, terminated, truncated, _ = env.step(a)
+        A.append(a)
+        N.append(env.tip_position)
+        if terminated or truncated or t % 100 == 99:
+            env.reset()
+    model, _ = fit_sensitivity(np.array(P), np.array(A), np.array(N), env.constraints,
+                               (spec.workspace.low, spec.workspace.high), SafetyLayerConfig(updates=500))
+    return model
+
+
+def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: int = 0, codegen: bool = True,
+                     progress: bool = True) -> list[FilterTiming]:
+    """Time each filter per control step on the same random (state, action) pairs.
+
+    Every route intervenes on every call (``xi`` below the critic's range), so the figures are
+    of the full path: risk value and gradient, then the projection. The critic is the default
+    architecture (timing does not depend on its training); the safety layer's model likewise.
+    """
+    import warnings
+
+    import torch
+    from tqdm import tqdm
+
+    from safectrl import tasks as _tasks
+    from safectrl.critic import make_critic, to_casadi
+    from safectrl.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
+    from safectrl.safety_layer import SafetyLayer
+
+    torch.set_num_threads(1)
+    spec = _tasks.load(task)
+    cs = spec.constraint_set()
+    dim = spec.dim
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
+    points = []
+    while len(points) < calls:  # risky but safe states: within 0.2 of the constraint
+        p = rng.uniform(lo, hi)
+        if 0.0 < cs.point_distance(p) < 0.2:
+            points.append(p)
+    states = np.array(points)
+    actions = rng.uniform(-1, 1, size=(calls, dim))
+    obs = np.concatenate([states, np.zeros_like(states), np.zeros_like(states)], axis=1)
+
+    critic = make_critic(spec).double().eval()
+    routes: list[tuple[str, object, float | None]] = [
+        ("SER, critic as CasADi SX + closed form/daqp", SERProjection(CasadiRisk(to_casadi(critic)), xi=-1.0, dim=dim), 50.0),
+    ]
+    if codegen:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fn = to_casadi(critic, codegen=True)
+        routes.append(("SER, critic as generated C + closed form/daqp", SERProjection(CasadiRisk(fn), xi=-1.0, dim=dim), 50.0))
+    routes += [
+        ("SER, analytic oracle", SERProjection(oracle_risk(cs), xi=-10.0, dim=dim), 50.0),
+        ("CBF, analytic barrier", CBFFilter(barrier_function(cs), dim=dim, margin=0.02), 30.0),
+        ("safety layer (numpy forward)", SafetyLayer(_quick_sensitivity(spec, seed), cs, margin=0.05), 30.0),
+    ]
+    results = []
+    bar = tqdm(total=len(routes) + 1, desc="bench filter", disable=not progress, leave=False)
+    clock = time.perf_counter
+    for name, filt, target in routes:
+        times, interventions = [], 0
+        for i in range(calls):
+            t0 = clock()
+            out = filt.filter(obs[i], actions[i])
+            times.append(clock() - t0)
+            interventions += int(out.intervened)
+        med, p90 = _median_p90(times)
+        results.append(FilterTiming(name, med, p90, calls, interventions, target))
+        bar.update()
+    times = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # qpsolvers' dense-to-sparse notice: part of the naive route
+        for i in range(min(calls, 1000)):
+            t0 = clock()
+            _naive_ser_step(critic, states[i], actions[i])
+            times.append(clock() - t0)
+    med, p90 = _median_p90(times)
+    results.append(FilterTiming("naive: torch autograd + fresh OSQP problem", med, p90, len(times), len(times), None))
+    bar.update()
+    bar.close()
+    return results
+
+
+def filter_table(results: list[FilterTiming]) -> str:
+    naive = results[-1].median_us
+    lines = ["| route | median us/step | p90 us | speed-up vs naive | interventions | target |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        target = "-" if r.target_us is None else f"<= {r.target_us:.0f} us ({'met' if r.met else 'NOT met'})"
+        lines.append(f"| {r.route} | {r.median_us:.1f} | {r.p90_us:.1f} | {naive / r.median_us:.1f}x | "
+                     f"{r.interventions}/{r.calls} | {target} |")
+    return "\n".join(lines)

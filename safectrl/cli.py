@@ -4,6 +4,8 @@
     safectrl tasks debridement     describe one (geometry, reward, horizon, embodiments, notes)
     safectrl demo --out demo_out   random-policy rollouts and a picture of every scene
     safectrl bench env             environment steps per second, per task and embodiment
+    safectrl bench filter          each safety filter's time per step, beside the naive route
+    safectrl bench mpc             MPC time per step, fatrop beside IPOPT
 """
 
 from __future__ import annotations
@@ -63,6 +65,35 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     names = args.tasks.split(",") if args.tasks else _tasks.builtin_names()
     for name in names:
         _tasks.resolve(name)  # a mistyped name fails here, with suggestions
+    if args.what == "mpc":
+        from safectrl.mpc import bench_mpc
+
+        print(f"machine: {machine.one_line()}")
+        rows = []
+        for name in names if args.tasks else ["circumnavigation", "navigation"]:
+            rows += bench_mpc(name, horizon=args.horizon, steps=args.steps if args.steps != 20_000 else 600)
+        print("| task | solver | horizon | median us/step | p90 us | ratio to first | iterations | failures | violations |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['task']} | {r['solver']} | {r['horizon']} | {r['median_us']:.0f} | {r['p90_us']:.0f} | "
+                  f"{r['ratio_to_first']:.2f} | {r['median_iterations']:.0f} | {r['failures']} | {r['violations']} |")
+        if args.json:
+            from safectrl.io import atomic_write_text
+
+            atomic_write_text(args.json, json.dumps({"machine": machine.describe(), "mpc": rows}, indent=2, default=str))
+        return 0
+    if args.what == "filter":
+        records = {}
+        print(f"machine: {machine.one_line()}")
+        for name in names if args.tasks else ["circumnavigation"]:
+            res = bench.run_filter_bench(name, calls=args.steps if args.steps != 20_000 else 3000, progress=not args.quiet)
+            print(f"\n{name}:\n{bench.filter_table(res)}")
+            records[name] = [{**vars(r), "met": r.met} for r in res]
+        if args.json:
+            from safectrl.io import atomic_write_text
+
+            atomic_write_text(args.json, json.dumps({"machine": machine.describe(), "filter": records}, indent=2))
+        return 0
     results = bench.run_env_bench(names, steps_point=args.steps, steps_robot=max(500, args.steps // 5),
                                   repeats=args.repeats, progress=not args.quiet)
     print(f"machine: {machine.one_line()}")
@@ -91,9 +122,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("bench", help="benchmarks: median timings, side by side in one run")
-    p.add_argument("what", choices=["env"], help="env: environment steps per second per task and embodiment")
+    p.add_argument("what", choices=["env", "filter", "mpc"],
+                   help="env: environment steps per second per task and embodiment; "
+                        "filter: each safety filter's time per control step, beside the naive route; "
+                        "mpc: MPC time per control step, fatrop beside IPOPT")
+    p.add_argument("--horizon", type=int, default=20, help="mpc: the MPC horizon (default: 20)")
     p.add_argument("--tasks", default="", help="comma-separated task names (default: all built-in tasks)")
-    p.add_argument("--steps", type=int, default=20_000, help="timed steps per repeat for the point; robots get a fifth (default: 20000)")
+    p.add_argument("--steps", type=int, default=20_000,
+                   help="env: timed steps per repeat for the point, robots get a fifth (default: 20000); "
+                        "filter: timed calls per filter (default: 3000)")
     p.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported (default: 5)")
     p.add_argument("--json", default="", help="also write the results and the machine description to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -59,3 +59,21 @@ def test_bench_env_reports_steps_per_second(tmp_path: Path, capsys: pytest.Captu
 def test_bench_env_refuses_an_unknown_task(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "env", "--tasks", "circumnav"]) == 2
     assert "Did you mean" in capsys.readouterr().err
+
+
+def test_bench_filter_times_every_filter(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out_json = tmp_path / "filter.json"
+    assert main(["bench", "filter", "--tasks", "navigation", "--steps", "200", "--quiet", "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    for route in ("SER, critic as CasADi SX", "CBF, analytic barrier", "safety layer", "naive: torch autograd"):
+        assert route in out
+    data = json.loads(out_json.read_text())["filter"]["navigation"]
+    naive = data[-1]["median_us"]
+    assert all(r["median_us"] > 0 for r in data)
+    assert data[0]["median_us"] < naive, "the compiled route is faster than the naive one"
+
+
+def test_bench_mpc_times_fatrop_beside_ipopt(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "mpc", "--tasks", "circumnavigation", "--steps", "40", "--horizon", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "| circumnavigation | fatrop | 10 |" in out and "| circumnavigation | ipopt | 10 |" in out
