@@ -48,9 +48,9 @@ QP_OPTIONS: dict[str, dict[str, Any]] = {
 MODES = ("tangent", "halfspace")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FilterResult:
-    """What a filter did with one action."""
+    """What a filter did with one action (slotted, not frozen: it is made every control step)."""
 
     action: np.ndarray
     """The action to execute (the nominal one when the filter did not intervene)."""
@@ -172,17 +172,17 @@ class Projection:
         self.failures = 0
 
     def solve(self, a_g: np.ndarray, n: np.ndarray, b: float, equality: bool) -> tuple[np.ndarray, str, str | None]:
-        """Return ``(action, status, fallback)``."""
+        """Return ``(action, status, fallback)``; an unchanged action is ``a_g`` itself."""
         nn = float(n @ n)
         if not math.isfinite(nn) or not math.isfinite(b):
             return self._fail(f"non-finite constraint (|n|^2={nn}, b={b})")
         if nn < 1e-18:  # no gradient: the constraint says nothing about the action
             if equality or b >= 0.0:
-                return a_g.copy(), "closed_form", None
+                return a_g, "closed_form", None  # unchanged: the very same array
             return self._fail("zero gradient with a recovery demand: infeasible")
         excess = float(n @ a_g) - b
         if not equality and excess <= 0.0:
-            return a_g.copy(), "closed_form", None
+            return a_g, "closed_form", None
         a = a_g - (excess / nn) * n
         if np.all(a >= self.lo - 1e-12) and np.all(a <= self.hi + 1e-12):
             return np.minimum(np.maximum(a, self.lo), self.hi), "closed_form", None
@@ -241,7 +241,7 @@ class _LinearConstraintFilter:
         if out is None:
             return FilterResult(a_g, False, value, "pass", time.perf_counter() - t0)
         action, status, fallback = out
-        changed = fallback is not None or not np.array_equal(action, a_g)
+        changed = action is not a_g
         self.interventions += int(changed)
         self.fallbacks += int(fallback is not None)
         return FilterResult(action, changed, value, status, time.perf_counter() - t0, fallback)
@@ -313,7 +313,7 @@ class CBFFilter(_LinearConstraintFilter):
         h, grad = self.barrier.value_and_grad(obs[: self.dim])
         h -= self.margin
         out = self.projection.solve(a_g, -grad, self.alpha * h / self.max_step, equality=False)
-        if out[1] == "closed_form" and out[2] is None and np.array_equal(out[0], a_g):
+        if out[0] is a_g:
             out = None  # the nominal action already satisfies the barrier condition
         return self._finish(t0, a_g, h, out)
 
@@ -356,5 +356,5 @@ class JointSpaceSERProjection:
             action, status, fallback = self.projection.solve(qdot, n_q, 0.0, equality=True)
         else:
             action, status, fallback = self.projection.solve(qdot, n_q, -self.k * (value - self.xi) / self.dt, equality=False)
-        changed = fallback is not None or not np.array_equal(action, qdot)
+        changed = action is not qdot
         return FilterResult(action, changed, value, status, time.perf_counter() - t0, fallback)

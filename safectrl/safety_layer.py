@@ -149,6 +149,11 @@ class SafetyLayer:
 
     def correct(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, str, str | None]:
         """The correction for measured values ``c`` (m,) and sensitivities ``g`` (m, dim)."""
+        if len(c) == 1:  # one constraint: scalar logic, Dalal's closed form
+            slack0 = self.bound - float(c[0])
+            if float(g[0] @ a_g) <= slack0:
+                return a_g, "pass", None
+            return self.projection.solve(a_g, g[0], slack0, equality=False)
         slack = self.bound - c  # g_i^T a <= slack_i
         violated = g @ a_g > slack
         if not violated.any():
@@ -181,7 +186,7 @@ class SafetyLayer:
         g = self.model.numpy_forward(p)
         action_out, status, fallback = self.correct(a_g, c, g)
         self.calls += 1
-        changed = status != "pass" and (fallback is not None or not np.array_equal(action_out, a_g))
+        changed = action_out is not a_g
         self.interventions += int(changed)
         self.fallbacks += int(fallback is not None)
         return FilterResult(action_out, changed, float(c.max()), status, time.perf_counter() - t0, fallback)

@@ -10,7 +10,6 @@ from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
 from safectrl.filters import (
-    CasadiRisk,
     CBFFilter,
     Projection,
     SERProjection,
