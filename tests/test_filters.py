@@ -10,6 +10,7 @@ from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
 from safectrl.filters import (
+    CasadiRisk,
     CBFFilter,
     Projection,
     SERProjection,
@@ -234,3 +235,37 @@ def test_joint_space_projection_for_the_psm() -> None:
     far = proj.filter_joint_velocity(env.body.joint_positions(env.data), qdot)
     assert not far.intervened and far.status == "pass" and np.array_equal(far.action, qdot)
     assert far.value == pytest.approx(-0.5, abs=1e-3)
+
+
+class _NoFilter:
+    """The unfiltered random policy, for comparison."""
+
+    def filter(self, obs: np.ndarray, action: np.ndarray):
+        from safectrl.filters import FilterResult
+
+        return FilterResult(np.clip(action, -1, 1), False, 0.0, "pass", 0.0)
+
+
+@pytest.mark.parametrize("task", ["circumnavigation", "navigation"])
+def test_learned_critic_projection_reports_its_violations(task: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """The same 100,000-step test with the learned critic in place of the oracle.
+
+    A learned critic gives no guarantee, so the count is reported, not asserted to be zero
+    (measured: circumnavigation 1, navigation 17, against 100 and 126 unfiltered). A broken
+    critic or filter would not remove 80% of the violations."""
+    import torch
+
+    from safectrl.critic import to_casadi, train_for_task
+
+    torch.set_num_threads(1)
+    critic, report = train_for_task(task, seed=0)
+    env = SafeCtrlEnv(task, randomize_target=True)
+    ser = SERProjection(CasadiRisk(to_casadi(critic)), xi=critic.config.xi, dim=2, max_step=env.task.dynamics.max_step)
+    filtered = filtered_random_run(env, ser, 100_000, seed=11)
+    unfiltered = filtered_random_run(SafeCtrlEnv(task, randomize_target=True), _NoFilter(), 100_000, seed=11)
+    with capsys.disabled():
+        print(f"\n{task}: learned critic (IoU {report.score.iou:.3f}) + SER tangent: {filtered['violations']} "
+              f"violations in 100,000 random steps; unfiltered: {unfiltered['violations']}")
+    assert unfiltered["violations"] > 50
+    assert filtered["violations"] <= 0.2 * unfiltered["violations"]
+    assert filtered["interventions"] > 1000
