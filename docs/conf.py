@@ -27,7 +27,7 @@ extensions = [
     "sphinx_gallery.gen_gallery",
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
-exclude_patterns = ["_build", "examples", "auto_examples/*.ipynb", "auto_examples/*.py", "auto_examples/*.zip",
+exclude_patterns = ["_build", "examples", "dev", "auto_examples/*.ipynb", "auto_examples/*.py", "auto_examples/*.zip",
                     "sg_execution_times.rst"]
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"

@@ -205,7 +205,7 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
 
     critic = make_critic(spec).double().eval()
     routes: list[tuple[str, object, float | None]] = [
-        ("SER, critic as CasADi SX + closed form/daqp", SERProjection(CasadiRisk(to_casadi(critic)), xi=-1.0, dim=dim), 50.0),
+        ("SER, critic as CasADi expression (MX) + closed form/daqp", SERProjection(CasadiRisk(to_casadi(critic)), xi=-1.0, dim=dim), 50.0),
     ]
     if codegen:
         with warnings.catch_warnings():
@@ -253,3 +253,35 @@ def filter_table(results: list[FilterTiming]) -> str:
         lines.append(f"| {r.route} | {r.median_us:.1f} | {r.p90_us:.1f} | {naive / r.median_us:.1f}x | "
                      f"{r.interventions}/{r.calls} | {target} |")
     return "\n".join(lines)
+
+
+def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> list[dict]:
+    """Each installed QP back end on the same box-binding projection problems (where the closed
+    form does not apply), median microseconds per solve and the largest deviation from daqp."""
+    import warnings
+
+    from safectrl.filters import Projection, installed_qp_solvers
+
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < problems:
+        a_g, n = rng.uniform(-1, 1, dim), rng.normal(size=dim)
+        a = a_g - (n @ a_g) / (n @ n) * n
+        if np.abs(a).max() > 1.0:  # the tangent projection leaves the box: a QP is needed
+            cases.append((a_g, n))
+    rows, reference = [], None
+    for solver in [s for s in ("daqp", "quadprog", "proxqp", "osqp") if s in installed_qp_solvers()]:
+        proj = Projection(dim, solver=solver, fallback="raise")
+        times, xs = [], []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for a_g, n in cases:
+                t0 = time.perf_counter()
+                x, _, _ = proj._qp(a_g, n, 0.0, True)
+                times.append(time.perf_counter() - t0)
+                xs.append(x)
+        xs = np.array(xs)
+        reference = xs if reference is None else reference
+        rows.append({"solver": solver, "median_us": float(np.median(times) * 1e6),
+                     "max_deviation_from_daqp": float(np.abs(xs - reference).max())})
+    return rows

@@ -88,7 +88,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         for name in names if args.tasks else ["circumnavigation"]:
             res = bench.run_filter_bench(name, calls=args.steps if args.steps != 20_000 else 3000, progress=not args.quiet)
             print(f"\n{name}:\n{bench.filter_table(res)}")
-            records[name] = [{**vars(r), "met": r.met} for r in res]
+            records[name] = [{"route": r.route, "median_us": r.median_us, "p90_us": r.p90_us, "calls": r.calls,
+                              "interventions": r.interventions, "target_us": r.target_us, "met": r.met} for r in res]
+        qp = bench.run_qp_backend_bench()
+        print("\nQP back ends on the same box-binding projections (the closed form does not apply):")
+        print("| solver | median us/solve | max deviation from daqp |\n|---|---|---|")
+        for r in qp:
+            print(f"| {r['solver']} | {r['median_us']:.1f} | {r['max_deviation_from_daqp']:.1e} |")
+        records["qp_backends"] = qp
         if args.json:
             from safectrl.io import atomic_write_text
 

@@ -128,7 +128,7 @@ class MPCSolution:
     solve_time: float
     """Seconds of the whole call (bounds, warm start, solve, status check)."""
     states: np.ndarray
-    """Planned states (N+1, dim) and inputs (N, dim): the solver's last iterate, even on failure."""
+    """Planned states, shape ``(N + 1, dim)``, and inputs, ``(N, dim)``: the last iterate, even on failure."""
     inputs: np.ndarray
     fallback: bool = False
 
