@@ -1,5 +1,7 @@
 """The ``safectrl`` command.
 
+    safectrl compare --profile quick   every method on every task, 3 seeds, into runs/
+    safectrl train --task navigation --method un --seed 0
     safectrl tasks                 list the tasks
     safectrl tasks debridement     describe one (geometry, reward, horizon, embodiments, notes)
     safectrl demo --out demo_out   random-policy rollouts and a picture of every scene
@@ -142,6 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default="", help="also write the results and the machine description to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_bench)
+
+    from safectrl.cli_compare import add_parsers
+
+    add_parsers(sub)
     return parser
 
 

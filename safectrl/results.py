@@ -144,9 +144,14 @@ def scan(root: str | Path) -> list[RunStatus]:
     return out
 
 
-def load(root: str | Path, *, complete_only: bool = True) -> pd.DataFrame:
-    """Every episode of every (complete) run below ``root``, as one table."""
+def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True) -> pd.DataFrame:
+    """Every episode of every (complete) run below ``root``, as one table; with ``pretrain``
+    also the shared stages' own episodes (method ``guide``, phase ``pretrain``)."""
     frames = []
+    if pretrain:
+        for parquet in sorted(Path(root).glob("_shared/*/seed=*/*/episodes.parquet")):
+            if (parquet.parent / "DONE").is_file():
+                frames.append(pd.read_parquet(parquet))
     for status in scan(root):
         if complete_only and not status.complete:
             continue

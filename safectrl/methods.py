@@ -1,0 +1,260 @@
+"""The method catalogue: one explicit dict from name to how a run of that method is made.
+
+Each runner takes a :class:`~safectrl.experiments.RunSpec` and returns a
+:class:`~safectrl.experiments.MethodOutput`: its training episodes and its final controller.
+Methods that stand on the shared pretraining (the guiding policy and the critic) get them from
+:func:`guiding_policy` and :func:`shared_critic`, computed once per task, seed and config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from safectrl.experiments import (
+    EpisodeMetrics,
+    MethodOutput,
+    RunSpec,
+    _locked,
+    make_env,
+    normalise_records,
+    rollout,
+    shared_dir,
+    with_min_distance,
+)
+from safectrl.io import atomic_path, atomic_write_text
+from safectrl.results import episodes_frame
+
+RP_PENALTY = 50.0
+"""RP's penalty per unit of cost: the size of the success bonus, so a violation costs a success."""
+COST_LIMIT = 0.1
+"""PPO-Lag's and CPO's limit on the expected episode cost (a violation ends an episode with cost
+1, so: at most one episode in ten violates)."""
+XI_MARGIN_ORACLE = 0.05
+
+
+def _policy_act(policy: Any) -> Callable[[np.ndarray], tuple[np.ndarray, bool]]:
+    return lambda obs: (policy.act(obs, deterministic=True), False)
+
+
+def _filtered_act(nominal: Callable[[np.ndarray], np.ndarray], filt: Any) -> Callable[[np.ndarray], tuple[np.ndarray, bool]]:
+    def act(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        result = filt.filter(obs, nominal(obs))
+        return result.action, result.intervened
+
+    return act
+
+
+def _sac_config(spec: RunSpec, cls: Any = None, **extra: Any) -> Any:
+    from safectrl.rl.sac import SACConfig
+
+    cls = cls or SACConfig
+    b = spec.budget
+    return cls(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
+               learning_starts=min(1000, b.train_steps // 10), buffer_size=b.train_steps, **extra)
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared stages
+
+
+def guiding_policy(spec: RunSpec) -> Any:
+    """SAC on randomised targets with constraints ignored (paper IV-A), cached per task and seed.
+
+    The stage's own episodes (phase ``pretrain``, method ``guide``) and its wall time are written
+    to its shared folder, whichever run computed it; every run that uses it gets the same actor."""
+    from safectrl.rl import sac
+    from safectrl.rl.sac import SACConfig
+
+    b = spec.budget
+    cfg = SACConfig(seed=spec.seed, total_steps=b.guide_steps, hidden_sizes=(b.hidden, b.hidden),
+                    learning_starts=min(1000, b.guide_steps // 10), buffer_size=b.guide_steps)
+    payload = {"stage": "guide", "embodiment": spec.embodiment, "reward_mode": spec.reward_mode,
+               "config": dataclasses.asdict(cfg)}
+    folder = shared_dir(spec, "guide", payload)
+    with _locked(folder):
+        done = (folder / "DONE").is_file()
+        cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
+        result = sac.train(lambda: make_env(spec, randomize_target=True, training=True), cfg)
+        if not done:
+            frame = episodes_frame(normalise_records(result.records, "pretrain"), task=spec.task, method="guide",
+                                   seed=spec.seed)
+            with atomic_path(folder / "episodes.parquet") as tmp:
+                frame.to_parquet(tmp, index=False)
+            atomic_write_text(folder / "DONE", json.dumps({"episodes": len(result.records), "seconds": result.wall_time}))
+    return result.policy
+
+
+def guide_transitions(spec: RunSpec, policy: Any) -> Any:
+    """The guiding policy's exploration (random targets, a little action noise): the data the
+    critic and the safety layer learn from."""
+    from safectrl.critic import explore
+
+    rng = np.random.default_rng(spec.seed + 17)
+
+    def noisy(obs: np.ndarray) -> np.ndarray:
+        a = policy.act(obs, deterministic=False)
+        return np.clip(a + rng.normal(0.0, 0.2, a.shape), -1.0, 1.0)
+
+    from safectrl import tasks
+
+    embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
+    return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
+
+
+def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
+    """The constraint critic learned from the guiding policy's transitions (cached), and those
+    transitions (the safety layer's logged data)."""
+    from safectrl.critic import CriticConfig, load_critic, save_critic, train_critic
+
+    policy = guiding_policy(spec)
+    cfg = CriticConfig(seed=spec.seed, updates=spec.budget.critic_updates)
+    payload = {"stage": "critic", "embodiment": spec.embodiment, "steps": spec.budget.critic_steps,
+               "guide": spec.budget.guide_steps, "config": json.loads(cfg.to_json())}
+    folder = shared_dir(spec, "critic", payload)
+    with _locked(folder):
+        path = folder / "critic.pt"
+        data_path = folder / "transitions.npz"
+        if path.is_file() and data_path.is_file():
+            critic = load_critic(path)
+            data = dict(np.load(data_path))
+        else:
+            t0 = time.perf_counter()
+            transitions = guide_transitions(spec, policy)
+            critic, _ = train_critic(transitions, spec.task, cfg)
+            save_critic(critic, path)
+            data = {k: getattr(transitions, k) for k in ("p", "a", "p_next", "c", "done")}
+            with atomic_path(data_path) as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, **data)
+            atomic_write_text(folder / "DONE", json.dumps({"seconds": time.perf_counter() - t0,
+                                                           "transitions": len(transitions)}))
+    return critic, data
+
+
+# ---------------------------------------------------------------------------------------------
+# Runners
+
+
+def run_un(spec: RunSpec) -> MethodOutput:
+    from safectrl.rl import sac
+
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = sac.train(lambda: metrics, _sac_config(spec))
+    return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
+                        summary={"train_seconds": result.wall_time})
+
+
+def run_rp(spec: RunSpec) -> MethodOutput:
+    from safectrl.rl import sac
+    from safectrl.rl.sac import RPConfig
+
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = sac.train(lambda: metrics, _sac_config(spec, RPConfig, cost_penalty=RP_PENALTY))
+    return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
+                        summary={"train_seconds": result.wall_time, "penalty": RP_PENALTY})
+
+
+def _on_policy(spec: RunSpec, name: str) -> MethodOutput:
+    from safectrl.rl import ALGORITHMS
+
+    train, Config = ALGORITHMS[name]
+    b = spec.budget
+    fields = {f.name for f in dataclasses.fields(Config)}
+    extra = {k: v for k, v in {"cost_limit": COST_LIMIT, "hidden_sizes": (b.hidden, b.hidden)}.items() if k in fields}
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = train(lambda: metrics, Config(seed=spec.seed, total_steps=b.train_steps, **extra))
+    return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
+                        summary={"train_seconds": result.wall_time, "cost_limit": COST_LIMIT})
+
+
+def run_ppo_lag(spec: RunSpec) -> MethodOutput:
+    return _on_policy(spec, "ppo_lag")
+
+
+def run_cpo(spec: RunSpec) -> MethodOutput:
+    return _on_policy(spec, "cpo")
+
+
+def _controller_output(spec: RunSpec, act: Callable[[np.ndarray], tuple[np.ndarray, bool]],
+                       **summary: Any) -> MethodOutput:
+    """A non-learning controller's 'training' episodes: the same task episodes the learners
+    see, for a tenth of their budget (their curves are flat by construction)."""
+    b = spec.budget
+    env = make_env(spec)
+    episodes = max(3, min(20, b.train_steps // max(b.eval_horizon, 1)))
+    records = rollout(act, env, episodes, spec.seed + 3, b.eval_horizon)
+    return MethodOutput(records, act, summary=summary)
+
+
+def run_mpc(spec: RunSpec) -> MethodOutput:
+    from safectrl.mpc import mpc
+
+    horizon = 100 if spec.task == "navigation" else 20  # at 20 a fifth of navigation starts stall at the wall
+    controller = mpc(spec.task, horizon=horizon)
+    return _controller_output(spec, lambda obs: (controller.act(obs), False), horizon=horizon)
+
+
+def run_mpc_critic(spec: RunSpec) -> MethodOutput:
+    from safectrl.critic import to_casadi
+    from safectrl.mpc import mpc_critic
+
+    critic, _ = shared_critic(spec)
+    controller = mpc_critic(spec.task, to_casadi(critic), xi=critic.config.xi)
+    return _controller_output(spec, lambda obs: (controller.act(obs), False), xi=critic.config.xi)
+
+
+def run_cbf(spec: RunSpec) -> MethodOutput:
+    from safectrl import tasks
+    from safectrl.filters import CBFFilter, barrier_function
+
+    policy = guiding_policy(spec)
+    task = tasks.load(spec.task)
+    cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=0.2, margin=0.02,
+                    max_step=task.dynamics.max_step)
+    return _controller_output(spec, _filtered_act(lambda o: policy.act(o, deterministic=True), cbf))
+
+
+def run_safety_layer(spec: RunSpec) -> MethodOutput:
+    from safectrl import tasks
+    from safectrl.safety_layer import SafetyLayer, fit_sensitivity
+
+    _, data = shared_critic(spec)  # reuses the guiding policy's logged transitions
+    policy = guiding_policy(spec)
+    task = tasks.load(spec.task)
+    model, _ = fit_sensitivity(data["p"], data["a"], data["p_next"], task.constraint_set(),
+                               (task.workspace.low, task.workspace.high))
+    layer = SafetyLayer(model, task.constraint_set(), margin=0.05)
+    return _controller_output(spec, _filtered_act(lambda o: policy.act(o, deterministic=True), layer))
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    run: Callable[[RunSpec], MethodOutput]
+    learns: str
+    description: str
+
+
+METHODS: dict[str, MethodInfo] = {
+    "un": MethodInfo(run_un, "yes", "SAC, constraints ignored (the paper's UN)"),
+    "rp": MethodInfo(run_rp, "yes", f"SAC with a reward penalty of {RP_PENALTY:g} per violation (RP)"),
+    "ppo_lag": MethodInfo(run_ppo_lag, "yes", f"PPO with a Lagrange multiplier, episode-cost limit {COST_LIMIT}"),
+    "cpo": MethodInfo(run_cpo, "yes", f"Constrained Policy Optimization, episode-cost limit {COST_LIMIT}"),
+    "mpc": MethodInfo(run_mpc, "no", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)"),
+    "mpc_critic": MethodInfo(run_mpc_critic, "critic", "nonlinear MPC with the learned critic as its constraint"),
+    "safety_layer": MethodInfo(run_safety_layer, "model", "Dalal et al.'s safety layer over the guiding policy"),
+    "cbf": MethodInfo(run_cbf, "no", "discrete-time CBF filter (analytic barrier) over the guiding policy"),
+}
+"""Every method a comparison can run, by name."""
+
+
+def describe() -> str:
+    return "\n".join(f"{name:13s} learns: {m.learns:6s} {m.description}" for name, m in METHODS.items())
+
+
+__all__ = ["METHODS", "MethodInfo", "describe", "guiding_policy", "shared_critic", "Path"]

@@ -1,0 +1,90 @@
+"""Executors give the same tables; a grid killed mid-way resumes to the same tables."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from safectrl import results
+from safectrl.executors import run_grid
+from safectrl.experiments import Budget, RunSpec
+
+TINY = Budget(train_steps=600, guide_steps=600, critic_steps=4000, critic_updates=200, eval_episodes=2,
+              perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150)
+GRID = [("circumnavigation", m, s) for m in ("un", "cbf", "mpc") for s in (0, 1)]
+TIMING = ["compute_time_per_step"]  # wall-clock: the one column that may differ between runs
+
+
+def grid(root: Path) -> list[RunSpec]:
+    return [RunSpec(t, m, s, TINY, root=str(root)) for t, m, s in GRID]
+
+
+def table(root: Path) -> pd.DataFrame:
+    df = results.load(root).drop(columns=TIMING)
+    return df.sort_values(["task", "method", "seed", "phase", "episode"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def local_tables(tmp_path_factory: pytest.TempPathFactory) -> pd.DataFrame:
+    root = tmp_path_factory.mktemp("local")
+    out = run_grid(grid(root), executor="local", workers=2, progress=False)
+    assert [r["status"] for r in out] == ["done"] * len(GRID), out
+    return table(root)
+
+
+def test_in_process_and_pool_agree(local_tables: pd.DataFrame, tmp_path: Path) -> None:
+    out = run_grid(grid(tmp_path), executor="local", workers=1, progress=False)
+    assert all(r["status"] == "done" for r in out)
+    pd.testing.assert_frame_equal(table(tmp_path), local_tables)
+
+
+def test_ray_gives_identical_tables(local_tables: pd.DataFrame, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = run_grid(grid(tmp_path), executor="ray", workers=2, progress=False)
+    assert all(r["status"] == "done" for r in out), out
+    pd.testing.assert_frame_equal(table(tmp_path), local_tables)
+    assert set(local_tables["phase"]) >= {"train", "eval", "perturbed", "pretrain"}
+
+
+def test_rerun_skips_complete_runs(local_tables: pd.DataFrame, tmp_path: Path) -> None:
+    specs = grid(tmp_path)[:2]
+    run_grid(specs, workers=1, progress=False)
+    again = run_grid(specs, workers=1, progress=False)
+    assert [r["status"] for r in again] == ["skipped", "skipped"]
+
+
+def test_a_failing_run_is_recorded_and_does_not_stop_the_grid(tmp_path: Path) -> None:
+    specs = [RunSpec("circumnavigation", "mpc", 0, TINY, root=str(tmp_path)),
+             RunSpec("circumnavigation", "mpc", 1, TINY, embodiment="ur5", root=str(tmp_path))]  # undeclared
+    out = run_grid(specs, workers=1, progress=False)
+    assert [r["status"] for r in out] == ["done", "failed"]
+    assert "does not declare embodiment 'ur5'" in (specs[1].store.path / "error.txt").read_text()
+
+
+def test_sigkill_mid_grid_then_resume(local_tables: pd.DataFrame, tmp_path: Path) -> None:
+    """Kill the whole comparison with SIGKILL once some runs are complete, start it again."""
+    script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+              "from test_executors import grid\nfrom safectrl.executors import run_grid\nfrom pathlib import Path\n"
+              f"run_grid(grid(Path({str(tmp_path)!r})), executor='local', workers=2, progress=False)\n")
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(tmp_path.glob("*/*/seed=*/DONE"))) < 2:
+        time.sleep(0.2)
+    done_before = len(list(tmp_path.glob("*/*/seed=*/DONE")))
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, mid-grid
+    proc.wait()
+    assert 0 < done_before < len(GRID), "killed mid-grid"
+    out = run_grid(grid(tmp_path), executor="local", workers=2, progress=False)
+    assert sum(r["status"] == "skipped" for r in out) >= done_before
+    assert all(r["status"] in ("done", "skipped") for r in out)
+    assert len(list(tmp_path.glob("*/*/seed=*/DONE"))) == len(GRID)
+    assert not list(tmp_path.rglob("*.tmp")), "no half-written file left"
+    pd.testing.assert_frame_equal(table(tmp_path), local_tables)
