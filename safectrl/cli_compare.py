@@ -102,6 +102,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 1 if result["status"] == "failed" else 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from safectrl.report import write_report
+
+    paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None)
+    print(f"report: {Path(paths.html).resolve()}")
+    print(f"        {Path(paths.markdown).resolve()}")
+    return 0
+
+
 def add_budget_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", choices=["quick", "paper"], default="quick",
                    help="budgets and seeds: quick (short budgets, 3 seeds) or paper (the paper's budgets, 10 seeds)")
@@ -129,6 +140,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--address", default=None, help="with --executor ray: an existing cluster's address")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("report", help="figures, significance tests and tables of a results folder")
+    p.add_argument("folder", help="the comparison folder (the --out of compare)")
+    p.add_argument("--out-dir", default=None, help="where to write the report (default: the folder itself)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("train", help="one run: a method on a task with a seed, into the results folder")
     add_budget_options(p)

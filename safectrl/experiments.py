@@ -252,7 +252,11 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         check_spec(spec)
         set_torch_threads(1)
         seed_everything(spec.seed)
-        store.start(spec.to_dict())
+        from safectrl import tasks
+
+        task = tasks.load(spec.task)
+        store.start({**spec.to_dict(), "reward_mode": spec.reward_mode or task.reward.mode,
+                     "embodiment": spec.embodiment or task.default_embodiment})
         out = METHODS[spec.method].run(spec)
         b = spec.budget
         env = make_env(spec)

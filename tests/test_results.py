@@ -92,3 +92,12 @@ def test_a_crash_while_writing_keeps_the_old_file(tmp_path: Path, monkeypatch: p
 def test_unknown_record_field_is_refused() -> None:
     with pytest.raises(ConfigError, match="unknown fields"):
         results.episodes_frame([{"phase": "train", "episode": 0, "reward": 1.0}], task="t", method="m", seed=0)
+
+
+def test_written_files_are_readable_by_others(tmp_path: Path) -> None:
+    from safectrl.io import atomic_write_text
+
+    path = atomic_write_text(tmp_path / "x.txt", "hello")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~umask)
