@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 # One thread per process for BLAS and torch: these machines have 2 cores, shared.
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: venv demo test test-all docs bench clean
+.PHONY: venv demo scenes test test-all docs bench clean
 
 $(STAMP): constraints.txt pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,8 +17,14 @@ $(STAMP): constraints.txt pyproject.toml
 
 venv: $(STAMP)
 
-## make demo: the main job (for now: each task rolled out with a random policy, and its scene)
+## make demo: the main job: every method on every task (quick profile, 3 seeds), then its report
 demo: $(STAMP)
+	$(BIN)/safectrl compare --profile quick --out demo_runs
+	$(BIN)/safectrl report demo_runs
+	@echo "demo report: $(CURDIR)/demo_runs/report.html (and report.md)"
+
+## make scenes: each task rolled out with a random policy, and a picture of every scene
+scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
 ## make test: the test suite, slow tests excluded (about a minute on 2 cores)
@@ -39,4 +45,4 @@ bench: $(STAMP)
 	$(BIN)/safectrl bench env
 
 clean:
-	rm -rf docs/_build docs/auto_examples docs/gen_modules demo_out
+	rm -rf docs/_build docs/auto_examples docs/gen_modules demo_out demo_runs

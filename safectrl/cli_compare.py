@@ -49,7 +49,15 @@ def build_specs(args: argparse.Namespace) -> list[Any]:
     budget = PROFILES[args.profile]
     overrides = {k: getattr(args, k) for k in ("train_steps", "guide_steps", "critic_steps") if getattr(args, k, None)}
     budget = dataclasses.replace(budget, **overrides)
-    task_names = _names(args.tasks, tasks.builtin_names(), "task") if args.tasks else tasks.builtin_names()
+    if args.tasks:  # built-in names, or paths to task files of your own
+        given = [t.strip() for t in args.tasks.split(",") if t.strip()]
+        task_names = [t for t in given if t.endswith(".toml")]
+        _names(",".join(t for t in given if not t.endswith(".toml")), tasks.builtin_names(), "task")
+        for path in task_names:
+            tasks.load(path)  # validated before anything runs
+        task_names = given
+    else:
+        task_names = tasks.builtin_names()
     methods = _names(args.methods, list(METHODS), "method") if args.methods else list(METHODS)
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(PROFILE_SEEDS[args.profile]))
     return [RunSpec(t, m, s, budget, embodiment=args.embodiment, root=args.out)

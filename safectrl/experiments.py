@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 
 from safectrl.errors import ConfigError
-from safectrl.results import RunStore, episodes_frame
+from safectrl.results import RunStore, episodes_frame, task_label
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,9 @@ class Budget:
     """Step cap of evaluation episodes (the task horizon can be 3000)."""
     hidden: int = 64
     """Hidden layer width of the RL networks (two layers)."""
+    controller_episodes: int = 20
+    """Training-phase episodes of the non-learning controllers (mpc, cbf, ...: their curves are
+    flat by construction, so a few show it)."""
     train_horizon: int | None = None
     """Cap on training episodes (a time limit, bootstrapped like the task's horizon); ``None``:
     the task's own horizon (3000 on the planar tasks). Short budgets set it so that a run sees
@@ -60,7 +63,8 @@ class Budget:
 
 PROFILES: dict[str, Budget] = {
     "quick": Budget(train_steps=6_000, guide_steps=6_000, critic_steps=30_000, critic_updates=2_000,
-                    eval_episodes=3, perturbed_episodes=5, eval_horizon=400, train_horizon=300),
+                    eval_episodes=3, perturbed_episodes=5, eval_horizon=400, train_horizon=300,
+                    controller_episodes=4),
     "paper": Budget(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
                     eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256),
 }
@@ -204,7 +208,7 @@ def _locked(folder: Path) -> Iterator[None]:
 
 
 def shared_dir(spec: RunSpec, stage: str, payload: dict[str, Any]) -> Path:
-    return Path(spec.root) / "_shared" / spec.task / f"seed={spec.seed}" / f"{stage}-{_key(payload)}"
+    return Path(spec.root) / "_shared" / task_label(spec.task) / f"seed={spec.seed}" / f"{stage}-{_key(payload)}"
 
 
 def normalise_records(records: list[dict[str, Any]], phase: str) -> list[dict[str, Any]]:
@@ -264,7 +268,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         rows += [{**r, "phase": "eval"} for r in rollout(out.act, env, b.eval_episodes, spec.seed, b.eval_horizon)]
         rows += [{**r, "phase": "perturbed"} for r in rollout(out.act, env, b.perturbed_episodes, spec.seed + 1,
                                                               b.eval_horizon, **PERTURBATION)]
-        store.write_episodes(episodes_frame(rows, task=spec.task, method=spec.method, seed=spec.seed))
+        store.write_episodes(episodes_frame(rows, task=task_label(spec.task), method=spec.method, seed=spec.seed))
         summary = {"seconds": time.perf_counter() - t0, **out.summary}
         store.finish(summary)
         return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "done", **summary}

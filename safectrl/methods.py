@@ -29,7 +29,7 @@ from safectrl.experiments import (
     with_min_distance,
 )
 from safectrl.io import atomic_path, atomic_write_text
-from safectrl.results import episodes_frame
+from safectrl.results import episodes_frame, task_label
 
 RP_PENALTY = 50.0
 """RP's penalty per unit of cost: the size of the success bonus, so a violation costs a success."""
@@ -83,8 +83,8 @@ def guiding_policy(spec: RunSpec) -> Any:
         cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
         result = sac.train(lambda: make_env(spec, randomize_target=True, training=True), cfg)
         if not done:
-            frame = episodes_frame(normalise_records(result.records, "pretrain"), task=spec.task, method="guide",
-                                   seed=spec.seed)
+            frame = episodes_frame(normalise_records(result.records, "pretrain"), task=task_label(spec.task),
+                                   method="guide", seed=spec.seed)
             with atomic_path(folder / "episodes.parquet") as tmp:
                 frame.to_parquet(tmp, index=False)
             atomic_write_text(folder / "DONE", json.dumps({"episodes": len(result.records), "seconds": result.wall_time}))
@@ -183,12 +183,11 @@ def run_cpo(spec: RunSpec) -> MethodOutput:
 
 def _controller_output(spec: RunSpec, act: Callable[[np.ndarray], tuple[np.ndarray, bool]],
                        **summary: Any) -> MethodOutput:
-    """A non-learning controller's 'training' episodes: the same task episodes the learners
-    see, for a tenth of their budget (their curves are flat by construction)."""
+    """A non-learning controller's 'training' episodes: ``budget.controller_episodes`` episodes
+    of the task the learners see (their curves are flat by construction)."""
     b = spec.budget
     env = make_env(spec)
-    episodes = max(3, min(20, b.train_steps // max(b.eval_horizon, 1)))
-    records = rollout(act, env, episodes, spec.seed + 3, b.eval_horizon)
+    records = rollout(act, env, b.controller_episodes, spec.seed + 3, b.eval_horizon)
     return MethodOutput(records, act, summary=summary)
 
 
@@ -258,3 +257,40 @@ def describe() -> str:
 
 
 __all__ = ["METHODS", "MethodInfo", "describe", "guiding_policy", "shared_critic", "Path"]
+
+
+def run_ser(spec: RunSpec) -> MethodOutput:
+    """Algorithm 1: the guiding policy's actions, reshaped by the learned critic, train the safe
+    policy off-policy; the safe policy is also evaluated alone (no filter) as it trains."""
+    from safectrl.critic import to_casadi
+    from safectrl.filters import CasadiRisk, SERProjection
+    from safectrl.rl import ser
+
+    critic, _ = shared_critic(spec)
+    guide = guiding_policy(spec)
+    risk = CasadiRisk(to_casadi(critic))
+    b = spec.budget
+    cfg = ser.SERConfig(sac=_sac_config(spec), xi=SER_XI, behaviour=SER_BEHAVIOUR,
+                        eval_every=max(1000, b.train_steps // 4), eval_episodes=2, eval_horizon=b.eval_horizon)
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = ser.train(lambda: metrics, cfg, guide=guide, risk=risk)
+    task = metrics.unwrapped.task
+    final = SERProjection(risk, xi=SER_XI, dim=task.dim, max_step=task.dynamics.max_step)
+    # The final controller is the safe policy with the projection kept on (as deployed).
+    act = _filtered_act(lambda o: result.policy.act(o, deterministic=True), final)
+    return MethodOutput(with_min_distance(result.records, metrics), act,
+                        summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations,
+                                 "behaviour": SER_BEHAVIOUR, "xi": SER_XI})
+
+
+SER_XI = 0.1
+"""The projection's threshold in comparison runs. The critic's own xi (0.25) is where its risky
+set best matches the constraint dilated by one step; as a filter over a guiding policy that
+pushes into the constraint, a wider band is needed. Measured on circumnavigation (quick
+budget, seed 0, 6,000 behaviour steps): xi 0.25: 6 violations (tangent), 14 (half-space);
+xi 0.1: 0 and 0."""
+
+SER_BEHAVIOUR = "guide"
+"""Algorithm 1 as written: the guiding policy acts (reshaped); see ``safectrl.rl.ser``."""
+
+METHODS["ser"] = MethodInfo(run_ser, "yes", "SER: guiding policy, learned critic, tangent projection, safe SAC")

@@ -46,8 +46,13 @@ EPISODE_COLUMNS = {
 }
 
 
+def task_label(task: str) -> str:
+    """A task's name in the result store: the built-in name, or a task file's stem."""
+    return Path(task).stem if str(task).endswith(".toml") else str(task)
+
+
 def run_dir(root: str | Path, task: str, method: str, seed: int) -> Path:
-    return Path(root) / task / method / f"seed={seed}"
+    return Path(root) / task_label(task) / method / f"seed={seed}"
 
 
 def episodes_frame(records: Iterable[dict[str, Any]], *, task: str, method: str, seed: int) -> pd.DataFrame:

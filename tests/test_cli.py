@@ -77,3 +77,26 @@ def test_bench_mpc_times_fatrop_beside_ipopt(capsys: pytest.CaptureFixture[str])
     assert main(["bench", "mpc", "--tasks", "circumnavigation", "--steps", "40", "--horizon", "10"]) == 0
     out = capsys.readouterr().out
     assert "| circumnavigation | fatrop | 10 |" in out and "| circumnavigation | ipopt | 10 |" in out
+
+
+def test_compare_and_report_a_task_of_your_own(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The tutorial, end to end: a task file with a second tumour, compared and reported."""
+    from safectrl import results, tasks
+
+    text = tasks.resolve("circumnavigation").read_text().replace('name = "circumnavigation"', 'name = "two_tumours"')
+    text += '\n[[constraints]]\nkind = "ball"\nname = "second_tumour"\ncenter = [0.0, 0.55]\nradius = 0.2\n'
+    task_file = tmp_path / "two_tumours.toml"
+    task_file.write_text(text)
+    out = tmp_path / "runs"
+    assert main(["compare", "--tasks", str(task_file), "--methods", "mpc,cbf", "--seeds", "2",
+                 "--train-steps", "300", "--guide-steps", "300", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "4 runs (0 already complete, 4 to do)" in printed and "estimated" in printed
+    df = results.load(out)
+    assert set(df["task"]) == {"two_tumours"} and set(df["method"]) == {"mpc", "cbf", "guide"}
+    mpc_rows = df[df.method == "mpc"]
+    assert not mpc_rows[mpc_rows.phase.isin(["train", "eval"])]["violation"].any()  # perturbed runs may violate
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.html").is_file() and (out / "report.md").read_text().count("two_tumours") > 2
+    assert main(["compare", "--tasks", "navigaton", "--out", str(out)]) == 2
+    assert "Did you mean" in capsys.readouterr().err
