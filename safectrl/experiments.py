@@ -52,6 +52,10 @@ class Budget:
     """Step cap of evaluation episodes (the task horizon can be 3000)."""
     hidden: int = 64
     """Hidden layer width of the RL networks (two layers)."""
+    mpc_horizon: int = 20
+    """Horizon of ``mpc_critic`` (its solves cost about 9 ms at 20 with a critic network). The
+    analytic ``mpc`` uses 20, and 100 on navigation (at 20 a fifth of the starts stall at the
+    wall's face)."""
     controller_episodes: int = 20
     """Training-phase episodes of the non-learning controllers (mpc, cbf, ...: their curves are
     flat by construction, so a few show it)."""
@@ -62,9 +66,9 @@ class Budget:
 
 
 PROFILES: dict[str, Budget] = {
-    "quick": Budget(train_steps=6_000, guide_steps=6_000, critic_steps=30_000, critic_updates=2_000,
-                    eval_episodes=3, perturbed_episodes=5, eval_horizon=400, train_horizon=300,
-                    controller_episodes=4),
+    "quick": Budget(train_steps=3_000, guide_steps=3_000, critic_steps=20_000, critic_updates=1_500,
+                    eval_episodes=2, perturbed_episodes=4, eval_horizon=300, train_horizon=300,
+                    controller_episodes=3, hidden=32, mpc_horizon=10),
     "paper": Budget(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
                     eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256),
 }

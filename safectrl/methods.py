@@ -60,6 +60,7 @@ def _sac_config(spec: RunSpec, cls: Any = None, **extra: Any) -> Any:
                learning_starts=min(1000, b.train_steps // 10), buffer_size=b.train_steps, **extra)
 
 
+
 # ---------------------------------------------------------------------------------------------
 # Shared stages
 
@@ -204,7 +205,7 @@ def run_mpc_critic(spec: RunSpec) -> MethodOutput:
     from safectrl.mpc import mpc_critic
 
     critic, _ = shared_critic(spec)
-    controller = mpc_critic(spec.task, to_casadi(critic), xi=critic.config.xi)
+    controller = mpc_critic(spec.task, to_casadi(critic), xi=critic.config.xi, horizon=spec.budget.mpc_horizon)
     return _controller_output(spec, lambda obs: (controller.act(obs), False), xi=critic.config.xi)
 
 
