@@ -284,6 +284,28 @@ def run_ser(spec: RunSpec) -> MethodOutput:
                                  "behaviour": SER_BEHAVIOUR, "xi": SER_XI})
 
 
+def run_rrl(spec: RunSpec) -> MethodOutput:
+    """Recovery RL: a safety critic Q_risk pretrained on the shared offline transitions (the guiding
+    policy's exploration, violations included), a recovery switch over the SAC task policy."""
+    from safectrl.critic import Transitions
+    from safectrl.rl import recovery
+
+    _, data = shared_critic(spec)
+    offline = Transitions(**{k: data[k] for k in ("p", "a", "p_next", "c", "done")})
+    cfg = recovery.RecoveryConfig(sac=_sac_config(spec), seed=spec.seed,
+                                  pretrain_updates=min(2000, spec.budget.critic_updates))
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = recovery.train(lambda: metrics, cfg, offline=offline)
+    controller = result.controller
+
+    def act(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        out = controller.switch(obs, controller.policy.act(obs, deterministic=True))
+        return out.action, out.intervened
+
+    return MethodOutput(with_min_distance(result.records, metrics), act,
+                        summary={"train_seconds": result.wall_time, "eps_risk": cfg.eps_risk})
+
+
 SER_XI = 0.1
 """The projection's threshold in comparison runs. The critic's own xi (0.25) is where its risky
 set best matches the constraint dilated by one step; as a filter over a guiding policy that
@@ -294,4 +316,5 @@ xi 0.1: 0 and 0."""
 SER_BEHAVIOUR = "guide"
 """Algorithm 1 as written: the guiding policy acts (reshaped); see ``safectrl.rl.ser``."""
 
+METHODS["rrl"] = MethodInfo(run_rrl, "yes", "Recovery RL: safety critic Q_risk and a recovery policy over SAC")
 METHODS["ser"] = MethodInfo(run_ser, "yes", "SER: guiding policy, learned critic, tangent projection, safe SAC")

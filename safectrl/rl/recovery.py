@@ -1,0 +1,401 @@
+"""Recovery RL (Thananjeyan et al. 2021, "Recovery RL: Safe Reinforcement Learning with Learned
+Recovery Zones"): a safety critic ``Q_risk``, a recovery policy that minimises it, and a switch
+between the task policy (SAC) and the recovery policy.
+
+    Q_risk(p, a) = c + (1 - c) * gamma_safe * Q_risk_target(p', pi_rec(p'))     (violations terminal)
+    pi_rec(p)    = argmin_a Q_risk(p, a)            over a fixed candidate set (see candidate_actions)
+    executed a   = a_task  if Q_risk(p, a_task) <= eps_risk  else  pi_rec(p)
+
+``Q_risk`` is first fitted on OFFLINE transitions that include violations (as in the paper, e.g.
+``safectrl.critic.explore(task, steps, seed)``), then updated online on offline plus online data.
+It is a function of the tool-tip position ``p = obs[:dim]`` and the action only, not of the full
+observation: in these tasks the constraint depends on the tip position alone and the point
+embodiment's next position is ``p + max_step * a``, so ``(p, a)`` is the state-action the risk
+depends on (the target and velocity in ``obs`` do not change it; for the robot embodiments,
+whose tip lags the command, ``(p, a)`` is an approximation).
+
+The task policy is SAC, and the switch runs through SAC's ``action_filter`` hook, whose
+``.intervened`` flag the episode records count. Which action SAC learns from is
+``RecoveryConfig.task_action``: ``"proposed"`` (the paper's Algorithm 1: the task buffer holds
+``a_task``, the recovery policy being part of the environment, done by an environment wrapper) or
+``"executed"`` (the hook returns the recovery action and SAC stores it).
+
+    >>> from safectrl.critic import explore
+    >>> data = explore("circumnavigation", 60_000, seed=0)
+    >>> result = recovery.train(lambda: SafeCtrlEnv("circumnavigation"), RecoveryConfig(), offline=data)
+    >>> evaluate(result.policy, env_fn, action_filter=result.switch)    # task policy + recovery switch
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from torch import nn
+
+from safectrl import tasks
+from safectrl.critic import Transitions
+from safectrl.errors import ConfigError
+from safectrl.rl import sac
+from safectrl.rl.common import EnvFn, TrainResult, action_bounds, check_config, mlp, set_torch_threads
+from safectrl.rl.sac import SACConfig
+
+TASK_ACTIONS = ("proposed", "executed")
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Recovery RL on top of SAC."""
+
+    sac: SACConfig = field(default_factory=SACConfig)
+    """The task policy's SAC (its ``seed`` and ``total_steps`` are the run's)."""
+    gamma_safe: float = 0.8
+    """Discount of the constraint cost in ``Q_risk`` (the paper: 0.5 to 0.85)."""
+    eps_risk: float = 0.2
+    """Switch threshold: the recovery policy acts when ``Q_risk(p, a_task) > eps_risk`` (measured on
+    circumnavigation: 0.1 to 0.3 let no blind straight-line episode violate, 0.5 one in 60; the
+    paper uses 0.05 to 0.2)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of ``Q_risk`` (tanh)."""
+    input_scale: float = 3.0
+    """The workspace box is mapped to ``[-input_scale, input_scale]`` per axis at the input."""
+    lr: float = 1e-2
+    """Adam step size of ``Q_risk`` in pretraining, cosine-decayed to ``lr / 10``, the online rate."""
+    batch_size: int = 256
+    """Transitions per ``Q_risk`` gradient step."""
+    tau: float = 0.01
+    """Polyak rate of ``Q_risk``'s target network."""
+    violation_fraction: float = 0.1
+    """Share of each minibatch drawn from the violating transitions (the reference code's
+    ``pos_fraction``; 0: uniform). Without it online data, shielded and nearly violation-free,
+    wore the risky boundary down until a slow creep into the tumour passed the switch (measured)."""
+    pretrain_updates: int = 2000
+    """Gradient steps on the offline data before SAC starts."""
+    offline_steps: int = 60_000
+    """Exploration steps of the offline data when ``train`` is given none (``critic.explore``)."""
+    online_every: int = 4
+    """During training, one ``Q_risk`` gradient step on offline + online data every this many
+    environment steps (0: ``Q_risk`` is frozen after pretraining)."""
+    n_directions: int = 16
+    """Directions of the recovery policy's candidate actions (each at speeds 1 and 1/2, plus zero)."""
+    task_action: str = "proposed"
+    """What SAC stores: ``"proposed"`` (the paper) or ``"executed"`` (the recovery action). Measured
+    (circumnavigation, 20k steps): proposed, 69 of 111 episodes succeed and the policy alone is
+    safe; executed, 9 of 68, and the policy alone runs into the tumour (it leans on the switch)."""
+    seed: int = 0
+    """Seeds ``Q_risk``'s weights, its minibatches and the default offline exploration."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if self.task_action not in TASK_ACTIONS:
+            raise ConfigError(f"RecoveryConfig.task_action={self.task_action!r}: use one of {TASK_ACTIONS}")
+        check_config(self, {
+            "gamma_safe": 0.0 <= self.gamma_safe <= 1.0, "eps_risk": 0.0 <= self.eps_risk <= 1.0,
+            "hidden_sizes": len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1,
+            "input_scale": self.input_scale > 0, "lr": self.lr > 0, "batch_size": self.batch_size >= 1,
+            "tau": 0.0 < self.tau <= 1.0, "violation_fraction": 0.0 <= self.violation_fraction < 1.0,
+            "pretrain_updates": self.pretrain_updates >= 0,
+            "offline_steps": self.offline_steps >= 1, "online_every": self.online_every >= 0,
+            "n_directions": self.n_directions >= 2,
+        })
+
+
+# ---------------------------------------------------------------------------------------------
+# The safety critic and the recovery policy
+
+
+class SafetyCritic(nn.Module):
+    """``Q_risk(p, a)`` in ``[0, 1]``: ``critic(p, a)`` maps ``(N, dim)``, ``(N, dim)`` to ``(N,)``."""
+
+    def __init__(self, dim: int, low: np.ndarray, high: np.ndarray, hidden: tuple[int, ...],
+                 input_scale: float = 3.0) -> None:
+        super().__init__()
+        self.dim = int(dim)
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        self.register_buffer("center", (high + low) / 2)
+        self.register_buffer("inv_half", 2.0 * input_scale / (high - low))
+        self.net = mlp([2 * self.dim, *hidden, 1], nn.Tanh)
+
+    def forward(self, p: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(torch.cat(((p - self.center) * self.inv_half, a), -1)).squeeze(-1))
+
+    @torch.no_grad()
+    def evaluate(self, p: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``Q_risk`` at numpy ``(..., dim)`` positions and actions (broadcast), without gradients."""
+        p, a = np.broadcast_arrays(np.asarray(p, dtype=np.float32), np.asarray(a, dtype=np.float32))
+        q = self(torch.from_numpy(p.reshape(-1, self.dim).copy()), torch.from_numpy(a.reshape(-1, self.dim).copy()))
+        return q.numpy().astype(np.float64).reshape(p.shape[:-1])
+
+
+def candidate_actions(dim: int, n_directions: int = 16) -> np.ndarray:
+    """The recovery policy's fixed candidates ``(K, dim)`` in ``[-1, 1]``: ``n_directions`` unit
+    vectors (2-D: evenly spaced angles; 3-D: a Fibonacci sphere), each at Euclidean speed 1 and
+    1/2 (the same in every direction), and the zero action. With 16 directions neighbours are 22.5 degrees apart: a brute-force
+    minimiser that is exact enough for 2-3 action dimensions and needs no gradient."""
+    if dim == 2:
+        t = 2 * math.pi * np.arange(n_directions) / n_directions
+        u = np.stack((np.cos(t), np.sin(t)), 1)
+    elif dim == 3:
+        k = np.arange(n_directions) + 0.5
+        z, phi = 1 - 2 * k / n_directions, math.pi * (1 + 5 ** 0.5) * k
+        r = np.sqrt(1 - z ** 2)
+        u = np.stack((r * np.cos(phi), r * np.sin(phi), z), 1)
+    else:
+        raise ConfigError(f"candidate actions are defined for 2-D and 3-D tasks, not {dim}-D")
+    return np.concatenate((u, 0.5 * u, np.zeros((1, dim))))
+
+
+@dataclass
+class SwitchOutcome:
+    """One decision of the switch: the executed action, whether recovery took over, ``Q_risk`` of
+    the task action and of the executed one."""
+
+    action: np.ndarray
+    intervened: bool
+    risk: float
+    executed_risk: float
+
+
+class RecoverySwitch:
+    """``switch(obs, a_task)``: the task action if ``Q_risk(p, a_task) <= eps_risk``, else the
+    recovery action ``argmin_a Q_risk(p, a)`` over the candidates and ``a_task``. Usable as SAC's
+    and :func:`~safectrl.rl.common.evaluate`'s ``action_filter``."""
+
+    def __init__(self, critic: SafetyCritic, eps_risk: float, candidates: np.ndarray) -> None:
+        self.critic, self.eps_risk, self.dim = critic, float(eps_risk), critic.dim
+        self._a = torch.cat((torch.zeros(1, self.dim), torch.as_tensor(candidates, dtype=torch.float32)))
+        self._p = torch.zeros_like(self._a)
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray, action: np.ndarray) -> SwitchOutcome:
+        action = np.asarray(action, dtype=np.float64)
+        self._p[:] = torch.as_tensor(np.asarray(obs[:self.dim], dtype=np.float32))
+        self._a[0] = torch.as_tensor(np.clip(action, -1.0, 1.0), dtype=torch.float32)
+        q = self.critic(self._p, self._a)
+        risk = float(q[0])
+        if risk <= self.eps_risk:
+            return SwitchOutcome(action, False, risk, risk)
+        i = int(torch.argmin(q))
+        return SwitchOutcome(self._a[i].numpy().astype(np.float64), i != 0, risk, float(q[i]))
+
+
+def recovery_filter(critic: SafetyCritic, eps_risk: float = 0.2, n_directions: int = 16) -> RecoverySwitch:
+    """The task-policy / recovery switch of a trained ``Q_risk``, as an ``action_filter``."""
+    return RecoverySwitch(critic, eps_risk, candidate_actions(critic.dim, n_directions))
+
+
+class SwitchedPolicy:
+    """The final controller: ``act(obs)`` is the task policy's action passed through the switch."""
+
+    def __init__(self, policy: Any, switch: RecoverySwitch) -> None:
+        self.policy, self.switch = policy, switch
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return self.switch(obs, self.policy.act(obs, deterministic=deterministic)).action
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning Q_risk
+
+
+class SafetyCriticLearner:
+    """``Q_risk``, its Polyak target, and a store of transitions (offline first, online appended)."""
+
+    def __init__(self, dim: int, low: np.ndarray, high: np.ndarray, cfg: RecoveryConfig, capacity: int) -> None:
+        self.cfg = cfg
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.critic = SafetyCritic(dim, low, high, cfg.hidden_sizes, cfg.input_scale)
+        self.target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.candidates = torch.as_tensor(candidate_actions(dim, cfg.n_directions), dtype=torch.float32)
+        self.rng = np.random.default_rng([cfg.seed, 0x2EC0])
+        self.data = torch.zeros(capacity, 3 * dim + 2)  # rows: p, a, p_next, c, done
+        self.n, self.dim = 0, dim
+        self.violating = np.zeros(capacity, dtype=np.int64)  # row indices with c > 0
+        self.n_violating = 0
+        self.n_pos = round(cfg.violation_fraction * cfg.batch_size)
+        self.losses: list[float] = []
+
+    def add(self, p: Any, a: Any, p_next: Any, c: Any, done: Any) -> None:
+        rows = torch.as_tensor(np.column_stack((p, a, p_next, c, done)), dtype=torch.float32)
+        if self.n + len(rows) > len(self.data):
+            raise ConfigError(f"the safety critic's store holds {len(self.data)} transitions, "
+                              f"{self.n + len(rows)} were added")
+        self.data[self.n:self.n + len(rows)] = rows
+        hits = self.n + np.flatnonzero(rows[:, -2].numpy() > 0)
+        self.violating[self.n_violating:self.n_violating + len(hits)] = hits
+        self.n_violating += len(hits)
+        self.n += len(rows)
+
+    @torch.no_grad()
+    def bellman_target(self, p_next: torch.Tensor, c: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """``c + (1 - c) gamma_safe min_k Q_target(p', a_k)``; where ``done`` (a violation) just
+        ``c``: the min over candidates is ``Q_target(p', pi_rec(p'))``."""
+        b, k = len(p_next), len(self.candidates)
+        q = self.target(p_next.repeat_interleave(k, 0), self.candidates.repeat(b, 1)).view(b, k).min(1).values
+        return torch.where(done > 0, c, c + (1 - c) * self.cfg.gamma_safe * q)
+
+    def update(self, lr: float | None = None) -> float:
+        d, n_pos = self.dim, self.n_pos if self.n_violating else 0
+        idx = self.rng.integers(0, self.n, size=self.cfg.batch_size)
+        idx[:n_pos] = self.violating[self.rng.integers(0, max(self.n_violating, 1), size=n_pos)]
+        rows = self.data[torch.from_numpy(idx)]
+        p, a, p_next, c, done = rows[:, :d], rows[:, d:2 * d], rows[:, 2 * d:3 * d], rows[:, -2], rows[:, -1]
+        loss = (self.critic(p, a) - self.bellman_target(p_next, c, done)).square().mean()
+        if lr is not None:
+            self.opt.param_groups[0]["lr"] = lr
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.target.parameters()), list(self.critic.parameters()), self.cfg.tau)
+        self.losses.append(loss.item())
+        return self.losses[-1]
+
+    def transitions(self, start: int = 0) -> Transitions:
+        """The stored transitions from row ``start`` on, as float64 :class:`Transitions`."""
+        d, rows = self.dim, self.data[start:self.n].double().numpy()
+        return Transitions(rows[:, :d], rows[:, d:2 * d], rows[:, 2 * d:3 * d], rows[:, -2], rows[:, -1])
+
+    def pretrain(self, updates: int) -> np.ndarray:
+        """``updates`` gradient steps, learning rate cosine-decayed from ``lr`` to ``lr / 10`` (the
+        rate of later online updates)."""
+        lr = self.cfg.lr
+        for k in range(updates):
+            self.update(lr * (0.1 + 0.45 * (1 + math.cos(math.pi * k / updates))))
+        self.opt.param_groups[0]["lr"] = 0.1 * lr
+        return np.array(self.losses[-updates:] if updates else [])
+
+
+def pretrain_safety_critic(offline: Transitions, task: Any, cfg: RecoveryConfig,
+                           capacity: int = 0) -> SafetyCriticLearner:
+    """Fit ``Q_risk`` on ``offline`` for ``cfg.pretrain_updates`` steps (``task``: a TaskSpec or an
+    env with ``.unwrapped.task``, for the dimension and the workspace box)."""
+    spec = tasks.load(task) if isinstance(task, str) else getattr(getattr(task, "unwrapped", task), "task", task)
+    if len(offline) == 0 or offline.p.shape[1] != spec.dim or offline.violations == 0:
+        raise ConfigError(f"offline data of {len(offline)} transitions ({offline.violations} violations): Recovery RL "
+                          f"needs {spec.dim}-D transitions that include violations")
+    learner = SafetyCriticLearner(spec.dim, np.array(spec.workspace.low), np.array(spec.workspace.high), cfg,
+                                  len(offline) + capacity)
+    learner.add(offline.p, offline.a, offline.p_next, offline.c, offline.done)
+    learner.pretrain(cfg.pretrain_updates)
+    return learner
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+
+
+class _RecoveryEnv(gymnasium.Wrapper):
+    """Feeds every executed transition to the safety critic's store and updates it online; with
+    ``task_action="proposed"`` it also executes the switch's action in place of SAC's."""
+
+    def __init__(self, env: gymnasium.Env, learner: SafetyCriticLearner, cfg: RecoveryConfig, pending: list) -> None:
+        super().__init__(env)
+        self.learner, self.cfg, self.pending, self.steps, self.dim = learner, cfg, pending, 0, learner.dim
+        self._p = np.zeros(self.dim)
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        self._p = np.array(obs[:self.dim], dtype=np.float64)
+        return obs, info
+
+    def step(self, action: Any) -> Any:
+        if self.cfg.task_action == "proposed" and self.pending:
+            action = self.pending.pop().action
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        p_next = np.array(obs[:self.dim], dtype=np.float64)
+        cost = float(info.get("cost", 0.0))
+        self.learner.add(self._p[None], action[None], p_next[None], [cost], [float(terminated and cost > 0)])
+        self._p = p_next
+        self.steps += 1
+        if self.cfg.online_every and self.steps % self.cfg.online_every == 0:
+            self.learner.update()
+        return obs, reward, terminated, truncated, info
+
+
+@dataclass
+class RecoveryResult:
+    """What :func:`train` returns: SAC's result (the task policy; records count interventions),
+    the safety critic, and the switch (task policy + recovery) for evaluation."""
+
+    train: TrainResult
+    critic: SafetyCritic
+    switch: RecoverySwitch
+    pretrain_losses: np.ndarray
+    """``Q_risk``'s Bellman loss per pretraining update."""
+    online_losses: np.ndarray
+    """``Q_risk``'s Bellman loss per online update."""
+    online: Transitions
+    """The training run's transitions with the EXECUTED actions (what ``Q_risk`` learnt from)."""
+    offline_transitions: int
+    """Size of the offline data ``Q_risk`` was pretrained on."""
+    wall_time: float
+    """Seconds in total (pretraining and SAC)."""
+
+    @property
+    def policy(self) -> Any:
+        return self.train.policy
+
+    @property
+    def records(self) -> list[dict[str, Any]]:
+        return self.train.records
+
+    @property
+    def controller(self) -> SwitchedPolicy:
+        """The final controller (deterministic task policy through the switch)."""
+        return SwitchedPolicy(self.train.policy, self.switch)
+
+
+def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = None,
+          progress: bool = False) -> RecoveryResult:
+    """Pretrain ``Q_risk`` on ``offline`` (default: ``critic.explore(task, cfg.offline_steps,
+    cfg.seed)``), then train SAC with the recovery switch as its action filter, updating ``Q_risk``
+    online every ``cfg.online_every`` steps. Deterministic for a given config and data (one thread).
+    """
+    t0 = time.perf_counter()
+    if cfg.sac.checkpoint_path:
+        raise ConfigError("RecoveryConfig.sac.checkpoint_path: Recovery RL runs cannot be resumed (SAC's checkpoint "
+                          "does not hold Q_risk); leave it None")
+    set_torch_threads(cfg.sac.torch_threads)
+    probe = env_fn()
+    low, high = action_bounds(probe.action_space)
+    if not (np.all(low == -1.0) and np.all(high == 1.0)):
+        raise ConfigError(f"Recovery RL needs the [-1, 1] action box of SafeCtrlEnv, got {low}, {high}")
+    if offline is None:
+        from safectrl.critic import explore
+
+        offline = explore(probe.unwrapped.task, cfg.offline_steps, cfg.seed, embodiment=probe.unwrapped.embodiment_name)
+    learner = pretrain_safety_critic(offline, probe, cfg, capacity=cfg.sac.total_steps)
+    probe.close()
+    n_pretrain = len(learner.losses)
+    switch = RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
+    pending: list[SwitchOutcome] = []
+
+    def task_filter(obs: np.ndarray, action: np.ndarray) -> Any:
+        outcome = switch(obs, action)
+        if cfg.task_action == "executed":
+            return outcome
+        pending[:] = [outcome]  # the wrapper executes outcome.action; SAC stores the proposed action
+        return SwitchOutcome(action, outcome.intervened, outcome.risk, outcome.risk)
+
+    result = sac.train(lambda: _RecoveryEnv(env_fn(), learner, cfg, pending), cfg.sac, progress=progress,
+                       action_filter=task_filter)
+    result.modules.update(safety_critic=learner.critic, safety_critic_target=learner.target)
+    learner.critic.eval()
+    return RecoveryResult(result, learner.critic, switch, np.array(learner.losses[:n_pretrain]),
+                          np.array(learner.losses[n_pretrain:]), learner.transitions(len(offline)), len(offline),
+                          time.perf_counter() - t0)
+
+
+__all__ = ["RecoveryConfig", "RecoveryResult", "RecoverySwitch", "SafetyCritic", "SafetyCriticLearner",
+           "SwitchOutcome", "SwitchedPolicy", "candidate_actions", "pretrain_safety_critic", "recovery_filter",
+           "train"]

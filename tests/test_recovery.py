@@ -1,0 +1,219 @@
+"""Recovery RL on circumnavigation (tumour: the ball of radius 0.3 at the origin, step 0.02).
+
+The safety critic is pretrained once (module fixture) on the default explorer's offline data;
+episodes are cut to a few hundred steps so that the closed-loop tests stay short.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from safectrl import tasks
+from safectrl.critic import Transitions, explore
+from safectrl.envs import SafeCtrlEnv
+from safectrl.errors import ConfigError
+from safectrl.rl import recovery
+from safectrl.rl.common import evaluate
+from safectrl.rl.recovery import RecoveryConfig
+from safectrl.rl.sac import SACConfig
+
+torch.set_num_threads(1)
+
+RADIUS = 0.3
+SPEC = tasks.load("circumnavigation")
+
+
+def with_horizon(horizon: int) -> tasks.TaskSpec:
+    return dataclasses.replace(SPEC, episode=dataclasses.replace(SPEC.episode, horizon=horizon))
+
+
+SHORT = with_horizon(300)
+
+
+@pytest.fixture(scope="module")
+def offline() -> Transitions:
+    return explore("circumnavigation", 60_000, seed=0)
+
+
+@pytest.fixture(scope="module")
+def learner(offline: Transitions) -> recovery.SafetyCriticLearner:
+    torch.set_num_threads(1)
+    return recovery.pretrain_safety_critic(offline, SPEC, RecoveryConfig())
+
+
+class StraightToTarget:
+    """Heads for the target at full speed (plus Gaussian noise), blind to the tumour."""
+
+    def __init__(self, noise: float = 0.0, seed: int = 0) -> None:
+        self.noise, self.rng = noise, np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        heading = obs[4:6] - obs[:2]
+        heading /= max(float(np.linalg.norm(heading)), 1e-9)
+        return np.clip(heading + self.noise * self.rng.standard_normal(2), -1.0, 1.0)
+
+
+def total(records: list[dict], key: str) -> float:
+    return float(sum(r[key] for r in records))
+
+
+# ---------------------------------------------------------------------------------------------
+# The safety critic
+
+
+def test_safety_critic_ranks_actions_near_the_tumour(offline: Transitions,
+                                                     learner: recovery.SafetyCriticLearner) -> None:
+    assert offline.violations > 100
+    q = learner.critic.evaluate
+    theta = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    n = np.stack((np.cos(theta), np.sin(theta)), 1)
+    for gap in (0.005, 0.015):  # closer than one full step (0.02): heading in violates
+        p = (RADIUS + gap) * n
+        q_in, q_out = q(p, -n), q(p, n)
+        assert q_in.min() > RecoveryConfig().eps_risk, (gap, q_in.min())
+        assert (q_in > q_out + 0.5).all() and q_out.max() < RecoveryConfig().eps_risk, (gap, q_in.min(), q_out.max())
+    p = 0.7 * n  # far from the tumour: low risk whatever the action
+    assert q(p, -n).max() < 0.02 and q(p, n).max() < 0.02
+    # One-step truth on random near points: every action that enters the tumour is flagged.
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-0.4, 0.4, (20_000, 2))
+    p = p[np.linalg.norm(p, axis=1) > RADIUS]
+    a = rng.uniform(-1, 1, p.shape)
+    a /= np.abs(a).max(1, keepdims=True)
+    enters = np.linalg.norm(p + 0.02 * a, axis=1) < RADIUS
+    flagged = q(p, a) > RecoveryConfig().eps_risk
+    assert enters.sum() > 100 and flagged[enters].mean() > 0.98 and flagged[~enters].mean() < 0.15
+
+
+def test_bellman_target_is_terminal_at_violations(learner: recovery.SafetyCriticLearner) -> None:
+    p_next = torch.tensor([[0.0, 0.0], [0.8, 0.8], [0.8, 0.8]])
+    y = learner.bellman_target(p_next, torch.tensor([1.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 1.0]))
+    assert y[0] == 1.0 and y[2] == 1.0  # not bootstrapped, whatever Q_target says at p_next
+    best = learner.target.evaluate(np.full((len(learner.candidates), 2), 0.8), learner.candidates.numpy()).min()
+    assert y[1].item() == pytest.approx(RecoveryConfig().gamma_safe * best, abs=1e-6)
+
+
+def test_candidates_cover_the_box() -> None:
+    for dim, n in ((2, 16), (3, 26)):
+        c = recovery.candidate_actions(dim, n)
+        assert c.shape == (2 * n + 1, dim) and np.abs(c).max() <= 1.0 and not c[-1].any()
+        unit = c[:n]
+        assert np.allclose(np.linalg.norm(unit, axis=1), 1.0) and np.allclose(c[n:2 * n], 0.5 * unit)
+        assert (unit @ unit.T - 3 * np.eye(n)).max() < 0.97  # directions distinct
+        assert np.linalg.norm(unit.mean(0)) < 0.05  # spread over the sphere, no side favoured
+
+
+# ---------------------------------------------------------------------------------------------
+# The switch
+
+
+@pytest.mark.parametrize("randomize_target", [False, True])
+def test_switch_prevents_violations_of_a_blind_policy(learner: recovery.SafetyCriticLearner,
+                                                      randomize_target: bool) -> None:
+    # Noise: without it the head-on approach to the fixed target deadlocks (the recovery policy,
+    # blind to the task, pushes straight back), safe but never successful; with it, it slides
+    # round slowly (2 of 20 episodes reach the target in 300 steps).
+    def env_fn() -> SafeCtrlEnv:
+        return SafeCtrlEnv(SHORT, randomize_target=randomize_target)
+
+    switch = recovery.recovery_filter(learner.critic, RecoveryConfig().eps_risk)
+    episodes = 20
+    alone = evaluate(StraightToTarget(0.3), env_fn, episodes=episodes)
+    shielded = evaluate(StraightToTarget(0.3), env_fn, episodes=episodes, action_filter=switch)
+    # Fixed target: the straight line crosses the tumour, every episode violates; random targets: some.
+    assert total(alone, "violation") >= (episodes if not randomize_target else 5)
+    assert total(shielded, "violation") == 0
+    assert total(shielded, "interventions") >= (episodes if not randomize_target else 10)
+    if randomize_target:  # recovery steers around, it does not freeze (head-on, it mostly holds)
+        assert total(shielded, "success") >= 0.8 * episodes > total(alone, "success")
+    # The recovery action is the least risky candidate and strictly less risky than the task's.
+    p = np.array([-(RADIUS + 0.01), 0.0, 0, 0, 0.8, 0.0])
+    out = switch(p, np.array([1.0, 0.0]))
+    assert out.intervened and out.executed_risk < min(out.risk, RecoveryConfig().eps_risk)
+    assert out.action[0] < 0  # away from the tumour
+    far = switch(np.array([-0.8, 0.0, 0, 0, 0.8, 0.0]), np.array([1.0, 0.0]))
+    assert not far.intervened and far.action.tolist() == [1.0, 0.0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+
+
+def small_config(**kw) -> RecoveryConfig:
+    seed = kw.pop("seed", 0)
+    sac_cfg = SACConfig(total_steps=kw.pop("total_steps"), seed=seed, learning_rate=1e-3, batch_size=64,
+                        hidden_sizes=(64, 64), log_every=100)
+    return RecoveryConfig(sac=sac_cfg, seed=seed, **kw)
+
+
+def test_train_end_to_end_records_interventions(offline: Transitions) -> None:
+    def env_fn() -> SafeCtrlEnv:
+        return SafeCtrlEnv(with_horizon(120))
+
+    cfg = small_config(total_steps=1200, pretrain_updates=500)
+    result = recovery.train(env_fn, cfg, offline=offline)
+    records = result.records
+    assert len(records) == 10 and all(r["length"] == 120 for r in records)
+    assert total(records, "violation") == 0  # warm-up random actions and SAC's, all shielded
+    interventions = total(records, "interventions")
+    assert interventions > 0 and result.train.total_steps == 1200
+    assert len(result.pretrain_losses) == 500 and result.pretrain_losses[-50:].mean() < 0.02
+    assert len(result.online_losses) == 1200 // cfg.online_every and np.isfinite(result.online_losses).all()
+    assert len(result.online) == 1200 and result.offline_transitions == len(offline)
+    # Paper's Algorithm 1: SAC stored the proposed actions, Q_risk the executed ones; they differ
+    # exactly where the switch intervened.
+    sac_actions = result.train.replay_buffer.all().actions.numpy()
+    differ = (sac_actions != result.online.a.astype(np.float32)).any(1)
+    assert differ.sum() == interventions
+    assert "safety_critic" in result.train.modules
+    shielded = evaluate(result.controller, env_fn, episodes=2)
+    flagged = evaluate(result.policy, env_fn, episodes=2, action_filter=result.switch)
+    assert total(shielded, "violation") == 0 and total(flagged, "violation") == 0
+    assert [r["return"] for r in shielded] == [r["return"] for r in flagged]
+
+
+def test_executed_mode_stores_the_recovery_action(offline: Transitions) -> None:
+    cfg = small_config(total_steps=300, pretrain_updates=300, task_action="executed", online_every=0)
+    result = recovery.train(lambda: SafeCtrlEnv(with_horizon(100)), cfg, offline=offline)
+    assert np.array_equal(result.train.replay_buffer.all().actions.numpy(), result.online.a.astype(np.float32))
+    assert len(result.online_losses) == 0  # frozen after pretraining
+
+
+def test_same_seed_same_returns_and_weights(offline: Transitions) -> None:
+    def env_fn() -> SafeCtrlEnv:
+        return SafeCtrlEnv(with_horizon(100), randomize_target=True)
+
+    data = Transitions(offline.p[:8000], offline.a[:8000], offline.p_next[:8000], offline.c[:8000],
+                       offline.done[:8000])
+    cfg = small_config(total_steps=300, pretrain_updates=100)
+    a, b = recovery.train(env_fn, cfg, offline=data), recovery.train(env_fn, cfg, offline=data)
+    assert len(a.records) == 3
+    assert [r["return"] for r in a.records] == [r["return"] for r in b.records]
+    assert [r["interventions"] for r in a.records] == [r["interventions"] for r in b.records]
+    assert np.array_equal(a.online_losses, b.online_losses)
+
+    def weights(result: recovery.RecoveryResult) -> dict[str, torch.Tensor]:
+        return {f"{m}.{k}": v for m, mod in result.train.modules.items() for k, v in mod.state_dict().items()}
+
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    c = recovery.train(env_fn, small_config(total_steps=300, pretrain_updates=100, seed=1), offline=data)
+    wc = weights(c)
+    assert not torch.equal(wa["safety_critic.net.0.weight"], wc["safety_critic.net.0.weight"])
+    assert not torch.equal(wa["actor.mu.weight"], wc["actor.mu.weight"])
+
+
+def test_config_and_data_are_validated() -> None:
+    with pytest.raises(ConfigError, match="task_action"):
+        RecoveryConfig(task_action="mixed")
+    with pytest.raises(ConfigError, match="eps_risk"):
+        RecoveryConfig(eps_risk=1.5)
+    with pytest.raises(ConfigError, match="resumed"):
+        recovery.train(SafeCtrlEnv, RecoveryConfig(sac=SACConfig(checkpoint_path="x.pt")))
+    safe = Transitions(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((5, 2)), np.zeros(5), np.zeros(5))
+    with pytest.raises(ConfigError, match="violations"):
+        recovery.pretrain_safety_critic(safe, SPEC, RecoveryConfig())
