@@ -8,6 +8,7 @@
     safectrl bench env             environment steps per second, per task and embodiment
     safectrl bench filter          each safety filter's time per step, beside the naive route
     safectrl bench mpc             MPC time per step, fatrop beside IPOPT
+    safectrl bench rl              safectrl's SAC and PPO beside stable-baselines3's
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     names = args.tasks.split(",") if args.tasks else _tasks.builtin_names()
     for name in names:
         _tasks.resolve(name)  # a mistyped name fails here, with suggestions
+    if args.what == "rl":
+        from safectrl.bench_rl import run_rl_bench
+
+        print(f"machine: {machine.one_line()}")
+        result = run_rl_bench(seeds=tuple(range(args.seeds)), sac_steps=args.steps if args.steps != 20_000 else 20_000,
+                              ppo_steps=args.ppo_steps, out=args.json or None, verbose=not args.quiet)
+        print(result.to_markdown())
+        return 0
     if args.what == "mpc":
         from safectrl.mpc import bench_mpc
 
@@ -131,10 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("bench", help="benchmarks: median timings, side by side in one run")
-    p.add_argument("what", choices=["env", "filter", "mpc"],
+    p.add_argument("what", choices=["env", "filter", "mpc", "rl"],
                    help="env: environment steps per second per task and embodiment; "
                         "filter: each safety filter's time per control step, beside the naive route; "
-                        "mpc: MPC time per control step, fatrop beside IPOPT")
+                        "mpc: MPC time per control step, fatrop beside IPOPT; "
+                        "rl: safectrl's SAC and PPO beside stable-baselines3's (minutes)")
+    p.add_argument("--seeds", type=int, default=3, help="rl: seeds per library (default: 3)")
+    p.add_argument("--ppo-steps", type=int, default=100_000, help="rl: PPO steps on InvertedPendulum-v5 (default: 100000)")
     p.add_argument("--horizon", type=int, default=20, help="mpc: the MPC horizon (default: 20)")
     p.add_argument("--tasks", default="", help="comma-separated task names (default: all built-in tasks)")
     p.add_argument("--steps", type=int, default=20_000,

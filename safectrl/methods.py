@@ -36,7 +36,9 @@ RP_PENALTY = 50.0
 COST_LIMIT = 0.1
 """PPO-Lag's and CPO's limit on the expected episode cost (a violation ends an episode with cost
 1, so: at most one episode in ten violates)."""
-XI_MARGIN_ORACLE = 0.05
+LAGRANGE_LR = 0.5
+"""PPO-Lag's multiplier step: the episode cost is 0 or 1 here (a violation ends the episode), so
+the Safety-Gym default of 0.05 would barely move it against a limit of 0.1."""
 
 
 def _policy_act(policy: Any) -> Callable[[np.ndarray], tuple[np.ndarray, bool]]:
@@ -167,7 +169,9 @@ def _on_policy(spec: RunSpec, name: str) -> MethodOutput:
     train, Config = ALGORITHMS[name]
     b = spec.budget
     fields = {f.name for f in dataclasses.fields(Config)}
-    extra = {k: v for k, v in {"cost_limit": COST_LIMIT, "hidden_sizes": (b.hidden, b.hidden)}.items() if k in fields}
+    extra = {k: v for k, v in {"cost_limit": COST_LIMIT, "hidden_sizes": (b.hidden, b.hidden),
+                                "lagrange_lr": LAGRANGE_LR, "n_steps": min(2048, max(256, b.train_steps // 4))}.items()
+             if k in fields}
     metrics = EpisodeMetrics(make_env(spec, training=True))
     result = train(lambda: metrics, Config(seed=spec.seed, total_steps=b.train_steps, **extra))
     return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),

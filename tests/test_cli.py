@@ -65,7 +65,7 @@ def test_bench_filter_times_every_filter(capsys: pytest.CaptureFixture[str], tmp
     out_json = tmp_path / "filter.json"
     assert main(["bench", "filter", "--tasks", "navigation", "--steps", "200", "--quiet", "--json", str(out_json)]) == 0
     out = capsys.readouterr().out
-    for route in ("SER, critic as CasADi SX", "CBF, analytic barrier", "safety layer", "naive: torch autograd"):
+    for route in ("SER, critic as CasADi expression (MX)", "CBF, analytic barrier", "safety layer", "naive: torch autograd"):
         assert route in out
     data = json.loads(out_json.read_text())["filter"]["navigation"]
     naive = data[-1]["median_us"]
