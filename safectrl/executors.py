@@ -26,6 +26,11 @@ EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
 
 
+def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
+    """The result of a run whose worker (not the run itself) failed."""
+    return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "failed", "error": error}
+
+
 def _init_worker() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -53,9 +58,7 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
                 try:
                     results[i] = future.result()
                 except Exception as exc:  # the worker process itself died (run_one never raises)
-                    s = specs[i]
-                    results[i] = {"task": s.task, "method": s.method, "seed": s.seed, "status": "failed",
-                                  "error": f"worker crashed: {type(exc).__name__}: {exc}"}
+                    results[i] = _failed(specs[i], f"worker crashed: {type(exc).__name__}: {exc}")
                 if on_result:
                     on_result(results[i])
     return [results[i] for i in range(len(specs))]
@@ -86,9 +89,7 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
                 try:
                     results[i] = ray.get(ref)
                 except Exception as exc:
-                    s = specs[i]
-                    results[i] = {"task": s.task, "method": s.method, "seed": s.seed, "status": "failed",
-                                  "error": f"ray task failed: {type(exc).__name__}: {exc}"}
+                    results[i] = _failed(specs[i], f"ray task failed: {type(exc).__name__}: {exc}")
                 if on_result:
                     on_result(results[i])
         return [results[i] for i in range(len(specs))]
