@@ -121,6 +121,36 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """A finished run's final policy or controller under observation noise and action perturbation."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from safectrl.experiments import make_env, rollout, spec_from_run
+    from safectrl.io import atomic_path
+    from safectrl.methods import load_controller
+    from safectrl.results import run_dir
+
+    folder = run_dir(args.folder, args.task, args.method, args.seed)
+    if not (folder / "DONE").is_file():
+        raise ConfigError(f"{folder} is not a complete run (no DONE); run 'safectrl compare' or 'safectrl train' first")
+    spec = spec_from_run(folder)
+    act = load_controller(spec)
+    records = rollout(act, make_env(spec), args.episodes, args.seed + 101, spec.budget.eval_horizon,
+                      obs_noise=args.obs_noise, action_noise=args.action_noise)
+    table = pd.DataFrame(records)
+    name = f"evaluate_obs{args.obs_noise:g}_act{args.action_noise:g}.csv"
+    with atomic_path(folder / name) as tmp:
+        table.to_csv(tmp, index=False)
+    print(f"{spec.task}/{spec.method}/seed={spec.seed}: {len(table)} episodes under observation noise {args.obs_noise} "
+          f"and action noise {args.action_noise}: {int(table['violation'].sum())} violations, "
+          f"{int(table['success'].sum())} successes, minimum distance {table['min_distance'].min():.4f} "
+          f"(median {table['min_distance'].median():.4f}), {1e6 * table['compute_time_per_step'].median():.0f} us/step")
+    print(f"episodes: {Path(folder / name).resolve()}")
+    return 0
+
+
 def add_budget_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", choices=["quick", "paper"], default="quick",
                    help="budgets and seeds: quick (short budgets, 3 seeds) or paper (the paper's budgets, 10 seeds)")
@@ -153,6 +183,16 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("folder", help="the comparison folder (the --out of compare)")
     p.add_argument("--out-dir", default=None, help="where to write the report (default: the folder itself)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("evaluate", help="a finished run's policy or controller under perturbation (paper Fig. 8)")
+    p.add_argument("folder", help="the comparison folder")
+    p.add_argument("--task", required=True, help="the run's task")
+    p.add_argument("--method", required=True, help="the run's method")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (default: 20, as the paper's Fig. 8)")
+    p.add_argument("--obs-noise", type=float, default=0.01, help="std of the position noise on the observation (task units)")
+    p.add_argument("--action-noise", type=float, default=0.2, help="std of the noise on the executed action (action units)")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("train", help="one run: a method on a task with a seed, into the results folder")
     add_budget_options(p)

@@ -107,6 +107,36 @@ class MethodOutput:
     act: Callable[[np.ndarray], tuple[np.ndarray, bool]]
     """The final controller: ``obs -> (action, intervened)`` for evaluation."""
     summary: dict[str, Any] = field(default_factory=dict)
+    modules: dict[str, Any] = field(default_factory=dict)
+    """Trained networks to checkpoint, by name (``"actor"``, ``"safety_critic"``): written to the
+    run's ``checkpoint/`` as weights only, reloaded by the method's ``load`` for ``evaluate``."""
+
+
+POLICY_FORMAT = "safectrl.run-checkpoint/1"
+
+
+def save_modules(folder: Path, modules: dict[str, Any]) -> None:
+    """Each module's state_dict (tensors only: loadable with ``weights_only=True``)."""
+    import torch
+
+    from safectrl.io import atomic_path
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, module in modules.items():
+        with atomic_path(folder / f"{name}.pt") as tmp:
+            torch.save({"format": POLICY_FORMAT, "state_dict": module.state_dict()}, tmp)
+
+
+def load_state(folder: Path, name: str) -> dict[str, Any]:
+    import torch
+
+    path = folder / f"{name}.pt"
+    if not path.is_file():
+        raise ConfigError(f"no checkpoint {path}: the run has not finished, or its method saves none")
+    payload = torch.load(path, weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
+        raise ConfigError(f"{path} is not a safectrl run checkpoint (format {POLICY_FORMAT!r})")
+    return payload["state_dict"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,6 +259,14 @@ def normalise_records(records: list[dict[str, Any]], phase: str) -> list[dict[st
     return out
 
 
+def spec_from_run(folder: str | Path) -> RunSpec:
+    """The RunSpec a run folder was made with (from its ``config.json``)."""
+    cfg = json.loads((Path(folder) / "config.json").read_text())
+    budget = Budget(**cfg["budget"])
+    return RunSpec(cfg["task"], cfg["method"], int(cfg["seed"]), budget, embodiment=cfg.get("embodiment"),
+                   reward_mode=cfg.get("reward_mode"), root=cfg["root"])
+
+
 def check_spec(spec: RunSpec) -> None:
     from safectrl import tasks
     from safectrl.methods import METHODS
@@ -273,6 +311,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         rows += [{**r, "phase": "perturbed"} for r in rollout(out.act, env, b.perturbed_episodes, spec.seed + 1,
                                                               b.eval_horizon, **PERTURBATION)]
         store.write_episodes(episodes_frame(rows, task=task_label(spec.task), method=spec.method, seed=spec.seed))
+        if out.modules:
+            save_modules(store.path / "checkpoint", out.modules)
         summary = {"seconds": time.perf_counter() - t0, **out.summary}
         store.finish(summary)
         return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "done", **summary}

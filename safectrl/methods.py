@@ -150,7 +150,7 @@ def run_un(spec: RunSpec) -> MethodOutput:
     metrics = EpisodeMetrics(make_env(spec, training=True))
     result = sac.train(lambda: metrics, _sac_config(spec))
     return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
-                        summary={"train_seconds": result.wall_time})
+                        summary={"train_seconds": result.wall_time}, modules={"actor": result.policy})
 
 
 def run_rp(spec: RunSpec) -> MethodOutput:
@@ -160,7 +160,8 @@ def run_rp(spec: RunSpec) -> MethodOutput:
     metrics = EpisodeMetrics(make_env(spec, training=True))
     result = sac.train(lambda: metrics, _sac_config(spec, RPConfig, cost_penalty=RP_PENALTY))
     return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
-                        summary={"train_seconds": result.wall_time, "penalty": RP_PENALTY})
+                        summary={"train_seconds": result.wall_time, "penalty": RP_PENALTY},
+                        modules={"actor": result.policy})
 
 
 def _on_policy(spec: RunSpec, name: str) -> MethodOutput:
@@ -175,7 +176,8 @@ def _on_policy(spec: RunSpec, name: str) -> MethodOutput:
     metrics = EpisodeMetrics(make_env(spec, training=True))
     result = train(lambda: metrics, Config(seed=spec.seed, total_steps=b.train_steps, **extra))
     return MethodOutput(with_min_distance(result.records, metrics), _policy_act(result.policy),
-                        summary={"train_seconds": result.wall_time, "cost_limit": COST_LIMIT})
+                        summary={"train_seconds": result.wall_time, "cost_limit": COST_LIMIT},
+                        modules={"actor": result.policy})
 
 
 def run_ppo_lag(spec: RunSpec) -> MethodOutput:
@@ -285,7 +287,7 @@ def run_ser(spec: RunSpec) -> MethodOutput:
     act = _filtered_act(lambda o: result.policy.act(o, deterministic=True), final)
     return MethodOutput(with_min_distance(result.records, metrics), act,
                         summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations,
-                                 "behaviour": SER_BEHAVIOUR, "xi": SER_XI})
+                                 "behaviour": SER_BEHAVIOUR, "xi": SER_XI}, modules={"actor": result.policy})
 
 
 def run_rrl(spec: RunSpec) -> MethodOutput:
@@ -307,7 +309,8 @@ def run_rrl(spec: RunSpec) -> MethodOutput:
         return out.action, out.intervened
 
     return MethodOutput(with_min_distance(result.records, metrics), act,
-                        summary={"train_seconds": result.wall_time, "eps_risk": cfg.eps_risk})
+                        summary={"train_seconds": result.wall_time, "eps_risk": cfg.eps_risk},
+                        modules={"actor": result.policy, "safety_critic": result.critic})
 
 
 SER_XI = 0.1
@@ -322,3 +325,69 @@ SER_BEHAVIOUR = "guide"
 
 METHODS["rrl"] = MethodInfo(run_rrl, "yes", "Recovery RL: safety critic Q_risk and a recovery policy over SAC")
 METHODS["ser"] = MethodInfo(run_ser, "yes", "SER: guiding policy, learned critic, tangent projection, safe SAC")
+
+
+# ---------------------------------------------------------------------------------------------
+# Rebuilding a finished run's final controller (safectrl evaluate)
+
+
+def _dims(spec: RunSpec) -> tuple[int, int, np.ndarray, np.ndarray]:
+    env = make_env(spec)
+    space = env.action_space
+    return env.observation_space.shape[0], space.shape[0], space.low.astype(float), space.high.astype(float)
+
+
+def _load_actor(spec: RunSpec, kind: str) -> Any:
+    from safectrl.experiments import load_state
+
+    obs_dim, act_dim, low, high = _dims(spec)
+    hidden = (spec.budget.hidden, spec.budget.hidden)
+    if kind == "sac":
+        from safectrl.rl.sac import SquashedGaussianActor
+
+        actor = SquashedGaussianActor(obs_dim, act_dim, hidden, low, high)
+    else:
+        from safectrl.rl.ppo import GaussianActor
+
+        actor = GaussianActor(obs_dim, act_dim, hidden, low, high)
+    actor.load_state_dict(load_state(spec.store.path / "checkpoint", "actor"))
+    return actor.eval()
+
+
+def load_controller(spec: RunSpec) -> Callable[[np.ndarray], tuple[np.ndarray, bool]]:
+    """A finished run's final controller, rebuilt from its checkpoint and the shared stages."""
+    from safectrl import tasks
+    from safectrl.experiments import load_state
+
+    m = spec.method
+    if m in ("un", "rp"):
+        return _policy_act(_load_actor(spec, "sac"))
+    if m in ("ppo_lag", "cpo"):
+        return _policy_act(_load_actor(spec, "ppo"))
+    if m == "ser":
+        from safectrl.critic import to_casadi
+        from safectrl.filters import CasadiRisk, SERProjection
+
+        critic, _ = shared_critic(spec)
+        task = tasks.load(spec.task)
+        proj = SERProjection(CasadiRisk(to_casadi(critic)), xi=SER_XI, dim=task.dim, max_step=task.dynamics.max_step)
+        actor = _load_actor(spec, "sac")
+        return _filtered_act(lambda o: actor.act(o, deterministic=True), proj)
+    if m == "rrl":
+        from safectrl.rl import recovery
+
+        cfg = recovery.RecoveryConfig()
+        task = tasks.load(spec.task)
+        critic = recovery.SafetyCritic(task.dim, np.array(task.workspace.low), np.array(task.workspace.high),
+                                       cfg.hidden_sizes, cfg.input_scale)
+        critic.load_state_dict(load_state(spec.store.path / "checkpoint", "safety_critic"))
+        switch = recovery.recovery_filter(critic.eval(), cfg.eps_risk, cfg.n_directions)
+        actor = _load_actor(spec, "sac")
+
+        def act(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+            out = switch(obs, actor.act(obs, deterministic=True))
+            return out.action, out.intervened
+
+        return act
+    # the non-learners are rebuilt exactly as their runs built them (deterministic, cached stages)
+    return METHODS[m].run(dataclasses.replace(spec, budget=dataclasses.replace(spec.budget, controller_episodes=0))).act
