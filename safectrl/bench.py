@@ -11,6 +11,7 @@ from __future__ import annotations
 import statistics
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -285,3 +286,56 @@ def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> li
         rows.append({"solver": solver, "median_us": float(np.median(times) * 1e6),
                      "max_deviation_from_daqp": float(np.abs(xs - reference).max())})
     return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# bench mpc: fatrop beside IPOPT (moved here from safectrl.mpc)
+
+
+def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tuple[str, ...] = ("fatrop", "ipopt"),
+              seed: int = 0, episode_steps: int = 300, **overrides: Any) -> list[dict[str, Any]]:
+    """Time ``act`` per control step for each solver, side by side in one run.
+
+    Each solver drives its own point-embodiment env through the same episodes (seeded safe
+    starts, the next one at termination or after ``episode_steps``); the solvers take turns step
+    by step, so machine load hits them alike. One record per solver: median and 90th-percentile
+    microseconds per ``act``, the ratio of medians to the first solver, median iterations,
+    failures, fallbacks, episodes, successes, violations.
+    """
+    from safectrl.envs import SafeCtrlEnv
+
+    from safectrl import tasks as _tasks
+    from safectrl.mpc import mpc, safe_starts
+    from safectrl.tasks import TaskSpec
+
+    spec = task if isinstance(task, TaskSpec) else _tasks.load(task)
+    starts = safe_starts(spec, max(1, steps // 20), seed=seed)
+    envs = [SafeCtrlEnv(spec, embodiment="point") for _ in solvers]
+    ctls = [mpc(spec, horizon=horizon, solver=name, **overrides) for name in solvers]
+    times = [[] for _ in solvers]
+    obs: list[Any] = [None] * len(solvers)
+    age = [episode_steps] * len(solvers)
+    count = {key: [0] * len(solvers) for key in ("episodes", "successes", "violations")}
+    for _ in range(steps):
+        for i, (env, ctl) in enumerate(zip(envs, ctls)):
+            if age[i] >= episode_steps:  # a new episode
+                obs[i], _ = env.reset(options={"start": starts[count["episodes"][i] % len(starts)]})
+                ctl.reset()
+                age[i] = 0
+                count["episodes"][i] += 1
+            t0 = time.perf_counter()
+            action = ctl.act(obs[i])
+            times[i].append(time.perf_counter() - t0)
+            obs[i], _, terminated, truncated, info = env.step(action)
+            age[i] = episode_steps if terminated or truncated else age[i] + 1
+            count["successes"][i] += info["is_success"]
+            count["violations"][i] += info["violation"]
+    records = []
+    for i, name in enumerate(solvers):
+        us, s = 1e6 * np.array(times[i]), ctls[i].stats
+        records.append({"task": spec.name, "solver": name, "horizon": horizon, "steps": steps,
+                        "median_us": float(np.median(us)), "p90_us": float(np.percentile(us, 90)),
+                        "ratio_to_first": float(np.median(us)) / float(np.median(1e6 * np.array(times[0]))),
+                        "median_iterations": s.median_iterations, "failures": s.failures, "fallbacks": s.fallbacks,
+                        **{key: count[key][i] for key in count}})
+    return records

@@ -77,7 +77,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(result.to_markdown())
         return 0
     if args.what == "mpc":
-        from safectrl.mpc import bench_mpc
+        from safectrl.bench import bench_mpc
 
         print(f"machine: {machine.one_line()}")
         rows = []

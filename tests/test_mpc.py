@@ -13,7 +13,8 @@ import pytest
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
-from safectrl.mpc import MPCConfig, MPCController, bench_mpc, mpc, mpc_critic, safe_starts
+from safectrl.bench import bench_mpc
+from safectrl.mpc import MPCConfig, MPCController, mpc, mpc_critic, safe_starts
 
 SOLVERS = ("fatrop", "ipopt")
 
