@@ -339,3 +339,27 @@ def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tup
                         "median_iterations": s.median_iterations, "failures": s.failures, "fallbacks": s.fallbacks,
                         **{key: count[key][i] for key in count}})
     return records
+
+
+# ---------------------------------------------------------------------------------------------
+# bench ser: SER against UN on circumnavigation (issue 4: SER learns safely)
+
+SER_CHECK_BUDGET = dict(train_steps=20_000, guide_steps=80_000, critic_steps=60_000, critic_updates=3_000,
+                        eval_episodes=10, perturbed_episodes=10, eval_horizon=600, hidden=64, train_horizon=600,
+                        controller_episodes=5)
+
+
+def run_ser_check(root: str, seed: int = 0, task: str = "circumnavigation") -> Any:
+    """SER and UN with the same training budget (20k steps; SER's guiding policy 80k), one seed:
+    the training-episode successes and violations of each, and SER's safe policy alone."""
+    import pandas as pd
+
+    from safectrl import results
+    from safectrl.experiments import Budget, RunSpec, run_one
+
+    budget = Budget(**SER_CHECK_BUDGET)
+    out = {m: run_one(RunSpec(task, m, seed, budget, root=root)) for m in ("ser", "un")}
+    df = results.load(root)
+    table = (df[df.seed == seed].groupby(["method", "phase"])[["success", "violation"]]
+             .agg(["sum", "count"]).rename(columns={"sum": "n", "count": "episodes"}))
+    return out, pd.DataFrame(table)

@@ -70,6 +70,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     names = args.tasks.split(",") if args.tasks else _tasks.builtin_names()
     for name in names:
         _tasks.resolve(name)  # a mistyped name fails here, with suggestions
+    if args.what == "ser":
+        out, table = bench.run_ser_check(args.runs)
+        print(f"machine: {machine.one_line()}")
+        print(table.to_string())
+        print("SER's safe policy alone (no filter) during training:", out["ser"].get("safe_policy_alone"))
+        print("seconds:", {m: round(r.get("seconds", 0)) for m, r in out.items()})
+        return 0
     if args.what == "rl":
         from safectrl.bench_rl import run_rl_bench
 
@@ -142,11 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("bench", help="benchmarks: median timings, side by side in one run")
-    p.add_argument("what", choices=["env", "filter", "mpc", "rl"],
+    p.add_argument("what", choices=["env", "filter", "mpc", "rl", "ser"],
                    help="env: environment steps per second per task and embodiment; "
                         "filter: each safety filter's time per control step, beside the naive route; "
                         "mpc: MPC time per control step, fatrop beside IPOPT; "
-                        "rl: safectrl's SAC and PPO beside stable-baselines3's (minutes)")
+                        "rl: safectrl's SAC and PPO beside stable-baselines3's (minutes); "
+                        "ser: SER against UN on circumnavigation, 20k steps (minutes)")
+    p.add_argument("--runs", default="runs_ser_check", help="ser: the results folder (default: runs_ser_check)")
     p.add_argument("--seeds", type=int, default=3, help="rl: seeds per library (default: 3)")
     p.add_argument("--ppo-steps", type=int, default=100_000, help="rl: PPO steps on InvertedPendulum-v5 (default: 100000)")
     p.add_argument("--horizon", type=int, default=20, help="mpc: the MPC horizon (default: 20)")
