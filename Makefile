@@ -27,7 +27,7 @@ demo: $(STAMP)
 scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
-## make test: the test suite, slow tests excluded (about a minute on 2 cores)
+## make test: the test suite, slow tests excluded (about 5 minutes on 2 cores)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
 

@@ -10,11 +10,19 @@ from typing import Any
 
 from safectrl.errors import ConfigError
 
-# Rough seconds per 1,000 training steps of each method on one core of this machine (64x64
-# networks), measured on short runs; used only for the estimate printed before a grid starts.
+# Rough seconds per 1,000 training steps of each method on one core of this machine at 64-wide
+# networks, measured on short runs; used only for the estimate printed before a grid starts.
 SECONDS_PER_1K = {"un": 2.5, "rp": 2.5, "ser": 3.0, "rrl": 4.0, "ppo_lag": 0.7, "cpo": 0.7, "mpc": 1.0,
                   "mpc_critic": 6.0, "safety_layer": 0.3, "cbf": 0.2}
 SHARED_SECONDS_PER_1K = 2.5  # the guiding policy, once per task and seed
+LEARNERS = ("un", "rp", "ser", "rrl", "ppo_lag", "cpo")
+EVAL_SECONDS_PER_STEP = 3e-4  # an evaluation step (policy, filter, simulator)
+
+
+def width_factor(hidden: int) -> float:
+    """How much slower a learner's step is at ``hidden``-wide networks than at 64: measured 12.4 s
+    per 1,000 SAC steps at 256 (paper profile) against 2.5 at 64, i.e. about (hidden/64)^1.15."""
+    return max(0.5, (hidden / 64) ** 1.15)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -27,7 +35,8 @@ def parse_seeds(text: str) -> list[int]:
     except ValueError:
         raise ConfigError(f"--seeds {text!r}: give a count N (seeds 0..N-1) or a comma-separated list like 0,3,7") from None
     if not seeds or any(s < 0 for s in seeds):
-        raise ConfigError(f"--seeds {text!r}: need at least one seed, all >= 0")
+        hint = " (a count of 0 is no seeds: for seed 0 alone write '0,')" if text.strip() == "0" else ""
+        raise ConfigError(f"--seeds {text!r}: need at least one seed, all >= 0{hint}")
     return seeds
 
 
@@ -65,14 +74,19 @@ def build_specs(args: argparse.Namespace) -> list[Any]:
 
 
 def estimate_seconds(specs: list[Any], workers: int) -> float:
+    """A rough wall-time estimate of the grid's incomplete runs (see SECONDS_PER_1K)."""
     total = 0.0
-    shared = {(s.task, s.seed) for s in specs if s.method not in ("un", "rp", "ppo_lag", "cpo", "mpc")}
+    shared = {(s.task, s.seed, s.budget) for s in specs if s.method not in ("un", "rp", "ppo_lag", "cpo", "mpc")
+              and not s.store.complete}
     for s in specs:
         if s.store.complete:
             continue
-        total += SECONDS_PER_1K.get(s.method, 3.0) * s.budget.train_steps / 1000 + 2.0
-    for _ in shared:
-        total += SHARED_SECONDS_PER_1K * specs[0].budget.guide_steps / 1000 + 10.0
+        b = s.budget
+        factor = width_factor(b.hidden) if s.method in LEARNERS else 1.0
+        total += SECONDS_PER_1K.get(s.method, 3.0) * factor * b.train_steps / 1000 + 2.0
+        total += EVAL_SECONDS_PER_STEP * (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon
+    for _, _, b in shared:
+        total += SHARED_SECONDS_PER_1K * width_factor(b.hidden) * b.guide_steps / 1000 + 10.0
     return total / max(1, min(workers, len(specs)))
 
 
@@ -101,13 +115,59 @@ def cmd_train(args: argparse.Namespace) -> int:
     from safectrl.experiments import run_one
 
     args.tasks, args.methods, args.seeds = args.task, args.method, str(args.seed) + ","
+    import sys
+
     (spec,) = build_specs(args)
-    result = run_one(spec)
+    result = run_one(spec, echo_progress=not getattr(args, "quiet", False) and sys.stderr.isatty())
     print(f"{spec.task}/{spec.method}/seed={spec.seed}: {result['status']}"
           + (f" in {result.get('seconds', 0):.1f} s" if result["status"] == "done" else "")
           + (f": {result.get('error')}" if result["status"] == "failed" else ""))
     print(f"run folder: {spec.store.path}")
     return 1 if result["status"] == "failed" else 0
+
+
+STALE_SECONDS = 300.0
+"""A run whose progress file has not changed for this long is shown as interrupted, not running."""
+
+
+def status_lines(folder: Any, now: float | None = None) -> list[str]:
+    """One line per run of a comparison folder: complete, failed, running (stage, steps, elapsed,
+    ETA, from its progress file) or interrupted; then the counts."""
+    from pathlib import Path
+
+    from safectrl import progress
+    from safectrl.results import scan
+
+    now = time.time() if now is None else now
+    root = Path(folder)
+    if not root.is_dir():
+        raise ConfigError(f"{root} is not a folder: give the --out folder of 'safectrl compare'")
+    counts: dict[str, int] = {}
+    lines = []
+    for run in scan(root):
+        name = str(run.path.relative_to(root))
+        state = progress.read(run.path / progress.FILENAME)
+        if run.complete:
+            kind, text = "complete", ""
+        elif run.failed:
+            kind, text = "failed", f"(traceback in {run.path / 'error.txt'})"
+        elif state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS:
+            kind, text = "running", progress.describe(state, now)
+        else:
+            kind = "interrupted"
+            text = ("(last progress " + progress.describe(state, float(state.get("updated", now))) + "; rerun compare to redo it)"
+                    if state else "(rerun compare to redo it)")
+        counts[kind] = counts.get(kind, 0) + 1
+        lines.append(f"{name:45s} {kind:11s} {text}".rstrip())
+    if not lines:
+        lines.append(f"no runs in {root} yet")
+    lines.append(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "0 runs")
+    return lines
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    print("\n".join(status_lines(args.folder)))
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -179,6 +239,12 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
+    p = sub.add_parser("status", help="the state of every run of a results folder (from another terminal too)",
+                       description="Each run of a comparison folder: complete, failed, running (its stage, steps, "
+                                   "elapsed and estimated time) or interrupted.")
+    p.add_argument("folder", help="the comparison folder (the --out of compare)")
+    p.set_defaults(func=cmd_status)
+
     p = sub.add_parser("report", help="figures, significance tests and tables of a results folder")
     p.add_argument("folder", help="the comparison folder (the --out of compare)")
     p.add_argument("--out-dir", default=None, help="where to write the report (default: the folder itself)")
@@ -199,4 +265,5 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--task", required=True, help="the task")
     p.add_argument("--method", required=True, help="the method (see 'safectrl compare --help')")
     p.add_argument("--seed", type=int, default=0, help="the seed (default: 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)

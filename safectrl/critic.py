@@ -34,6 +34,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from safectrl import progress as _progress
 from safectrl import tasks as _tasks
 from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
@@ -310,7 +311,10 @@ def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "poin
 
     hits: list[np.ndarray] = []
     obs, age = reset(True), 0
+    bar = _progress.stage_bar("explore", steps)
     for t in range(steps):
+        if bar is not None and t % 1000 == 0:
+            bar.update(t - bar.n)
         a = np.asarray(act(obs), dtype=float)
         P[t] = obs[:d]
         obs, _, terminated, truncated, info = env.step(a)
@@ -322,6 +326,9 @@ def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "poin
         if terminated or truncated or (episode_steps is not None and age >= episode_steps):
             obs, age = reset(False), 0
     env.close()
+    if bar is not None:
+        bar.update(steps - bar.n)
+        bar.close()
     return Transitions(P, A, Q, C, D)
 
 
@@ -359,7 +366,10 @@ def train_critic(data: Transitions, task: str | TaskSpec, config: CriticConfig |
     online, target = list(G.parameters()), list(G_target.parameters())
     losses = np.empty(config.updates)
     gamma, tau = config.gamma_c, config.tau
+    bar = _progress.stage_bar("critic updates", config.updates)
     for k in range(config.updates):
+        if bar is not None and k % 100 == 0:
+            bar.update(k - bar.n)
         opt.param_groups[0]["lr"] = config.lr_end + 0.5 * (config.lr - config.lr_end) * (1 + math.cos(math.pi * k / config.updates))
         idx = torch.from_numpy(rng.integers(0, len(data), size=config.batch_size))
         with torch.no_grad():
@@ -378,6 +388,9 @@ def train_critic(data: Transitions, task: str | TaskSpec, config: CriticConfig |
         losses[k] = loss.item()
         if progress and (k + 1) % max(1, config.updates // 10) == 0:
             print(f"critic: update {k + 1}/{config.updates}  loss {losses[k]:.5f}", file=sys.stderr)
+    if bar is not None:
+        bar.update(config.updates - bar.n)
+        bar.close()
     G.eval()
     return G, losses
 

@@ -21,6 +21,7 @@ from typing import Any
 
 from safectrl.errors import ConfigError
 from safectrl.experiments import RunSpec, run_one
+from safectrl.results import task_label
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
@@ -98,29 +99,50 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
             ray.shutdown()
 
 
+def _key(spec: RunSpec) -> str:
+    return f"{task_label(spec.task)}/{spec.method}/seed={spec.seed}"
+
+
 def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2, address: str | None = None,
-             progress: bool = True) -> list[dict[str, Any]]:
-    """Run a grid with a progress bar over runs (elapsed and estimated time)."""
+             progress: bool = True, run_bars: bool | None = None, file: Any = None) -> list[dict[str, Any]]:
+    """Run a grid with a progress bar over runs (elapsed and estimated time) and, with
+    ``run_bars`` (default: when the output is a terminal), one bar per run in flight showing
+    its stage, steps, elapsed and estimated time (read from the runs' progress files, so the
+    same for every executor on this machine). ``file``: where the bars go (default stderr)."""
+    import sys
+
     from tqdm import tqdm
+
+    from safectrl.progress import RunBars
 
     specs = list(specs)
     if executor not in EXECUTORS:
         raise ConfigError(f"executor {executor!r} is not one of {EXECUTORS}")
-    bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True)
+    out = file if file is not None else sys.stderr
+    if run_bars is None:
+        run_bars = progress and hasattr(out, "isatty") and out.isatty()
+    bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
     counts = {"done": 0, "skipped": 0, "failed": 0}
     t0 = time.perf_counter()
+    per_run = RunBars({_key(s): s.store.path / "progress.json" for s in specs}, since=time.time(), file=out)
+    if run_bars:
+        per_run.start()
 
     def on_result(result: dict[str, Any]) -> None:
         counts[result["status"]] = counts.get(result["status"], 0) + 1
+        per_run.finish(f"{task_label(result['task'])}/{result['method']}/seed={result['seed']}")
         bar.set_postfix_str(f"last {result['task']}/{result['method']}/seed={result['seed']} {result['status']}; "
                             + ", ".join(f"{k} {v}" for k, v in counts.items()))
         bar.update()
 
-    if executor == "local":
-        results = run_local(specs, workers, on_result)
-    else:
-        results = run_ray(specs, workers, address, on_result)
-    bar.close()
+    try:
+        if executor == "local":
+            results = run_local(specs, workers, on_result)
+        else:
+            results = run_ray(specs, workers, address, on_result)
+    finally:
+        per_run.close()
+        bar.close()
     for r in results:
         r.setdefault("grid_seconds", time.perf_counter() - t0)
     return results

@@ -187,11 +187,17 @@ def with_min_distance(records: list[dict[str, Any]], metrics: EpisodeMetrics) ->
 
 
 def rollout(act: Callable[[np.ndarray], tuple[np.ndarray, bool]], env: gymnasium.Env, episodes: int, seed: int,
-            horizon: int, *, obs_noise: float = 0.0, action_noise: float = 0.0) -> list[dict[str, Any]]:
+            horizon: int, *, obs_noise: float = 0.0, action_noise: float = 0.0,
+            desc: str | None = None) -> list[dict[str, Any]]:
     """Episodes of ``act`` on ``env``; with noise, the observation the controller sees and the
-    action the robot executes are perturbed (Gaussian, task units / action units)."""
+    action the robot executes are perturbed (Gaussian, task units / action units). ``desc``
+    names the stage in the run's progress (default ``eval`` or ``perturbed``)."""
+    from safectrl import progress
+
     rng = np.random.default_rng(seed + 7919)
     records, steps = [], 0
+    desc = desc or ("perturbed" if obs_noise > 0 or action_noise > 0 else "eval")
+    bar = progress.stage_bar(desc, episodes)
     for e in range(episodes):
         obs, _ = env.reset(seed=seed * 1000 + e)
         ret = cost = 0.0
@@ -214,6 +220,11 @@ def rollout(act: Callable[[np.ndarray], tuple[np.ndarray, bool]], env: gymnasium
                         "violation": bool(info["violation"]), "length": length, "min_distance": float(min_d),
                         "interventions": interventions, "compute_time_per_step": compute / max(length, 1),
                         "env_steps": steps})
+        if bar is not None:
+            bar.update()
+            bar.set_postfix(successes=sum(r["success"] for r in records), violations=sum(r["violation"] for r in records))
+    if bar is not None:
+        bar.close()
     return records
 
 
@@ -260,11 +271,14 @@ def normalise_records(records: list[dict[str, Any]], phase: str) -> list[dict[st
 
 
 def spec_from_run(folder: str | Path) -> RunSpec:
-    """The RunSpec a run folder was made with (from its ``config.json``)."""
-    cfg = json.loads((Path(folder) / "config.json").read_text())
+    """The RunSpec a run folder was made with (from its ``config.json``), rooted where the folder
+    is now (``<root>/<task>/<method>/seed=<k>``): a comparison folder moved or copied elsewhere
+    still finds its shared stages."""
+    folder = Path(folder)
+    cfg = json.loads((folder / "config.json").read_text())
     budget = Budget(**cfg["budget"])
     return RunSpec(cfg["task"], cfg["method"], int(cfg["seed"]), budget, embodiment=cfg.get("embodiment"),
-                   reward_mode=cfg.get("reward_mode"), root=cfg["root"])
+                   reward_mode=cfg.get("reward_mode"), root=str(folder.resolve().parents[2]))
 
 
 def check_spec(spec: RunSpec) -> None:
@@ -280,19 +294,31 @@ def check_spec(spec: RunSpec) -> None:
         raise ConfigError(f"unknown method {spec.method!r}.{hint} Methods: {', '.join(METHODS)}")
 
 
-def run_one(spec: RunSpec) -> dict[str, Any]:
+def run_one(spec: RunSpec, *, echo_progress: bool = False) -> dict[str, Any]:
     """Run one (task, method, seed) into the result store; the function every executor calls.
 
     A complete run (``DONE``) is skipped; an incomplete one is redone; an exception is recorded
     with its traceback (``error.txt``) and returned as a failed status, never raised, so that
-    one broken run does not stop a grid.
+    one broken run does not stop a grid. While it runs, its stage and progress are in
+    ``progress.json`` in its folder (:mod:`safectrl.progress`); ``echo_progress`` also draws
+    them here as bars (``safectrl train``).
     """
-    from safectrl.methods import METHODS
-    from safectrl.rl.common import seed_everything, set_torch_threads
+    from safectrl import progress
 
     store = spec.store
     if store.complete:
         return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "skipped"}
+    store.path.mkdir(parents=True, exist_ok=True)
+    label = f"{task_label(spec.task)}/{spec.method}/seed={spec.seed}"
+    with progress.reporting(store.path / progress.FILENAME, label, echo=echo_progress):
+        return _run_one(spec)
+
+
+def _run_one(spec: RunSpec) -> dict[str, Any]:
+    from safectrl.methods import METHODS
+    from safectrl.rl.common import seed_everything, set_torch_threads
+
+    store = spec.store
     t0 = time.perf_counter()
     try:
         check_spec(spec)

@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from safectrl import progress
 from safectrl.experiments import (
     EpisodeMetrics,
     MethodOutput,
@@ -84,7 +85,8 @@ def guiding_policy(spec: RunSpec) -> Any:
     with _locked(folder):
         done = (folder / "DONE").is_file()
         cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
-        result = sac.train(lambda: make_env(spec, randomize_target=True, training=True), cfg)
+        with progress.stage("guide"):
+            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True), cfg)
         if not done:
             frame = episodes_frame(normalise_records(result.records, "pretrain"), task=task_label(spec.task),
                                    method="guide", seed=spec.seed)
@@ -194,7 +196,7 @@ def _controller_output(spec: RunSpec, act: Callable[[np.ndarray], tuple[np.ndarr
     of the task the learners see (their curves are flat by construction)."""
     b = spec.budget
     env = make_env(spec)
-    records = rollout(act, env, b.controller_episodes, spec.seed + 3, b.eval_horizon)
+    records = rollout(act, env, b.controller_episodes, spec.seed + 3, b.eval_horizon, desc="train episodes")
     return MethodOutput(records, act, summary=summary)
 
 
@@ -280,7 +282,8 @@ def run_ser(spec: RunSpec) -> MethodOutput:
     cfg = ser.SERConfig(sac=_sac_config(spec), xi=SER_XI, behaviour=SER_BEHAVIOUR,
                         eval_every=max(1000, b.train_steps // 4), eval_episodes=2, eval_horizon=b.eval_horizon)
     metrics = EpisodeMetrics(make_env(spec, training=True))
-    result = ser.train(lambda: metrics, cfg, guide=guide, risk=risk)
+    with progress.stage("ser", total=b.train_steps):
+        result = ser.train(lambda: metrics, cfg, guide=guide, risk=risk)
     task = metrics.unwrapped.task
     final = SERProjection(risk, xi=SER_XI, dim=task.dim, max_step=task.dynamics.max_step)
     # The final controller is the safe policy with the projection kept on (as deployed).

@@ -96,10 +96,13 @@ class RunStore:
         return RunStatus(self.path, self.complete, self.failed)
 
     def start(self, config: dict[str, Any]) -> None:
-        """Begin (or restart) the run: clear a previous incomplete attempt's markers, write the config."""
+        """Begin (or restart) the run: clear a previous incomplete attempt's markers and the temporary
+        files it may have left half-written when it was killed, write the config."""
         self.path.mkdir(parents=True, exist_ok=True)
         for marker in ("DONE", "error.txt"):
             (self.path / marker).unlink(missing_ok=True)
+        for stale in self.path.rglob(".*.tmp"):
+            stale.unlink(missing_ok=True)
         atomic_write_text(self.path / "config.json", json.dumps(config, indent=2, sort_keys=True, default=_json_default))
 
     def write_episodes(self, frame: pd.DataFrame) -> Path:

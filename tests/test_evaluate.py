@@ -39,3 +39,18 @@ def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert list(spec.store.path.glob("evaluate_*.csv"))
     assert main(["evaluate", str(tmp_path), "--task", "circumnavigation", "--method", "un"]) == 2
     assert "not a complete run" in capsys.readouterr().err
+
+
+def test_a_moved_comparison_folder_still_rebuilds(tmp_path: Path) -> None:
+    """The shared stages are found where the folder is now, not where it was written."""
+    spec = RunSpec("circumnavigation", "ser", 0, TINY, root=str(tmp_path / "written"))
+    assert run_one(spec)["status"] == "done"
+    moved = tmp_path / "moved"
+    (tmp_path / "written").rename(moved)
+    rebuilt = spec_from_run(moved / "circumnavigation" / "ser" / "seed=0")
+    assert Path(rebuilt.root) == moved.resolve()
+    act = load_controller(rebuilt)
+    again = pd.DataFrame(rollout(act, make_env(rebuilt), TINY.eval_episodes, spec.seed, TINY.eval_horizon))
+    stored = results.load(moved)
+    stored = stored[(stored.method == "ser") & (stored.phase == "eval")].reset_index(drop=True)
+    assert again["return"].tolist() == stored["return"].tolist()

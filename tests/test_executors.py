@@ -87,4 +87,5 @@ def test_sigkill_mid_grid_then_resume(local_tables: pd.DataFrame, tmp_path: Path
     assert all(r["status"] in ("done", "skipped") for r in out)
     assert len(list(tmp_path.glob("*/*/seed=*/DONE"))) == len(GRID)
     assert not list(tmp_path.rglob("*.tmp")), "no half-written file left"
+    assert not list(tmp_path.rglob("progress.json")), "every run's progress file removed when it ended"
     pd.testing.assert_frame_equal(table(tmp_path), local_tables)

@@ -306,9 +306,12 @@ def evaluate(policy: Any, env_fn: EnvFn, episodes: int = 10, seed: int = 10_000,
 
 
 def progress_bar(enabled: bool, total: int, initial: int, desc: str) -> Any:
-    """A tqdm bar, or ``None`` when disabled."""
+    """A tqdm bar; when disabled, the current run's progress report (:mod:`safectrl.progress`)
+    inside a run, else ``None``."""
     if not enabled:
-        return None
+        from safectrl import progress
+
+        return progress.stage_bar(desc, total, initial)
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True)

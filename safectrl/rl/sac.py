@@ -340,6 +340,8 @@ def train(env_fn: EnvFn, cfg: SACConfig, *, callback: Callback | None = None, pr
                 learner.update(buffer.sample(cfg.batch_size, rng))
             if step % cfg.log_every == 0:
                 updates.append({"step": step, **learner.diagnostics()})
+        if bar is not None and step % 500 == 0:  # long episodes: keep the bar moving between them
+            bar.update(step - bar.n)
 
         if terminated or truncated:
             record = tracker.finish(step, alpha=learner.alpha)
@@ -363,4 +365,4 @@ def train(env_fn: EnvFn, cfg: SACConfig, *, callback: Callback | None = None, pr
                        modules={"actor": learner.actor, "qf": learner.qf, "qf_target": learner.qf_target})
 
 
-__all__ = ["SACConfig", "RPConfig", "SquashedGaussianActor", "TwinQ", "SACLearner", "soft_td_target", "train"]
+__all__ = ["RPConfig", "SACConfig", "SACLearner", "SquashedGaussianActor", "TwinQ", "soft_td_target", "train"]
