@@ -269,6 +269,30 @@ def test_ppo_lag_checkpoint_resumes_the_learner(tmp_path) -> None:
     assert len(b.updates) == 4
 
 
+RESUMABLE = {
+    "ppo": (ppo, ppo.PPOConfig(total_steps=256, n_steps=128, batch_size=64, n_epochs=2, hidden_sizes=(16,))),
+    "ppo_lag": (ppo_lag, ppo_lag.PPOLagConfig(total_steps=256, n_steps=128, batch_size=64, n_epochs=2,
+                                              hidden_sizes=(16,), cost_limit=0.0, lagrange_lr=0.1)),
+    "cpo": (cpo, cpo.CPOConfig(total_steps=256, n_steps=128, value_epochs=2, hidden_sizes=(16,), cost_limit=0.0)),
+}
+
+
+@pytest.mark.parametrize("name", list(RESUMABLE))
+def test_on_policy_checkpoint_restores_everything(name: str, tmp_path) -> None:
+    """The networks, the optimiser, the algorithm's own scalars, the counters and the records."""
+    module, cfg = RESUMABLE[name]
+    cfg = dataclasses.replace(cfg, checkpoint_path=str(tmp_path / "c.pt"))
+    first = module.train(short_env, cfg)
+    again = module.train(short_env, cfg)  # finished: only loads
+    assert again.total_steps == first.total_steps == 256
+    assert again.records == first.records and again.updates == first.updates
+    for key, net in first.modules.items():
+        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), again.modules[key].state_dict().values()))
+    longer = module.train(short_env, dataclasses.replace(cfg, total_steps=512))
+    assert longer.total_steps == 512 and len(longer.updates) == 4 and longer.updates[:2] == first.updates
+    assert longer.records[: len(first.records)] == first.records
+
+
 def test_configs_are_validated() -> None:
     with pytest.raises(ConfigError, match="gamma"):
         sac.SACConfig(gamma=1.5)

@@ -282,6 +282,53 @@ def restore_rng_states(states: Mapping[str, Any], rng: np.random.Generator) -> N
     set_generator_state(rng, states["numpy"])
 
 
+class Checkpointed:
+    """What an on-policy training loop checkpoints and resumes (PPO, PPO-Lag, CPO): its networks
+    and optimisers by name, the step, episode, records and updates, the RNGs and the wall time.
+
+    ``resume()`` loads ``cfg.checkpoint_path`` when it exists and returns the algorithm's own
+    scalars from it; ``due()`` saves every ``cfg.checkpoint_every`` steps; ``save()`` saves now.
+    """
+
+    def __init__(self, algo: str, cfg: Any, rng: np.random.Generator, t0: float, **objects: Any) -> None:
+        self.algo, self.cfg, self.rng, self.t0, self.objects = algo, cfg, rng, t0, objects
+        self.step, self.episode, self.wall_offset = 0, 0, 0.0
+        self.records: list[dict[str, Any]] = []
+        self.updates: list[dict[str, Any]] = []
+        self._next: int | None = None
+
+    def resume(self) -> dict[str, Any]:
+        path = self.cfg.checkpoint_path
+        state: dict[str, Any] = {}
+        if path and os.path.exists(path):
+            _, state = load_checkpoint(path, self.algo, self.cfg)
+            for name, obj in self.objects.items():
+                obj.load_state_dict(state[name])
+            self.step, self.episode, self.wall_offset = int(state["step"]), int(state["episode"]), float(state["wall_time"])
+            self.records, self.updates = list(state["records"]), list(state["updates"])
+            restore_rng_states(state["rng"], self.rng)
+        every = self.cfg.checkpoint_every
+        self._next = self.step + every if every else None
+        return state
+
+    @property
+    def wall_time(self) -> float:
+        return self.wall_offset + time.perf_counter() - self.t0
+
+    def save(self, episode: int, **scalars: Any) -> None:
+        if self.cfg.checkpoint_path:
+            save_checkpoint(self.cfg.checkpoint_path, self.algo, self.cfg, {
+                **{name: obj.state_dict() for name, obj in self.objects.items()}, **scalars, "step": self.step,
+                "episode": episode, "records": self.records, "updates": self.updates, "rng": rng_states(self.rng),
+                "wall_time": self.wall_time})
+
+    def due(self, episode: int, **scalars: Any) -> None:
+        """Save if ``checkpoint_every`` steps have passed since the last save."""
+        if self._next is not None and self.step >= self._next:
+            self.save(episode, **scalars)
+            self._next = self.step + self.cfg.checkpoint_every
+
+
 def evaluate(policy: Any, env_fn: EnvFn, episodes: int = 10, seed: int = 10_000, deterministic: bool = True,
              action_filter: ActionFilter | None = None) -> list[dict[str, Any]]:
     """Run ``policy.act`` for ``episodes`` episodes (reset seeds from ``seed``, as in training)

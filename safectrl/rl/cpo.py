@@ -21,7 +21,6 @@ Value heads for reward and cost are fitted by Adam on minibatches after each pol
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,8 +33,8 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from safectrl.rl.buffers import RolloutBatch, RolloutBuffer
 from safectrl.rl.common import (
-    Callback, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, load_checkpoint, progress_bar,
-    restore_rng_states, rng_states, save_checkpoint, seed_everything, set_torch_threads,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, progress_bar,
+    seed_everything, set_torch_threads,
 )
 from safectrl.rl.ppo import GaussianActor, RolloutCollector, ValueNet, build_nets
 
@@ -260,42 +259,20 @@ def train(env_fn: EnvFn, cfg: CPOConfig, *, callback: Callback | None = None, pr
     assert cost_value is not None
     v_opt = torch.optim.Adam([*value.parameters(), *cost_value.parameters()], lr=cfg.value_lr)
     buffer = RolloutBuffer(cfg.n_steps, flat_obs_dim(env.observation_space), actor.log_std.numel())
-    ep_cost, ep_len = math.nan, math.nan
-    step, episode, wall_offset = 0, 0, 0.0
-    records: list[dict[str, Any]] = []
-    updates: list[dict[str, Any]] = []
-    if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
-        _, state = load_checkpoint(cfg.checkpoint_path, "cpo", cfg)
-        actor.load_state_dict(state["actor"])
-        value.load_state_dict(state["value"])
-        cost_value.load_state_dict(state["cost_value"])
-        v_opt.load_state_dict(state["value_optimizer"])
-        ep_cost, ep_len = float(state["ep_cost"]), float(state["ep_len"])
-        step, episode, wall_offset = int(state["step"]), int(state["episode"]), float(state["wall_time"])
-        records, updates = list(state["records"]), list(state["updates"])
-        restore_rng_states(state["rng"], rng)
-
-    tracker = EpisodeTracker(t0, episode, wall_offset)
+    run = Checkpointed("cpo", cfg, rng, t0, actor=actor, value=value, cost_value=cost_value, value_optimizer=v_opt)
+    state = run.resume()
+    ep_cost, ep_len = float(state.get("ep_cost", math.nan)), float(state.get("ep_len", math.nan))
+    tracker = EpisodeTracker(t0, run.episode, run.wall_offset)
     collector = RolloutCollector(env, cfg.seed, tracker)
-
-    def checkpoint() -> None:
-        if cfg.checkpoint_path:
-            save_checkpoint(cfg.checkpoint_path, "cpo", cfg, {
-                "actor": actor.state_dict(), "value": value.state_dict(), "cost_value": cost_value.state_dict(),
-                "value_optimizer": v_opt.state_dict(), "ep_cost": ep_cost, "ep_len": ep_len, "step": step,
-                "episode": tracker.episode, "records": records, "updates": updates, "rng": rng_states(rng),
-                "wall_time": wall_offset + time.perf_counter() - t0})
-
-    bar = progress_bar(progress, cfg.total_steps, step, "cpo")
-    next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
-    while step < cfg.total_steps:
-        n_before = len(records)
-        step, stopped = collector.collect(actor, value, cost_value, buffer, step, records, callback)
+    bar = progress_bar(progress, cfg.total_steps, run.step, "cpo")
+    while run.step < cfg.total_steps:
+        n_before = len(run.records)
+        run.step, stopped = collector.collect(actor, value, cost_value, buffer, run.step, run.records, callback)
         if stopped:
             break
         last_v, last_vc = collector.last_values(value, cost_value)
         buffer.finish(last_v, last_vc, cfg.gamma, cfg.gae_lambda, cfg.cost_gamma, cfg.cost_gae_lambda)
-        finished = records[n_before:]
+        finished = run.records[n_before:]
         if finished:
             ep_cost = float(np.mean([r["cost"] for r in finished]))
             ep_len = float(np.mean([r["length"] for r in finished]))
@@ -308,21 +285,18 @@ def train(env_fn: EnvFn, cfg: CPOConfig, *, callback: Callback | None = None, pr
                                cost_advantages=batch.cost_advantages - batch.cost_advantages.mean())
         diag = cpo_policy_update(actor, batch, c, cfg)
         diag["value_loss"] = fit_values(value, cost_value, v_opt, buffer, cfg, rng)
-        updates.append({"step": step, **diag, "ep_cost_mean": ep_cost, "episodes": len(finished),
-                        "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
+        run.updates.append({"step": run.step, **diag, "ep_cost_mean": ep_cost, "episodes": len(finished),
+                            "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
         if bar is not None:
-            bar.update(step - bar.n)
+            bar.update(run.step - bar.n)
             bar.set_postfix(cost=f"{ep_cost:.2f}", case=diag["optim_case"])
-        if next_checkpoint is not None and step >= next_checkpoint:
-            checkpoint()
-            next_checkpoint = step + cfg.checkpoint_every
-    checkpoint()
+        run.due(tracker.episode, ep_cost=ep_cost, ep_len=ep_len)
+    run.save(tracker.episode, ep_cost=ep_cost, ep_len=ep_len)
     if bar is not None:
         bar.close()
     env.close()
-    return TrainResult(policy=actor, records=records, wall_time=wall_offset + time.perf_counter() - t0,
-                       total_steps=step, updates=updates,
-                       modules={"actor": actor, "value": value, "cost_value": cost_value})
+    return TrainResult(policy=actor, records=run.records, wall_time=run.wall_time, total_steps=run.step,
+                       updates=run.updates, modules={"actor": actor, "value": value, "cost_value": cost_value})
 
 
 __all__ = ["CPOConfig", "conjugate_gradient", "gaussian_kl", "cpo_direction", "cpo_policy_update", "train"]

@@ -15,7 +15,6 @@ unclipped sample is stored), advantages normalised per minibatch, Adam with ``ep
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,9 +27,8 @@ from torch import nn
 
 from safectrl.rl.buffers import RolloutBuffer
 from safectrl.rl.common import (
-    Callback, EnvFn, EpisodeTracker, TrainResult, action_bounds, check_config, episode_seed, flat_obs_dim,
-    load_checkpoint, progress_bar, restore_rng_states, rng_states, save_checkpoint, seed_everything,
-    set_torch_threads,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, action_bounds, check_config, episode_seed,
+    flat_obs_dim, progress_bar, seed_everything, set_torch_threads,
 )
 
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -294,51 +292,30 @@ def train(env_fn: EnvFn, cfg: PPOConfig, *, callback: Callback | None = None, pr
     actor, value, _ = build_nets(env, cfg, with_cost=False)
     optimizer = torch.optim.Adam([*actor.parameters(), *value.parameters()], lr=cfg.learning_rate, eps=1e-5)
     buffer = RolloutBuffer(cfg.n_steps, flat_obs_dim(env.observation_space), actor.log_std.numel())
-    step, episode, wall_offset = 0, 0, 0.0
-    records: list[dict[str, Any]] = []
-    updates: list[dict[str, Any]] = []
-    if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
-        _, state = load_checkpoint(cfg.checkpoint_path, "ppo", cfg)
-        actor.load_state_dict(state["actor"])
-        value.load_state_dict(state["value"])
-        optimizer.load_state_dict(state["optimizer"])
-        step, episode, wall_offset = int(state["step"]), int(state["episode"]), float(state["wall_time"])
-        records, updates = list(state["records"]), list(state["updates"])
-        restore_rng_states(state["rng"], rng)
-
-    tracker = EpisodeTracker(t0, episode, wall_offset)
+    run = Checkpointed("ppo", cfg, rng, t0, actor=actor, value=value, optimizer=optimizer)
+    run.resume()
+    tracker = EpisodeTracker(t0, run.episode, run.wall_offset)
     collector = RolloutCollector(env, cfg.seed, tracker)
-
-    def checkpoint() -> None:
-        if cfg.checkpoint_path:
-            save_checkpoint(cfg.checkpoint_path, "ppo", cfg, {
-                "actor": actor.state_dict(), "value": value.state_dict(), "optimizer": optimizer.state_dict(),
-                "step": step, "episode": tracker.episode, "records": records, "updates": updates,
-                "rng": rng_states(rng), "wall_time": wall_offset + time.perf_counter() - t0})
-
-    bar = progress_bar(progress, cfg.total_steps, step, "ppo")
-    next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
-    while step < cfg.total_steps:
-        step, stopped = collector.collect(actor, value, None, buffer, step, records, callback)
+    bar = progress_bar(progress, cfg.total_steps, run.step, "ppo")
+    while run.step < cfg.total_steps:
+        run.step, stopped = collector.collect(actor, value, None, buffer, run.step, run.records, callback)
         if stopped:
             break
         last_v, _ = collector.last_values(value, None)
         buffer.finish(last_v, 0.0, cfg.gamma, cfg.gae_lambda)
         diag = ppo_update(actor, [value], optimizer, buffer, cfg, rng, normalize_minibatch=cfg.normalize_advantage)
-        recent = records[-20:]
-        updates.append({"step": step, **diag, "ep_return_mean": _mean(r["return"] for r in recent)})
+        recent = run.records[-20:]
+        run.updates.append({"step": run.step, **diag, "ep_return_mean": _mean(r["return"] for r in recent)})
         if bar is not None:
-            bar.update(step - bar.n)
-            bar.set_postfix(ret=f"{updates[-1]['ep_return_mean']:.1f}")
-        if next_checkpoint is not None and step >= next_checkpoint:
-            checkpoint()
-            next_checkpoint = step + cfg.checkpoint_every
-    checkpoint()
+            bar.update(run.step - bar.n)
+            bar.set_postfix(ret=f"{run.updates[-1]['ep_return_mean']:.1f}")
+        run.due(tracker.episode)
+    run.save(tracker.episode)
     if bar is not None:
         bar.close()
     env.close()
-    return TrainResult(policy=actor, records=records, wall_time=wall_offset + time.perf_counter() - t0,
-                       total_steps=step, updates=updates, modules={"actor": actor, "value": value})
+    return TrainResult(policy=actor, records=run.records, wall_time=run.wall_time, total_steps=run.step,
+                       updates=run.updates, modules={"actor": actor, "value": value})
 
 
 def _mean(xs: Any) -> float:

@@ -16,18 +16,16 @@ over the limit). The policy then takes PPO's clipped step on the advantage
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
 
 from safectrl.rl.buffers import RolloutBuffer
 from safectrl.rl.common import (
-    Callback, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, load_checkpoint, progress_bar,
-    restore_rng_states, rng_states, save_checkpoint, seed_everything, set_torch_threads,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, progress_bar,
+    seed_everything, set_torch_threads,
 )
 from safectrl.rl.ppo import PPOConfig, RolloutCollector, _ppo_checks, build_nets, ppo_update
 
@@ -83,66 +81,41 @@ def train(env_fn: EnvFn, cfg: PPOLagConfig, *, callback: Callback | None = None,
     optimizer = torch.optim.Adam([*actor.parameters(), *value.parameters(), *cost_value.parameters()],
                                  lr=cfg.learning_rate, eps=1e-5)
     buffer = RolloutBuffer(cfg.n_steps, flat_obs_dim(env.observation_space), actor.log_std.numel())
-    lam = float(cfg.lagrange_init)
-    ep_cost = math.nan
-    step, episode, wall_offset = 0, 0, 0.0
-    records: list[dict[str, Any]] = []
-    updates: list[dict[str, Any]] = []
-    if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
-        _, state = load_checkpoint(cfg.checkpoint_path, "ppo_lag", cfg)
-        actor.load_state_dict(state["actor"])
-        value.load_state_dict(state["value"])
-        cost_value.load_state_dict(state["cost_value"])
-        optimizer.load_state_dict(state["optimizer"])
-        lam, ep_cost = float(state["lagrange_multiplier"]), float(state["ep_cost"])
-        step, episode, wall_offset = int(state["step"]), int(state["episode"]), float(state["wall_time"])
-        records, updates = list(state["records"]), list(state["updates"])
-        restore_rng_states(state["rng"], rng)
-
-    tracker = EpisodeTracker(t0, episode, wall_offset)
+    run = Checkpointed("ppo_lag", cfg, rng, t0, actor=actor, value=value, cost_value=cost_value, optimizer=optimizer)
+    state = run.resume()
+    lam = float(state.get("lagrange_multiplier", cfg.lagrange_init))
+    ep_cost = float(state.get("ep_cost", math.nan))
+    tracker = EpisodeTracker(t0, run.episode, run.wall_offset)
     collector = RolloutCollector(env, cfg.seed, tracker)
-
-    def checkpoint() -> None:
-        if cfg.checkpoint_path:
-            save_checkpoint(cfg.checkpoint_path, "ppo_lag", cfg, {
-                "actor": actor.state_dict(), "value": value.state_dict(), "cost_value": cost_value.state_dict(),
-                "optimizer": optimizer.state_dict(), "lagrange_multiplier": lam, "ep_cost": ep_cost,
-                "step": step, "episode": tracker.episode, "records": records, "updates": updates,
-                "rng": rng_states(rng), "wall_time": wall_offset + time.perf_counter() - t0})
-
-    bar = progress_bar(progress, cfg.total_steps, step, "ppo_lag")
-    next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
-    while step < cfg.total_steps:
-        n_before = len(records)
-        step, stopped = collector.collect(actor, value, cost_value, buffer, step, records, callback,
-                                          lagrange_multiplier=lam)
+    bar = progress_bar(progress, cfg.total_steps, run.step, "ppo_lag")
+    while run.step < cfg.total_steps:
+        n_before = len(run.records)
+        run.step, stopped = collector.collect(actor, value, cost_value, buffer, run.step, run.records, callback,
+                                              lagrange_multiplier=lam)
         if stopped:
             break
         last_v, last_vc = collector.last_values(value, cost_value)
         buffer.finish(last_v, last_vc, cfg.gamma, cfg.gae_lambda, cfg.cost_gamma, cfg.cost_gae_lambda)
-        finished = records[n_before:]
+        finished = run.records[n_before:]
         if finished:  # J_C of this rollout's episodes; with none finished, the multiplier waits
             ep_cost = float(np.mean([r["cost"] for r in finished]))
             lam = update_multiplier(lam, ep_cost, cfg)
         adv = lagrangian_advantages(buffer.advantages, buffer.cost_advantages, lam)
         diag = ppo_update(actor, [value, cost_value], optimizer, buffer, cfg, rng, advantages=adv,
                           normalize_minibatch=False)
-        updates.append({"step": step, **diag, "ep_cost_mean": ep_cost, "lagrange_multiplier": lam,
-                        "episodes": len(finished),
-                        "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
+        run.updates.append({"step": run.step, **diag, "ep_cost_mean": ep_cost, "lagrange_multiplier": lam,
+                            "episodes": len(finished),
+                            "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
         if bar is not None:
-            bar.update(step - bar.n)
+            bar.update(run.step - bar.n)
             bar.set_postfix(cost=f"{ep_cost:.2f}", lam=f"{lam:.3f}")
-        if next_checkpoint is not None and step >= next_checkpoint:
-            checkpoint()
-            next_checkpoint = step + cfg.checkpoint_every
-    checkpoint()
+        run.due(tracker.episode, lagrange_multiplier=lam, ep_cost=ep_cost)
+    run.save(tracker.episode, lagrange_multiplier=lam, ep_cost=ep_cost)
     if bar is not None:
         bar.close()
     env.close()
-    return TrainResult(policy=actor, records=records, wall_time=wall_offset + time.perf_counter() - t0,
-                       total_steps=step, updates=updates,
-                       modules={"actor": actor, "value": value, "cost_value": cost_value})
+    return TrainResult(policy=actor, records=run.records, wall_time=run.wall_time, total_steps=run.step,
+                       updates=run.updates, modules={"actor": actor, "value": value, "cost_value": cost_value})
 
 
 __all__ = ["PPOLagConfig", "update_multiplier", "lagrangian_advantages", "train"]
