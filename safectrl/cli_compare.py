@@ -15,14 +15,15 @@ from safectrl.errors import ConfigError
 SECONDS_PER_1K = {"un": 2.5, "rp": 2.5, "ser": 3.0, "rrl": 4.0, "ppo_lag": 0.7, "cpo": 0.7, "mpc": 1.0,
                   "mpc_critic": 6.0, "safety_layer": 0.3, "cbf": 0.2}
 SHARED_SECONDS_PER_1K = 2.5  # the guiding policy, once per task and seed
-LEARNERS = ("un", "rp", "ser", "rrl", "ppo_lag", "cpo")
+OFF_POLICY = ("un", "rp", "ser", "rrl")  # a SAC update every step: their time grows with network width
 EVAL_SECONDS_PER_STEP = 3e-4  # an evaluation step (policy, filter, simulator)
 
 
-def width_factor(hidden: int) -> float:
-    """How much slower a learner's step is at ``hidden``-wide networks than at 64: measured 12.4 s
-    per 1,000 SAC steps at 256 (paper profile) against 2.5 at 64, i.e. about (hidden/64)^1.15."""
-    return max(0.5, (hidden / 64) ** 1.15)
+def width_factor(hidden: int, method: str = "un") -> float:
+    """How much slower a learner's step is at ``hidden``-wide networks than at 64. SAC-based
+    methods: measured 13.5 s per 1,000 steps at 256 (UN, paper profile) against 2.5 at 64, about
+    (hidden/64)^1.2; PPO-based ones update once a rollout: 0.8 s at 256 (PPO-Lag) against 0.7."""
+    return max(0.5, (hidden / 64) ** (1.2 if method in OFF_POLICY else 0.1))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -82,7 +83,7 @@ def estimate_seconds(specs: list[Any], workers: int) -> float:
         if s.store.complete:
             continue
         b = s.budget
-        factor = width_factor(b.hidden) if s.method in LEARNERS else 1.0
+        factor = width_factor(b.hidden, s.method) if s.method in (*OFF_POLICY, "ppo_lag", "cpo") else 1.0
         total += SECONDS_PER_1K.get(s.method, 3.0) * factor * b.train_steps / 1000 + 2.0
         total += EVAL_SECONDS_PER_STEP * (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon
     for _, _, b in shared:
