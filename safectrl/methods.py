@@ -68,20 +68,33 @@ def _sac_config(spec: RunSpec, cls: Any = None, **extra: Any) -> Any:
 # Shared stages
 
 
+def _guide_config(spec: RunSpec) -> Any:
+    from safectrl.rl.sac import SACConfig
+
+    b = spec.budget
+    return SACConfig(seed=spec.seed, total_steps=b.guide_steps, hidden_sizes=(b.hidden, b.hidden),
+                     learning_starts=min(1000, b.guide_steps // 10), buffer_size=b.guide_steps)
+
+
+def guide_payload(spec: RunSpec, cfg: Any = None) -> dict[str, Any]:
+    """What the guiding policy depends on (its cache key): embodiment, reward, SAC config and,
+    when the budget caps training episodes, that cap (the task's own horizon otherwise)."""
+    payload = {"stage": "guide", "embodiment": spec.embodiment, "reward_mode": spec.reward_mode,
+               "config": dataclasses.asdict(cfg if cfg is not None else _guide_config(spec))}
+    if spec.budget.train_horizon is not None:
+        payload["train_horizon"] = spec.budget.train_horizon
+    return payload
+
+
 def guiding_policy(spec: RunSpec) -> Any:
     """SAC on randomised targets with constraints ignored (paper IV-A), cached per task and seed.
 
     The stage's own episodes (phase ``pretrain``, method ``guide``) and its wall time are written
     to its shared folder, whichever run computed it; every run that uses it gets the same actor."""
     from safectrl.rl import sac
-    from safectrl.rl.sac import SACConfig
 
-    b = spec.budget
-    cfg = SACConfig(seed=spec.seed, total_steps=b.guide_steps, hidden_sizes=(b.hidden, b.hidden),
-                    learning_starts=min(1000, b.guide_steps // 10), buffer_size=b.guide_steps)
-    payload = {"stage": "guide", "embodiment": spec.embodiment, "reward_mode": spec.reward_mode,
-               "config": dataclasses.asdict(cfg)}
-    folder = shared_dir(spec, "guide", payload)
+    cfg = _guide_config(spec)
+    folder = shared_dir(spec, "guide", guide_payload(spec, cfg))
     with _locked(folder):
         done = (folder / "DONE").is_file()
         cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
@@ -113,6 +126,13 @@ def guide_transitions(spec: RunSpec, policy: Any) -> Any:
     return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
 
 
+def critic_payload(spec: RunSpec, cfg: Any) -> dict[str, Any]:
+    """What the shared critic depends on (its cache key): the exploration budget, the critic's
+    config, and everything the guiding policy that explores depends on."""
+    return {"stage": "critic", "embodiment": spec.embodiment, "steps": spec.budget.critic_steps,
+            "guide": guide_payload(spec), "config": json.loads(cfg.to_json())}
+
+
 def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
     """The constraint critic learned from the guiding policy's transitions (cached), and those
     transitions (the safety layer's logged data)."""
@@ -120,9 +140,7 @@ def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
 
     policy = guiding_policy(spec)
     cfg = CriticConfig(seed=spec.seed, updates=spec.budget.critic_updates)
-    payload = {"stage": "critic", "embodiment": spec.embodiment, "steps": spec.budget.critic_steps,
-               "guide": spec.budget.guide_steps, "config": json.loads(cfg.to_json())}
-    folder = shared_dir(spec, "critic", payload)
+    folder = shared_dir(spec, "critic", critic_payload(spec, cfg))
     with _locked(folder):
         path = folder / "critic.pt"
         data_path = folder / "transitions.npz"

@@ -89,3 +89,27 @@ def test_sigkill_mid_grid_then_resume(local_tables: pd.DataFrame, tmp_path: Path
     assert not list(tmp_path.rglob("*.tmp")), "no half-written file left"
     assert not list(tmp_path.rglob("progress.json")), "every run's progress file removed when it ended"
     pd.testing.assert_frame_equal(table(tmp_path), local_tables)
+
+
+def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
+    """A guide trained on other episode caps, or a critic explored by another guide, is never reused."""
+    import dataclasses
+
+    from safectrl.critic import CriticConfig
+    from safectrl.experiments import shared_dir
+    from safectrl.methods import critic_payload, guide_payload
+
+    def folders(budget: Budget) -> tuple:
+        spec = RunSpec("circumnavigation", "ser", 0, budget, root="r")
+        cfg = CriticConfig(seed=0, updates=budget.critic_updates)
+        return shared_dir(spec, "guide", guide_payload(spec)), shared_dir(spec, "critic", critic_payload(spec, cfg))
+
+    base = folders(TINY)
+    assert folders(dataclasses.replace(TINY)) == base  # same budget, same stages
+    assert folders(dataclasses.replace(TINY, train_steps=999)) == base  # the method's own budget: shared
+    other_cap = folders(dataclasses.replace(TINY, train_horizon=300))
+    wider = folders(dataclasses.replace(TINY, hidden=64))
+    for other in (other_cap, wider):
+        assert other[0] != base[0] and other[1] != base[1]
+    more_updates = folders(dataclasses.replace(TINY, critic_updates=400))
+    assert more_updates[0] == base[0] and more_updates[1] != base[1]
