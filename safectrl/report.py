@@ -222,6 +222,16 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
                 out.append(f"SER had fewer violations than {label(m)} on task {task}: {numbers}.")
             else:
                 out.append(f"SER did NOT have fewer violations than {label(m)} on task {task}: {numbers}.")
+        others = s.drop(index=baseline)
+        if len(others):
+            best = others["success_rate"].idxmax()
+            sentence = (f"On task {task}, SER's training episodes reached the target in {ser.success_rate:.1%} of "
+                        f"{int(ser.episodes)} (best other: {label(best)}, {others.loc[best].success_rate:.1%} of "
+                        f"{int(others.loc[best].episodes)})")
+            if ser.success_rate == 0 and others.loc[best].success_rate > 0:
+                sentence += ("; SER never reached it, so its lack of violations here is the lack of progress, "
+                             "not safe success: it did not learn the task at this budget")
+            out.append(sentence + ".")
         better = [f"{label(m)} ({s.loc[m].cr_mean:.2f})" for m in s.index if m != baseline and
                   s.loc[m].cr_mean > ser.cr_mean]
         out.append(f"On task {task}, SER's cumulative reward (mean per-seed mean return) was {ser.cr_mean:.2f}; "

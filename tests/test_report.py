@@ -200,6 +200,16 @@ def test_findings_state_what_the_numbers_say(df: pd.DataFrame) -> None:
         assert any(line.startswith(f"SER had fewer violations than UN on task {task}: {a:.2f} vs {b:.2f}")
                    for line in text)
         assert f"PPO-Lag was not run on task {task}, so it is not compared." in text
+    for task in TASKS:
+        rate = s.loc[(task, "ser"), "success_rate"]
+        assert any(line.startswith(f"On task {task}, SER's training episodes reached the target in {rate:.1%}")
+                   for line in text)
+    # Constructed: SER never succeeds; the findings must say its safety is no success.
+    never = df.assign(success=df["success"] & (df["method"] != "ser"))
+    assert any("SER never reached it, so its lack of violations here is the lack of progress" in line
+               for line in report.findings(never))
+    assert (s.xs("ser", level="method")["success_rate"] > 0).all()  # the fixture's SER does succeed ...
+    assert not any("SER never reached it" in line for line in text)  # ... so the clause is absent
     # Constructed: the labels swapped, so "ser" is the policy that violates.
     swapped = df.assign(method=df["method"].map({"ser": "un", "un": "ser", "rp": "rp"}).astype("string"))
     lines = report.findings(swapped)
