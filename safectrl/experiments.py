@@ -63,6 +63,11 @@ class Budget:
     """Cap on training episodes (a time limit, bootstrapped like the task's horizon); ``None``:
     the task's own horizon (3000 on the planar tasks). Short budgets set it so that a run sees
     enough episodes for the curves."""
+    guide_horizon: int | None = None
+    """Cap on the guiding policy's training episodes (random targets); ``None``: ``train_horizon``.
+    The paper profile sets 600, by measurement on circumnavigation (seed 0, 100,000 SAC steps,
+    256-wide): trained on the task's 3000-step episodes (65 of them) the guide reached the fixed
+    target in 0 of 20 episodes; on 600-step episodes, in 20 of 20 (0 violations)."""
 
 
 PROFILES: dict[str, Budget] = {
@@ -70,7 +75,7 @@ PROFILES: dict[str, Budget] = {
                     eval_episodes=2, perturbed_episodes=4, eval_horizon=300, train_horizon=300,
                     controller_episodes=3, hidden=32, mpc_horizon=10),
     "paper": Budget(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
-                    eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256),
+                    eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256, guide_horizon=600),
 }
 """``quick``: every method, task and 3 seeds in minutes (curves are short: it shows the pipeline,
 not converged policies). ``paper``: the paper's scale (10 seeds); hours per task on 2 cores."""
@@ -163,14 +168,17 @@ class EpisodeMetrics(gymnasium.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_env(spec: RunSpec, *, randomize_target: bool = False, training: bool = False) -> gymnasium.Env:
-    """The run's environment; ``training=True`` applies the budget's training-episode cap."""
+def make_env(spec: RunSpec, *, randomize_target: bool = False, training: bool = False,
+             horizon: int | None = None) -> gymnasium.Env:
+    """The run's environment; ``training=True`` applies the budget's training-episode cap (or
+    ``horizon``, when given)."""
     from safectrl.envs import SafeCtrlEnv
 
     env: gymnasium.Env = SafeCtrlEnv(spec.task, embodiment=spec.embodiment, randomize_target=randomize_target,
                                      reward_mode=spec.reward_mode)
-    if training and spec.budget.train_horizon is not None:
-        env = gymnasium.wrappers.TimeLimit(env, max_episode_steps=spec.budget.train_horizon)
+    cap = horizon if horizon is not None else spec.budget.train_horizon
+    if training and cap is not None:
+        env = gymnasium.wrappers.TimeLimit(env, max_episode_steps=cap)
     return env
 
 

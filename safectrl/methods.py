@@ -78,12 +78,18 @@ def _guide_config(spec: RunSpec) -> Any:
 
 def guide_payload(spec: RunSpec, cfg: Any = None) -> dict[str, Any]:
     """What the guiding policy depends on (its cache key): embodiment, reward, SAC config and,
-    when the budget caps training episodes, that cap (the task's own horizon otherwise)."""
+    when the budget caps its training episodes, that cap (the task's own horizon otherwise)."""
     payload = {"stage": "guide", "embodiment": spec.embodiment, "reward_mode": spec.reward_mode,
                "config": dataclasses.asdict(cfg if cfg is not None else _guide_config(spec))}
-    if spec.budget.train_horizon is not None:
-        payload["train_horizon"] = spec.budget.train_horizon
+    if guide_cap(spec) is not None:
+        payload["train_horizon"] = guide_cap(spec)
     return payload
+
+
+def guide_cap(spec: RunSpec) -> int | None:
+    """The guiding policy's training-episode cap: ``guide_horizon``, else ``train_horizon``."""
+    b = spec.budget
+    return b.guide_horizon if b.guide_horizon is not None else b.train_horizon
 
 
 def guiding_policy(spec: RunSpec) -> Any:
@@ -99,7 +105,7 @@ def guiding_policy(spec: RunSpec) -> Any:
         done = (folder / "DONE").is_file()
         cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
         with progress.stage("guide"):
-            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True), cfg)
+            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec)), cfg)
         if not done:
             frame = episodes_frame(normalise_records(result.records, "pretrain"), task=task_label(spec.task),
                                    method="guide", seed=spec.seed)

@@ -111,5 +111,7 @@ def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
     wider = folders(dataclasses.replace(TINY, hidden=64))
     for other in (other_cap, wider):
         assert other[0] != base[0] and other[1] != base[1]
+    assert folders(dataclasses.replace(TINY, guide_horizon=300)) == other_cap  # the guide's own cap wins
+    assert folders(dataclasses.replace(TINY, train_horizon=300, guide_horizon=150)) == base
     more_updates = folders(dataclasses.replace(TINY, critic_updates=400))
     assert more_updates[0] == base[0] and more_updates[1] != base[1]
