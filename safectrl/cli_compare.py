@@ -93,6 +93,7 @@ def estimate_seconds(specs: list[Any], workers: int) -> float:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from safectrl.executors import run_grid
+    from safectrl.results import run_dir, run_name
 
     specs = build_specs(args)
     todo = [s for s in specs if not s.store.complete]
@@ -107,8 +108,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
           f"{sum(r['status'] == 'done' for r in results)} ran, {sum(r['status'] == 'skipped' for r in results)} "
           f"skipped (complete), {len(failed)} failed")
     for r in failed:
-        print(f"  FAILED {r['task']}/{r['method']}/seed={r['seed']}: {r.get('error', '')} "
-              f"(traceback in {args.out}/{r['task']}/{r['method']}/seed={r['seed']}/error.txt)")
+        print(f"  FAILED {run_name(r['task'], r['method'], r['seed'])}: {r.get('error', '')} "
+              f"(traceback in {run_dir(args.out, r['task'], r['method'], r['seed']) / 'error.txt'})")
     return 1 if failed else 0
 
 
@@ -120,7 +121,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     (spec,) = build_specs(args)
     result = run_one(spec, echo_progress=not getattr(args, "quiet", False) and sys.stderr.isatty())
-    print(f"{spec.task}/{spec.method}/seed={spec.seed}: {result['status']}"
+    print(f"{spec.name}: {result['status']}"
           + (f" in {result.get('seconds', 0):.1f} s" if result["status"] == "done" else "")
           + (f": {result.get('error')}" if result["status"] == "failed" else ""))
     print(f"run folder: {spec.store.path}")
@@ -204,7 +205,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     name = f"evaluate_obs{args.obs_noise:g}_act{args.action_noise:g}.csv"
     with atomic_path(folder / name) as tmp:
         table.to_csv(tmp, index=False)
-    print(f"{spec.task}/{spec.method}/seed={spec.seed}: {len(table)} episodes under observation noise {args.obs_noise} "
+    print(f"{spec.name}: {len(table)} episodes under observation noise {args.obs_noise} "
           f"and action noise {args.action_noise}: {int(table['violation'].sum())} violations, "
           f"{int(table['success'].sum())} successes, minimum distance {table['min_distance'].min():.4f} "
           f"(median {table['min_distance'].median():.4f}), {1e6 * table['compute_time_per_step'].median():.0f} us/step")

@@ -21,7 +21,7 @@ from typing import Any
 
 from safectrl.errors import ConfigError
 from safectrl.experiments import RunSpec, run_one
-from safectrl.results import task_label
+from safectrl.results import run_name
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
@@ -99,10 +99,6 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
             ray.shutdown()
 
 
-def _key(spec: RunSpec) -> str:
-    return f"{task_label(spec.task)}/{spec.method}/seed={spec.seed}"
-
-
 def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2, address: str | None = None,
              progress: bool = True, run_bars: bool | None = None, file: Any = None) -> list[dict[str, Any]]:
     """Run a grid with a progress bar over runs (elapsed and estimated time) and, with
@@ -113,7 +109,7 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
 
     from tqdm import tqdm
 
-    from safectrl.progress import RunBars
+    from safectrl.progress import FILENAME, RunBars
 
     specs = list(specs)
     if executor not in EXECUTORS:
@@ -124,14 +120,15 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
     bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
     counts = {"done": 0, "skipped": 0, "failed": 0}
     t0 = time.perf_counter()
-    per_run = RunBars({_key(s): s.store.path / "progress.json" for s in specs}, since=time.time(), file=out)
+    per_run = RunBars({s.name: s.store.path / FILENAME for s in specs}, since=time.time(), file=out)
     if run_bars:
         per_run.start()
 
     def on_result(result: dict[str, Any]) -> None:
         counts[result["status"]] = counts.get(result["status"], 0) + 1
-        per_run.finish(f"{task_label(result['task'])}/{result['method']}/seed={result['seed']}")
-        bar.set_postfix_str(f"last {result['task']}/{result['method']}/seed={result['seed']} {result['status']}; "
+        name = run_name(result["task"], result["method"], result["seed"])
+        per_run.finish(name)
+        bar.set_postfix_str(f"last {name} {result['status']}; "
                             + ", ".join(f"{k} {v}" for k, v in counts.items()))
         bar.update()
 

@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 
 from safectrl.errors import ConfigError
-from safectrl.results import RunStore, episodes_frame, task_label
+from safectrl.results import RunStore, episodes_frame, run_name, task_label
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,11 @@ class RunSpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {**dataclasses.asdict(self), "budget": dataclasses.asdict(self.budget)}
+
+    @property
+    def name(self) -> str:
+        """``task/method/seed=k``: the run's name and its folder below ``root``."""
+        return run_name(self.task, self.method, self.seed)
 
     @property
     def store(self) -> RunStore:
@@ -317,8 +322,7 @@ def run_one(spec: RunSpec, *, echo_progress: bool = False) -> dict[str, Any]:
     if store.complete:
         return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "skipped"}
     store.path.mkdir(parents=True, exist_ok=True)
-    label = f"{task_label(spec.task)}/{spec.method}/seed={spec.seed}"
-    with progress.reporting(store.path / progress.FILENAME, label, echo=echo_progress):
+    with progress.reporting(store.path / progress.FILENAME, spec.name, echo=echo_progress):
         return _run_one(spec)
 
 

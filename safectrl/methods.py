@@ -81,8 +81,9 @@ def guide_payload(spec: RunSpec, cfg: Any = None) -> dict[str, Any]:
     when the budget caps its training episodes, that cap (the task's own horizon otherwise)."""
     payload = {"stage": "guide", "embodiment": spec.embodiment, "reward_mode": spec.reward_mode,
                "config": dataclasses.asdict(cfg if cfg is not None else _guide_config(spec))}
-    if guide_cap(spec) is not None:
-        payload["train_horizon"] = guide_cap(spec)
+    cap = guide_cap(spec)
+    if cap is not None:
+        payload["train_horizon"] = cap
     return payload
 
 

@@ -51,8 +51,13 @@ def task_label(task: str) -> str:
     return Path(task).stem if str(task).endswith(".toml") else str(task)
 
 
+def run_name(task: str, method: str, seed: int) -> str:
+    """A run's name, which is also its folder below the comparison root: ``task/method/seed=k``."""
+    return f"{task_label(task)}/{method}/seed={seed}"
+
+
 def run_dir(root: str | Path, task: str, method: str, seed: int) -> Path:
-    return Path(root) / task_label(task) / method / f"seed={seed}"
+    return Path(root) / run_name(task, method, seed)
 
 
 def episodes_frame(records: Iterable[dict[str, Any]], *, task: str, method: str, seed: int) -> pd.DataFrame:
