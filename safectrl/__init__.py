@@ -25,7 +25,7 @@ def _register_builtin_envs() -> None:
 
     for name, env_id in BUILTIN_TASKS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="safectrl.envs:SafeCtrlEnv", kwargs={"task": name})
+            gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": name})
 
 
 _register_builtin_envs()

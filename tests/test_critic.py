@@ -301,7 +301,7 @@ def test_codegen_without_a_compiler_falls_back_with_a_warning(trained, tmp_path,
 
 
 def test_one_point_call_is_fast_enough_for_the_filter(compiled) -> None:
-    """Median of 10,000 value+gradient calls through CasADi's buffer (as safectrl.filters does)."""
+    """Median of 10,000 value+gradient calls through CasADi's buffer (as safectrl.control.filters does)."""
     critic, ext, _ = compiled
     p = np.array([0.31, 0.05])
     for fn in (C.to_casadi(critic), ext):

@@ -8,7 +8,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import safectrl  # noqa: F401  (registers the environments)
-from safectrl.envs import REWARD_TERMS, SafeCtrlEnv, SafetyGymnasiumAdapter
+from safectrl.envs import SafeCtrlEnv, SafetyGymnasiumAdapter
+from safectrl.envs.env import REWARD_TERMS
 from safectrl.errors import ActionError, TaskError
 
 COMBOS = [

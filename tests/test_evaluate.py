@@ -7,10 +7,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from safectrl import results
-from safectrl.cli import main
+from safectrl.experiments import results
+from safectrl.cli.main import main
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
-from safectrl.methods import load_controller
+from safectrl.experiments.catalogue import load_controller
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
               perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)

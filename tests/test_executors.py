@@ -12,8 +12,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from safectrl import results
-from safectrl.executors import run_grid
+from safectrl.experiments import results
+from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=4000, critic_updates=200, eval_episodes=2,
@@ -71,7 +71,7 @@ def test_a_failing_run_is_recorded_and_does_not_stop_the_grid(tmp_path: Path) ->
 def test_sigkill_mid_grid_then_resume(local_tables: pd.DataFrame, tmp_path: Path) -> None:
     """Kill the whole comparison with SIGKILL once some runs are complete, start it again."""
     script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-              "from test_executors import grid\nfrom safectrl.executors import run_grid\nfrom pathlib import Path\n"
+              "from test_executors import grid\nfrom safectrl.experiments.executors import run_grid\nfrom pathlib import Path\n"
               f"run_grid(grid(Path({str(tmp_path)!r})), executor='local', workers=2, progress=False)\n")
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, start_new_session=True)
@@ -96,8 +96,8 @@ def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
     import dataclasses
 
     from safectrl.critic import CriticConfig
-    from safectrl.experiments import shared_dir
-    from safectrl.methods import critic_payload, guide_payload
+    from safectrl.experiments.spec import shared_dir
+    from safectrl.experiments.catalogue import critic_payload, guide_payload
 
     def folders(budget: Budget) -> tuple:
         spec = RunSpec("circumnavigation", "ser", 0, budget, root="r")

@@ -9,7 +9,7 @@ import pytest
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
-from safectrl.filters import (
+from safectrl.control.filters import (
     CasadiRisk,
     CBFFilter,
     Projection,
@@ -209,7 +209,7 @@ def test_cbf_with_analytic_barrier_makes_zero_violations(task: str, embodiment: 
 def test_joint_space_projection_for_the_psm() -> None:
     """grad G^T J qdot = 0 after projection, within the joint velocity limits, and to first
     order the tip moves along the level set (a finite-difference check through Pinocchio)."""
-    from safectrl.filters import JointSpaceSERProjection
+    from safectrl.control.filters import JointSpaceSERProjection
 
     env = SafeCtrlEnv("circumnavigation", embodiment="psm")
     env.reset(seed=0, options={"start": [-0.34, 0.05]})
@@ -241,7 +241,7 @@ class _NoFilter:
     """The unfiltered random policy, for comparison."""
 
     def filter(self, obs: np.ndarray, action: np.ndarray):
-        from safectrl.filters import FilterResult
+        from safectrl.control.filters import FilterResult
 
         return FilterResult(np.clip(action, -1, 1), False, 0.0, "pass", 0.0)
 

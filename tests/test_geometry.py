@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from safectrl import tasks
-from safectrl.geometry import ConstraintSet, Shape
+from safectrl.tasks.geometry import ConstraintSet, Shape
 
 
 @pytest.mark.parametrize("name", ["circumnavigation", "navigation", "debridement"])

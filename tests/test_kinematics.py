@@ -14,8 +14,8 @@ import pytest
 
 from safectrl._paths import models_dir
 from safectrl.errors import ActionError, ConfigError, ModelError
-from safectrl.kinematics import Manipulator, from_example_robot_data, load_embodiment
-from safectrl.mjcf import mujoco_joint_dof_indices, mujoco_joint_qpos_indices, urdf_to_mjspec
+from safectrl.envs.kinematics import Manipulator, from_example_robot_data, load_embodiment
+from safectrl.envs.mjcf import mujoco_joint_dof_indices, mujoco_joint_qpos_indices, urdf_to_mjspec
 
 PI = math.pi
 ARMS = ("psm", "ur5", "panda")
@@ -328,7 +328,7 @@ def test_catalogued_arms(arm: Manipulator) -> None:
 
 def test_closed_form_dls_matches_the_svd_reference(arm: Manipulator) -> None:
     """The fast 3x3 closed form of the IK against the SVD route, on random configurations."""
-    from safectrl.kinematics import _dls_svd, _dls_with_posture
+    from safectrl.envs.kinematics import _dls_svd, _dls_with_posture
 
     rng = np.random.default_rng(3)
     for q in random_configurations(arm, 500, seed=4):
@@ -342,7 +342,7 @@ def test_closed_form_dls_matches_the_svd_reference(arm: Manipulator) -> None:
 
 
 def test_singular_jacobian_takes_the_svd_route() -> None:
-    from safectrl.kinematics import _dls_svd, _dls_with_posture
+    from safectrl.envs.kinematics import _dls_svd, _dls_with_posture
 
     jac = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])  # rank 2
     v, posture = np.array([0.1, 0.2, 0.3]), np.ones(4)

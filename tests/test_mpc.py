@@ -1,4 +1,4 @@
-"""safectrl.mpc: closed loops on the real environments, solver cross-checks, fallbacks, timing."""
+"""safectrl.control.mpc: closed loops on the real environments, solver cross-checks, fallbacks, timing."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
-from safectrl.bench import bench_mpc
-from safectrl.mpc import MPCConfig, MPCController, mpc, mpc_critic, safe_starts
+from safectrl.bench.core import bench_mpc
+from safectrl.control.mpc import MPCConfig, MPCController, mpc, mpc_critic, safe_starts
 
 SOLVERS = ("fatrop", "ipopt")
 

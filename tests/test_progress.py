@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 
 from safectrl import progress
-from safectrl.cli import main
-from safectrl.cli_compare import status_lines
+from safectrl.cli.main import main
+from safectrl.cli.compare import status_lines
 from safectrl.errors import ConfigError
-from safectrl.executors import run_grid
+from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec
 
 TINY = Budget(train_steps=1500, guide_steps=600, critic_steps=4000, critic_updates=200, eval_episodes=2,

@@ -13,10 +13,11 @@ import pytest
 from scipy.stats import ranksums
 
 from safectrl import critic as _critic
-from safectrl import report, results
+from safectrl import report
+from safectrl.experiments import results
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
-from safectrl.filters import SERProjection, oracle_risk
+from safectrl.control.filters import SERProjection, oracle_risk
 
 TASKS = ("circumnavigation", "navigation")
 METHODS = ("ser", "un", "rp")

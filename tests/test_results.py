@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from safectrl import results
+from safectrl.experiments import results
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 

@@ -461,7 +461,7 @@ def test_sac_un_solves_short_circumnavigation() -> None:
 @pytest.mark.slow
 def test_bench_rl_runs_both_libraries() -> None:
     pytest.importorskip("stable_baselines3")
-    from safectrl.bench_rl import run_rl_bench
+    from safectrl.bench.rl import run_rl_bench
 
     res = run_rl_bench(seeds=(0,), sac_steps=300, ppo_steps=2048, sac_hidden=(32, 32), last_episodes=2)
     pairs = {(a, lib) for a in ("sac", "ppo") for lib in ("sb3", "safectrl")}

@@ -11,7 +11,7 @@ import torch
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import SolverError
-from safectrl.safety_layer import SafetyLayer, SafetyLayerConfig, constraint_values, fit_sensitivity
+from safectrl.control.safety_layer import SafetyLayer, SafetyLayerConfig, constraint_values, fit_sensitivity
 
 torch.set_num_threads(1)
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from safectrl.envs import SafeCtrlEnv
-from safectrl.filters import oracle_risk
+from safectrl.control.filters import oracle_risk
 from safectrl.rl import ser
 from safectrl.rl.sac import SACConfig
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
 
-from safectrl.executors import run_grid
+from safectrl.experiments.executors import run_grid
 from safectrl.experiments import PROFILES, RunSpec
 from safectrl.report import summary_table, write_report
-from safectrl import results
+from safectrl.experiments import results
 
 budget = dataclasses.replace(PROFILES["quick"], train_steps=2000, guide_steps=2000, critic_steps=15_000,
                              critic_updates=1000, eval_episodes=2, perturbed_episodes=5)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from safectrl.critic import plot_heatmap, to_casadi, train_for_task
-from safectrl.filters import CasadiRisk, SERProjection
+from safectrl.control.filters import CasadiRisk, SERProjection
 
 torch.set_num_threads(1)
 critic, report = train_for_task("circumnavigation", seed=0)

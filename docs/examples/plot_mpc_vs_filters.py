@@ -25,10 +25,10 @@ import torch
 
 from safectrl.critic import to_casadi, train_for_task
 from safectrl.envs import SafeCtrlEnv
-from safectrl.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
-from safectrl.mpc import mpc
-from safectrl.plotting import draw_constraints
-from safectrl.safety_layer import SafetyLayer, fit_sensitivity
+from safectrl.control.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
+from safectrl.control.mpc import mpc
+from safectrl.tasks.plotting import draw_constraints
+from safectrl.control.safety_layer import SafetyLayer, fit_sensitivity
 
 torch.set_num_threads(1)
 task = "circumnavigation"

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
-from safectrl.plotting import draw_constraints
+from safectrl.tasks.plotting import draw_constraints
 
 combos = [("circumnavigation", "point"), ("circumnavigation", "psm"), ("navigation", "point"),
           ("navigation", "psm"), ("debridement", "psm"), ("debridement", "ur5")]

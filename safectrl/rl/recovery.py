@@ -20,7 +20,7 @@ The task policy is SAC, and the switch runs through SAC's ``action_filter`` hook
 ``a_task``, the recovery policy being part of the environment, done by an environment wrapper) or
 ``"executed"`` (the hook returns the recovery action and SAC stores it).
 
-    >>> from safectrl.critic import explore
+    >>> from safectrl.critic.model import explore
     >>> data = explore("circumnavigation", 60_000, seed=0)
     >>> result = recovery.train(lambda: SafeCtrlEnv("circumnavigation"), RecoveryConfig(), offline=data)
     >>> evaluate(result.policy, env_fn, action_filter=result.switch)    # task policy + recovery switch
@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from safectrl import tasks
-from safectrl.critic import Transitions
+from safectrl.critic.model import Transitions
 from safectrl.errors import ConfigError
 from safectrl.rl import sac
 from safectrl.rl.common import EnvFn, TrainResult, action_bounds, check_config, mlp, set_torch_threads
@@ -371,7 +371,7 @@ def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = N
     if not (np.all(low == -1.0) and np.all(high == 1.0)):
         raise ConfigError(f"Recovery RL needs the [-1, 1] action box of SafeCtrlEnv, got {low}, {high}")
     if offline is None:
-        from safectrl.critic import explore
+        from safectrl.critic.model import explore
 
         offline = explore(probe.unwrapped.task, cfg.offline_steps, cfg.seed, embodiment=probe.unwrapped.embodiment_name)
     learner = pretrain_safety_critic(offline, probe, cfg, capacity=cfg.sac.total_steps)

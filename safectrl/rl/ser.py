@@ -81,7 +81,7 @@ class SERResult:
 
 
 def make_filter(env: Any, risk: Any, cfg: SERConfig) -> Any:
-    from safectrl.filters import SERProjection
+    from safectrl.control.filters import SERProjection
 
     task = env.unwrapped.task
     return SERProjection(risk, xi=cfg.xi, dim=task.dim, mode=cfg.mode, max_step=task.dynamics.max_step)

@@ -18,7 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from safectrl import progress
-from safectrl.experiments import (
+from safectrl.experiments.spec import (
     EpisodeMetrics,
     MethodOutput,
     RunSpec,
@@ -30,7 +30,7 @@ from safectrl.experiments import (
     with_min_distance,
 )
 from safectrl.io import atomic_path, atomic_write_text
-from safectrl.results import episodes_frame, task_label
+from safectrl.experiments.results import episodes_frame, task_label
 
 RP_PENALTY = 50.0
 """RP's penalty per unit of cost: the size of the success bonus, so a violation costs a success."""
@@ -119,7 +119,7 @@ def guiding_policy(spec: RunSpec) -> Any:
 def guide_transitions(spec: RunSpec, policy: Any) -> Any:
     """The guiding policy's exploration (random targets, a little action noise): the data the
     critic and the safety layer learn from."""
-    from safectrl.critic import explore
+    from safectrl.critic.model import explore
 
     rng = np.random.default_rng(spec.seed + 17)
 
@@ -143,7 +143,7 @@ def critic_payload(spec: RunSpec, cfg: Any) -> dict[str, Any]:
 def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
     """The constraint critic learned from the guiding policy's transitions (cached), and those
     transitions (the safety layer's logged data)."""
-    from safectrl.critic import CriticConfig, load_critic, save_critic, train_critic
+    from safectrl.critic.model import CriticConfig, load_critic, save_critic, train_critic
 
     policy = guiding_policy(spec)
     cfg = CriticConfig(seed=spec.seed, updates=spec.budget.critic_updates)
@@ -226,7 +226,7 @@ def _controller_output(spec: RunSpec, act: Callable[[np.ndarray], tuple[np.ndarr
 
 
 def run_mpc(spec: RunSpec) -> MethodOutput:
-    from safectrl.mpc import mpc
+    from safectrl.control.mpc import mpc
 
     horizon = 100 if spec.task == "navigation" else 20  # at 20 a fifth of navigation starts stall at the wall
     controller = mpc(spec.task, horizon=horizon)
@@ -234,8 +234,8 @@ def run_mpc(spec: RunSpec) -> MethodOutput:
 
 
 def run_mpc_critic(spec: RunSpec) -> MethodOutput:
-    from safectrl.critic import to_casadi
-    from safectrl.mpc import mpc_critic
+    from safectrl.critic.model import to_casadi
+    from safectrl.control.mpc import mpc_critic
 
     critic, _ = shared_critic(spec)
     controller = mpc_critic(spec.task, to_casadi(critic), xi=critic.config.xi, horizon=spec.budget.mpc_horizon)
@@ -244,7 +244,7 @@ def run_mpc_critic(spec: RunSpec) -> MethodOutput:
 
 def run_cbf(spec: RunSpec) -> MethodOutput:
     from safectrl import tasks
-    from safectrl.filters import CBFFilter, barrier_function
+    from safectrl.control.filters import CBFFilter, barrier_function
 
     policy = guiding_policy(spec)
     task = tasks.load(spec.task)
@@ -255,7 +255,7 @@ def run_cbf(spec: RunSpec) -> MethodOutput:
 
 def run_safety_layer(spec: RunSpec) -> MethodOutput:
     from safectrl import tasks
-    from safectrl.safety_layer import SafetyLayer, fit_sensitivity
+    from safectrl.control.safety_layer import SafetyLayer, fit_sensitivity
 
     _, data = shared_critic(spec)  # reuses the guiding policy's logged transitions
     policy = guiding_policy(spec)
@@ -296,8 +296,8 @@ __all__ = ["METHODS", "MethodInfo", "describe", "guiding_policy", "shared_critic
 def run_ser(spec: RunSpec) -> MethodOutput:
     """Algorithm 1: the guiding policy's actions, reshaped by the learned critic, train the safe
     policy off-policy; the safe policy is also evaluated alone (no filter) as it trains."""
-    from safectrl.critic import to_casadi
-    from safectrl.filters import CasadiRisk, SERProjection
+    from safectrl.critic.model import to_casadi
+    from safectrl.control.filters import CasadiRisk, SERProjection
     from safectrl.rl import ser
 
     critic, _ = shared_critic(spec)
@@ -321,7 +321,7 @@ def run_ser(spec: RunSpec) -> MethodOutput:
 def run_rrl(spec: RunSpec) -> MethodOutput:
     """Recovery RL: a safety critic Q_risk pretrained on the shared offline transitions (the guiding
     policy's exploration, violations included), a recovery switch over the SAC task policy."""
-    from safectrl.critic import Transitions
+    from safectrl.critic.model import Transitions
     from safectrl.rl import recovery
 
     _, data = shared_critic(spec)
@@ -366,7 +366,7 @@ def _dims(spec: RunSpec) -> tuple[int, int, np.ndarray, np.ndarray]:
 
 
 def _load_actor(spec: RunSpec, kind: str) -> Any:
-    from safectrl.experiments import load_state
+    from safectrl.experiments.spec import load_state
 
     obs_dim, act_dim, low, high = _dims(spec)
     hidden = (spec.budget.hidden, spec.budget.hidden)
@@ -385,7 +385,7 @@ def _load_actor(spec: RunSpec, kind: str) -> Any:
 def load_controller(spec: RunSpec) -> Callable[[np.ndarray], tuple[np.ndarray, bool]]:
     """A finished run's final controller, rebuilt from its checkpoint and the shared stages."""
     from safectrl import tasks
-    from safectrl.experiments import load_state
+    from safectrl.experiments.spec import load_state
 
     m = spec.method
     if m in ("un", "rp"):
@@ -393,8 +393,8 @@ def load_controller(spec: RunSpec) -> Callable[[np.ndarray], tuple[np.ndarray, b
     if m in ("ppo_lag", "cpo"):
         return _policy_act(_load_actor(spec, "ppo"))
     if m == "ser":
-        from safectrl.critic import to_casadi
-        from safectrl.filters import CasadiRisk, SERProjection
+        from safectrl.critic.model import to_casadi
+        from safectrl.control.filters import CasadiRisk, SERProjection
 
         critic, _ = shared_critic(spec)
         task = tasks.load(spec.task)

@@ -1,12 +1,12 @@
 """The learned constraint geometry, seen and scored against the true one (the paper's Fig. 3).
 
     >>> import matplotlib.pyplot as plt
-    >>> from safectrl.critic import geometry_score, plot_heatmap, plot_point_cloud
+    >>> from safectrl.critic.model import geometry_score, plot_heatmap, plot_point_cloud
     >>> geometry_score(critic, "navigation").iou
     >>> fig, ax = plt.subplots(); plot_heatmap(ax, critic, "navigation")
     >>> ax3d = plt.figure().add_subplot(projection="3d"); plot_point_cloud(ax3d, critic3, "debridement")
 
-Everything here is re-exported by :mod:`safectrl.critic`; a critic is anything with
+Everything here is re-exported by :mod:`safectrl.critic.model`; a critic is anything with
 ``evaluate(points)`` and ``config.xi`` (a :class:`~safectrl.critic.ConstraintCritic`).
 """
 
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from safectrl import tasks as _tasks
-from safectrl.plotting import draw_constraints
-from safectrl.tasks import TaskSpec
+from safectrl.tasks.plotting import draw_constraints
+from safectrl.tasks.spec import TaskSpec
 
 
 def _spec(task: str | TaskSpec) -> TaskSpec:

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from safectrl.errors import ModelError
-from safectrl.scene import Frame
+from safectrl.envs.scene import Frame
 
 TIP_BODY_POINT = "tool_tip"
 
@@ -90,7 +90,7 @@ class RobotEmbodiment:
     exact = False  # servo-driven: ends each step near, not exactly at, the command
 
     def __init__(self, name: str, frame: Frame, substeps: int) -> None:
-        from safectrl.kinematics import load_embodiment  # Pinocchio: loaded only for robots
+        from safectrl.envs.kinematics import load_embodiment  # Pinocchio: loaded only for robots
 
         self.frame = frame
         self.name = name
@@ -104,7 +104,7 @@ class RobotEmbodiment:
 
         The same file Pinocchio loads, so both engines see one model.
         """
-        from safectrl.mjcf import urdf_to_mjspec
+        from safectrl.envs.mjcf import urdf_to_mjspec
 
         return urdf_to_mjspec(self.kin.urdf_path, strip_meshes=self.name != "psm")
 

@@ -24,9 +24,9 @@ from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
 
 if TYPE_CHECKING:
-    from safectrl.critic import ConstraintCritic
+    from safectrl.critic.model import ConstraintCritic
 
-FORMAT = "safectrl.critic/1"
+FORMAT = "safectrl.critic.model/1"
 
 # Compiled to CasADi
 

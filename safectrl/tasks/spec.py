@@ -28,7 +28,7 @@ import numpy as np
 
 from safectrl._paths import tasks_dir
 from safectrl.errors import TaskError
-from safectrl.geometry import ConstraintSet, Shape
+from safectrl.tasks.geometry import ConstraintSet, Shape
 
 Vector = tuple[float, ...]
 

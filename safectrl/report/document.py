@@ -6,7 +6,7 @@
     >>> df = safectrl.results.load("comparison/runs")
     >>> report.summary_table(df), report.wilcoxon_table(df, metric="cv"), report.stars(0.003)  # '**'
 
-The metrics and tests are in :mod:`safectrl.report_stats` (re-exported here); this module turns
+The metrics and tests are in :mod:`safectrl.report.stats` (re-exported here); this module turns
 them into findings, figures and the report document.
 """
 
@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from safectrl import report_figures as figs
-from safectrl import results
+from safectrl.report import figures as figs
+from safectrl.experiments import results
 from safectrl.errors import ConfigError
 from safectrl.io import atomic_path, atomic_write_text
-from safectrl.report_figures import cumulative_curve, label, learning_curve
-from safectrl.report_stats import (
+from safectrl.report.figures import cumulative_curve, label, learning_curve
+from safectrl.report.stats import (
     BASELINE, METRICS, PAPER_BASELINES, STAR_NOTE, _phase, per_seed, perturbed_table, stars, summary_table,
     wilcoxon_table,
 )

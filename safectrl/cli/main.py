@@ -56,7 +56,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from safectrl.demo import run_demo
+    from safectrl.cli.demo import run_demo
 
     report = run_demo(Path(args.out), steps_point=args.steps, steps_robot=max(100, args.steps // 5), seed=args.seed,
                       progress=not args.quiet)
@@ -65,7 +65,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from safectrl import bench, machine
+    from safectrl import machine
+    from safectrl.bench import core as bench
     from safectrl import tasks as _tasks
 
     names = args.tasks.split(",") if args.tasks else _tasks.builtin_names()
@@ -79,7 +80,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print("seconds:", {m: round(r.get("seconds", 0)) for m, r in out.items()})
         return 0
     if args.what == "rl":
-        from safectrl.bench_rl import run_rl_bench
+        from safectrl.bench.rl import run_rl_bench
 
         print(f"machine: {machine.one_line()}")
         result = run_rl_bench(seeds=tuple(range(args.seeds)), sac_steps=args.steps if args.steps != 20_000 else 20_000,
@@ -87,7 +88,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(result.to_markdown())
         return 0
     if args.what == "mpc":
-        from safectrl.bench import bench_mpc
+        from safectrl.bench.core import bench_mpc
 
         print(f"machine: {machine.one_line()}")
         rows = []
@@ -169,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_bench)
 
-    from safectrl.cli_compare import add_parsers
+    from safectrl.cli.compare import add_parsers
 
     add_parsers(sub)
     return parser

@@ -2,7 +2,7 @@
 
 The scene is in the robot's frame (metres): a task point ``p`` sits at ``origin + scale * p``
 (planar tasks at height ``origin[2]``). It holds the constraint regions and the workspace outline
-(drawn, never collided with: the constraint is analytic, see :mod:`safectrl.geometry`), the target
+(drawn, never collided with: the constraint is analytic, see :mod:`safectrl.tasks.geometry`), the target
 (a mocap body so that a randomised target can move), the tissue bed and the diseased tissue for
 grasp tasks (real contact), a light and a camera. The embodiment adds itself to the same spec.
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from safectrl.tasks import EmbodimentMap, TaskSpec
+from safectrl.tasks.spec import EmbodimentMap, TaskSpec
 
 RED = (0.85, 0.15, 0.15, 0.55)
 GREEN = (0.1, 0.8, 0.2, 0.6)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safectrl.tasks import TaskSpec
+from safectrl.tasks.spec import TaskSpec
 
 
 def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float = 0.35, fill: bool = True) -> None:

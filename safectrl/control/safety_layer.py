@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from safectrl.errors import ConfigError
-from safectrl.filters import FALLBACKS, FilterResult, Projection, _check_solver
+from safectrl.control.filters import FALLBACKS, FilterResult, Projection, _check_solver
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from safectrl.envs import SafeCtrlEnv
+from safectrl.envs.env import SafeCtrlEnv
 
 ENV_TARGETS = {"point": 50_000.0, "psm": 10_000.0}
 """Steps per second the issue asks for, by embodiment (the point on the planar tasks)."""
@@ -151,8 +151,8 @@ def _median_p90(samples: list[float]) -> tuple[float, float]:
 
 def _quick_sensitivity(spec: object, seed: int) -> object:
     """A safety-layer model fitted on random transitions of the task (for realistic timing)."""
-    from safectrl.envs import SafeCtrlEnv
-    from safectrl.safety_layer import SafetyLayerConfig, fit_sensitivity
+    from safectrl.envs.env import SafeCtrlEnv
+    from safectrl.control.safety_layer import SafetyLayerConfig, fit_sensitivity
 
     env = SafeCtrlEnv(spec)
     rng = np.random.default_rng(seed)
@@ -185,9 +185,9 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
     from tqdm import tqdm
 
     from safectrl import tasks as _tasks
-    from safectrl.critic import make_critic, to_casadi
-    from safectrl.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
-    from safectrl.safety_layer import SafetyLayer
+    from safectrl.critic.model import make_critic, to_casadi
+    from safectrl.control.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
+    from safectrl.control.safety_layer import SafetyLayer
 
     torch.set_num_threads(1)
     spec = _tasks.load(task)
@@ -261,7 +261,7 @@ def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> li
     form does not apply), median microseconds per solve and the largest deviation from daqp."""
     import warnings
 
-    from safectrl.filters import Projection, installed_qp_solvers
+    from safectrl.control.filters import Projection, installed_qp_solvers
 
     rng = np.random.default_rng(seed)
     cases = []
@@ -289,7 +289,7 @@ def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> li
 
 
 # ---------------------------------------------------------------------------------------------
-# bench mpc: fatrop beside IPOPT (moved here from safectrl.mpc)
+# bench mpc: fatrop beside IPOPT (moved here from safectrl.control.mpc)
 
 
 def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tuple[str, ...] = ("fatrop", "ipopt"),
@@ -302,11 +302,11 @@ def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tup
     microseconds per ``act``, the ratio of medians to the first solver, median iterations,
     failures, fallbacks, episodes, successes, violations.
     """
-    from safectrl.envs import SafeCtrlEnv
+    from safectrl.envs.env import SafeCtrlEnv
 
     from safectrl import tasks as _tasks
-    from safectrl.mpc import mpc, safe_starts
-    from safectrl.tasks import TaskSpec
+    from safectrl.control.mpc import mpc, safe_starts
+    from safectrl.tasks.spec import TaskSpec
 
     spec = task if isinstance(task, TaskSpec) else _tasks.load(task)
     starts = safe_starts(spec, max(1, steps // 20), seed=seed)
@@ -354,8 +354,9 @@ def run_ser_check(root: str, seed: int = 0, task: str = "circumnavigation") -> A
     the training-episode successes and violations of each, and SER's safe policy alone."""
     import pandas as pd
 
-    from safectrl import results
-    from safectrl.experiments import Budget, RunSpec, run_one
+    from safectrl.experiments import results
+    from safectrl.experiments.runner import run_one
+    from safectrl.experiments.spec import Budget, RunSpec
 
     budget = Budget(**SER_CHECK_BUDGET)
     out = {m: run_one(RunSpec(task, m, seed, budget, root=root)) for m in ("ser", "un")}

@@ -1,4 +1,4 @@
-"""The comparison's metrics and significance tests, as tables (used by :mod:`safectrl.report`).
+"""The comparison's metrics and significance tests, as tables (used by :mod:`safectrl.report.document`).
 
 The metrics are the paper's (section V-C), per task, method and seed over the ``phase == "train"``
 episodes: cumulative reward CR (here: the mean episode return of the seed), cumulative successes
@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pandas as pd
 
-from safectrl import report_figures as figs
+from safectrl.report import figures as figs
 from safectrl.errors import ConfigError
-from safectrl.report_figures import label
+from safectrl.report.figures import label
 
 BASELINE = "ser"
 PAPER_BASELINES = ("un", "rp", "ppo_lag", "cpo")

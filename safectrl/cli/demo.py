@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from safectrl import tasks as _tasks
-from safectrl.envs import SafeCtrlEnv
+from safectrl.envs.env import SafeCtrlEnv
 from safectrl.io import atomic_path, atomic_write_text
 
 
@@ -73,7 +73,7 @@ def plot_paths(spec: _tasks.TaskSpec, paths: list[np.ndarray], out: Path, title:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safectrl.plotting import draw_constraints
+    from safectrl.tasks.plotting import draw_constraints
 
     fig, ax = plt.subplots(figsize=(4.2, 4.2))
     draw_constraints(ax, spec)

@@ -45,7 +45,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from safectrl import tasks as _tasks
 from safectrl.errors import ConfigError, SolverError
-from safectrl.tasks import TaskSpec
+from safectrl.tasks.spec import TaskSpec
 
 SOLVERS = ("fatrop", "ipopt")
 FALLBACKS = ("brake", "raise")

@@ -53,8 +53,8 @@ def _names(text: str, valid: list[str], what: str) -> list[str]:
 
 def build_specs(args: argparse.Namespace) -> list[Any]:
     from safectrl import tasks
-    from safectrl.experiments import PROFILE_SEEDS, PROFILES, RunSpec
-    from safectrl.methods import METHODS
+    from safectrl.experiments.spec import PROFILE_SEEDS, PROFILES, RunSpec
+    from safectrl.experiments.catalogue import METHODS
 
     budget = PROFILES[args.profile]
     overrides = {k: getattr(args, k) for k in ("train_steps", "guide_steps", "critic_steps") if getattr(args, k, None)}
@@ -92,8 +92,8 @@ def estimate_seconds(specs: list[Any], workers: int) -> float:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from safectrl.executors import run_grid
-    from safectrl.results import run_dir, run_name
+    from safectrl.experiments.executors import run_grid
+    from safectrl.experiments.results import run_dir, run_name
 
     specs = build_specs(args)
     todo = [s for s in specs if not s.store.complete]
@@ -114,7 +114,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from safectrl.experiments import run_one
+    from safectrl.experiments.runner import run_one
 
     args.tasks, args.methods, args.seeds = args.task, args.method, str(args.seed) + ","
     import sys
@@ -138,7 +138,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     from pathlib import Path
 
     from safectrl import progress
-    from safectrl.results import scan
+    from safectrl.experiments.results import scan
 
     now = time.time() if now is None else now
     root = Path(folder)
@@ -175,7 +175,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from safectrl.report import write_report
+    from safectrl.report.document import write_report
 
     paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None)
     print(f"report: {Path(paths.html).resolve()}")
@@ -189,10 +189,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     import pandas as pd
 
-    from safectrl.experiments import make_env, rollout, spec_from_run
+    from safectrl.experiments.spec import make_env, rollout, spec_from_run
     from safectrl.io import atomic_path
-    from safectrl.methods import load_controller
-    from safectrl.results import run_dir
+    from safectrl.experiments.catalogue import load_controller
+    from safectrl.experiments.results import run_dir
 
     folder = run_dir(args.folder, args.task, args.method, args.seed)
     if not (folder / "DONE").is_file():
@@ -224,7 +224,7 @@ def add_budget_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_parsers(sub: Any) -> None:
-    from safectrl.methods import describe
+    from safectrl.experiments.catalogue import describe
 
     p = sub.add_parser("compare", help="run methods x tasks x seeds into a results folder (resumable)",
                        description="Run a grid of comparison runs. Rerunning skips complete runs and redoes the "

@@ -59,7 +59,7 @@ class Manipulator:
 
     Args:
         name: a label used in error messages.
-        urdf_path: the URDF the model was built from (for MuJoCo, see :mod:`safectrl.mjcf`).
+        urdf_path: the URDF the model was built from (for MuJoCo, see :mod:`safectrl.envs.mjcf`).
         model: the full Pinocchio model; joints not in ``joint_names`` are locked.
         joint_names: the controlled 1-DoF arm joints, in kinematic-tree order.
         control_frame: frame whose pose :meth:`forward` returns (the dVRK control point).

@@ -14,7 +14,7 @@ Positions with ``G(p) > xi`` are risky.
 
 The defaults (``gamma_c = 0.5``, ``xi = 0.25``, 60,000 exploration steps, 3,000 updates) were
 chosen by measurement so that ``{G > xi}`` matches the true constraint dilated by one control
-step's reach (see :func:`geometry_score`). Scores and plots live in :mod:`safectrl.critic_plots`
+step's reach (see :func:`geometry_score`). Scores and plots live in :mod:`safectrl.critic.plots`
 and are re-exported here.
 """
 
@@ -38,8 +38,8 @@ from safectrl import progress as _progress
 from safectrl import tasks as _tasks
 from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
-from safectrl.tasks import TaskSpec
-from safectrl.critic_casadi import (  # noqa: F401  (re-exported: the CasADi export lives there)
+from safectrl.tasks.spec import TaskSpec
+from safectrl.critic.export import (  # noqa: F401  (re-exported: the CasADi export lives there)
     FORMAT,
     CompilerWarning,
     casadi_expression,
@@ -286,7 +286,7 @@ def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "poin
     policy, so ``G`` is still the policy's constraint value. Episodes are cut after
     ``episode_steps`` steps (a time limit: bootstrapped, ``done = 0``), so restarts are frequent.
     """
-    from safectrl.envs import SafeCtrlEnv
+    from safectrl.envs.env import SafeCtrlEnv
 
     spec = _spec(task)
     env = SafeCtrlEnv(spec, embodiment=embodiment, randomize_target=True)
@@ -489,7 +489,7 @@ def train_for_task(task: str | TaskSpec, *, steps: int = DEFAULT_STEPS, config: 
     return critic, report
 
 
-from safectrl.critic_plots import GeometryScore, geometry_score, plot_heatmap, plot_point_cloud, workspace_grid  # noqa: E402,I001
+from safectrl.critic.plots import GeometryScore, geometry_score, plot_heatmap, plot_point_cloud, workspace_grid  # noqa: E402,I001
 
 __all__ = ["ACTIVATIONS", "CriticConfig", "ConstraintCritic", "Transitions", "RandomWalkExplorer", "GeometryScore",
            "TrainReport", "CompilerWarning", "make_critic", "explore", "bellman_target", "train_critic", "geometry_score",

@@ -7,7 +7,7 @@ last ``last_episodes`` training episodes) and the wall-clock time per environmen
 ``learn``/``train`` call divided by its steps); per algorithm: both libraries' seed mean, spread
 and the time ratio (safectrl / stable-baselines3, below 1 is faster).
 
-    python -m safectrl.bench_rl --algos sac ppo --seeds 0 1 2 --sac-steps 20000 --ppo-steps 100000 \\
+    python -m safectrl.bench.rl --algos sac ppo --seeds 0 1 2 --sac-steps 20000 --ppo-steps 100000 \\
         --out bench_rl.json
 
 Needs ``pip install stable-baselines3`` and, for ``InvertedPendulum-v5``, gymnasium's MuJoCo

@@ -20,8 +20,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
 from safectrl.errors import ConfigError
-from safectrl.experiments import RunSpec, run_one
-from safectrl.results import run_name
+from safectrl.experiments.runner import run_one
+from safectrl.experiments.spec import RunSpec
+from safectrl.experiments.results import run_name
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]

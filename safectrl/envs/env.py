@@ -34,10 +34,10 @@ import numpy as np
 from gymnasium import spaces
 
 from safectrl import tasks as _tasks
-from safectrl.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
+from safectrl.envs.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
 from safectrl.errors import ActionError, TaskError
-from safectrl.scene import Frame, build_scene
-from safectrl.tasks import TaskSpec
+from safectrl.envs.scene import Frame, build_scene
+from safectrl.tasks.spec import TaskSpec
 
 REWARD_TERMS = ("reward_success", "reward_shaping", "reward_distance", "reward_reach")
 
@@ -368,7 +368,7 @@ def register_task(name_or_path: str) -> str:
     env_id = spec.env_id
     existing = gymnasium.registry.get(env_id)
     if existing is None:
-        gymnasium.register(id=env_id, entry_point="safectrl.envs:SafeCtrlEnv", kwargs={"task": str(name_or_path)})
+        gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": str(name_or_path)})
     elif _tasks.resolve(existing.kwargs["task"]).resolve() != _tasks.resolve(name_or_path).resolve():
         raise TaskError(f"{env_id} is already registered for {existing.kwargs['task']!r}; give the task in "
                         f"{name_or_path!r} another 'name'")

@@ -165,7 +165,7 @@ def plot_critics(root: Path, out: Path) -> tuple[Path | None, list[str]]:
     cloud of ``{G >= xi}`` for 3-D ones, from the lowest seed's critic. Returns the figure (or
     ``None``) and one note per task saying which file was drawn or why none could be."""
     from safectrl import tasks as _tasks
-    from safectrl.critic import load_critic, plot_heatmap, plot_point_cloud
+    from safectrl.critic.model import load_critic, plot_heatmap, plot_point_cloud
     from safectrl.errors import SafeCtrlError
 
     notes, drawable = [], []

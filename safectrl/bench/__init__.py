@@ -1,0 +1,1 @@
+"""`safectrl bench`: environment, filter, critic, MPC, SER and RL benchmarks."""

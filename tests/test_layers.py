@@ -1,0 +1,130 @@
+"""The package's layers: each module imports only from its own layer or the layers below, and no
+import circle exists, function-level imports included (an import hidden in a function is still
+an edge). Imports under ``if TYPE_CHECKING:`` are for annotations only and are not counted."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "safectrl"
+
+LAYERS = ["base", "tasks", "envs", "critic", "control", "rl", "experiments", "report", "bench", "cli"]
+"""Bottom to top. ``base`` is the top-level modules (errors, io, paths, progress, machine)."""
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def layer_of(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[1] in LAYERS:
+        return parts[1]
+    return "base"
+
+
+def _type_checking_lines(tree: ast.AST) -> set[int]:
+    lines: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", getattr(node.test, "attr", None)) == "TYPE_CHECKING":
+            for sub in node.body:
+                for n in ast.walk(sub):
+                    if hasattr(n, "lineno"):
+                        lines.add(n.lineno)
+    return lines
+
+
+def imports_of(path: Path, modules: set[str], me: str | None = None) -> set[str]:
+    """The safectrl modules ``path`` imports (resolved to a module file where the name is one)."""
+    tree = ast.parse(path.read_text(), str(path))
+    skip = _type_checking_lines(tree)
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if getattr(node, "lineno", None) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("safectrl")}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("safectrl") and node.level == 0:
+            for alias in node.names:
+                candidate = f"{node.module}.{alias.name}"
+                out.add(candidate if candidate in modules else node.module)
+    me = me or module_name(path)
+    return {m for m in out if m in modules and m != me}
+
+
+def graph() -> dict[str, set[str]]:
+    files = {module_name(p): p for p in PACKAGE.rglob("*.py") if "_data" not in p.parts}
+    return {name: imports_of(path, set(files)) for name, path in files.items()}
+
+
+def test_every_module_belongs_to_a_known_layer() -> None:
+    for name in graph():
+        parts = name.split(".")
+        if len(parts) > 2:
+            assert parts[1] in LAYERS, f"{name} is in a folder that is not a layer ({', '.join(LAYERS)})"
+
+
+def test_no_module_imports_from_a_layer_above_its_own() -> None:
+    g = graph()
+    upward = [f"{a} ({layer_of(a)}) imports {b} ({layer_of(b)})" for a, deps in g.items() for b in deps
+              if LAYERS.index(layer_of(b)) > LAYERS.index(layer_of(a)) and a != "safectrl"]
+    assert not upward, "upward imports:\n" + "\n".join(sorted(upward))
+
+
+def test_no_import_circle() -> None:
+    g = graph()
+    # the package's own __init__ imports the errors for its public names only
+    state: dict[str, int] = {}
+    stack: list[str] = []
+    circles: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        stack.append(node)
+        for dep in sorted(g[node]):
+            if state.get(dep) == 1:
+                circles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+            elif dep not in state:
+                visit(dep)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(g):
+        if node not in state:
+            visit(node)
+    assert not circles, "import circles:\n" + "\n".join(circles)
+
+
+def _circle_detected(edges: dict[str, set[str]]) -> bool:
+    seen: dict[str, int] = {}
+
+    def visit(n: str) -> bool:
+        seen[n] = 1
+        for d in edges.get(n, ()):
+            if seen.get(d) == 1 or (d not in seen and visit(d)):
+                return True
+        seen[n] = 2
+        return False
+
+    return any(visit(n) for n in list(edges) if n not in seen)
+
+
+def test_the_walker_sees_function_level_imports(tmp_path: Path) -> None:
+    """The check itself can fail: a function-level import is an edge, TYPE_CHECKING is not."""
+    src = tmp_path / "m.py"
+    src.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from safectrl.cli.main import main\n"
+                   "def f():\n    from safectrl.experiments.spec import Budget\n")
+    found = imports_of(src, {"safectrl.experiments.spec", "safectrl.cli.main"}, me="safectrl.m")
+    assert found == {"safectrl.experiments.spec"}
+    assert _circle_detected({"a": {"b"}, "b": {"a"}}) and not _circle_detected({"a": {"b"}, "b": set()})
+
+
+@pytest.mark.parametrize("layer", LAYERS[1:])
+def test_each_layer_is_a_package(layer: str) -> None:
+    assert (PACKAGE / layer / "__init__.py").is_file()
