@@ -9,7 +9,7 @@ imported until an environment is made)::
 
 from __future__ import annotations
 
-from safectrl.errors import ActionError, ConfigError, ModelError, SafeCtrlError, SolverError, TaskError
+from safectrl.errors import ActionError, ConfigError, Interrupted, ModelError, SafeCtrlError, SolverError, TaskError
 
 __version__ = "0.1.0"
 
@@ -30,4 +30,4 @@ def _register_builtin_envs() -> None:
 
 _register_builtin_envs()
 
-__all__ = ["SafeCtrlError", "TaskError", "ModelError", "ActionError", "SolverError", "ConfigError", "BUILTIN_TASKS"]
+__all__ = ["SafeCtrlError", "Interrupted", "TaskError", "ModelError", "ActionError", "SolverError", "ConfigError", "BUILTIN_TASKS"]

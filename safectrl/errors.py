@@ -29,3 +29,8 @@ class SolverError(SafeCtrlError):
 
 class ConfigError(SafeCtrlError, ValueError):
     """A configuration value (method, option, budget) is invalid."""
+
+
+class Interrupted(SafeCtrlError):
+    """A grid was stopped by SIGINT or SIGTERM: the runs in flight are left incomplete, and a rerun
+    of the same command resumes."""

@@ -12,7 +12,7 @@ import pytest
 
 from safectrl import progress
 from safectrl.cli.main import main
-from safectrl.cli.compare import status_lines
+from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec

@@ -170,9 +170,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_bench)
 
-    from safectrl.cli.compare import add_parsers
+    from safectrl.cli import compare, runs
 
-    add_parsers(sub)
+    compare.add_parsers(sub)
+    runs.add_parsers(sub)
     return parser
 
 
