@@ -1,0 +1,343 @@
+"""Soft actor-critic for several seeds at once: one process, one set of stacked networks.
+
+Each seed keeps everything of its own: its environment, replay buffer, entropy temperature,
+random streams (warm-up actions, minibatch indices and reset seeds drawn exactly as
+:func:`safectrl.rl.sac.train` draws them for that seed; policy noise from a per-seed torch
+generator) and its initial weights (built by :class:`~safectrl.rl.sac.SACLearner` under
+``torch.manual_seed(seed)``, as a one-seed run builds them). What is shared is the arithmetic:
+the networks carry a leading seed axis and every layer is one batched matrix product
+(``torch.baddbmm``) over all seeds, and one Adam step updates all seeds (Adam is elementwise, and
+the loss is the *sum* of the per-seed losses, so each seed's gradient is its own).
+
+    >>> results = train_batched([lambda: SafeCtrlEnv("circumnavigation")] * 4, SACConfig(total_steps=30_000),
+    ...                         seeds=[0, 1, 2, 3])
+    >>> results[2].policy.act(obs)          # seed 2's actor, a plain SquashedGaussianActor
+
+A seed's numbers are not bit-identical to its one-seed run (batched and unbatched matrix products
+round differently, and the policy noise comes from another stream), but they are statistically
+the same learner: ``tests/test_batched_sac.py`` checks the final returns on Pendulum-v1 against
+the one-seed runs' spread. The same seed list gives the same numbers run to run.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from safectrl.errors import ConfigError
+from safectrl.rl.buffers import ReplayBuffer
+from safectrl.rl.common import (
+    ActionFilter, EnvFn, EpisodeTracker, TrainResult, action_bounds, apply_filter, episode_seed, flat_obs_dim,
+    load_checkpoint, progress_bar, restore_rng_states, rng_states, save_checkpoint, set_torch_threads,
+)
+from safectrl.rl.sac import LOG_STD_MAX, LOG_STD_MIN, SACConfig, SACLearner, SquashedGaussianActor, polyak_update
+
+BatchCallback = Callable[[int, dict[str, Any]], Any]
+"""``callback(seed_index, record)`` after each finished episode of any seed."""
+
+
+class StackedLinear(nn.Module):
+    """``n`` independent linear layers as one batched matmul: (n, B, in) -> (n, B, out)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(weight.clone())  # (n, in, out)
+        self.bias = nn.Parameter(bias.clone())  # (n, 1, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def _linears(module: nn.Module) -> list[nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+class StackedActor(nn.Module):
+    """S squashed-Gaussian actors (one per seed) evaluated together: obs (S, B, o) -> (S, B, a)."""
+
+    def __init__(self, actors: Sequence[SquashedGaussianActor]) -> None:
+        super().__init__()
+        self.act_dim = actors[0].act_dim
+        trunks = [_linears(a.trunk) for a in actors]
+        self.trunk = nn.ModuleList(
+            StackedLinear(torch.stack([t[k].weight.detach().T for t in trunks]),
+                          torch.stack([t[k].bias.detach()[None] for t in trunks]))
+            for k in range(len(trunks[0])))
+        head_w = torch.stack([torch.cat((a.mu.weight.detach().T, a.log_std.weight.detach().T), 1) for a in actors])
+        head_b = torch.stack([torch.cat((a.mu.bias.detach(), a.log_std.bias.detach()))[None] for a in actors])
+        self.head = StackedLinear(head_w, head_b)  # mu and log_std in one product
+        self.register_buffer("action_scale", actors[0].action_scale.clone())
+        self.register_buffer("action_bias", actors[0].action_bias.clone())
+        self._template = actors[0]
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = obs
+        for layer in self.trunk:
+            h = layer(h).relu_()
+        out = self.head(h)
+        return out[..., : self.act_dim], out[..., self.act_dim:].clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised actions in [-1, 1] and their log-densities, ``noise`` ~ N(0, 1) of the
+        actions' shape (drawn per seed by the caller)."""
+        mu, log_std = self(obs)
+        u = mu + log_std.exp() * noise
+        log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
+                    - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+    def member(self, i: int) -> SquashedGaussianActor:
+        """Seed ``i``'s actor as a plain :class:`SquashedGaussianActor` (a copy of its weights)."""
+        t = self._template
+        actor = SquashedGaussianActor(t.trunk[0].in_features, self.act_dim,
+                                      tuple(layer.weight.shape[2] for layer in self.trunk),
+                                      np.zeros(self.act_dim), np.ones(self.act_dim))
+        with torch.no_grad():
+            for dst, src in zip(_linears(actor.trunk), self.trunk):
+                dst.weight.copy_(src.weight[i].T)
+                dst.bias.copy_(src.bias[i, 0])
+            w, b = self.head.weight[i], self.head.bias[i, 0]
+            actor.mu.weight.copy_(w[:, : self.act_dim].T)
+            actor.mu.bias.copy_(b[: self.act_dim])
+            actor.log_std.weight.copy_(w[:, self.act_dim:].T)
+            actor.log_std.bias.copy_(b[self.act_dim:])
+            actor.action_scale.copy_(self.action_scale)
+            actor.action_bias.copy_(self.action_bias)
+        return actor.eval()
+
+
+class StackedTwinQ(nn.Module):
+    """S twin-Q ensembles (2 critics per seed) as one (2S)-member ensemble: -> (S, 2, B)."""
+
+    def __init__(self, twins: Sequence[nn.Module]) -> None:
+        super().__init__()
+        self.S = len(twins)
+        per_layer = list(zip(*(t.layers for t in twins)))
+        self.layers = nn.ModuleList(
+            StackedLinear(torch.cat([m.weight.detach() for m in ms]), torch.cat([m.bias.detach() for m in ms]))
+            for ms in per_layer)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat((obs, act), dim=-1)  # (S, B, d)
+        S, B, d = x.shape
+        x = x.unsqueeze(1).expand(S, 2, B, d).reshape(S * 2, B, d)
+        for layer in self.layers[:-1]:
+            x = layer(x).relu_()
+        return self.layers[-1](x).view(S, 2, B)
+
+
+class BatchedSACLearner:
+    """The seeds' networks, optimisers and one gradient step for all of them (the order of
+    :class:`~safectrl.rl.sac.SACLearner`)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+                 seeds: Sequence[int]) -> None:
+        self.cfg, self.S = cfg, len(seeds)
+        singles = []
+        for s in seeds:  # each seed's initial weights exactly as its one-seed run draws them
+            torch.manual_seed(s)
+            singles.append(SACLearner(obs_dim, act_dim, low, high, cfg))
+        self.actor = StackedActor([m.actor for m in singles])
+        self.qf = StackedTwinQ([m.qf for m in singles])
+        self.qf_target = StackedTwinQ([m.qf for m in singles]).requires_grad_(False)
+        self.log_alpha = torch.full((self.S, 1), math.log(cfg.alpha_init), requires_grad=cfg.autotune_alpha)
+        self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
+        adam = dict(lr=cfg.learning_rate, fused=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
+        self.q_opt = torch.optim.Adam(self.qf.parameters(), **adam)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], **adam)
+        self._q_params = list(self.qf.parameters())
+        self._q_target_params = list(self.qf_target.parameters())
+        self.generators = [torch.Generator().manual_seed(int(np.random.SeedSequence([s, 0x70C4]).generate_state(1)[0]))
+                           for s in seeds]
+        self.last: dict[str, torch.Tensor] = {}
+
+    def noise(self, batch: int) -> torch.Tensor:
+        """Standard normal noise (S, batch, act_dim), each seed from its own generator."""
+        a = self.actor.act_dim
+        return torch.stack([torch.randn(batch, a, generator=g) for g in self.generators])
+
+    def alphas(self) -> np.ndarray:
+        return self.log_alpha.detach().exp().numpy()[:, 0].astype(float)
+
+    def update(self, rows: torch.Tensor, dims: tuple[int, int]) -> None:
+        """One gradient step of every seed on ``rows`` (S, B, width): each seed's minibatch."""
+        cfg = self.cfg
+        o, a = dims
+        obs, act = rows[..., :o], rows[..., o:o + a]
+        rew, nxt = rows[..., o + a], rows[..., o + a + 2:2 * o + a + 2]
+        term = rows[..., 2 * o + a + 2]
+        B = rows.shape[1]
+        pi, log_prob = self.actor.sample(obs, self.noise(B))
+        alpha = self.log_alpha.detach().exp()  # (S, 1)
+        if cfg.autotune_alpha:
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(1).sum()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            self.last["alpha_loss"] = alpha_loss.detach() / self.S
+
+        with torch.no_grad():
+            next_a, next_log_prob = self.actor.sample(nxt, self.noise(B))
+            next_q = self.qf_target(nxt, next_a).min(1).values - alpha * next_log_prob
+            y = rew + cfg.gamma * (1.0 - term) * next_q  # bootstraps on truncation, not termination
+        q = self.qf(obs, act)
+        qf_loss = 0.5 * (q - y.unsqueeze(1)).square().mean(2).sum()
+        self.q_opt.zero_grad(set_to_none=True)
+        qf_loss.backward()
+        self.q_opt.step()
+
+        for p in self._q_params:
+            p.requires_grad_(False)
+        q_pi = self.qf(obs, pi).min(1).values
+        for p in self._q_params:
+            p.requires_grad_(True)
+        actor_loss = (alpha * log_prob - q_pi).mean(1).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        polyak_update(self._q_params, self._q_target_params, cfg.tau)
+        self.last.update(qf_loss=qf_loss.detach() / self.S, actor_loss=actor_loss.detach() / self.S,
+                         log_prob=log_prob.detach())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"actor": self.actor.state_dict(), "qf": self.qf.state_dict(), "qf_target": self.qf_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(), "actor_opt": self.actor_opt.state_dict(),
+                "q_opt": self.q_opt.state_dict(), "alpha_opt": self.alpha_opt.state_dict(),
+                "generators": [g.get_state() for g in self.generators]}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.actor.load_state_dict(s["actor"])
+        self.qf.load_state_dict(s["qf"])
+        self.qf_target.load_state_dict(s["qf_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(s["log_alpha"])
+        self.actor_opt.load_state_dict(s["actor_opt"])
+        self.q_opt.load_state_dict(s["q_opt"])
+        self.alpha_opt.load_state_dict(s["alpha_opt"])
+        for g, state in zip(self.generators, s["generators"]):
+            g.set_state(state)
+
+
+def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int], *,
+                  action_filters: Sequence[ActionFilter | None] | None = None,
+                  callback: BatchCallback | None = None, progress: bool = False) -> list[TrainResult]:
+    """Train SAC for every seed in ``seeds`` at once, seed ``seeds[i]`` on ``env_fns[i]()``, each
+    for ``cfg.total_steps`` steps (``cfg.seed`` is not used). Returns one
+    :class:`~safectrl.rl.common.TrainResult` per seed, in order; each one's ``wall_time`` is the
+    whole batch's. ``cfg.checkpoint_path`` holds the whole batch (resumed when it exists)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or len(env_fns) != len(seeds):
+        raise ConfigError(f"train_batched: need one environment per seed and distinct seeds; got {len(env_fns)} "
+                          f"environments for seeds {seeds}")
+    filters = list(action_filters) if action_filters is not None else [None] * len(seeds)
+    t0 = time.perf_counter()
+    set_torch_threads(cfg.torch_threads)
+    envs = [fn() for fn in env_fns]
+    rngs = []
+    for s, env in zip(seeds, envs):  # as seed_everything does for a one-seed run
+        env.action_space.seed(s)
+        env.observation_space.seed(s)
+        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
+    low, high = action_bounds(envs[0].action_space)
+    obs_dim, act_dim = flat_obs_dim(envs[0].observation_space), len(low)
+    scale, bias = (high - low) / 2.0, (high + low) / 2.0
+    learner = BatchedSACLearner(obs_dim, act_dim, low, high, cfg, seeds)
+    buffers = [ReplayBuffer(min(cfg.buffer_size, cfg.total_steps), obs_dim, act_dim) for _ in seeds]
+    S = len(seeds)
+    step, wall_offset = 0, 0.0
+    records: list[list[dict[str, Any]]] = [[] for _ in seeds]
+    updates: list[dict[str, Any]] = []
+    episodes = [0] * S
+    if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
+        _, state = load_checkpoint(cfg.checkpoint_path, "sac-batched", cfg)
+        if list(state["seeds"]) != seeds:
+            raise ConfigError(f"{cfg.checkpoint_path} holds seeds {list(state['seeds'])}, not {seeds}: "
+                              "remove it or give another checkpoint_path")
+        learner.load_state_dict(state["learner"])
+        for b, bs in zip(buffers, state["buffers"]):
+            b.load_state_dict(bs)
+        for r, rs in zip(rngs, state["rng"]):
+            restore_rng_states(rs, r)
+        step, wall_offset, episodes = int(state["step"]), float(state["wall_time"]), list(state["episodes"])
+        records, updates = [list(r) for r in state["records"]], list(state["updates"])
+    trackers = [EpisodeTracker(t0, episodes[i], wall_offset) for i in range(S)]
+
+    def checkpoint() -> None:
+        if cfg.checkpoint_path:
+            save_checkpoint(cfg.checkpoint_path, "sac-batched", cfg, {
+                "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
+                "rng": [rng_states(r) for r in rngs], "step": step, "episodes": [t.episode for t in trackers],
+                "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0})
+
+    bar = progress_bar(progress, cfg.total_steps, step, f"sac x{S}")
+    next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
+    obs = np.stack([env.reset(seed=episode_seed(s, t.episode))[0] for env, s, t in zip(envs, seeds, trackers)])
+    while step < cfg.total_steps:
+        if step < cfg.learning_starts:
+            a_all = np.stack([r.uniform(-1.0, 1.0, act_dim) for r in rngs])
+        else:
+            with torch.no_grad():
+                a_all = learner.actor.sample(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1),
+                                             learner.noise(1))[0][:, 0].numpy().astype(np.float64)
+        ended = False
+        for i in range(S):
+            a = a_all[i]
+            action = bias + scale * a
+            if filters[i] is not None:
+                action, intervened = apply_filter(filters[i], obs[i], action, low, high)
+                a = (action - bias) / scale
+            else:
+                intervened = False
+            next_obs, reward, terminated, truncated, info = envs[i].step(action)
+            cost = trackers[i].step(reward, info, intervened)
+            buffers[i].add(obs[i], a, float(reward) - cfg.cost_penalty * cost, cost, next_obs, terminated, truncated)
+            obs[i] = next_obs
+            if terminated or truncated:
+                record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], seed=seeds[i])
+                records[i].append(record)
+                ended = True
+                if callback is not None:
+                    callback(i, record)
+                obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
+        step += 1
+        if step >= cfg.learning_starts and step % cfg.train_freq == 0:
+            for _ in range(cfg.gradient_steps):
+                # each seed's minibatch indices from its own stream, as ReplayBuffer.sample draws them
+                rows = torch.from_numpy(np.stack([b._data[r.integers(0, len(b), size=cfg.batch_size)]
+                                                  for r, b in zip(rngs, buffers)]))
+                learner.update(rows, (obs_dim, act_dim))
+            if step % cfg.log_every == 0:
+                updates.append({"step": step, "alpha": learner.alphas().tolist(),
+                                **{k: float(v) for k, v in learner.last.items() if k != "log_prob"}})
+        if bar is not None and step % 500 == 0:
+            bar.update(step - bar.n)
+        if ended and next_checkpoint is not None and step >= next_checkpoint:
+            checkpoint()
+            next_checkpoint = step + cfg.checkpoint_every
+    checkpoint()
+    if bar is not None:
+        bar.update(step - bar.n)
+        bar.close()
+    for env in envs:
+        env.close()
+    wall = wall_offset + time.perf_counter() - t0
+    out = []
+    for i in range(S):
+        actor = learner.actor.member(i)
+        out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step,
+                               updates=[{**u, "alpha": u["alpha"][i]} for u in updates], replay_buffer=buffers[i],
+                               modules={"actor": actor}))
+    return out
+
+
+__all__ = ["BatchedSACLearner", "StackedActor", "StackedTwinQ", "train_batched"]

@@ -1,0 +1,122 @@
+"""Seed-batched SAC against one seed at a time: the stacked networks compute what each seed's own
+networks compute, the seeds' random streams are their own, and on Pendulum-v1 the batched
+learner's final returns fall within the one-seed runs' spread."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+from safectrl.rl.batched_sac import BatchedSACLearner, StackedActor, StackedTwinQ, train_batched
+from safectrl.rl.sac import SACConfig, SACLearner, train
+
+
+def _pendulum() -> gymnasium.Env:
+    return gymnasium.make("Pendulum-v1")
+
+
+def test_stacked_networks_compute_each_seeds_own_networks() -> None:
+    singles = []
+    for s in (3, 4, 5):
+        torch.manual_seed(s)
+        singles.append(SACLearner(3, 1, np.array([-2.0]), np.array([2.0]), SACConfig(hidden_sizes=(16, 8))))
+    actor, qf = StackedActor([m.actor for m in singles]), StackedTwinQ([m.qf for m in singles])
+    obs, act = torch.randn(3, 7, 3), torch.rand(3, 7, 1) * 2 - 1
+    mu, log_std = actor(obs)
+    q = qf(obs, act)
+    for i, m in enumerate(singles):
+        mu_i, log_std_i = m.actor(obs[i])
+        torch.testing.assert_close(mu[i], mu_i, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(log_std[i], log_std_i, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(q[i], m.qf(obs[i], act[i]), rtol=1e-5, atol=1e-6)
+        member = actor.member(i)
+        torch.testing.assert_close(member(obs[i])[0], mu_i, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(member.act(obs[i].numpy()), m.actor.act(obs[i].numpy()), rtol=1e-5, atol=1e-6)
+
+
+def test_one_batched_step_is_each_seeds_own_gradient_step() -> None:
+    """With the same minibatch and the same policy noise, a batched update moves each seed's
+    weights as that seed's own SACLearner update does (the loss is a sum over seeds)."""
+    cfg = SACConfig(hidden_sizes=(16, 16))
+    low, high = np.array([-2.0]), np.array([2.0])
+    learner = BatchedSACLearner(3, 1, low, high, cfg, seeds=[0, 1])
+    singles = []
+    for s in (0, 1):
+        torch.manual_seed(s)
+        singles.append(SACLearner(3, 1, low, high, cfg))
+    width = 2 * 3 + 1 + 4
+    rows = torch.randn(2, 32, width)
+    rows[..., 3] = rows[..., 3].clamp(-1, 1)
+    rows[..., -2:] = 0.0
+    noise = [learner.noise(32), learner.noise(32)]
+    calls = iter(noise)
+    learner.noise = lambda batch: next(calls)  # the same noise for the single learners below
+    learner.update(rows, (3, 1))
+    from safectrl.rl.buffers import ReplayBatch
+
+    for i, m in enumerate(singles):
+        draws = iter([noise[0][i], noise[1][i]])
+        orig = torch.randn_like
+        torch.randn_like = lambda t, **k: next(draws)  # type: ignore[assignment]
+        try:
+            r = rows[i]
+            m.update(ReplayBatch(r[:, :3], r[:, 3:4], r[:, 4], r[:, 5], r[:, 6:9], r[:, 9], r[:, 10]))
+        finally:
+            torch.randn_like = orig  # type: ignore[assignment]
+        member = learner.actor.member(i)
+        for a, b in zip(member.parameters(), m.actor.parameters()):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(learner.alphas()[i], m.alpha, rtol=1e-6)
+
+
+def test_same_seeds_same_numbers_and_warm_up_as_one_seed_runs() -> None:
+    cfg = SACConfig(total_steps=450, learning_starts=200, hidden_sizes=(16, 16), batch_size=32)
+    a = train_batched([_pendulum] * 2, cfg, seeds=[0, 7])
+    b = train_batched([_pendulum] * 2, cfg, seeds=[0, 7])
+    for x, y in zip(a, b):
+        assert [r["return"] for r in x.records] == [r["return"] for r in y.records]
+        for p, q in zip(x.policy.parameters(), y.policy.parameters()):
+            assert torch.equal(p, q)
+    # the first episode (200 warm-up steps, uniform actions from the seed's own stream) is the
+    # one-seed run's first episode exactly
+    single = train(_pendulum, dataclasses.replace(cfg, seed=7, total_steps=200))
+    assert a[1].records[0]["return"] == single.records[0]["return"]
+    assert a[0].records[0]["return"] != a[1].records[0]["return"]
+
+
+def test_bad_seed_lists_are_refused() -> None:
+    from safectrl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="distinct seeds"):
+        train_batched([_pendulum] * 2, SACConfig(total_steps=10), seeds=[1, 1])
+    with pytest.raises(ConfigError, match="one environment per seed"):
+        train_batched([_pendulum], SACConfig(total_steps=10), seeds=[1, 2])
+
+
+def test_checkpoint_resume_continues_the_batch(tmp_path) -> None:
+    cfg = SACConfig(total_steps=400, learning_starts=100, hidden_sizes=(16, 16), batch_size=32)
+    whole = train_batched([_pendulum] * 2, cfg, seeds=[0, 1])
+    path = str(tmp_path / "batch.pt")
+    train_batched([_pendulum] * 2, dataclasses.replace(cfg, total_steps=200, checkpoint_path=path), seeds=[0, 1])
+    resumed = train_batched([_pendulum] * 2, dataclasses.replace(cfg, checkpoint_path=path), seeds=[0, 1])
+    for x, y in zip(whole, resumed):
+        assert [r["return"] for r in x.records] == [r["return"] for r in y.records]
+
+
+@pytest.mark.slow
+def test_batched_and_one_at_a_time_learn_pendulum_alike() -> None:
+    """Final returns (mean of the last 3 episodes) of 3 seeds, batched and one at a time: each
+    side's mean lies within the other side's range widened by its spread."""
+    cfg = SACConfig(total_steps=6000, learning_starts=1000, hidden_sizes=(64, 64))
+    seeds = [0, 1, 2]
+    batched = [np.mean([r["return"] for r in res.records[-3:]]) for res in train_batched([_pendulum] * 3, cfg, seeds)]
+    single = [np.mean([r["return"] for r in train(_pendulum, dataclasses.replace(cfg, seed=s)).records[-3:]])
+              for s in seeds]
+    for side, other in ((batched, single), (single, batched)):
+        spread = max(np.std(other), 50.0)
+        assert min(other) - spread <= np.mean(side) <= max(other) + spread, (batched, single)
+    assert np.mean(batched) > -600 and np.mean(single) > -600, "both learn to swing up (random: about -1200)"
