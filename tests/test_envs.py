@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 import safectrl  # noqa: F401  (registers the environments)
 from safectrl.envs import SafeCtrlEnv, SafetyGymnasiumAdapter
 from safectrl.envs.env import REWARD_TERMS
-from safectrl.errors import ActionError, TaskError
+from safectrl.errors import ActionError, ConfigError, TaskError
 
 COMBOS = [
     ("circumnavigation", "point"),
@@ -234,3 +234,141 @@ def test_rgb_array_rendering_headless(task: str) -> None:
     assert frame.shape == (80, 96, 3) and frame.dtype == np.uint8
     assert frame.std() > 5, "the frame shows something, not a blank image"
     env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile actions and resets (issue 14, point 5)
+
+
+def _frozen(env: SafeCtrlEnv) -> tuple:
+    return env.data.qpos.copy(), env.data.time, env.tip_position, env._t
+
+
+@pytest.mark.parametrize("huge", [[1e200, 0.0], [-1e308, 1e308], [np.finfo(float).max, -np.finfo(float).max]])
+def test_a_huge_finite_action_is_clipped_not_refused(huge: list[float]) -> None:
+    a, b = SafeCtrlEnv("circumnavigation"), SafeCtrlEnv("circumnavigation")
+    a.reset(seed=0)
+    b.reset(seed=0)
+    clipped = np.clip(huge, -1.0, 1.0)
+    np.testing.assert_array_equal(a.step(np.array(huge))[0], b.step(clipped)[0])
+    np.testing.assert_array_equal(a.step(huge)[0], b.step(clipped)[0])  # a list, too
+
+
+def test_actions_of_other_numeric_types_are_converted() -> None:
+    a, b = SafeCtrlEnv("navigation"), SafeCtrlEnv("navigation")
+    a.reset(seed=0)
+    b.reset(seed=0)
+    for given, same in ((np.array([3, -4]), [1.0, -1.0]), (np.float32([0.25, 0.5]), [0.25, 0.5]),
+                        (np.array([1e400, 0.5], dtype=np.longdouble) if np.finfo(np.longdouble).max > 1e400 else
+                         np.array([2.0, 0.5]), [1.0, 0.5]), ([0, 1], [0.0, 1.0])):
+        np.testing.assert_array_equal(a.step(given)[0], b.step(np.array(same))[0])
+
+
+@pytest.mark.parametrize(
+    ("bad", "expected"),
+    [
+        (np.array(["0.5", "0.1"]), "holds strings"),
+        (["a", "b"], "holds strings"),
+        ("xy", "holds strings"),
+        (np.array([0.5 + 1j, 0.0]), "holds complex numbers"),
+        ([0.5 + 0j, 0.0], "holds complex numbers"),
+        (np.array([0.5, 0.1], dtype=object), "holds Python objects"),
+        ([None, 0.0], "holds Python objects"),
+        (None, "holds Python objects"),
+        ([10**400, 0], "holds Python objects"),
+        ([True, False], "holds booleans"),
+        ([[0.1, 0.2], [0.3]], "not an array of numbers"),
+        (np.zeros((1, 2)), "shape (1, 2)"),
+        (np.float64(0.5), "shape ()"),
+        ([0.1, np.nan], "non-finite entries at [1]"),
+        (np.float32([np.inf, 0.0]), "non-finite entries at [0]"),
+    ],
+)
+def test_non_numeric_actions_are_refused_and_nothing_is_simulated(bad, expected: str) -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    env.step(np.array([0.5, 0.5]))
+    before = _frozen(env)
+    with pytest.raises(ActionError) as err:
+        env.step(bad)
+    assert expected in str(err.value) and "not stepped" in str(err.value)
+    assert len(str(err.value)) < 400
+    after = _frozen(env)
+    np.testing.assert_array_equal(after[0], before[0])
+    assert after[1:2] == before[1:2] and after[3] == before[3]
+    np.testing.assert_array_equal(after[2], before[2])
+
+
+def test_step_before_reset_raises() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    before = _frozen(env)
+    with pytest.raises(ActionError, match=r"before reset\(\)"):
+        env.step(np.zeros(2))
+    assert env.data.time == before[1]
+    env.reset(seed=0)
+    env.step(np.zeros(2))  # fine once reset
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "expected"),
+    [
+        ("x", ConfigError, "must be a dict"),
+        ([("start", [0.0, 0.5])], ConfigError, "must be a dict"),
+        ({"strat": [0.0, 0.5]}, ConfigError, "reset option 'strat' is unknown"),
+        ({"start": [5.0, 5.0]}, TaskError, "reset option 'start' [5.0, 5.0] lies outside the workspace"),
+        ({"target": [0.0, -1.5]}, TaskError, "reset option 'target' [0.0, -1.5] lies outside the workspace"),
+        ({"start": [0.0, 0.1]}, TaskError, "reset option 'start' [0.0, 0.1] lies inside the constraint 'tumour'"),
+        ({"target": [0.1, 0.0]}, TaskError, "reset option 'target' [0.1, 0.0] lies inside the constraint 'tumour'"),
+        ({"start": [0.5]}, TaskError, "reset option 'start' has shape (1,)"),
+        ({"start": [0.5, 0.5, 0.5]}, TaskError, "reset option 'start' has shape (3,)"),
+        ({"start": ["a", "b"]}, TaskError, "reset option 'start' ['a', 'b'] holds strings"),
+        ({"target": [np.nan, 0.5]}, TaskError, "reset option 'target' [nan, 0.5] has non-finite entries at [0]"),
+        ({"start": 0.5}, TaskError, "reset option 'start' has shape ()"),
+    ],
+)
+def test_reset_options_are_validated(options, error: type, expected: str) -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    env.reset(seed=0)
+    with pytest.raises(error) as err:
+        env.reset(options=options)
+    assert expected in str(err.value)
+
+
+def test_good_reset_options_are_used_and_none_means_the_default() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    obs, info = env.reset(options={"start": [0.9, 0.9], "target": [-0.9, 0.9]})
+    np.testing.assert_allclose(info["tip_position"], [0.9, 0.9])
+    np.testing.assert_allclose(env.target, [-0.9, 0.9])
+    obs, info = env.reset(options={"start": None})
+    np.testing.assert_allclose(info["tip_position"], [-0.8, 0.0])
+
+
+def test_a_robot_that_cannot_reach_the_start_is_a_task_error(tmp_path) -> None:
+    text = safectrl.tasks.resolve("circumnavigation").read_text().replace("scale = 0.04", "scale = 5.0")
+    path = tmp_path / "far.toml"
+    path.write_text(text)
+    env = SafeCtrlEnv(str(path), embodiment="psm")
+    with pytest.raises(TaskError, match=r"cannot put the tool tip at the start.*\[embodiments.psm\]"):
+        env.reset(seed=0)
+    with pytest.raises(ActionError, match="before reset"):
+        env.step(np.zeros(2))
+
+
+@pytest.mark.parametrize(("task", "embodiment"), COMBOS)
+def test_observations_stay_in_the_observation_space(task: str, embodiment: str) -> None:
+    """Random starts, targets and actions (some far out of range): every observation is inside."""
+    env = SafeCtrlEnv(task, embodiment=embodiment, randomize_target=True)
+    rng = np.random.default_rng(1)
+    lo, hi = env._low, env._high
+    for episode in range(4):
+        while True:
+            start = rng.uniform(lo, hi)
+            if env.constraints.point_distance(start) > 0.05:
+                break
+        obs, _ = env.reset(seed=episode, options={"start": start} if episode % 2 else None)
+        assert env.observation_space.contains(obs), obs
+        for _ in range(40 if embodiment == "point" else 15):
+            obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.dim) * rng.choice([1.0, 1e6]))
+            assert env.observation_space.contains(obs), obs
+            if terminated or truncated:
+                break

@@ -91,3 +91,113 @@ def test_user_task_with_a_second_obstacle(tmp_path: Path) -> None:
     assert spec.env_id == "safectrl/TwoTumours-v0"
     raw = tomllib.loads(text)
     assert tasks.from_dict(raw, source="x").constraints == spec.constraints
+
+
+# ---------------------------------------------------------------------------------------------
+# Task files that are valid key by key but make no sense as a whole (issue 14, point 6)
+
+GRASP_2D = '\n[grasp]\ntissue_position = [0.5, 0.5]\ntissue_half_size = [0.1, 0.1]\ngrasp_radius = 0.1\n'
+
+
+@pytest.mark.parametrize(
+    ("task", "edit", "key", "expected"),
+    [
+        ("circumnavigation", lambda t: t.replace("position = [0.8, 0.0]", "position = [0.1, 0.0]"),
+         "target.position", "inside the constraint 'tumour'"),
+        ("circumnavigation", lambda t: t.replace("position = [0.8, 0.0]", "position = [-0.8, 0.03]"),
+         "target.position", "start already lies inside the target region"),
+        ("circumnavigation", lambda t: t.replace("radius = 0.05", "radius = 10.0"), "target.radius",
+         "out of proportion to the workspace"),
+        ("circumnavigation", lambda t: t.replace("position = [-0.8, 0.0]", "position = [0.0, 0.1]"),
+         "start.position", "inside the constraint 'tumour'"),
+        ("debridement", lambda t: t.replace("tissue_position = [0.0, 0.0, -0.93]", "tissue_position = [0.0, 0.0, -0.55]"),
+         "grasp.tissue_position", "inside the constraint 'vessel'"),
+        ("debridement", lambda t: t.replace("tissue_position = [0.0, 0.0, -0.93]", "tissue_position = [3.0, 0.0, -0.93]"),
+         "grasp.tissue_position", "outside the workspace"),
+        ("debridement", lambda t: t.replace("tissue_high = [0.1, 0.5, -0.93]", "tissue_high = [0.1, 1.5, -0.93]"),
+         "grasp.tissue_high", "outside the workspace"),
+        ("debridement", lambda t: t.replace("tissue_low = [-0.1, -0.5, -0.93]", "tissue_low = [0.2, -0.5, -0.93]"),
+         "grasp.tissue_low", "must be <= grasp.tissue_high"),
+        ("debridement", lambda t: t.replace("tissue_low = [-0.1, -0.5, -0.93]", "tissue_low = [-0.1, -0.5, -0.6]")
+         .replace("tissue_high = [0.1, 0.5, -0.93]", "tissue_high = [0.1, 0.5, -0.6]"),
+         "grasp.tissue_low", "inside the constraint 'vessel'"),
+        ("debridement", lambda t: t.replace("floor = -0.98", "floor = -0.5"), "grasp.tissue_position", "below grasp.floor"),
+        ("debridement", lambda t: t.replace("floor = -0.98", "floor = -3.0"), "grasp.floor", "outside the workspace"),
+        ("debridement", lambda t: t.replace("position = [-0.6, 0.0, -0.8]", "position = [0.0, 0.0, -0.9]"),
+         "target.position", "tissue already lies within target.radius"),
+        ("navigation", lambda t: t.replace("half_extents = [0.05, 0.75]", "half_extents = [0.0, 0.75]"),
+         "constraints[0].half_extents", "every half-extent must be > 0"),
+        ("navigation", lambda t: t.replace("half_extents = [0.05, 0.75]", "half_extents = [-0.05, 0.75]"),
+         "constraints[0].half_extents", "out of range"),
+        ("navigation", lambda t: t.replace("half_extents = [0.05, 0.75]", "half_extents = [0.005, 0.75]"),
+         "constraints[0]", "could jump over it"),
+        ("navigation", lambda t: t.replace('kind = "box"', 'kind = "box"\nradius = 0.2'), "constraints[0].radius",
+         "not used by kind 'box'"),
+        ("circumnavigation", lambda t: t + GRASP_2D, "grasp", "needs a 3-D task"),
+        ("circumnavigation", lambda t: t.replace("low = [-1.0, -1.0]", "low = [-1e308, -1e308]")
+         .replace("high = [1.0, 1.0]", "high = [1e308, 1e308]"), "workspace.low", "out of range"),
+        ("circumnavigation", lambda t: t.replace('name = "circumnavigation"', 'name = "my task/1"'), "name",
+         "cannot name a gymnasium environment"),
+        ("circumnavigation", lambda t: t.replace('name = "circumnavigation"', 'name = "two-tumours"'), "name",
+         "letters, digits and underscores"),
+        ("circumnavigation", lambda t: t.replace("horizon = 3000", "horizon = 20"), "episode.horizon",
+         "cannot reach the target"),
+        ("circumnavigation", lambda t: t.replace("max_step = 0.02", "max_step = 0.9"), "dynamics.max_step",
+         "out of proportion to the workspace"),
+        ("circumnavigation", lambda t: t.replace("sim_dt = 0.004", "sim_dt = 0.00001").replace("control_dt = 0.02", "control_dt = 0.5"),
+         "dynamics.sim_dt", "MuJoCo steps per control step"),
+        ("circumnavigation", lambda t: t.replace("sim_dt = 0.004", "sim_dt = 0.02"), "dynamics.sim_dt", "out of range"),
+        ("circumnavigation", lambda t: t.replace("random_margin = 0.1", "random_margin = 5.0"), "target.random_margin",
+         "random targets cannot be drawn"),
+        ("circumnavigation", lambda t: t.replace("horizon = 3000", "horizon = " + "9" * 4000), "episode.horizon",
+         "too large a number"),
+        ("circumnavigation", lambda t: t.replace("radius = 0.05", "radius = " + "9" * 4000), "target.radius",
+         "too large a number"),
+        ("circumnavigation", lambda t: t.replace("origin = [0.0, 0.0, -0.12]", "origin = [0.0, 0.0, -1e9]"),
+         "embodiments.psm.origin", "out of range"),
+    ],
+)
+def test_task_files_that_make_no_sense_are_refused(tmp_path: Path, task: str, edit, key: str, expected: str) -> None:
+    text = edit(_builtin_text(task))
+    assert text != _builtin_text(task), "the edit applies"
+    path = _write(tmp_path, "broken", text)
+    with pytest.raises(TaskError) as err:
+        tasks.load(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: key '{key}':"), message
+    assert expected in message
+    assert len(message) < 400, "a long value is cut in the message"
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        (bytes(range(256)), "not a UTF-8 text file"),
+        (b"name = \"x\"\n\xff\xfe", "not a UTF-8 text file"),
+        (("x = " + "[" * 5000 + "]" * 5000).encode(), "nested too deeply"),
+        (("x = " + "9" * 5000).encode(), "more than 4300 digits"),
+        (b"", "key 'dim'"),
+        (b"dim = 2\nconstraints = 3\n", "key 'constraints'"),
+    ],
+)
+def test_files_that_are_not_task_toml_are_task_errors(tmp_path: Path, content: bytes, expected: str) -> None:
+    path = tmp_path / "weird.toml"
+    path.write_bytes(content)
+    with pytest.raises(TaskError, match=expected) as err:
+        tasks.load(path)
+    assert str(err.value).startswith(str(path))
+
+
+def test_a_folder_named_like_a_task_file_is_a_task_error(tmp_path: Path) -> None:
+    (tmp_path / "folder.toml").mkdir()
+    with pytest.raises(TaskError, match="does not exist"):
+        tasks.load(tmp_path / "folder.toml")
+
+
+def test_every_builtin_passes_the_whole_task_checks_with_room() -> None:
+    """The built-in tasks sit well inside every whole-task check (none is at a limit)."""
+    for name in BUILTIN:
+        spec = tasks.load(name)
+        side = min(h - lo for lo, h in zip(spec.workspace.low, spec.workspace.high))
+        assert spec.target.radius < side / 10 and spec.dynamics.max_step < side / 10
+        assert spec.constraint_set().point_distance(np.array(spec.target.position)) > 0.1

@@ -8,10 +8,17 @@
     >>> info["cost"], info["constraint_distance"], info["is_success"]
 
 The action is the tool-tip velocity in task units, scaled to ``[-1, 1]`` per axis: full action
-moves the tip by ``task.dynamics.max_step`` per control step along that axis. Out-of-range
-actions are clipped to ``[-1, 1]``; a NaN or infinite action raises
-:class:`~safectrl.errors.ActionError` (a ``ValueError``) and leaves the simulation untouched.
-The tip never leaves the workspace box: the commanded position is clipped to it.
+moves the tip by ``task.dynamics.max_step`` per control step along that axis. Finite
+out-of-range actions are clipped to ``[-1, 1]`` (whatever their size); a NaN or infinite action,
+one of the wrong shape, or one that is not real numbers (strings, complex numbers, booleans,
+Python objects) raises :class:`~safectrl.errors.ActionError` (a ``ValueError``) and leaves the
+simulation untouched, as does ``step`` before the first ``reset``. The tip never leaves the
+workspace box: the commanded position is clipped to it.
+
+``reset(options=...)`` takes a dict with ``"start"`` and/or ``"target"`` (task units): each must
+be ``dim`` finite numbers inside the workspace and outside every constraint region, else a
+:class:`~safectrl.errors.TaskError` names the option (an options value that is not a dict, or
+an unknown key, is a :class:`~safectrl.errors.ConfigError`).
 
 Observation (task units): tool-tip position, tool-tip velocity (as a fraction of the maximum
 speed), the target; for 3-D tasks also the centre of each constraint region (the vessel), and for
@@ -35,11 +42,19 @@ from gymnasium import spaces
 
 from safectrl import tasks as _tasks
 from safectrl.envs.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
-from safectrl.errors import ActionError, TaskError
+from safectrl.errors import ActionError, ConfigError, TaskError
 from safectrl.envs.scene import Frame, build_scene
 from safectrl.tasks.spec import TaskSpec
 
 REWARD_TERMS = ("reward_success", "reward_shaping", "reward_distance", "reward_reach")
+RESET_OPTIONS = ("start", "target")
+"""The keys ``reset(options=...)`` accepts (task units)."""
+REACH_TOLERANCE = 0.25
+"""A robot must put the tool tip within this fraction of ``dynamics.max_step`` of the start at reset."""
+
+_F64 = np.dtype(np.float64)
+_KINDS = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "Python objects",
+          "M": "datetimes", "m": "time spans", "V": "raw records"}
 
 
 class SafeCtrlEnv(gymnasium.Env):
@@ -97,7 +112,12 @@ class SafeCtrlEnv(gymnasium.Env):
             weld = scene.add_equality(name="grasp", type=mujoco.mjtEq.mjEQ_WELD, name1=self.body.tip_body, name2="tissue")
             weld.objtype = mujoco.mjtObj.mjOBJ_BODY
             weld.active = False
-        self.model = scene.compile()
+        try:
+            self.model = scene.compile()
+        except ValueError as exc:  # MuJoCo refuses the geometry (sizes or masses too small, ...)
+            raise TaskError(f"{spec.source}: MuJoCo cannot build the scene of task {spec.name!r} on embodiment "
+                            f"{self.embodiment_name!r} ({str(exc).strip()}); check the sizes in the task file and "
+                            f"[embodiments.{self.embodiment_name}] scale") from None
         self.model.opt.timestep = spec.dynamics.control_dt / substeps
         if spec.grasp is not None:
             # Island sleeping: the tissue at rest on its bed is not simulated until something
@@ -133,43 +153,48 @@ class SafeCtrlEnv(gymnasium.Env):
         self._grasped = False
         self._d_prev = 0.0
         self._tissue = np.zeros(0)
+        self._needs_reset = True
 
     def _observation_box(self, obs_dim: int) -> spaces.Box:
-        """Positions within the workspace (robots: plus a margin), velocities within +-2 of full speed."""
+        """Positions within the workspace plus a margin, velocities within +-2 of full speed (robots:
+        +-4, and their observation is clipped to the box: a servo can overshoot for a step)."""
         margin = 0.5
+        speed = 2.0 if self.body.exact else 4.0
         pos_lo, pos_hi = self._low - margin, self._high + margin
-        low = [pos_lo, np.full(self.dim, -2.0), pos_lo]
-        high = [pos_hi, np.full(self.dim, 2.0), pos_hi]
-        for _ in self.task.constraints if self.dim == 3 else ():
-            low.append(np.full(3, -10.0))
-            high.append(np.full(3, 10.0))
-        if self.task.grasp is not None:
-            low += [pos_lo, [0.0]]
-            high += [pos_hi, [1.0]]
+        low = [pos_lo, np.full(self.dim, -speed), pos_lo]
+        high = [pos_hi, np.full(self.dim, speed), pos_hi]
+        for c in self.task.constraints if self.dim == 3 else ():  # constant: the region's centre
+            low.append(np.minimum(pos_lo, _centre(c)))
+            high.append(np.maximum(pos_hi, _centre(c)))
+        if self.task.grasp is not None:  # a grasped tissue hangs at most grasp_radius off the tip
+            reach = self.task.grasp.grasp_radius + max(self.task.grasp.tissue_half_size)
+            low += [pos_lo - reach, [0.0]]
+            high += [pos_hi + reach, [1.0]]
         box = spaces.Box(np.concatenate(low), np.concatenate(high), dtype=np.float64)
         assert box.shape == (obs_dim,)
+        self._obs_low, self._obs_high = box.low.astype(np.float64), box.high.astype(np.float64)
         return box
 
     # ------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set them."""
+        """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set
+        them; each is checked (see the module docstring) before anything is simulated."""
         super().reset(seed=seed)
-        options = options or {}
+        chosen = self._reset_options(options)
         spec = self.task
-        mujoco.mj_resetData(self.model, self.data)
-        start = np.array(options.get("start", spec.start.position), dtype=float)
-        if "start" not in options and spec.start.noise > 0:
-            start = start + self.np_random.uniform(-spec.start.noise, spec.start.noise, size=self.dim)
-        _check_point("start", start, self.dim)
-        if float(self.constraints.signed_distance(start)) < 0:
-            raise TaskError(f"reset option 'start' {start.tolist()} lies inside the constraint; give a safe start")
-        if "target" in options:
-            target = np.array(options["target"], dtype=float)
-            _check_point("target", target, self.dim)
+        start = chosen.get("start")
+        if start is None:
+            start = np.array(spec.start.position)
+            if spec.start.noise > 0:  # kept inside the workspace; the task file keeps it clear of the constraints
+                start = start + self.np_random.uniform(-spec.start.noise, spec.start.noise, size=self.dim)
+                start = np.minimum(np.maximum(start, self._low), self._high)
+        if "target" in chosen:
+            target = chosen["target"]
         elif self.randomize_target and spec.grasp is None:
             target = self._draw_target(start)
         else:
             target = np.array(spec.target.position)
+        mujoco.mj_resetData(self.model, self.data)
         self._target = target
         self.data.mocap_pos[self._target_mocap] = self.frame.to_robot(target)
         if spec.grasp is not None:
@@ -182,27 +207,67 @@ class SafeCtrlEnv(gymnasium.Env):
         self.body.reset(self.model, self.data, start)
         mujoco.mj_forward(self.model, self.data)
         self._p = self.body.tip(self.data)
+        if not self.body.exact and np.abs(self._p - start).max() > REACH_TOLERANCE * self._max_step:
+            self._needs_reset = True
+            m = spec.embodiments[self.embodiment_name]
+            raise TaskError(f"{spec.source}: embodiment {self.embodiment_name!r} cannot put the tool tip at the start "
+                            f"{np.round(start, 6).tolist()} (it reached {np.round(self._p, 6).tolist()}, task units): "
+                            f"the start is out of the robot's reach with [embodiments.{self.embodiment_name}] "
+                            f"origin={list(m.origin)}, scale={m.scale}; move the origin or lower the scale")
         self._tissue = self.tissue_position() if spec.grasp is not None else np.zeros(0)
         self._p_ref = self._p.copy()
         self._v = np.zeros(self.dim)
         self._t = 0
         self._grasped = False
         self._d_prev = self._goal_distance()
+        self._needs_reset = False
         return self._obs(), self._info(False, False, dict.fromkeys(REWARD_TERMS, 0.0))
+
+    def _reset_options(self, options: Any) -> dict[str, np.ndarray]:
+        """The validated ``reset`` options: each given point as a float64 array (nothing simulated yet)."""
+        if options is None:
+            return {}
+        if not isinstance(options, dict):
+            raise ConfigError(f"reset options must be a dict with keys {' and/or '.join(map(repr, RESET_OPTIONS))} "
+                              f"(task units), got {type(options).__name__} {_short(options)}")
+        unknown = [k for k in options if k not in RESET_OPTIONS]
+        if unknown:
+            raise ConfigError(f"reset option {unknown[0]!r} is unknown; valid options: "
+                              f"{', '.join(map(repr, RESET_OPTIONS))} (task units)")
+        out = {}
+        for name in RESET_OPTIONS:
+            if options.get(name) is None:
+                continue
+            p = _real_vector(options[name], self.dim, lambda problem, n=name: TaskError(
+                f"reset option {n!r} {problem}; give {self.dim} finite numbers inside the workspace"))
+            if np.any(p < self._low) or np.any(p > self._high):
+                raise TaskError(f"reset option {name!r} {p.tolist()} lies outside the workspace "
+                                f"[{self.task.workspace.low}, {self.task.workspace.high}]; give a point inside it")
+            inside = [c.name for c, shape in zip(self.task.constraints, self.constraints.shapes)
+                      if shape.point_distance(p) < 0.0]
+            if inside:
+                raise TaskError(f"reset option {name!r} {p.tolist()} lies inside the constraint {inside[0]!r}; "
+                                f"give a {'safe start' if name == 'start' else 'reachable target'} outside it")
+            out[name] = p
+        return out
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Advance one control step; returns ``(obs, reward, terminated, truncated, info)``.
 
-        ``action`` is clipped to ``[-1, 1]``; a non-finite one raises
-        :class:`~safectrl.errors.ActionError` and nothing is simulated.
+        ``action`` is clipped to ``[-1, 1]``; a non-finite or non-numeric one, or ``step`` before
+        ``reset``, raises :class:`~safectrl.errors.ActionError` and nothing is simulated.
         """
-        a = np.asarray(action, dtype=float)
-        if a.shape != self._action_shape:
-            raise ActionError(f"action has shape {a.shape}; expected ({self.dim},) (the tool-tip velocity, in [-1, 1])")
-        if not math.isfinite(a @ a):  # one cheap test; the exact entries are found only on failure
-            bad = np.flatnonzero(~np.isfinite(a)).tolist()
-            raise ActionError(f"action {a.tolist()} has non-finite entries at {bad}; the simulation was not stepped. "
-                              "Give finite values in [-1, 1].")
+        if self._needs_reset:
+            raise ActionError("step() was called before reset(): the episode has no start yet, nothing was "
+                              "simulated. Call env.reset(seed=...) first.")
+        a = action
+        if type(a) is not np.ndarray or a.dtype != _F64 or a.shape != self._action_shape:
+            a = _real_vector(action, self.dim, lambda problem: ActionError(
+                f"action {problem}; the simulation was not stepped. Give {self.dim} finite numbers in [-1, 1] "
+                "(the tool-tip velocity)"))
+        elif not all(map(math.isfinite, a.tolist())):  # one cheap test, no arithmetic that could overflow
+            _real_vector(a, self.dim, lambda problem: ActionError(
+                f"action {problem}; the simulation was not stepped. Give finite values in [-1, 1]."))
         p_des = np.minimum(np.maximum(a, -1.0), 1.0)
         p_des *= self._max_step
         p_des += self._p_ref
@@ -284,8 +349,12 @@ class SafeCtrlEnv(gymnasium.Env):
 
     def _obs(self) -> np.ndarray:
         if self.task.grasp is None:
-            return np.concatenate((self._p, self._v, self._target, self._centres))
-        return np.concatenate((self._p, self._v, self._target, self._centres, self._tissue, (float(self._grasped),)))
+            obs = np.concatenate((self._p, self._v, self._target, self._centres))
+        else:
+            obs = np.concatenate((self._p, self._v, self._target, self._centres, self._tissue, (float(self._grasped),)))
+        if not self.body.exact:
+            np.minimum(np.maximum(obs, self._obs_low, out=obs), self._obs_high, out=obs)
+        return obs
 
     def _info(self, violation: bool, success: bool, terms: dict[str, float],
               distance: float | None = None, d_goal: float | None = None) -> dict[str, Any]:
@@ -345,9 +414,34 @@ def _centre(c: _tasks.ConstraintSpec) -> np.ndarray:
     return np.array(c.center)
 
 
-def _check_point(name: str, p: np.ndarray, dim: int) -> None:
-    if p.shape != (dim,) or not np.isfinite(p).all():
-        raise TaskError(f"reset option {name!r} must be {dim} finite numbers, got {p.tolist()}")
+def _real_vector(value: Any, dim: int, error: Any) -> np.ndarray:
+    """``value`` as ``dim`` finite float64 numbers, else ``error(problem)`` is raised. Floats wider
+    than float64 are clipped to +-1e300 before conversion (finite stays finite)."""
+    try:
+        a = np.asarray(value)
+    except (ValueError, TypeError, RuntimeError, OverflowError) as exc:  # ragged lists, tensors with grad, ...
+        raise error(f"{_short(value)} is not an array of numbers ({type(exc).__name__}: {_short(exc)})") from None
+    kind = a.dtype.kind
+    if kind not in "fiu":
+        raise error(f"{_short(value)} holds {_KINDS.get(kind, 'values')} (dtype {a.dtype}), not real numbers")
+    if a.shape != (dim,):
+        raise error(f"has shape {a.shape}; expected ({dim},)")
+    if kind == "f":
+        bad = np.flatnonzero(~np.isfinite(a)).tolist()
+        if bad:
+            raise error(f"{a.tolist()} has non-finite entries at {bad}")
+        if a.dtype.itemsize > 8:
+            a = np.clip(a, -1e300, 1e300)
+    return a.astype(np.float64)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters for an error message."""
+    try:
+        text = repr(value) if not isinstance(value, BaseException) else str(value)
+    except Exception:  # noqa: BLE001  (a repr that fails: an int too long to print, ...)
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 class SafetyGymnasiumAdapter(gymnasium.Wrapper):

@@ -5,7 +5,11 @@ A task file describes geometry, reward, horizon, termination and randomisation i
 units map into the robot's frame (``origin`` and ``scale``, metres per unit).
 
 Validation is strict: an unknown key, a wrong type or an out-of-range value raises
-:class:`~safectrl.errors.TaskError` naming the file, the key and what was expected.
+:class:`~safectrl.errors.TaskError` naming the file, the key and what was expected. So does a
+task that makes no sense as a whole (a target inside a constraint or at the start, a target
+radius out of proportion to the workspace, a step that can jump over a constraint, an episode too
+short to reach the target, a tissue inside the vessel, a ``[grasp]`` table in a planar task, a
+name gymnasium cannot register) and a file that is not UTF-8 TOML.
 
     >>> from safectrl import tasks
     >>> spec = tasks.load("circumnavigation")
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import sys
 import tomllib
 import types
 import typing
@@ -28,12 +33,16 @@ import numpy as np
 
 from safectrl._paths import tasks_dir
 from safectrl.errors import TaskError
+from safectrl.tasks.checks import short, validate_geometry
 from safectrl.tasks.geometry import ConstraintSet, Shape
 
 Vector = tuple[float, ...]
 
 EMBODIMENTS = ("point", "psm", "ur5", "panda")
 """Embodiments a task may declare: a bare tool-tip body, the dVRK PSM, or an example-robot-data arm."""
+
+BOUND = 1e4
+"""Largest magnitude of a coordinate in task units (the workspace bounds)."""
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, length: str | None = None) -> Any:
@@ -45,8 +54,10 @@ def _rng(lo: float | None = None, hi: float | None = None, *, length: str | None
 class Workspace:
     """The box the tool tip may move in, in task units."""
 
-    low: Vector = field(metadata=_rng(length="dim"))
-    high: Vector = field(metadata=_rng(length="dim"))
+    low: Vector = field(metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Lower corner (task units, each entry within +-1e4)."""
+    high: Vector = field(metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Upper corner (task units); every entry larger than ``low``'s."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +68,10 @@ class Dynamics:
     """Tool-tip displacement per control step at full action (task units)."""
     control_dt: float = field(default=0.02, metadata=_rng(1e-4, 1.0))
     """Seconds of simulated time per control step."""
-    sim_dt: float = field(default=0.004, metadata=_rng(1e-5, 0.1))
-    """MuJoCo time step for robot embodiments (the point uses one step per control step)."""
+    sim_dt: float = field(default=0.004, metadata=_rng(1e-5, 0.005))
+    """MuJoCo time step for robot embodiments and grasp tasks (the planar point uses one step per
+    control step). At most 0.005 s: the arms' joint servos (120 rad/s) oscillate at 0.01 s
+    (measured on the PSM and the Panda); at most 1000 steps per control step."""
 
 
 @dataclass(frozen=True)
@@ -126,8 +139,10 @@ class Grasp:
 class EmbodimentMap:
     """Where the task lives in a robot's frame: ``robot = origin + scale * task``."""
 
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=_rng(-100.0, 100.0))
+    """Where the task's origin sits in the robot's frame (metres)."""
     scale: float = field(default=1.0, metadata=_rng(1e-6, 100.0))
+    """Metres per task unit."""
 
 
 @dataclass(frozen=True)
@@ -201,41 +216,49 @@ class _Loader:
                 raise self.fail(key, f"expected a table, got {type(raw).__name__}")
             return self.table(tp, raw, key)
         if origin is Literal:
-            if raw not in typing.get_args(tp):
-                raise self.fail(key, f"expected {_type_name(tp)}, got {raw!r}")
+            if not isinstance(raw, str) or raw not in typing.get_args(tp):
+                raise self.fail(key, f"expected {_type_name(tp)}, got {short(raw)}")
             return raw
         if tp is bool:
             if not isinstance(raw, bool):
-                raise self.fail(key, f"expected true or false, got {raw!r}")
+                raise self.fail(key, f"expected true or false, got {short(raw)}")
             return raw
         if tp is str:
             if not isinstance(raw, str):
-                raise self.fail(key, f"expected a string, got {raw!r}")
+                raise self.fail(key, f"expected a string, got {short(raw)}")
             return raw
         if tp in (int, float):
             ok = isinstance(raw, int) if tp is int else isinstance(raw, (int, float))
             if isinstance(raw, bool) or not ok:
-                raise self.fail(key, f"expected {_type_name(tp)}, got {raw!r}")
-            self.check_range(float(raw), key, meta)
+                raise self.fail(key, f"expected {_type_name(tp)}, got {short(raw)}")
+            self.check_range(self.number(raw, key), key, meta)
             return tp(raw)
         if origin is tuple:
             if not isinstance(raw, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw):
-                raise self.fail(key, f"expected a list of numbers, got {raw!r}")
+                raise self.fail(key, f"expected a list of numbers, got {short(raw)}")
             want = self.dim if (meta or {}).get("length") == "dim" else None
             args = typing.get_args(tp)
             if args and args[-1] is not Ellipsis:
                 want = len(args)
             if want is not None and len(raw) != want:
                 raise self.fail(key, f"expected a list of {want} numbers, got {len(raw)}")
-            for x in raw:
-                self.check_range(float(x), key, meta)
-            return tuple(float(x) for x in raw)
+            numbers = tuple(self.number(x, key) for x in raw)
+            for x in numbers:
+                self.check_range(x, key, meta)
+            return numbers
         if origin is dict:
             _, val_tp = typing.get_args(tp)
             if not isinstance(raw, dict):
-                raise self.fail(key, f"expected a table, got {raw!r}")
+                raise self.fail(key, f"expected a table, got {short(raw)}")
             return {k: self.value(val_tp, v, f"{key}.{k}", None) for k, v in raw.items()}
         raise self.fail(key, f"unsupported field type {tp}")  # a bug in the schema
+
+    def number(self, raw: float, key: str) -> float:
+        """``raw`` as a float; an integer too large for one is refused."""
+        try:
+            return float(raw)
+        except OverflowError:
+            raise self.fail(key, f"{short(raw)} is too large a number; expected a finite number") from None
 
     def check_range(self, x: float, key: str, meta: Any) -> None:
         if not np.isfinite(x):
@@ -265,33 +288,17 @@ class _Loader:
 
 
 def _validate(spec: TaskSpec, loader: _Loader) -> None:
+    """The checks of the task as a whole (:mod:`safectrl.tasks.checks`), then the embodiments."""
     fail = loader.fail
-    lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
-    if np.any(lo >= hi):
-        raise fail("workspace", "each 'low' entry must be smaller than the 'high' entry")
-    for i, c in enumerate(spec.constraints):
-        need = {"ball": ("center", "radius"), "box": ("center", "half_extents"), "capsule": ("a", "b", "radius")}[c.kind]
-        for attr in need:
-            if getattr(c, attr) in ((), 0.0):
-                raise fail(f"constraints[{i}].{attr}", f"required (and non-zero) for kind '{c.kind}'")
-        if c.kind == "capsule" and np.allclose(c.a, c.b):
-            raise fail(f"constraints[{i}].b", "must differ from 'a'")
-    cs = spec.constraint_set()
-    for key, point in (("start.position", spec.start.position), ("target.position", spec.target.position)):
-        p = np.array(point)
-        if np.any(p < lo) or np.any(p > hi):
-            raise fail(key, f"{point} lies outside the workspace [{spec.workspace.low}, {spec.workspace.high}]")
-        if key == "start.position" and float(cs.signed_distance(p)) <= spec.start.noise * np.sqrt(spec.dim):
-            raise fail(key, "the start (with its noise) must lie outside every constraint region")
+    validate_geometry(spec, fail)
     for name in spec.embodiments:
         if name not in EMBODIMENTS:
             raise fail(f"embodiments.{name}", f"unknown embodiment; expected one of {', '.join(EMBODIMENTS)}")
         if name != "point" and spec.dim == 2 and name != "psm":
             raise fail(f"embodiments.{name}", "planar tasks run on 'point' or 'psm'")
     if spec.default_embodiment not in spec.embodiments:
-        raise fail("default_embodiment", f"{spec.default_embodiment!r} has no [embodiments.{spec.default_embodiment}] table")
-    if spec.grasp is not None and bool(spec.grasp.tissue_low) != bool(spec.grasp.tissue_high):
-        raise fail("grasp.tissue_low", "give both tissue_low and tissue_high, or neither")
+        raise fail("default_embodiment", f"{short(spec.default_embodiment)} has no [embodiments.<name>] table; "
+                                         f"declared: {', '.join(spec.embodiments) or 'none'}")
 
 
 def builtin_names() -> list[str]:
@@ -321,9 +328,23 @@ def load(name_or_path: str | Path) -> TaskSpec:
     path = resolve(name_or_path)
     source = str(path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = path.read_bytes()
+    except OSError as exc:
+        raise TaskError(f"{source}: cannot be read ({exc.strerror or exc}); give a readable .toml file") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TaskError(f"{source}: not a UTF-8 text file (byte {exc.start} is {data[exc.start:exc.start + 1]!r}); "
+                        "a task file is UTF-8 TOML") from None
+    try:
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TaskError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise TaskError(f"{source}: not valid TOML: arrays or tables nested too deeply to read") from None
+    except ValueError:  # an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        raise TaskError(f"{source}: not valid TOML: an integer has more than {sys.get_int_max_str_digits()} "
+                        "digits; no setting needs a number that large") from None
     return from_dict(raw, source=source)
 
 
@@ -331,7 +352,7 @@ def from_dict(raw: dict[str, Any], source: str = "<dict>") -> TaskSpec:
     """Validate a task given as a dictionary (the parsed TOML)."""
     dim = raw.get("dim")
     if not isinstance(dim, int) or isinstance(dim, bool) or dim not in (2, 3):
-        raise TaskError(f"{source}: key 'dim': expected 2 or 3, got {dim!r}")
+        raise TaskError(f"{source}: key 'dim': expected 2 or 3, got {short(dim)}")
     loader = _Loader(source, dim)
     raw = dict(raw)
     constraints_raw = raw.pop("constraints", None)
