@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from safectrl.bench.batched import bench_batched
+from safectrl.bench.batched import line as batched_line
 from safectrl.errors import ConfigError
 from safectrl.io import atomic_write_text
 
@@ -45,9 +47,14 @@ class RLBenchResult:
     """One row per (algo, library, seed): final_return, us_per_step, steps, episodes, wall_time."""
     summary: list[dict[str, Any]] = field(default_factory=list)
     """One row per algorithm: both libraries' mean/std/min/max final return and us per step."""
+    batched: dict[str, Any] | None = None
+    """Seed-batched SAC against the same seeds one after another (:mod:`safectrl.bench.batched`)."""
 
     def to_markdown(self) -> str:
-        lines = ["| algo | env | safectrl return (mean ± std) | sb3 return (mean ± std) [min, max] | "
+        head = [batched_line(self.batched), ""] if self.batched else []
+        if not self.summary:
+            return "\n".join(head)
+        lines = head + ["| algo | env | safectrl return (mean ± std) | sb3 return (mean ± std) [min, max] | "
                  "return not worse | safectrl µs/step | sb3 µs/step | time ratio |",
                  "|---|---|---|---|---|---|---|---|"]
         for s in self.summary:
@@ -153,8 +160,8 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("sac", "ppo"),
-                 sac_steps: int = 20_000, ppo_steps: int = 100_000, sac_hidden: tuple[int, ...] = (256, 256),
+def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("batched", "sac", "ppo"),
+                 sac_steps: int = 20_000, batched_steps: int = 3000, ppo_steps: int = 100_000, sac_hidden: tuple[int, ...] = (256, 256),
                  ppo_hidden: tuple[int, ...] = (64, 64), last_episodes: int = 10,
                  out: str | None = None, verbose: bool = False) -> RLBenchResult:
     """Train both libraries' SAC on Pendulum-v1 and PPO on InvertedPendulum-v5 for each seed.
@@ -162,11 +169,12 @@ def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("s
     ``out``: write the result as JSON there (atomically) after every run, so a long bench
     interrupted half-way keeps what it measured.
     """
-    unknown = set(algos) - {"sac", "ppo"}
+    unknown = set(algos) - {"batched", "sac", "ppo"}
     if unknown:
-        raise ConfigError(f"unknown algos {sorted(unknown)}; choose from 'sac', 'ppo'")
+        raise ConfigError(f"unknown algos {sorted(unknown)}; choose from 'batched', 'sac', 'ppo'")
     runs: list[dict[str, Any]] = []
-    for algo in algos:
+    batched = bench_batched(seeds, batched_steps, verbose=verbose) if "batched" in algos else None
+    for algo in (a for a in algos if a != "batched"):
         env_id, steps, hidden = (SAC_ENV, sac_steps, sac_hidden) if algo == "sac" else (PPO_ENV, ppo_steps, ppo_hidden)
         for i, seed in enumerate(seeds):
             order = (("sb3", _run_sb3), ("safectrl", _run_safectrl))
@@ -178,21 +186,25 @@ def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("s
                     print(f"{algo} {library} seed={seed}: final return {r['final_return']:.1f}, "
                           f"{r['us_per_step']:.0f} us/step, {r['episodes']} episodes", flush=True)
                 if out:
-                    atomic_write_text(out, json.dumps({"runs": runs, "summary": summarise(runs)}, indent=2))
-    return RLBenchResult(runs=runs, summary=summarise(runs))
+                    atomic_write_text(out, json.dumps({"runs": runs, "summary": summarise(runs), "batched": batched},
+                                                      indent=2))
+    if out:
+        atomic_write_text(out, json.dumps({"runs": runs, "summary": summarise(runs), "batched": batched}, indent=2))
+    return RLBenchResult(runs=runs, summary=summarise(runs), batched=batched)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--algos", nargs="+", default=["sac", "ppo"], choices=["sac", "ppo"])
+    p.add_argument("--algos", nargs="+", default=["batched", "sac", "ppo"], choices=["batched", "sac", "ppo"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--sac-steps", type=int, default=20_000)
+    p.add_argument("--batched-steps", type=int, default=3000)
     p.add_argument("--ppo-steps", type=int, default=100_000)
     p.add_argument("--last-episodes", type=int, default=10)
     p.add_argument("--out", default=None, help="write the runs and summary as JSON here")
     args = p.parse_args(argv)
     result = run_rl_bench(args.seeds, algos=args.algos, sac_steps=args.sac_steps, ppo_steps=args.ppo_steps,
-                          last_episodes=args.last_episodes, out=args.out, verbose=True)
+                          batched_steps=args.batched_steps, last_episodes=args.last_episodes, out=args.out, verbose=True)
     print(result.to_markdown())
     return 0
 
