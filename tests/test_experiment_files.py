@@ -182,6 +182,8 @@ xi = 0.05
 
 def test_a_file_without_methods_runs_the_whole_catalogue(tmp_path: Path) -> None:
     assert load(HEAD, tmp_path).labels == ["ser", "rp", "un"]
+    assert load(HEAD + 'methods = "all"\n[methods.un]\npenalty = 2\n', tmp_path).labels == ["ser", "rp", "un"]
+    assert "did you mean 'all'" in error_of(HEAD + 'methods = "al"\n', tmp_path)
     assert load(HEAD.replace("seeds = 2", 'seeds = [4, 1]\nmethods = ["un"]'), tmp_path).labels == ["un"]
     assert load(HEAD.replace("seeds = 2", "seeds = [4, 1]"), tmp_path).seeds == (4, 1)
 
@@ -308,25 +310,36 @@ def test_select_by_label_or_method(tmp_path: Path) -> None:
 
 
 OLD_PROFILES = {  # safectrl/experiments.py before the profiles became files (git show HEAD~3:safectrl/experiments.py)
-    "quick": Budget(train_steps=3_000, guide_steps=3_000, critic_steps=20_000, critic_updates=1_500,
-                    eval_episodes=2, perturbed_episodes=4, eval_horizon=300, train_horizon=300,
-                    controller_episodes=3, hidden=32, mpc_horizon=10),
-    "paper": Budget(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
-                    eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256, guide_horizon=600),
+    "quick": dict(train_steps=3_000, guide_steps=3_000, critic_steps=20_000, critic_updates=1_500,
+                  eval_episodes=2, perturbed_episodes=4, eval_horizon=300, train_horizon=300,
+                  controller_episodes=3, hidden=32, mpc_horizon=10),
+    "paper": dict(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
+                  eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256, guide_horizon=600),
 }
+"""The old Budget had ``mpc_horizon`` (mpc_critic's horizon, default 20): it is now the setting
+``horizon`` of mpc_critic, written in each profile's ``[methods.mpc_critic]``."""
+
+
+def assert_same_as_old(old: dict[str, dict[str, object]]) -> None:
+    assert set(old) == set(PROFILES) == set(PROFILE_SEEDS)
+    for name, values in old.items():
+        values = dict(values)
+        horizon = values.pop("mpc_horizon", 20)
+        assert PROFILES[name] == Budget(**values), name
+        assert load_experiment(name, select=["mpc_critic"]).runs[0].settings.horizon == horizon
 
 
 def test_profiles_are_files_with_the_old_budgets() -> None:
-    assert PROFILES == OLD_PROFILES
+    assert_same_as_old(OLD_PROFILES)
     assert PROFILE_SEEDS == {"quick": 3, "paper": 10}
 
 
-def _inline_profiles(source: str) -> dict[str, Budget]:
+def _inline_profiles(source: str) -> dict[str, dict[str, object]]:
     """``PROFILES = {"quick": Budget(a=1, ...), ...}`` of an old module, read with ast (not run)."""
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", None) == "PROFILES":
             assert isinstance(node.value, ast.Dict)
-            return {ast.literal_eval(k): Budget(**{kw.arg: ast.literal_eval(kw.value) for kw in v.keywords})
+            return {ast.literal_eval(k): {kw.arg: ast.literal_eval(kw.value) for kw in v.keywords}
                     for k, v in zip(node.value.keys, node.value.values)}
     return {}
 
@@ -342,17 +355,21 @@ def test_the_profiles_equal_the_last_inline_ones_in_git_history() -> None:
                                text=True)
         old = _inline_profiles(shown.stdout) if shown.returncode == 0 else {}
         if old:
-            assert old == PROFILES == OLD_PROFILES
+            assert old == OLD_PROFILES
+            assert_same_as_old(old)
             return
     pytest.skip("no commit with inline profiles")
 
 
 def test_profiles_load_as_experiments() -> None:
-    quick = load_experiment("quick", catalogue=CATALOGUE)
-    assert quick.budget == PROFILES["quick"] and quick.seeds == (0, 1, 2) and quick.labels == ["ser", "rp", "un"]
+    from safectrl.experiments.catalogue import METHODS
+
+    quick = load_experiment("quick")
+    assert quick.budget == PROFILES["quick"] and quick.seeds == (0, 1, 2) and quick.labels == list(METHODS)
     assert len(quick.tasks) >= 3 and quick.name == "quick"
-    paper = load_experiment("paper", catalogue=CATALOGUE, overrides=["budget.train_steps=10"])
+    paper = load_experiment("paper", overrides=["budget.train_steps=10"], select=["ser", "un"])
     assert paper.budget.train_steps == 10 and paper.budget.hidden == 256 and len(paper.seeds) == 10
+    assert paper.labels == ["ser", "un"]
 
 
 def test_experiment_from_dict_without_a_file() -> None:

@@ -5,7 +5,7 @@ settings, variants and sweeps; :func:`load_experiment` validates it as strictly 
     name = "xi_sweep"                 # default: the file's stem
     tasks = ["circumnavigation"]      # names or task files (relative to this file); default: all
     seeds = 3                         # a count (seeds 0, 1, 2) or a list [0, 3, 7]
-    methods = ["un", "ser"]           # default: the methods with a [methods.*] table (all, if none)
+    methods = ["un", "ser"]           # or "all"; default: those with a [methods.*] table (all, if none)
     reward_mode = "shaped"            # optional: sparse, shaped or dense (default: each task's own)
     embodiment = "point"              # optional: point, psm, ur5 or panda (default: each task's own)
 
@@ -78,9 +78,9 @@ class ExperimentTable:
     empty: every built-in task."""
     seeds: int | tuple[int, ...] = field(default=3, metadata={"range": (0, None)})
     """A count N (seeds 0..N-1, 1 <= N <= 1,000,000) or a list of seeds (each >= 0)."""
-    methods: tuple[str, ...] | None = None
-    """The catalogue methods to run at their ``[methods.<name>]`` settings; default: those with a
-    table, or every method when the file has no table and no variant."""
+    methods: tuple[str, ...] | Literal["all"] | None = None
+    """The catalogue methods to run at their ``[methods.<name>]`` settings, or ``"all"``; default:
+    those with a table, or every method when the file has no table and no variant."""
     reward_mode: Literal["sparse", "shaped", "dense"] | None = None
     """Override every task's reward mode (default: each task file's own)."""
     embodiment: Literal["point", "psm", "ur5", "panda"] | None = None
@@ -123,12 +123,20 @@ class Experiment:
     def specs(self, root: str | Path = "runs") -> list[RunSpec]:
         """One :class:`~safectrl.experiments.spec.RunSpec` per task x run x seed, under ``root``."""
         return [RunSpec(task, run.method, seed, self.budget, embodiment=self.embodiment, reward_mode=self.reward_mode,
-                        root=str(root), label=run.label, settings=run.settings, sweep=run.sweep)
+                        root=str(root), label=run.label, settings=run.settings, sweep=_spec_sweep(run.sweep))
                 for task in self.tasks for run in self.runs for seed in self.seeds]
 
     def settings_table(self) -> dict[str, dict[str, Any]]:
         """Each label's resolved settings as plain data."""
         return {r.label: settings_dict(r.settings) for r in self.runs}
+
+
+def _spec_sweep(sweep: dict[str, Any] | None) -> tuple[str, Any] | None:
+    """A run's sweep record as RunSpec holds it: ``(setting, value)``, a list value as a tuple."""
+    if sweep is None:
+        return None
+    value = sweep["value"]
+    return sweep["setting"], tuple(value) if isinstance(value, list) else value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +278,9 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     budget = check_settings(Budget, budget_raw, source=source, section="budget")
 
     methods_now = _tables_of(raw, "methods", source)
-    if exp.methods is not None:
+    if exp.methods == "all":
+        names = list(configs)
+    elif exp.methods is not None:
         names = list(exp.methods)
         for name in names:
             _known_method(name, configs, src("experiment", "methods"), "experiment.methods")
