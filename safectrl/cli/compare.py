@@ -1,112 +1,174 @@
-"""The comparison commands of ``safectrl``: ``train`` (one run), ``compare`` (a grid)."""
+"""The comparison commands of ``safectrl``: ``train`` (one run), ``compare`` (a grid).
+
+Both read an experiment (a file, or a shipped profile: :mod:`safectrl.experiments.experiment`)
+with the command line's changes (``--set``, ``--tasks``, ``--seeds``, ``--train-steps``, ...),
+validate every input before anything runs, and refuse to reuse a complete run that was made
+with other settings than the ones requested (``--redo-changed`` reruns exactly those runs).
+"""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import difflib
+import sys
+import tempfile
 import time
+from collections import Counter
+from pathlib import Path
 from typing import Any
 
 from safectrl.errors import ConfigError
 
-# Rough seconds per 1,000 training steps of each method on one core of this machine at 64-wide
-# networks, measured on short runs; used only for the estimate printed before a grid starts.
-SECONDS_PER_1K = {"un": 2.5, "rp": 2.5, "ser": 3.0, "rrl": 4.0, "ppo_lag": 0.7, "cpo": 0.7, "mpc": 1.0,
-                  "mpc_critic": 6.0, "safety_layer": 0.3, "cbf": 0.2}
-SHARED_SECONDS_PER_1K = 2.5  # the guiding policy, once per task and seed
-OFF_POLICY = ("un", "rp", "ser", "rrl")  # a SAC update every step: their time grows with network width
-EVAL_SECONDS_PER_STEP = 3e-4  # an evaluation step (policy, filter, simulator)
+MAX_GRID = 10_000
+"""A grid of more runs than this asks for ``--yes`` (a mistyped ``--seeds 1000000``, say)."""
+
+REPLACED = "_replaced"
+"""Where ``--redo-changed`` moves the old folders of the runs it redoes (below ``--out``;
+:func:`safectrl.experiments.runner.set_aside`)."""
+
+STATUS_WORDS = {"held": "held by another process (left to it)", "changed": "changed since the check (not run)"}
+"""How the end-of-grid line names the rarer statuses of :func:`~safectrl.experiments.runner.run_one`."""
+
+SHOWN_CHANGES = 20
+"""At most this many changed runs are listed one by one in the refusal."""
 
 
-def width_factor(hidden: int, method: str = "un") -> float:
-    """How much slower a learner's step is at ``hidden``-wide networks than at 64. SAC-based
-    methods: measured 13.5 s per 1,000 steps at 256 (UN, paper profile) against 2.5 at 64, about
-    (hidden/64)^1.2; PPO-based ones update once a rollout: 0.8 s at 256 (PPO-Lag) against 0.7."""
-    return max(0.5, (hidden / 64) ** (1.2 if method in OFF_POLICY else 0.1))
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"3"`` -> seeds 0, 1, 2; ``"0,3,7"`` -> those seeds."""
+def parse_seeds(text: str, *, allow_many: bool = False) -> list[int]:
+    """``"3"`` -> seeds 0, 1, 2; ``"0,3,7"`` -> those seeds. A count above :data:`MAX_GRID` needs
+    ``allow_many`` (``--yes``)."""
     try:
-        if "," in text:
-            seeds = [int(s) for s in text.split(",") if s.strip()]
-        else:
-            seeds = list(range(int(text)))
+        given = [int(s) for s in text.split(",") if s.strip()] if "," in text else None
+        count = None if given is not None else int(text)
     except ValueError:
         raise ConfigError(f"--seeds {text!r}: give a count N (seeds 0..N-1) or a comma-separated list like 0,3,7") from None
+    if count is not None and count > MAX_GRID and not allow_many:
+        raise ConfigError(f"--seeds {text}: {count:,} seeds make more than {MAX_GRID:,} runs; add --yes if you mean it")
+    seeds = given if given is not None else list(range(max(0, count or 0)))
     if not seeds or any(s < 0 for s in seeds):
         hint = " (a count of 0 is no seeds: for seed 0 alone write '0,')" if text.strip() == "0" else ""
         raise ConfigError(f"--seeds {text!r}: need at least one seed, all >= 0{hint}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds {text!r}: a seed is listed twice")
     return seeds
 
 
-def _names(text: str, valid: list[str], what: str) -> list[str]:
+def _names(text: str, flag: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
-    for n in names:
-        if n not in valid:
-            close = difflib.get_close_matches(n, valid, n=3)
-            hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-            raise ConfigError(f"unknown {what} {n!r}.{hint} Valid: {', '.join(valid)}")
+    if not names:
+        raise ConfigError(f"{flag} {text!r}: give at least one name (comma-separated)")
     return names
 
 
-def build_specs(args: argparse.Namespace) -> list[Any]:
-    from safectrl import tasks
-    from safectrl.experiments.spec import PROFILE_SEEDS, PROFILES, RunSpec
-    from safectrl.experiments.catalogue import METHODS
-
-    budget = PROFILES[args.profile]
-    overrides = {k: getattr(args, k) for k in ("train_steps", "guide_steps", "critic_steps") if getattr(args, k, None)}
-    budget = dataclasses.replace(budget, **overrides)
-    if args.tasks:  # built-in names, or paths to task files of your own
-        given = [t.strip() for t in args.tasks.split(",") if t.strip()]
-        task_names = [t for t in given if t.endswith(".toml")]
-        _names(",".join(t for t in given if not t.endswith(".toml")), tasks.builtin_names(), "task")
-        for path in task_names:
-            tasks.load(path)  # validated before anything runs
-        task_names = given
-    else:
-        task_names = tasks.builtin_names()
-    methods = _names(args.methods, list(METHODS), "method") if args.methods else list(METHODS)
-    seeds = parse_seeds(args.seeds) if args.seeds else list(range(PROFILE_SEEDS[args.profile]))
-    return [RunSpec(t, m, s, budget, embodiment=args.embodiment, root=args.out)
-            for t in task_names for m in methods for s in seeds]
+def check_out(out: str) -> Path:
+    """``--out``: a folder that exists or can be made, and can be written (tried with a temporary
+    file in the nearest existing folder, removed at once)."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out {out}: names a file, not a folder; give a folder (new or existing) for the runs")
+    parent = path.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"--out {out}: {parent} is a file, so the folder cannot be made; give another --out")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write in {parent} ({exc.strerror}); give a folder you can write to") from None
+    return path
 
 
-def estimate_seconds(specs: list[Any], workers: int) -> float:
-    """A rough wall-time estimate of the grid's incomplete runs (see SECONDS_PER_1K)."""
-    total = 0.0
-    shared = {(s.task, s.seed, s.budget) for s in specs if s.method not in ("un", "rp", "ppo_lag", "cpo", "mpc")
-              and not s.store.complete}
-    for s in specs:
-        if s.store.complete:
-            continue
-        b = s.budget
-        factor = width_factor(b.hidden, s.method) if s.method in (*OFF_POLICY, "ppo_lag", "cpo") else 1.0
-        total += SECONDS_PER_1K.get(s.method, 3.0) * factor * b.train_steps / 1000 + 2.0
-        total += EVAL_SECONDS_PER_STEP * (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon
-    for _, _, b in shared:
-        total += SHARED_SECONDS_PER_1K * width_factor(b.hidden) * b.guide_steps / 1000 + 10.0
-    return total / max(1, min(workers, len(specs)))
+def _positive(args: argparse.Namespace, name: str) -> None:
+    value = getattr(args, name, None)
+    if value is not None and value < 1:
+        raise ConfigError(f"--{name.replace('_', '-')} {value}: expected a positive number (>= 1)")
+
+
+def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = "", seeds: str = "",
+                 methods_flag: str = "--methods") -> Any:
+    """The experiment the command line asks for (file or profile, with every change), validated."""
+    from safectrl.experiments.experiment import load_experiment
+    from safectrl.experiments.settings import Override, parse_override
+
+    for name in ("train_steps", "guide_steps", "critic_steps", "workers"):
+        _positive(args, name)
+    if args.experiment and args.profile:
+        raise ConfigError(f"give an experiment file ({args.experiment}) or --profile {args.profile}, not both")
+    check_out(args.out)
+    if getattr(args, "executor", "local") == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError("--executor ray: ray is not installed; install the extra (pip install 'safectrl[ray]') "
+                              "or use --executor local")
+    elif getattr(args, "address", None):
+        raise ConfigError(f"--address {args.address}: only with --executor ray")
+    overrides = [parse_override(text) for text in args.set]
+    for flag in ("train_steps", "guide_steps", "critic_steps"):
+        value = getattr(args, flag, None)
+        if value is not None:
+            overrides.append(Override("budget", flag, value, f"--{flag.replace('_', '-')} {value}"))
+    if tasks:
+        overrides.append(Override("experiment", "tasks", _names(tasks, "--tasks"), f"--tasks {tasks}"))
+    if seeds:
+        overrides.append(Override("experiment", "seeds", parse_seeds(seeds, allow_many=args.yes), f"--seeds {seeds}"))
+    if args.embodiment:
+        overrides.append(Override("experiment", "embodiment", args.embodiment, f"--embodiment {args.embodiment}"))
+    select = _names(methods, methods_flag) if methods else None
+    exp = load_experiment(args.experiment or args.profile or "quick", overrides=overrides, select=select,
+                          select_source=methods_flag)
+    if exp.size > MAX_GRID and not args.yes:
+        raise ConfigError(f"{exp.size:,} runs ({len(exp.tasks)} tasks x {len(exp.runs)} methods or variants x "
+                          f"{len(exp.seeds)} seeds) is more than {MAX_GRID:,}; add --yes if you mean it")
+    return exp
+
+
+# ---------------------------------------------------------------------------------------------
+# Resume never mixes: complete runs made with other settings
+
+
+def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
+    """Every run's state (:func:`safectrl.experiments.runner.plan`: a clash of two task files of
+    one name is an error). Complete runs made with other settings than requested stop the command,
+    naming them and the keys that differ; with ``--redo-changed`` they are moved to
+    ``OUT/_replaced/`` and redone. Nothing has run when this raises."""
+    from safectrl.experiments.runner import describe_changes, plan, set_aside
+
+    states = plan(specs)
+    changed = [s for s in states if s.status == "changed"]
+    if changed and not args.redo_changed:
+        raise ConfigError(describe_changes(states, limit=SHOWN_CHANGES))
+    for state in changed:
+        set_aside(state.spec)
+    if changed:
+        print(f"--redo-changed: {len(changed)} run(s) made with other settings will be redone; their old folders "
+              f"are in {Path(args.out) / REPLACED}/")
+    return states
+
+
+# ---------------------------------------------------------------------------------------------
+# Commands
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from safectrl.experiments.catalogue import estimate_seconds
     from safectrl.experiments.executors import run_grid
     from safectrl.experiments.results import run_dir, run_name
 
-    specs = build_specs(args)
-    todo = [s for s in specs if not s.store.complete]
+    exp = load_for_cli(args, tasks=args.tasks, methods=args.methods, seeds=args.seeds)
+    specs = exp.specs(args.out)
+    states = prepare(specs, args)
+    todo = [s for s in states if s.status != "complete"]
     eta = estimate_seconds(specs, args.workers)
-    print(f"{len(specs)} runs ({len(specs) - len(todo)} already complete, {len(todo)} to do) on "
+    print(f"{exp.name}: {len(specs)} runs ({len(specs) - len(todo)} already complete, {len(todo)} to do) on "
           f"{args.workers} {args.executor} worker(s): estimated {eta / 60:.1f} min. Results: {args.out}/")
     t0 = time.perf_counter()
     results = run_grid(specs, executor=args.executor, workers=args.workers, address=args.address,
                        progress=not args.quiet)
     failed = [r for r in results if r["status"] == "failed"]
-    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min: "
-          f"{sum(r['status'] == 'done' for r in results)} ran, {sum(r['status'] == 'skipped' for r in results)} "
-          f"skipped (complete), {len(failed)} failed")
+    counts = Counter(r["status"] for r in results)
+    parts = [f"{counts.pop('done', 0)} ran", f"{counts.pop('skipped', 0)} skipped (complete)", f"{counts.pop('failed', 0)} failed"]
+    parts += [f"{n} {STATUS_WORDS.get(k, k)}" for k, n in counts.items()]
+    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min: {', '.join(parts)}")
     for r in failed:
         print(f"  FAILED {run_name(r['task'], r['method'], r['seed'])}: {r.get('error', '')} "
               f"(traceback in {run_dir(args.out, r['task'], r['method'], r['seed']) / 'error.txt'})")
@@ -116,11 +178,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from safectrl.experiments.runner import run_one
 
-    args.tasks, args.methods, args.seeds = args.task, args.method, str(args.seed) + ","
-    import sys
-
-    (spec,) = build_specs(args)
-    result = run_one(spec, echo_progress=not getattr(args, "quiet", False) and sys.stderr.isatty())
+    if args.seed < 0:
+        raise ConfigError(f"--seed {args.seed}: expected a seed >= 0")
+    exp = load_for_cli(args, tasks=args.task, methods=args.method, seeds=f"{args.seed},", methods_flag="--method")
+    if len(exp.runs) != 1:
+        raise ConfigError(f"--method {args.method}: names {len(exp.runs)} runs ({', '.join(exp.labels)}); "
+                          f"train runs one: give one label")
+    (spec,) = exp.specs(args.out)
+    prepare([spec], args)
+    result = run_one(spec, echo_progress=not args.quiet and sys.stderr.isatty())
     print(f"{spec.name}: {result['status']}"
           + (f" in {result.get('seconds', 0):.1f} s" if result["status"] == "done" else "")
           + (f": {result.get('error')}" if result["status"] == "failed" else ""))
@@ -128,38 +194,56 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 1 if result["status"] == "failed" else 0
 
 
-def add_budget_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", choices=["quick", "paper"], default="quick",
-                   help="budgets and seeds: quick (short budgets, 3 seeds) or paper (the paper's budgets, 10 seeds)")
-    p.add_argument("--train-steps", type=int, default=None, help="override the profile's training steps per run")
+def add_experiment_options(p: argparse.ArgumentParser) -> None:
+    from safectrl.experiments.experiment import profile_names
+
+    p.add_argument("experiment", nargs="?", default=None,
+                   help="an experiment file (TOML: tasks, seeds, budget, methods, variants, sweeps; "
+                        "see docs/experiments.rst); default: --profile quick")
+    p.add_argument("--profile", choices=profile_names(), default=None,
+                   help="a shipped experiment: quick (short budgets, 3 seeds) or paper (the paper's budgets, "
+                        "10 seeds); the default when no file is given is quick")
+    p.add_argument("--set", action="append", default=[], metavar="TARGET.KEY=VALUE",
+                   help="change one value, validated as in a file (repeatable): METHOD.KEY, LABEL.KEY (a variant), "
+                        "budget.KEY or experiment.KEY; VALUE is a TOML value: 0.05, true, guide, [64, 64]; "
+                        "a list sweeps a method's setting")
+    p.add_argument("--train-steps", type=int, default=None, help="override the budget's training steps per run")
     p.add_argument("--guide-steps", type=int, default=None, help="override the guiding policy's SAC steps")
     p.add_argument("--critic-steps", type=int, default=None, help="override the critic's exploration steps")
     p.add_argument("--embodiment", default=None, help="point, psm, ur5 or panda (default: each task's own)")
     p.add_argument("--out", default="runs", help="the comparison folder (default: runs)")
+    p.add_argument("--redo-changed", action="store_true",
+                   help="rerun the complete runs whose recorded settings differ from the requested ones "
+                        f"(their old folders are kept in OUT/{REPLACED}/); without it such runs stop the command")
+    p.add_argument("--yes", action="store_true", help=f"run a grid of more than {MAX_GRID:,} runs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def add_parsers(sub: Any) -> None:
     from safectrl.experiments.catalogue import describe
 
-    p = sub.add_parser("compare", help="run methods x tasks x seeds into a results folder (resumable)",
-                       description="Run a grid of comparison runs. Rerunning skips complete runs and redoes the "
-                                   "others.\n\nMethods:\n" + describe(),
+    p = sub.add_parser("compare", help="run an experiment (methods x tasks x seeds) into a results folder (resumable)",
+                       description="Run a grid of comparison runs from an experiment file or a profile. Rerunning "
+                                   "skips complete runs made with the same settings and redoes incomplete ones; a "
+                                   "complete run made with other settings stops it (see --redo-changed)."
+                                   "\n\nMethods:\n" + describe(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_budget_options(p)
-    p.add_argument("--tasks", default="", help="comma-separated tasks (default: all)")
-    p.add_argument("--methods", default="", help="comma-separated methods (default: all)")
-    p.add_argument("--seeds", default="", help="a count N (seeds 0..N-1) or a list 0,3,7 (default: the profile's)")
+    add_experiment_options(p)
+    p.add_argument("--tasks", default="", help="comma-separated tasks or task files (default: the experiment's)")
+    p.add_argument("--methods", default="",
+                   help="comma-separated methods or variant labels (default: the experiment's); a method the "
+                        "experiment does not have runs at its defaults")
+    p.add_argument("--seeds", default="", help="a count N (seeds 0..N-1) or a list 0,3,7 (default: the experiment's)")
     p.add_argument("--workers", type=int, default=2, help="parallel runs (default: 2, this machine's cores)")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local process pool (default) or Ray")
     p.add_argument("--address", default=None, help="with --executor ray: an existing cluster's address")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("train", help="one run: a method on a task with a seed, into the results folder")
-    add_budget_options(p)
-    p.add_argument("--task", required=True, help="the task")
-    p.add_argument("--method", required=True, help="the method (see 'safectrl compare --help')")
+    p = sub.add_parser("train", help="one run: a method (or a variant) on a task with a seed, into the results folder")
+    add_experiment_options(p)
+    p.add_argument("--task", required=True, help="the task (a name or a task file)")
+    p.add_argument("--method", required=True, help="the method, or a variant label of the experiment file "
+                                                   "(see 'safectrl compare --help')")
     p.add_argument("--seed", type=int, default=0, help="the seed (default: 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)
