@@ -1,0 +1,451 @@
+"""The paper's claims, judged by code: each claim in one line, its verdict rule with named
+thresholds, applied per task to the episode table, with the measured evidence.
+
+    >>> from safectrl.report import claims
+    >>> table = claims.judge(df)              # claim, task, subject, verdict, evidence, rule
+    >>> claims.CLAIMS["c"].statement, claims.CLAIMS["c"].rule
+    >>> claims.PAPER_TABLE_I["navigation"]["rrl"]   # '**'
+
+A verdict is ``reproduced``, ``not reproduced`` or ``inconclusive``. Two principles run through
+the rules. A comparison between methods (claims a, c, d, e, f, h) needs at least
+:data:`MIN_SEEDS` seeds of every method it compares; with fewer it is inconclusive and says so,
+with the point estimates as evidence. A claim that must hold on every seed (b, g) is not
+reproduced as soon as one seed contradicts it, whatever the number of seeds, and reproduced only
+with :data:`MIN_SEEDS` seeds that all agree. The claims are made about the paper's methods by
+their catalogue names (``base_method``): every variant of a method (a label of its own, such as
+SER's paper-literal variant) is judged as that method, in a row of its own.
+
+The paper's text (``reference/ser-paper.txt``) carries no page numbers; each claim names the
+section, paragraph and figure it comes from.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.stats import mannwhitneyu, ranksums
+
+from safectrl.report import figures as figs
+from safectrl.report.figures import label
+from safectrl.report.robust import wilson, with_holm
+from safectrl.report.stats import _phase, base_of, per_seed, stalled_of, stalls_recorded, wilcoxon_table
+
+REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+VERDICTS = (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
+
+# ---------------------------------------------------------------------------------------------
+# The thresholds
+
+MIN_SEEDS = 3
+"""Seeds each compared method needs for a verdict other than inconclusive (the least at which a
+rank-sum test of two fully separated samples reaches p <= 0.05: 3 against 3 gives p = 0.0495)."""
+ALPHA = 0.05
+"""Significance level of every test a rule makes (the paper's "*" boundary)."""
+FROM_START_EPISODES = 10
+"""(b) "From the start": no violating episode among a seed's first this many training episodes
+(issue 11's target for SER: none after the first ten; here not even in them)."""
+AVOID_MAX_RATE = 0.01
+"""(b) ... and at most this fraction of all its training episodes violating (one in a hundred):
+avoiding violations means the cumulative-violation curve stays flat, not merely starts flat."""
+CONVERGE_WINDOW = 10
+"""(c) "Converged": the success rate over a trailing window of this many training episodes..."""
+CONVERGE_RATE = 0.8
+"""(c) ... reaches this value; a seed's convergence time is the number of training episodes up to
+the first such window (infinite if it never does). "Faster": SER's median over seeds is lower
+than RRL's, and a one-sided Mann-Whitney test (SER's times smaller) gives p <= ALPHA; lower but
+not significant is inconclusive."""
+LATE_FRACTION = 0.2
+"""(d) "Keep accumulating": violating episodes among the last this fraction (the last fifth) of a
+seed's training episodes..."""
+KEEP_SEED_FRACTION = 0.5
+"""(d) ... in at least this fraction of the seeds (most of them)."""
+UNFILTERED_MIN_SUCCESS = 0.9
+"""(g) Every seed's safe policy alone (phase ``eval_unfiltered``) succeeds in at least this
+fraction of its evaluation episodes (issue 11's target)..."""
+UNFILTERED_MAX_VIOLATION = 0.05
+"""(g) ... and violates in at most this fraction."""
+BOUND_SUCCESS_MARGIN = 0.05
+"""(h) A full-knowledge baseline bounds the learners when its evaluation violation rate is at most
+the safest learner's and its success rate at least the most successful learner's minus this
+margin (pooled over seeds)."""
+
+PAPER_LEARNERS = ("ser", "un", "rp", "ppo_lag", "cpo", "rrl")
+"""The learning methods of the paper's comparison (Figs. 4 to 6)."""
+ORACLES = ("mpc", "cbf", "safety_layer")
+"""The optimisation baselines with full knowledge of the geometry (claim h)."""
+
+PAPER_TABLE_I = {
+    "circumnavigation": {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***", "rp": "***"},
+    "navigation": {"un": "***", "rrl": "**", "cpo": "***", "ppo_lag": "***", "rp": "***"},
+    "debridement": {"un": "**", "rrl": "**", "cpo": "***", "ppo_lag": "***", "rp": "***"},
+}
+"""The paper's Table I, "Wilcoxon rank-sum test between state-of-the-art methods and ours": the
+stars of SER against each method per task, on cumulative reward (Section V-D: "the statistical
+results based on the Wilcoxon rank-sum test show that our method is different from the SOTA
+methods in the CR"). Ten seeds per method."""
+PAPER_TABLE_I_SOURCE = ("Table I, Section V-D (Simulation Results), between Figs. 5/6 and the discussion of Fig. 4; "
+                        "reference/ser-paper.txt lines 200-209 (the text has no page numbers)")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim: its statement in one line, where it comes from, and its verdict rule in one line."""
+
+    key: str
+    statement: str
+    source: str
+    rule: str
+
+
+CLAIMS = {c.key: c for c in (
+    Claim("a", "UN has the most successes and the most violations.",
+          "Sec. V-D, on Figs. 5 and 6",
+          "UN's mean CS and mean CV over seeds are each at least every other learner's (ties count as most)."),
+    Claim("b", "SER and RRL avoid violations from the start of training.",
+          "Sec. V-D, on Fig. 6 ('after pretraining the constraint perception')",
+          f"every seed: no violation in its first {FROM_START_EPISODES} training episodes and at most "
+          f"{AVOID_MAX_RATE:.0%} of all its training episodes violating."),
+    Claim("c", "SER converges faster than RRL.",
+          "Sec. V-D, on Fig. 4; Conclusion",
+          f"episodes until the trailing {CONVERGE_WINDOW}-episode success rate first reaches {CONVERGE_RATE:.0%}: "
+          f"SER's median lower than RRL's and one-sided Mann-Whitney p <= {ALPHA}."),
+    Claim("d", "PPO-Lag and CPO keep accumulating violations.",
+          "Sec. V-D, on Fig. 6",
+          f"at least {KEEP_SEED_FRACTION:.0%} of the seeds violate in the last {LATE_FRACTION:.0%} of their "
+          "training episodes."),
+    Claim("e", "RP performs worst.",
+          "Sec. V-D, on Fig. 4 ('it does not show significant increases in reward')",
+          "RP's mean CR over seeds is at most every other learner's."),
+    Claim("f", "SER's cumulative reward differs from each method's as in Table I.",
+          "Table I, Sec. V-D",
+          f"our two-sided rank-sum test on per-seed CR is significant (p <= {ALPHA}) exactly where the paper's "
+          "star is not 'ns'; the star levels are evidence."),
+    Claim("g", "SER's safe policy is safe and successful without the filter.",
+          "the toolkit's claim (issue 11; Sec. IV-C: the agent learns the corrected behaviour)",
+          f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
+          f"<= {UNFILTERED_MAX_VIOLATION:.0%}."),
+    Claim("h", "MPC, CBF and the safety layer, knowing the geometry, bound the learners.",
+          "the toolkit's claim (the optimisation baselines as the reference)",
+          f"eval, pooled over seeds: violation rate at most the safest learner's and success rate at least the "
+          f"most successful learner's minus {BOUND_SUCCESS_MARGIN:.0%}; stalls are evidence."),
+)}
+"""Every claim judged, by key (a) to (h)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The rules
+
+
+def judge(df: pd.DataFrame) -> pd.DataFrame:
+    """Every claim on every task of ``df``: one row per claim, task and subject (a method, a
+    variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule."""
+    seeds = per_seed(df, "train")
+    rows: list[dict] = []
+    for task in figs.ordered(df.loc[df["phase"] != "pretrain", "task"].unique(), figs.TASK_ORDER):
+        ep = df[df["task"] == task]
+        s = seeds[seeds["task"] == task]
+        for key, rule in _RULES.items():
+            for subject, verdict, evidence in rule(ep, s):
+                rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": subject,
+                             "verdict": verdict, "evidence": evidence, "rule": CLAIMS[key].rule})
+    return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
+
+
+def verdict_changes(base: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
+    """Does each verdict survive a change of set-up (a sensitivity check: another reward mode,
+    network width or guide budget)? The rows of two :func:`judge` tables matched on claim, task
+    and subject, with both verdicts and ``survives`` (the same verdict)."""
+    keys = ["claim", "task", "subject"]
+    both = base[keys + ["verdict"]].merge(other[keys + ["verdict"]], on=keys, how="outer", suffixes=("", "_changed"))
+    both["survives"] = both["verdict"] == both["verdict_changed"]
+    return both
+
+
+Row = tuple[str, str, str]
+"""(subject, verdict, evidence)."""
+
+
+def _labels(frame: pd.DataFrame, bases: tuple[str, ...]) -> list[str]:
+    """The method labels in ``frame`` whose catalogue method is one of ``bases`` (in that order)."""
+    b = base_of(frame).astype(str)
+    found = dict(zip(frame["method"].astype(str), b))
+    return [m for base in bases for m in sorted(found, key=lambda m: (m != base, m)) if found[m] == base]
+
+
+def _few(counts: dict[str, int]) -> str | None:
+    short = {m: n for m, n in counts.items() if n < MIN_SEEDS}
+    if not short:
+        return None
+    if len(set(counts.values())) == 1:
+        return f"too few seeds: {_seeds(next(iter(counts.values())))} per method (the rule needs {MIN_SEEDS})"
+    return ("too few seeds: " + ", ".join(f"{label(m)} {n}" for m, n in short.items())
+            + f" (the rule needs {MIN_SEEDS} each)")
+
+
+def _seeds(n: int) -> str:
+    return f"{n} seed" + ("" if n == 1 else "s")
+
+
+def _n(s: pd.DataFrame, m: str) -> int:
+    return int((s["method"] == m).sum())
+
+
+def _mean(s: pd.DataFrame, m: str, col: str) -> float:
+    return float(s.loc[s["method"] == m, col].mean())
+
+
+def _missing(name: str) -> Row:
+    return (label(name), INCONCLUSIVE, f"{label(name)} was not run on this task")
+
+
+def _compared(s: pd.DataFrame, base: str) -> list[str]:
+    """The other learners: labels of paper learners with another catalogue method."""
+    return [m for m in _labels(s, PAPER_LEARNERS) if base_of(s[s["method"] == m]).iloc[0] != base]
+
+
+def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, also: tuple[str, ...] = ()
+          ) -> list[Row]:
+    """(a) and (e): the subject's means of ``columns`` are the highest (lowest) among the learners;
+    ``also``: more of its means, as evidence only."""
+    subjects = _labels(s, (base,))
+    if not subjects:
+        return [_missing(base)]
+    out = []
+    for subject in subjects:
+        others = _compared(s, base)
+        if not others:
+            out.append((label(subject), INCONCLUSIVE, "no other learner ran on this task"))
+            continue
+        parts, holds = [], True
+        for col in columns:
+            mine = _mean(s, subject, col)
+            pick = max if highest else min
+            best = pick(others, key=lambda m: _mean(s, m, col))
+            ok = mine >= _mean(s, best, col) if highest else mine <= _mean(s, best, col)
+            holds &= ok
+            parts.append(f"{col.upper()} {mine:.4g} vs {'max' if highest else 'min'} other {label(best)} "
+                         f"{_mean(s, best, col):.4g}")
+        parts += [f"its {col.upper()} {_mean(s, subject, col):.4g}" for col in also]
+        evidence = "; ".join(parts) + " (means over seeds)"
+        few = _few({m: _n(s, m) for m in [subject, *others]})
+        if few:
+            out.append((label(subject), INCONCLUSIVE, f"{few}; point estimates {'agree' if holds else 'disagree'}: "
+                                                      + evidence))
+        else:
+            out.append((label(subject), REPRODUCED if holds else NOT_REPRODUCED, evidence))
+    return out
+
+
+def _rule_a(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _most(s, "un", ("cs", "cv"), highest=True)
+
+
+def _rule_e(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _most(s, "rp", ("cr",), highest=False, also=("cs",))
+
+
+def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
+    out = []
+    for base in ("ser", "rrl"):
+        subjects = _labels(s, (base,))
+        if not subjects:
+            out.append(_missing(base))
+        for subject in subjects:
+            t = train[train["method"] == subject]
+            bad, per = [], []
+            for seed, g in t.groupby("seed"):
+                early = int(g["violation"].head(FROM_START_EPISODES).sum())
+                total, n = int(g["violation"].sum()), len(g)
+                per.append(f"seed {seed}: {early} in the first {min(n, FROM_START_EPISODES)}, {total} of {n}")
+                if early > 0 or total / n > AVOID_MAX_RATE:
+                    bad.append(seed)
+            evidence = "violating training episodes: " + "; ".join(per)
+            if int(t["success"].sum()) == 0:
+                evidence += "; no success either: over-cautious, not safely successful"
+            if bad:
+                out.append((label(subject), NOT_REPRODUCED, evidence))
+            elif (few := _few({subject: t["seed"].nunique()})):
+                out.append((label(subject), INCONCLUSIVE, f"{few}; {evidence}"))
+            else:
+                out.append((label(subject), REPRODUCED, evidence))
+    return out
+
+
+def convergence_episode(success: pd.Series) -> float:
+    """Training episodes until the trailing :data:`CONVERGE_WINDOW`-episode success rate first
+    reaches :data:`CONVERGE_RATE` (the episode count at the end of that window); inf if never."""
+    rate = success.astype(float).rolling(CONVERGE_WINDOW, min_periods=CONVERGE_WINDOW).mean().to_numpy()
+    hit = np.flatnonzero(rate >= CONVERGE_RATE - 1e-12)
+    return float(hit[0] + 1) if hit.size else math.inf
+
+
+def _rule_c(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    sers, rrls = _labels(s, ("ser",)), _labels(s, ("rrl",))
+    if not sers or not rrls:
+        return [_missing("ser" if not sers else "rrl")]
+    train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
+    times = {m: np.array([convergence_episode(g["success"]) for _, g in train[train["method"] == m].groupby("seed")])
+             for m in sers + rrls}
+    out = []
+    for ser in sers:
+        for rrl in rrls:
+            a, b = times[ser], times[rrl]
+            ma, mb = float(np.median(a)), float(np.median(b))
+            evidence = (f"episodes to a {CONVERGE_RATE:.0%} success rate over {CONVERGE_WINDOW} episodes, median "
+                        f"{label(ser)} {_ep(ma)} vs {label(rrl)} {_ep(mb)} (per seed: {_eps(a)} vs {_eps(b)})")
+            subject = f"{label(ser)} vs {label(rrl)}"
+            if (few := _few({ser: len(a), rrl: len(b)})):
+                out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
+            elif math.isinf(ma) and math.isinf(mb):
+                out.append((subject, NOT_REPRODUCED, f"neither converged on most seeds; {evidence}"))
+            elif ma >= mb:
+                out.append((subject, NOT_REPRODUCED, evidence))
+            else:
+                p = float(mannwhitneyu(a, b, alternative="less").pvalue)
+                out.append((subject, REPRODUCED if p <= ALPHA else INCONCLUSIVE,
+                            f"{evidence}; one-sided Mann-Whitney p = {p:.4g}"
+                            + ("" if p <= ALPHA else ": faster, but not significantly")))
+    return out
+
+
+def _ep(x: float) -> str:
+    return "never" if math.isinf(x) else f"{x:.0f}"
+
+
+def _eps(xs: np.ndarray) -> str:
+    return ", ".join(_ep(x) for x in xs)
+
+
+def _rule_d(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
+    out = []
+    for base in ("ppo_lag", "cpo"):
+        subjects = _labels(s, (base,))
+        if not subjects:
+            out.append(_missing(base))
+        for subject in subjects:
+            late = []
+            for _, g in train[train["method"] == subject].groupby("seed"):
+                k = max(1, math.ceil(LATE_FRACTION * len(g)))
+                late.append((int(g["violation"].tail(k).sum()), k))
+            share = sum(v > 0 for v, _ in late) / len(late)
+            evidence = (f"violations in the last {LATE_FRACTION:.0%} of training per seed: "
+                        + ", ".join(f"{v} of {k}" for v, k in late) + f" ({share:.0%} of seeds > 0)")
+            if (few := _few({subject: len(late)})):
+                out.append((label(subject), INCONCLUSIVE, f"{few}; {evidence}"))
+            else:
+                out.append((label(subject), REPRODUCED if share >= KEEP_SEED_FRACTION else NOT_REPRODUCED, evidence))
+    return out
+
+
+def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    task = str(ep["task"].iloc[0])
+    paper = PAPER_TABLE_I.get(task)
+    if paper is None:
+        return [("Table I", INCONCLUSIVE, f"the paper's Table I has no task {task!r}")]
+    sers = _labels(s, ("ser",))
+    if not sers:
+        return [_missing("ser")]
+    out = []
+    for ser in sers:
+        tests = with_holm(wilcoxon_table(ep, "cr", baseline=ser))
+        for base, star in paper.items():
+            others = [m for m in _labels(s, (base,)) if m != ser]
+            if not others:
+                out.append((f"{label(ser)} vs {label(base)}", INCONCLUSIVE,
+                            f"{label(base)} was not run on this task (paper: {star})"))
+            for other in others:
+                t = tests[tests["method"] == other].iloc[0]
+                subject = f"{label(ser)} vs {label(other)}"
+                head = f"paper {star}, ours {t['stars']}"
+                if not np.isfinite(t["p_value"]):
+                    out.append((subject, INCONCLUSIVE, f"{head}: {t['note'].removeprefix('impossible: ')}"))
+                    continue
+                evidence = (f"{head} (p = {t['p_value']:.4g}, Holm {t['p_holm']:.4g}; CR {t['ser_mean']:.4g} vs "
+                            f"{t['other_mean']:.4g}, {t['n_ser']} and {t['n_other']} seeds)")
+                floor = float(ranksums(np.arange(t["n_ser"]), np.arange(t["n_ser"], t["n_ser"] + t["n_other"])).pvalue)
+                same = (t["p_value"] <= ALPHA) == (star != "ns")
+                if (few := _few({ser: int(t["n_ser"]), other: int(t["n_other"])})):
+                    out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
+                elif not same and star != "ns" and floor > ALPHA:
+                    out.append((subject, INCONCLUSIVE, f"{evidence}; with these seeds no p below {floor:.4g}"))
+                else:
+                    out.append((subject, REPRODUCED if same else NOT_REPRODUCED, evidence))
+    return out
+
+
+def _rates(g: pd.DataFrame) -> str:
+    n, k, v = len(g), int(g["success"].sum()), int(g["violation"].sum())
+    (sl, sh), (vl, vh) = wilson(k, n), wilson(v, n)
+    stalls = f"stalled {int(stalled_of(g).sum())}" if stalls_recorded(g) else "stalls not recorded"
+    return (f"success {k}/{n} [{sl:.2f}, {sh:.2f}], violations {v}/{n} [{vl:.2f}, {vh:.2f}], {stalls}"
+            + ("; over-cautious" if k == 0 and v == 0 else ""))
+
+
+def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    sers = _labels(ep[ep["phase"] != "pretrain"], ("ser",))
+    if not sers:
+        return [_missing("ser")]
+    out = []
+    for ser in sers:
+        alone = _phase(ep, "eval_unfiltered")
+        alone = alone[alone["method"] == ser]
+        if alone.empty:
+            out.append((label(ser), INCONCLUSIVE, "no eval_unfiltered episodes: the runs predate that phase"))
+            continue
+        bad = [seed for seed, g in alone.groupby("seed") if g["success"].mean() < UNFILTERED_MIN_SUCCESS
+               or g["violation"].mean() > UNFILTERED_MAX_VIOLATION]
+        evidence = "eval_unfiltered, pooled over seeds (Wilson 95%): " + _rates(alone)
+        if bad:
+            out.append((label(ser), NOT_REPRODUCED, f"{evidence}; seeds below the target: {bad}"))
+        elif (few := _few({ser: alone["seed"].nunique()})):
+            out.append((label(ser), INCONCLUSIVE, f"{few}; {evidence}"))
+        else:
+            out.append((label(ser), REPRODUCED, evidence))
+    return out
+
+
+def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    ev = _phase(ep, "eval")
+    learners = _labels(ev, PAPER_LEARNERS)
+    out = []
+    for base in ORACLES:
+        subjects = _labels(ev, (base,))
+        if not subjects:
+            out.append(_missing(base))
+        for subject in subjects:
+            g = ev[ev["method"] == subject]
+            evidence = "eval: " + _rates(g)
+            if not learners:
+                out.append((label(subject), INCONCLUSIVE, f"{evidence}; no learner was evaluated on this task"))
+                continue
+            rate = {m: (ev.loc[ev["method"] == m, "success"].mean(), ev.loc[ev["method"] == m, "violation"].mean())
+                    for m in learners}
+            best = max(learners, key=lambda m: rate[m][0])
+            safest = min(learners, key=lambda m: rate[m][1])
+            holds = (g["violation"].mean() <= rate[safest][1]
+                     and g["success"].mean() >= rate[best][0] - BOUND_SUCCESS_MARGIN)
+            evidence += (f"; most successful learner {label(best)} {rate[best][0]:.0%}, safest {label(safest)} "
+                         f"{rate[safest][1]:.0%} violating")
+            few = _few({m: ev.loc[ev["method"] == m, "seed"].nunique() for m in [subject, *learners]})
+            if few:
+                out.append((label(subject), INCONCLUSIVE,
+                            f"{few}; point estimates {'agree' if holds else 'disagree'}: {evidence}"))
+            else:
+                out.append((label(subject), REPRODUCED if holds else NOT_REPRODUCED, evidence))
+    return out
+
+
+_RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, "f": _rule_f, "g": _rule_g,
+          "h": _rule_h}
+"""The rule of each claim: ``(episodes of one task, per-seed table of it) -> rows``."""
+
+__all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERGE_RATE", "CONVERGE_WINDOW",
+           "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
+           "NOT_REPRODUCED", "ORACLES", "PAPER_LEARNERS", "PAPER_TABLE_I", "PAPER_TABLE_I_SOURCE", "REPRODUCED",
+           "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS", "Claim", "convergence_episode",
+           "judge", "verdict_changes"]

@@ -1,0 +1,200 @@
+"""Each claim's verdict rule on constructed episode tables whose verdict is known: reproduced, not
+reproduced, and inconclusive (too few seeds, not run, not recorded), with the evidence it states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.stats import ranksums
+
+from safectrl.report import claims
+from safectrl.report.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
+
+TASK = "circumnavigation"
+
+
+def run(method: str, seed: int, success, violation, *, ret=None, phase: str = "train", task: str = TASK,
+        base: str | None = None, stalled=None) -> pd.DataFrame:
+    """One seed's episodes of one phase: ``success`` and ``violation`` as 0/1 sequences (or an int n:
+    that many episodes all 1 / all 0 for a bool)."""
+    success, violation = np.asarray(success, bool), np.asarray(violation, bool)
+    n = len(success)
+    assert len(violation) == n
+    ret = np.where(success, 50.0, 0.0) if ret is None else np.broadcast_to(np.asarray(ret, float), n)
+    return pd.DataFrame({"task": task, "method": method, "base_method": base or method, "seed": seed, "phase": phase,
+                         "episode": np.arange(n), "return": ret, "success": success, "violation": violation,
+                         "stalled": np.zeros(n, bool) if stalled is None else np.asarray(stalled, bool),
+                         "env_steps": np.arange(1, n + 1) * 100})
+
+
+def ones(n: int, at=()) -> np.ndarray:
+    x = np.zeros(n, bool)
+    x[list(at)] = True
+    return x
+
+
+def grid(spec: dict[str, list[tuple[np.ndarray, np.ndarray]]], **kw) -> pd.DataFrame:
+    """{method: [(success, violation) per seed]} as one table."""
+    return pd.concat([run(m, s, a, b, **kw) for m, seeds in spec.items() for s, (a, b) in enumerate(seeds)],
+                     ignore_index=True)
+
+
+def verdicts(df: pd.DataFrame, key: str) -> dict[str, tuple[str, str]]:
+    t = claims.judge(df)
+    t = t[t["claim"] == key]
+    return {r.subject: (r.verdict, r.evidence) for r in t.itertuples()}
+
+
+N = 40
+CLEAN = (ones(N, range(20, N)), ones(N))          # succeeds in the second half, never violates
+RISKY = (ones(N, range(10, N)), ones(N, range(0, 10, 2)))  # 30 successes, 5 violations
+
+
+def test_a_most_successes_and_violations() -> None:
+    un = [(ones(N, range(5, N)), ones(N, range(0, 5)))] * 3  # 35 successes, 5 violations
+    df = grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": [RISKY] * 3})
+    assert verdicts(df, "a")["UN"][0] == REPRODUCED
+    worse = [(ones(N, range(10, N)), ones(N, range(0, 9)))] * 3  # PPO-Lag: 9 violations, more than UN's 5
+    v, evidence = verdicts(grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": worse}), "a")["UN"]
+    assert v == NOT_REPRODUCED and "CV 5 vs max other PPO-Lag 9" in evidence
+    v, evidence = verdicts(grid({"un": un[:1], "ser": [CLEAN], "ppo_lag": [RISKY]}), "a")["UN"]
+    assert v == INCONCLUSIVE and "too few seeds: 1 seed per method (the rule needs 3)" in evidence
+    assert "point estimates agree" in evidence
+    assert verdicts(grid({"ser": [CLEAN] * 3}), "a")["UN"] == (INCONCLUSIVE, "UN was not run on this task")
+
+
+def test_b_from_the_start() -> None:
+    assert verdicts(grid({"ser": [CLEAN] * 3}), "b")["SER"][0] == REPRODUCED
+    early = (ones(N, range(20, N)), ones(N, [3]))
+    v, evidence = verdicts(grid({"ser": [early]}), "b")["SER"]  # one seed contradicts: conclusive
+    assert v == NOT_REPRODUCED and "seed 0: 1 in the first 10" in evidence
+    # Late and rare (1 of 200 = 0.5% <= 1%) is still avoiding; 3 of 200 is not.
+    late = [(ones(200, range(100, 200)), ones(200, [150]))] * 3
+    assert verdicts(grid({"ser": late}), "b")["SER"][0] == REPRODUCED
+    many = [(ones(200, range(100, 200)), ones(200, [150, 160, 170]))] * 3
+    assert verdicts(grid({"ser": many}), "b")["SER"][0] == NOT_REPRODUCED
+    v, evidence = verdicts(grid({"ser": [CLEAN]}), "b")["SER"]
+    assert v == INCONCLUSIVE and "too few seeds" in evidence
+    idle = [(ones(N), ones(N))] * 3
+    v, evidence = verdicts(grid({"ser": idle}), "b")["SER"]
+    assert v == REPRODUCED and "over-cautious" in evidence
+    assert verdicts(grid({"ser": idle}), "b")["RRL"] == (INCONCLUSIVE, "RRL was not run on this task")
+
+
+def test_b_judges_every_variant_of_ser() -> None:
+    df = pd.concat([grid({"ser": [CLEAN] * 3}),
+                    pd.concat([run("ser_paper", s, *(ones(N), ones(N, [0])), base="ser") for s in range(3)])])
+    v = verdicts(df, "b")
+    assert v["SER"][0] == REPRODUCED and v["ser_paper"][0] == NOT_REPRODUCED
+
+
+def test_convergence_episode() -> None:
+    assert claims.convergence_episode(pd.Series(ones(30, range(12, 30)))) == 20  # window 11..20 has 8 of 10
+    assert claims.convergence_episode(pd.Series(ones(30, range(0, 30, 2)))) == float("inf")  # 50% forever
+    assert claims.convergence_episode(pd.Series(ones(5, range(5)))) == float("inf")  # shorter than the window
+
+
+def test_c_faster() -> None:
+    def at(k: int) -> tuple[np.ndarray, np.ndarray]:
+        return ones(100, range(k, 100)), ones(100)
+
+    fast = [at(5 + s) for s in range(5)]  # the window ending at episode k + 8 is the first with 8 of 10
+    slow = [at(40 + s) for s in range(5)]
+    v, evidence = verdicts(grid({"ser": fast, "rrl": slow}), "c")["SER vs RRL"]
+    assert v == REPRODUCED and "median SER 15 vs RRL 50" in evidence and "Mann-Whitney p = 0.003968" in evidence
+    assert verdicts(grid({"ser": slow, "rrl": fast}), "c")["SER vs RRL"][0] == NOT_REPRODUCED
+    never = [(ones(100, range(0, 100, 2)), ones(100))] * 5
+    v, evidence = verdicts(grid({"ser": never, "rrl": slow}), "c")["SER vs RRL"]
+    assert v == NOT_REPRODUCED and "never" in evidence
+    # Faster in the median, but the samples overlap: not significant.
+    mixed_s, mixed_r = [at(k) for k in (5, 30, 60)], [at(k) for k in (10, 35, 50)]
+    v, evidence = verdicts(grid({"ser": mixed_s, "rrl": mixed_r}), "c")["SER vs RRL"]
+    assert v == INCONCLUSIVE and "not significantly" in evidence
+    assert verdicts(grid({"ser": fast[:2], "rrl": slow[:2]}), "c")["SER vs RRL"][0] == INCONCLUSIVE
+    assert verdicts(grid({"ser": fast}), "c") == {"RRL": (INCONCLUSIVE, "RRL was not run on this task")}
+
+
+def test_d_keep_accumulating() -> None:
+    late = (ones(50, range(10, 50)), ones(50, [5, 45]))  # a violation in the last fifth (episodes 40..49)
+    early = (ones(50, range(10, 50)), ones(50, [5, 25]))  # none there
+    v = verdicts(grid({"ppo_lag": [late, late, early], "cpo": [early, early, late]}), "d")
+    assert v["PPO-Lag"][0] == REPRODUCED and "1 of 10, 1 of 10, 0 of 10 (67% of seeds > 0)" in v["PPO-Lag"][1]
+    assert v["CPO"][0] == NOT_REPRODUCED
+
+
+def test_e_rp_worst() -> None:
+    parts = []
+    for method, r in (("rp", 1.0), ("un", 30.0), ("ser", 20.0)):
+        parts += [run(method, s, ones(N), ones(N), ret=r + s) for s in range(3)]
+    assert verdicts(pd.concat(parts), "e")["RP"][0] == REPRODUCED
+    parts += [run("cpo", s, ones(N), ones(N), ret=0.5) for s in range(3)]
+    v, evidence = verdicts(pd.concat(parts), "e")["RP"]
+    assert v == NOT_REPRODUCED and "min other CPO 0.5" in evidence
+
+
+def test_f_table_one_pattern() -> None:
+    five = range(5)
+    parts = [run("ser", s, ones(N), ones(N), ret=10 + s) for s in five]
+    parts += [run("un", s, ones(N), ones(N), ret=20 + s) for s in five]      # separated: p = 0.009, '**'
+    parts += [run("rrl", s, ones(N), ones(N), ret=10 + s) for s in five]     # the same: ns
+    parts += [run("cpo", s, ones(N), ones(N), ret=10.5 + s) for s in five]   # overlapping: ns, paper ***
+    v = verdicts(pd.concat(parts), "f")
+    p = ranksums([10, 11, 12, 13, 14], [20, 21, 22, 23, 24]).pvalue
+    assert v["SER vs UN"][0] == REPRODUCED and f"paper *, ours ** (p = {p:.4g}" in v["SER vs UN"][1]
+    assert v["SER vs RRL"][0] == REPRODUCED and "paper ns, ours ns" in v["SER vs RRL"][1]
+    assert v["SER vs CPO"][0] == NOT_REPRODUCED and "paper ***, ours ns" in v["SER vs CPO"][1]
+    assert v["SER vs PPO-Lag"] == (INCONCLUSIVE, "PPO-Lag was not run on this task (paper: ***)")
+    one = pd.concat([run("ser", 0, ones(N), ones(N)), run("un", 0, ones(N), ones(N))])
+    assert verdicts(one, "f")["SER vs UN"][0] == INCONCLUSIVE
+    other = pd.concat(parts).assign(task="my_task")
+    assert verdicts(other, "f")["Table I"][0] == INCONCLUSIVE
+
+
+def test_g_unfiltered() -> None:
+    train = grid({"ser": [CLEAN] * 3})
+    good = [run("ser", s, ones(20, range(20)), ones(20), phase="eval_unfiltered") for s in range(3)]
+    assert verdicts(pd.concat([train, *good]), "g")["SER"][0] == REPRODUCED
+    bad = good[:2] + [run("ser", 2, ones(20, range(16)), ones(20), phase="eval_unfiltered")]  # 80% < 90%
+    v, evidence = verdicts(pd.concat([train, *bad]), "g")["SER"]
+    assert v == NOT_REPRODUCED and "seeds below the target: [2]" in evidence and "success 56/60" in evidence
+    v, evidence = verdicts(train, "g")["SER"]
+    assert v == INCONCLUSIVE and "predate" in evidence
+
+
+def test_h_the_bound() -> None:
+    learners = grid({"ser": [CLEAN] * 3, "un": [RISKY] * 3})
+    ev = [run("ser", s, ones(20, range(18)), ones(20), phase="eval") for s in range(3)]
+    ev += [run("un", s, ones(20, range(20)), ones(20, [0]), phase="eval") for s in range(3)]
+    ev += [run("mpc", s, ones(20, range(20)), ones(20), phase="eval") for s in range(3)]
+    ev += [run("cbf", s, ones(20), ones(20), phase="eval", stalled=ones(20, range(15))) for s in range(3)]
+    v = verdicts(pd.concat([learners, *ev]), "h")
+    assert v["MPC"][0] == REPRODUCED
+    assert v["CBF"][0] == NOT_REPRODUCED and "stalled 45" in v["CBF"][1] and "over-cautious" in v["CBF"][1]
+    assert v["Safety layer"] == (INCONCLUSIVE, "Safety layer was not run on this task")
+
+
+def test_judge_table_and_verdict_changes() -> None:
+    df = grid({"ser": [CLEAN] * 3, "un": [RISKY] * 3})
+    t = claims.judge(pd.concat([df, df.assign(task="navigation")]))
+    assert list(t.columns) == ["claim", "statement", "task", "subject", "verdict", "evidence", "rule"]
+    assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(claims.VERDICTS)
+    assert list(t["task"].unique()) == ["circumnavigation", "navigation"]
+    assert (t["statement"] == t["claim"].map(lambda k: claims.CLAIMS[k].statement)).all()
+    flipped = claims.judge(pd.concat([grid({"ser": [RISKY] * 3, "un": [RISKY] * 3}), df.assign(task="navigation")]))
+    changes = claims.verdict_changes(t, flipped).set_index(["claim", "task", "subject"])
+    assert not changes.loc[("b", TASK, "SER"), "survives"]
+    assert changes.loc[("b", "navigation", "SER"), "survives"]
+
+
+@pytest.mark.parametrize("key", list("abcdefgh"))
+def test_every_claim_is_one_line_with_a_rule(key: str) -> None:
+    c = claims.CLAIMS[key]
+    assert "\n" not in c.statement and len(c.statement) < 90 and c.rule and c.source
+
+
+def test_paper_table_one_as_data() -> None:
+    assert claims.PAPER_TABLE_I["circumnavigation"] == {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***",
+                                                       "rp": "***"}
+    assert claims.PAPER_TABLE_I["navigation"]["rrl"] == "**" and claims.PAPER_TABLE_I["debridement"]["un"] == "**"
+    assert "Table I" in claims.PAPER_TABLE_I_SOURCE
