@@ -1,31 +1,88 @@
 """Executors: run a grid of :class:`~safectrl.experiments.RunSpec` on local processes or Ray.
 
 Both call the same single-run function, :func:`safectrl.experiments.run_one`, which seeds
-everything from the run's seed and writes its own folder; so a grid gives the same tables
-whichever executor runs it, in whatever order the runs finish.
+everything from the run's seed, takes the run's lock and writes its own folder; so a grid gives
+the same tables whichever executor runs it, in whatever order the runs finish.
 
-- ``local`` (the default): a process pool of ``workers`` processes (``spawn``: no state leaks
-  from the parent, and torch is safe), each with one torch thread.
+- ``local`` (the default): ``workers`` processes (``spawn``: no state leaks from the parent, and
+  torch is safe), each with one torch thread, each given one run at a time (so nothing is queued
+  in a worker that could start after a stop).
 - ``ray``: ``ray.init(address=...)`` for an existing cluster, or a local Ray instance with
   ``workers`` CPUs; each run is a task asking for one CPU. Ray is the ``ray`` extra.
+
+:func:`run_grid` adds what a grid needs around them: runs another process holds (a second
+``compare`` on the same folder) are left to it and waited for at the end, never redone; SIGINT and
+SIGTERM stop the grid cleanly: no new run starts, the workers (and their children) are stopped and
+joined, the runs in flight are marked ``INTERRUPTED``, and :class:`~safectrl.errors.Interrupted`
+says in one line what finished and how to resume.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import sys
+import threading
 import time
-from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from multiprocessing.connection import wait as wait_for
 from typing import Any
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, Interrupted
+from safectrl.experiments.locking import describe_owner
+from safectrl.experiments.results import run_name
 from safectrl.experiments.runner import run_one
 from safectrl.experiments.spec import RunSpec
-from safectrl.experiments.results import run_name
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
+STOP_GRACE = 10.0
+"""Seconds the workers get to stop after SIGTERM (mark their run, remove temporary files) before
+they are killed."""
+HELD_POLL = 1.0
+"""Seconds between two looks at the runs another process holds, while waiting for them."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class GridStop(BaseException):
+    """Raised by SIGINT/SIGTERM in the grid's process and in its workers: unwinds the runs in
+    flight (a BaseException, so that a run's ``except Exception`` does not record it as a failure).
+    Its text is the signal's name."""
+
+    def __init__(self, signame: str) -> None:
+        super().__init__(signame)
+        self.signame = signame
+        self.in_flight: list[int] = []
+
+
+def _raise_stop(signum: int, frame: Any) -> None:
+    raise GridStop(signal.Signals(signum).name)
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """While inside: the first SIGINT or SIGTERM raises :class:`GridStop` in the main thread, and
+    later ones are ignored (the clean-up that follows must not be cut short)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = []
+
+    def handler(signum: int, frame: Any) -> None:
+        if fired:
+            return
+        fired.append(signum)
+        raise GridStop(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
@@ -33,42 +90,235 @@ def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
     return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "failed", "error": error}
 
 
-def _init_worker() -> None:
+# ---------------------------------------------------------------------------------------------
+# Processes: who descends from whom (Linux /proc; elsewhere nothing is known)
+
+
+def _proc_table() -> dict[int, tuple[int, int]]:
+    """pid -> (parent pid, start time in clock ticks) of every process."""
+    table = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return table
+    for entry in entries:
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        table[int(entry)] = (int(fields[1]), int(fields[19]))
+    return table
+
+
+def descendants(pid: int) -> dict[int, int]:
+    """The processes below ``pid`` (children, their children, ...), as pid -> start time."""
+    table = _proc_table()
+    out: dict[int, int] = {}
+    frontier = [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, (ppid, start) in table.items():
+            if ppid == parent and child not in out:
+                out[child] = start
+                frontier.append(child)
+    return out
+
+
+def kill_listed(processes: dict[int, int]) -> None:
+    """SIGKILL each listed process that still runs (checked by its start time: never a new process
+    that reused the pid)."""
+    table = _proc_table()
+    for pid, start in processes.items():
+        if table.get(pid, (None, None))[1] == start:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+def _die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so that a grid
+    killed outright does not leave its workers running."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Local processes
+
+
+def _worker_main(conn: Any, parent: int) -> None:
+    """A worker: one run at a time from the grid's process, until told to stop. SIGINT is the
+    grid's to handle (Ctrl-C reaches the whole process group); SIGTERM stops the run in flight."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _raise_stop)
+    _die_with_parent()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # blocked by the parent until now
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        if os.getppid() != parent:
+            return
+        while True:
+            job = conn.recv()
+            if job is None:
+                return
+            i, spec = job
+            try:
+                result = run_one(spec)
+            except Exception as exc:  # run_one records its own errors; this is the machinery failing
+                result = _failed(spec, f"worker: {type(exc).__name__}: {exc}")
+            conn.send((i, result))
+    except (GridStop, EOFError, OSError):
+        pass
+    finally:
+        kill_listed(descendants(os.getpid()))
+
+
+class _Pool:
+    """``size`` spawned worker processes, each given one run at a time over its own pipe."""
+
+    def __init__(self, size: int) -> None:
+        self.ctx = multiprocessing.get_context("spawn")
+        self.size = size
+        self.workers: list[dict[str, Any]] = []  # {"proc", "conn", "job"}
+
+    def _start_worker(self) -> dict[str, Any]:
+        ours, theirs = self.ctx.Pipe()
+        proc = self.ctx.Process(target=_worker_main, args=(theirs, os.getpid()), daemon=True,
+                                name=f"safectrl-worker-{len(self.workers)}")
+        # The child starts with SIGTERM and SIGINT blocked (a stop during its imports waits for
+        # its handlers); a stop here waits for the child to exist, so it is never missed.
+        worker = {"proc": proc, "conn": ours, "job": None}
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
+        try:
+            proc.start()
+            self.workers.append(worker)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            theirs.close()
+        return worker
+
+    def idle(self) -> dict[str, Any] | None:
+        for w in self.workers:
+            if w["job"] is None and w["proc"].is_alive():
+                return w
+        live = [w for w in self.workers if w["proc"].is_alive()]
+        return self._start_worker() if len(live) < self.size else None
+
+    def dispatch(self, worker: dict[str, Any], i: int, spec: RunSpec) -> None:
+        worker["job"] = (i, spec)
+        worker["conn"].send((i, spec))
+
+    def busy(self) -> list[dict[str, Any]]:
+        return [w for w in self.workers if w["job"] is not None]
+
+    def collect(self, timeout: float) -> list[tuple[int, dict[str, Any]]]:
+        """Results of runs that ended (a worker that died mid-run gives a failed result)."""
+        busy = self.busy()
+        ready = wait_for([w["conn"] for w in busy] + [w["proc"].sentinel for w in busy], timeout)
+        out = []
+        for w in busy:
+            i, spec = w["job"]
+            if w["conn"] in ready:
+                try:
+                    out.append(w["conn"].recv())
+                    w["job"] = None
+                    continue
+                except (EOFError, OSError):
+                    pass
+            if w["conn"] in ready or w["proc"].sentinel in ready:
+                w["proc"].join(1.0)
+                out.append((i, _failed(spec, f"worker crashed (exit code {w['proc'].exitcode})")))
+                w["job"] = None
+                self._drop(w)
+        return out
+
+    def _drop(self, worker: dict[str, Any]) -> None:
+        worker["conn"].close()
+        self.workers.remove(worker)
+
+    def close(self) -> None:
+        """Tell every worker to stop, and join them."""
+        for w in list(self.workers):
+            try:
+                w["conn"].send(None)
+            except OSError:
+                pass
+        for w in list(self.workers):
+            w["proc"].join(STOP_GRACE)
+        self.terminate()
+
+    def terminate(self) -> None:
+        """SIGTERM every worker (the run in flight marks itself interrupted), join them within
+        :data:`STOP_GRACE`, then SIGKILL what is left, their children included."""
+        family: dict[int, int] = {}
+        for w in self.workers:
+            if w["proc"].is_alive():
+                family.update(descendants(w["proc"].pid))
+                w["proc"].terminate()
+        deadline = time.monotonic() + STOP_GRACE
+        for w in self.workers:
+            w["proc"].join(max(0.0, deadline - time.monotonic()))
+        for w in self.workers:
+            if w["proc"].is_alive():
+                family.update(descendants(w["proc"].pid))
+                w["proc"].kill()
+                w["proc"].join(5.0)
+        kill_listed(family)
+        for w in list(self.workers):
+            self._drop(w)
 
 
 def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None = None) -> list[dict[str, Any]]:
-    """Run ``specs`` on a pool of ``workers`` processes; results in the order of ``specs``."""
+    """Run ``specs`` on ``workers`` processes (``1``: in this process); results in the order of
+    ``specs``. A :class:`GridStop` stops the workers and is raised with ``in_flight`` set."""
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
-    if workers == 1:  # in-process: simplest to debug, same numbers
-        out = []
-        for spec in specs:
-            out.append(run_one(spec))
-            if on_result:
-                on_result(out[-1])
-        return out
-    ctx = multiprocessing.get_context("spawn")
     results: dict[int, dict[str, Any]] = {}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
-        pending = {pool.submit(run_one, spec): i for i, spec in enumerate(specs)}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                i = pending.pop(future)
-                try:
-                    results[i] = future.result()
-                except Exception as exc:  # the worker process itself died (run_one never raises)
-                    results[i] = _failed(specs[i], f"worker crashed: {type(exc).__name__}: {exc}")
+    if workers == 1:  # in-process: simplest to debug, same numbers
+        for i, spec in enumerate(specs):
+            try:
+                results[i] = run_one(spec)
+            except GridStop as stop:
+                stop.in_flight = [i]
+                raise
+            if on_result:
+                on_result(results[i])
+        return [results[i] for i in range(len(specs))]
+    pool = _Pool(min(workers, len(specs)))
+    queue = deque(range(len(specs)))
+    try:
+        while queue or pool.busy():
+            while queue and (worker := pool.idle()) is not None:
+                i = queue.popleft()
+                pool.dispatch(worker, i, specs[i])
+            for i, result in pool.collect(timeout=0.5):
+                results[i] = result
                 if on_result:
-                    on_result(results[i])
+                    on_result(result)
+        pool.close()
+    except GridStop as stop:
+        stop.in_flight = [w["job"][0] for w in pool.busy()]
+        pool.terminate()
+        raise
+    except BaseException:
+        pool.terminate()
+        raise
     return [results[i] for i in range(len(specs))]
 
 
 def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
             on_result: Progress | None = None) -> list[dict[str, Any]]:
-    """Run ``specs`` as Ray tasks (one CPU each) on a cluster or a local instance."""
+    """Run ``specs`` as Ray tasks (one CPU each) on a cluster or a local instance. A
+    :class:`GridStop` cancels the tasks (force: their workers are killed) and is raised."""
     try:
         import ray
     except ImportError:
@@ -79,6 +329,8 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
         ray.init(log_to_driver=False, configure_logging=False, runtime_env={"env_vars": {
             "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}}, **kwargs)
         started = True
+    pending: list[Any] = []
+    refs: dict[Any, int] = {}
     try:
         remote = ray.remote(num_cpus=1)(run_one)
         refs = {remote.remote(spec): i for i, spec in enumerate(specs)}
@@ -95,9 +347,38 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
                 if on_result:
                     on_result(results[i])
         return [results[i] for i in range(len(specs))]
+    except GridStop as stop:
+        from safectrl import progress
+
+        stop.in_flight = [refs[r] for r in pending if (specs[refs[r]].store.path / progress.FILENAME).exists()]
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
     finally:
         if started:
             ray.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# The grid
+
+
+def _stopped(stop: GridStop, specs: list[RunSpec], results: dict[int, dict[str, Any]]) -> Interrupted:
+    """Mark the runs in flight interrupted; the one-line account of the stop."""
+    why = f"{stop.signame} to the grid (pid {os.getpid()})"
+    interrupted = []
+    for i in stop.in_flight:
+        store = specs[i].store
+        if not store.complete:
+            store.mark_interrupted(why)  # a worker killed before marking its run
+            interrupted.append(specs[i].name)
+    complete = sum(s.store.complete for s in specs)
+    ran = sum(r["status"] == "done" for r in results.values())
+    left = len(specs) - complete - len(interrupted)
+    shown = ", ".join(interrupted[:3]) + (", ..." if len(interrupted) > 3 else "")
+    return Interrupted(f"stopped by {stop.signame}: {complete} of {len(specs)} runs complete ({ran} finished now), "
+                       f"{len(interrupted)} interrupted{f' ({shown})' if shown else ''}, {left} not done; "
+                       "rerun the same command to resume (complete runs are kept, the others are redone)")
 
 
 def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2, address: str | None = None,
@@ -105,9 +386,13 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
     """Run a grid with a progress bar over runs (elapsed and estimated time) and, with
     ``run_bars`` (default: when the output is a terminal), one bar per run in flight showing
     its stage, steps, elapsed and estimated time (read from the runs' progress files, so the
-    same for every executor on this machine). ``file``: where the bars go (default stderr)."""
-    import sys
+    same for every executor on this machine). ``file``: where the bars and notices go (default
+    stderr).
 
+    Runs another live process holds are left to it, said so, and waited for once the rest is
+    done (then skipped if it completed them, or run here if it did not). SIGINT or SIGTERM stops
+    the grid: no new run starts, the workers are stopped, the runs in flight are left incomplete
+    and marked ``INTERRUPTED``, and :class:`~safectrl.errors.Interrupted` is raised."""
     from tqdm import tqdm
 
     from safectrl.progress import FILENAME, RunBars
@@ -118,29 +403,70 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
     out = file if file is not None else sys.stderr
     if run_bars is None:
         run_bars = progress and hasattr(out, "isatty") and out.isatty()
-    bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
-    counts = {"done": 0, "skipped": 0, "failed": 0}
+    counts: dict[str, int] = {}
+    results: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
-    per_run = RunBars({s.name: s.store.path / FILENAME for s in specs}, since=time.time(), file=out)
-    if run_bars:
-        per_run.start()
 
-    def on_result(result: dict[str, Any]) -> None:
-        counts[result["status"]] = counts.get(result["status"], 0) + 1
-        name = run_name(result["task"], result["method"], result["seed"])
-        per_run.finish(name)
-        bar.set_postfix_str(f"last {name} {result['status']}; "
-                            + ", ".join(f"{k} {v}" for k, v in counts.items()))
-        bar.update()
+    with stop_on_signals():
+        bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
+        per_run = RunBars({s.name: s.store.path / FILENAME for s in specs}, since=time.time(), file=out)
 
-    try:
-        if executor == "local":
-            results = run_local(specs, workers, on_result)
-        else:
-            results = run_ray(specs, workers, address, on_result)
-    finally:
-        per_run.close()
-        bar.close()
-    for r in results:
+        def say(text: str) -> None:
+            tqdm.write(text, file=out)
+
+        def on_result(result: dict[str, Any]) -> None:
+            name = run_name(result["task"], result["method"], result["seed"])
+            if result["status"] == "held":
+                say(f"{name}: held by {describe_owner(result.get('holder'))}: left to it, waited for at the end")
+                return
+            if result.get("redone"):
+                say(f"{name}: was corrupt ({result['redone']}): redone")
+            if result.get("took_over"):
+                say(f"{name}: took over the lock left by {describe_owner(result['took_over'])} (no longer running)")
+            counts[result["status"]] = counts.get(result["status"], 0) + 1
+            per_run.finish(name)
+            bar.set_postfix_str(f"last {name} {result['status']}; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+            bar.update()
+
+        def execute(indices: list[int]) -> None:
+            batch = [specs[i] for i in indices]
+            try:
+                if executor == "local":
+                    got = run_local(batch, workers, on_result)
+                else:
+                    got = run_ray(batch, workers, address, on_result)
+            except GridStop as stop:
+                stop.in_flight = [indices[k] for k in stop.in_flight]
+                raise
+            for i, result in zip(indices, got):
+                results[i] = result
+
+        try:
+            if run_bars:
+                per_run.start()
+            todo, waiting = list(range(len(specs))), []
+            while todo or waiting:
+                if todo:
+                    execute(todo)
+                    newly = [i for i in todo if results[i]["status"] == "held"]
+                    if newly:
+                        say(f"waiting for {len(newly)} run(s) held by other processes: "
+                            + ", ".join(specs[i].name for i in newly[:5]) + (", ..." if len(newly) > 5 else ""))
+                    waiting += newly
+                todo = []
+                while waiting and not todo:
+                    todo = [i for i in waiting if specs[i].store.holder() is None]
+                    waiting = [i for i in waiting if i not in todo]
+                    if not todo:
+                        time.sleep(HELD_POLL)
+        except GridStop as stop:
+            per_run.close()
+            bar.close()
+            raise _stopped(stop, specs, {i: r for i, r in results.items() if r["status"] != "held"}) from None
+        finally:
+            per_run.close()
+            bar.close()
+    final = [results[i] for i in range(len(specs))]
+    for r in final:
         r.setdefault("grid_seconds", time.perf_counter() - t0)
-    return results
+    return final

@@ -1,22 +1,35 @@
-"""The result store: one folder per run, written atomically, resumable, loaded into pandas.
+"""The result store: one folder per run, written once by one process, sealed, verified on reading.
 
 Layout of a comparison folder::
 
-    runs/<task>/<method>/seed=<k>/
-        config.json       the resolved run configuration
+    runs/<task>/<label>/seed=<k>/
+        config.json       everything the run depends on
         episodes.parquet  one row per episode (the columns of EPISODE_COLUMNS)
         checkpoint/       the trained policy or controller state, where there is one
-        DONE              written last: a run is complete only when it exists
+        DONE              written last: the size and sha256 of every file above (the seal)
         error.txt         the traceback of a run that raised (and no DONE)
+        INTERRUPTED       a run stopped by SIGINT/SIGTERM (and no DONE): which signal, when
+        progress.json     the stage of a run in flight (removed when it ends)
+        .lock .owner.json the run's lock and its holder's pid (:mod:`~safectrl.experiments.locking`)
     runs/_shared/<task>/seed=<k>/<stage>-<key>/   pretraining artifacts reused across methods
 
-Every file is written to a temporary name and renamed, so a crash leaves either the old file or
-the new one, never half of one. A rerun skips runs with ``DONE`` and redoes the others.
+A run is complete only when its ``DONE`` verifies (:meth:`RunStore.verify`): every file it lists
+exists with the recorded size and checksum. A ``DONE`` of the older format (no checksums, written
+before safectrl 0.x sealed runs) is accepted as *unverified* when the run reads back (config.json
+parses, episodes.parquet loads, checkpoints pass their zip CRCs); :func:`seal_legacy` re-seals such
+runs after reading them. Anything else with a ``DONE`` is *corrupt*: reported by name, left out of
+the report, redone by ``compare``. Every file is written to a temporary name and renamed, so a
+crash leaves either the old file or the new one, never half of one. What this guarantees, and how
+to recover, is in ``docs/safety.rst``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import shutil
+import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +38,15 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, SafeCtrlError
+from safectrl.experiments import locking
+from safectrl.experiments.sealing import (
+    CONTROL_FILES, DONE_FORMAT, REQUIRED_FILES, Verdict, forget, verify_folder, write_seal,
+)
 from safectrl.io import atomic_path, atomic_write_text
+
+__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "REQUIRED_FILES", "Collected", "RunStatus", "RunStore",
+           "Verdict", "collect", "episodes_frame", "load", "run_dir", "run_name", "scan", "seal_legacy", "task_label"]
 
 EPISODE_COLUMNS = {
     "task": "string",
@@ -44,7 +64,6 @@ EPISODE_COLUMNS = {
     "compute_time_per_step": "float64",  # seconds of the controller/filter per control step
     "env_steps": "int64",       # cumulative environment steps of the phase at the episode's end
 }
-
 
 def task_label(task: str) -> str:
     """A task's name in the result store: the built-in name, or a task file's stem."""
@@ -72,42 +91,116 @@ def episodes_frame(records: Iterable[dict[str, Any]], *, task: str, method: str,
                               f"{list(EPISODE_COLUMNS)}")
         rows.append(row)
     frame = pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
-    return frame.astype(EPISODE_COLUMNS) if len(frame) else frame.astype(EPISODE_COLUMNS)
+    return frame.astype(EPISODE_COLUMNS)
+
+
+# ---------------------------------------------------------------------------------------------
+# One run's folder
 
 
 @dataclass(frozen=True)
 class RunStatus:
+    """One run folder's state. ``complete``: loaded by the report and skipped by ``compare``
+    (sealed, or unverified but readable). ``state``: ``complete``, ``unverified``, ``corrupt``,
+    ``running``, ``failed`` or ``interrupted``; ``reason`` says why (the verdict, the signal, or
+    who holds it); ``holder``: the pid file of the live process that holds the run, if any."""
+
     path: Path
     complete: bool
     failed: bool
+    state: str = ""
+    reason: str = ""
+    holder: dict[str, Any] | None = None
+
+    @property
+    def corrupt(self) -> bool:
+        return self.state == "corrupt"
 
 
 class RunStore:
-    """Reads and writes one run's folder."""
+    """Reads and writes one run's folder. Writing needs the run's lock: :meth:`claim` it (held for
+    the whole run); :meth:`start` claims it itself if needed, and :meth:`finish` or :meth:`fail`
+    then release it."""
 
     def __init__(self, root: str | Path, task: str, method: str, seed: int) -> None:
         self.root, self.task, self.method, self.seed = Path(root), task, method, int(seed)
         self.path = run_dir(root, task, method, seed)
+        self.name = run_name(task, method, seed)
+        self._claim: locking.Claim | None = None
+        self._implicit = False
+
+    # reading ---------------------------------------------------------------------------------
+    def verify(self) -> Verdict:
+        """Whether ``DONE`` exists and every file it lists has the recorded size and sha256."""
+        return verify_folder(self.path, self.name)
 
     @property
     def complete(self) -> bool:
-        return (self.path / "DONE").is_file()
+        return self.verify().ok
 
     @property
     def failed(self) -> bool:
         return (self.path / "error.txt").is_file() and not self.complete
 
-    def status(self) -> RunStatus:
-        return RunStatus(self.path, self.complete, self.failed)
+    def holder(self) -> dict[str, Any] | None:
+        """The pid file of the live process holding this run (None when free or when it is us)."""
+        return None if locking.held_here(self.path) else locking.holder(self.path)
 
+    def status(self) -> RunStatus:
+        return folder_status(self.path, self.name)
+
+    def episodes(self) -> pd.DataFrame:
+        return pd.read_parquet(self.path / "episodes.parquet")
+
+    def config(self) -> dict[str, Any]:
+        return json.loads((self.path / "config.json").read_text(encoding="utf-8"))
+
+    # the lock --------------------------------------------------------------------------------
+    def claim(self, *, wait: bool = False) -> locking.Claim | None:
+        """Take the run's lock for this process (held until ``release()``); None when another live
+        process holds it (unless ``wait``: then block until it is free). A lock left by a dead
+        process is taken over: ``claim.took_over`` is its pid file."""
+        if self._claim is not None and not self._claim.released:
+            return self._claim
+        if locking.held_here(self.path):  # taken elsewhere in this process: released there
+            return locking.acquire(self.path)
+        self._claim = locking.acquire(self.path, wait=wait)
+        self._implicit = False
+        return self._claim
+
+    def release(self) -> None:
+        if self._claim is not None:
+            self._claim.release()
+            self._claim = None
+
+    def _need_claim(self) -> None:
+        if (self._claim is not None and not self._claim.released) or locking.held_here(self.path):
+            return
+        if self.claim() is None:
+            raise SafeCtrlError(f"run {self.name} is being written by {locking.describe_owner(self.holder())}: "
+                                "wait for it to finish (safectrl status shows it) or stop that process")
+        self._implicit = True
+
+    def _release_implicit(self) -> None:
+        if self._implicit:
+            self._implicit = False
+            self.release()
+
+    # writing ---------------------------------------------------------------------------------
     def start(self, config: dict[str, Any]) -> None:
-        """Begin (or restart) the run: clear a previous incomplete attempt's markers and the temporary
-        files it may have left half-written when it was killed, write the config."""
+        """Begin (or redo) the run under its lock: remove what a previous attempt left (its DONE,
+        error, interruption marker, episodes, checkpoints and temporary files: a run is written
+        once, from an empty folder), then write the config."""
         self.path.mkdir(parents=True, exist_ok=True)
-        for marker in ("DONE", "error.txt"):
-            (self.path / marker).unlink(missing_ok=True)
-        for stale in self.path.rglob(".*.tmp"):
-            stale.unlink(missing_ok=True)
+        self._need_claim()
+        for entry in self.path.iterdir():
+            if entry.name in (locking.LOCK_FILE, locking.OWNER_FILE, "progress.json"):
+                continue
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink(missing_ok=True)
+        forget(self.path)
         atomic_write_text(self.path / "config.json", json.dumps(config, indent=2, sort_keys=True, default=_json_default))
 
     def write_episodes(self, frame: pd.DataFrame) -> Path:
@@ -117,19 +210,29 @@ class RunStore:
         return target
 
     def finish(self, summary: dict[str, Any]) -> None:
-        """Mark the run complete (the marker is written last, atomically)."""
-        atomic_write_text(self.path / "DONE", json.dumps(summary, indent=2, sort_keys=True, default=_json_default))
+        """Seal the run: ``DONE`` (written last, atomically) lists the size and sha256 of every file."""
+        self._need_claim()
+        try:
+            write_seal(self.path, self.name, summary, default=_json_default)
+        finally:
+            self._release_implicit()
 
     def fail(self, exc: BaseException) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
         text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
         atomic_write_text(self.path / "error.txt", text)
+        self._release_implicit()
 
-    def episodes(self) -> pd.DataFrame:
-        return pd.read_parquet(self.path / "episodes.parquet")
-
-    def config(self) -> dict[str, Any]:
-        return json.loads((self.path / "config.json").read_text())
+    def mark_interrupted(self, why: str) -> None:
+        """Record that the run was stopped (``INTERRUPTED``: why, when, by which process)."""
+        if not self.path.is_dir() or (self.path / "DONE").exists():
+            return
+        if not locking.held_here(self.path):
+            if self.claim() is None:
+                return  # another process holds the run now: not ours to mark
+            self._implicit = True
+        atomic_write_text(self.path / "INTERRUPTED", json.dumps({"why": why, "at": time.time(), "pid": os.getpid()}))
+        self._release_implicit()
 
 
 def _json_default(value: Any) -> Any:
@@ -141,36 +244,132 @@ def _json_default(value: Any) -> Any:
         return value.tolist()
     if isinstance(value, Path):
         return str(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
+# ---------------------------------------------------------------------------------------------
+# A comparison folder
+
+
+def folder_status(path: Path, name: str) -> RunStatus:
+    """The state of one run folder (see :class:`RunStatus`)."""
+    verdict = verify_folder(path, name)
+    if verdict.ok:
+        state = "complete" if verdict.state == "sealed" else "unverified"
+        return RunStatus(path, True, False, state, verdict.reason)
+    owner = locking.holder(path)
+    if owner is not None:
+        return RunStatus(path, False, False, "running", f"held by {locking.describe_owner(owner)}", owner)
+    if verdict.state == "corrupt":
+        return RunStatus(path, False, False, "corrupt", verdict.reason)
+    if (path / "error.txt").is_file():
+        return RunStatus(path, False, True, "failed", f"traceback in {path / 'error.txt'}")
+    try:
+        marker = json.loads((path / "INTERRUPTED").read_text(encoding="utf-8"))
+        why = f"stopped by {marker.get('why', 'a signal')}"
+    except (OSError, ValueError, AttributeError):
+        why = "stopped before it finished (killed, crashed, or still to be redone)"
+    return RunStatus(path, False, False, "interrupted", why)
+
+
 def scan(root: str | Path) -> list[RunStatus]:
-    """Every run folder below ``root`` (``_shared`` excluded) with its state."""
+    """Every run folder below ``root`` (``<task>/<label>/seed=<k>``, ``_shared`` excluded) with its
+    state, verified: a folder with a DONE that does not verify is ``corrupt``, with the reason."""
     root = Path(root)
     out = []
-    for cfg in sorted(root.glob("*/*/seed=*/config.json")):
-        if cfg.parts[-4] == "_shared":
-            continue
-        path = cfg.parent
-        done = (path / "DONE").is_file()
-        out.append(RunStatus(path, done, (path / "error.txt").is_file() and not done))
+    for path in sorted(p for p in root.glob("*/*/seed=*") if p.is_dir() and p.parts[-3] != "_shared"):
+        if not any(not e.name.startswith(".") for e in path.iterdir()):
+            continue  # only a lock: claimed and left before anything was written
+        out.append(folder_status(path, path.relative_to(root).as_posix()))
     return out
 
 
-def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True) -> pd.DataFrame:
-    """Every episode of every (complete) run below ``root``, as one table; with ``pretrain``
-    also the shared stages' own episodes (method ``guide``, phase ``pretrain``)."""
-    frames = []
+@dataclass(frozen=True)
+class Collected:
+    """A comparison folder read for a report: the episodes of the good runs, and the runs left out."""
+
+    episodes: pd.DataFrame
+    """Every episode of the complete runs (and, with ``pretrain``, of the shared stages)."""
+    good: list[RunStatus]
+    """Loaded runs (``state`` ``complete``, or ``unverified``: an old DONE that reads back)."""
+    corrupt: list[RunStatus]
+    """Runs (and shared stages) with a DONE that fails verification or a table that fails to load;
+    ``reason`` says why. Left out."""
+    incomplete: list[RunStatus]
+    """Failed, interrupted or running runs. Left out."""
+
+
+def collect(root: str | Path, *, pretrain: bool = True, complete_only: bool = True) -> Collected:
+    """Read a comparison folder: the good runs' episodes, and the corrupt and incomplete runs by
+    name (a report builds from the good ones and lists the others). Never raises on a damaged
+    run; ``complete_only=False`` also loads whatever table an incomplete run has."""
+    root = Path(root)
+    frames, good, corrupt, incomplete = [], [], [], []
     if pretrain:
-        for parquet in sorted(Path(root).glob("_shared/*/seed=*/*/episodes.parquet")):
+        for parquet in sorted(root.glob("_shared/*/seed=*/*/episodes.parquet")):
             if (parquet.parent / "DONE").is_file():
-                frames.append(pd.read_parquet(parquet))
+                try:
+                    frames.append(pd.read_parquet(parquet))
+                except Exception as exc:
+                    corrupt.append(RunStatus(parquet.parent, False, False, "corrupt",
+                                             f"shared stage's episodes.parquet cannot be read ({type(exc).__name__})"))
     for status in scan(root):
-        if complete_only and not status.complete:
+        if not status.complete:
+            (corrupt if status.corrupt else incomplete).append(status)
+            if complete_only or not (status.path / "episodes.parquet").is_file():
+                continue
+        try:
+            frames.append(pd.read_parquet(status.path / "episodes.parquet"))
+        except Exception as exc:
+            if status.complete:
+                corrupt.append(dataclasses.replace(status, complete=False, state="corrupt", reason=(
+                    f"episodes.parquet cannot be read ({type(exc).__name__}: {exc})")))
             continue
-        parquet = status.path / "episodes.parquet"
-        if parquet.is_file():
-            frames.append(pd.read_parquet(parquet))
-    if not frames:
-        return episodes_frame([], task="", method="", seed=0)
-    return pd.concat(frames, ignore_index=True)
+        if status.complete:
+            good.append(status)
+    episodes = pd.concat(frames, ignore_index=True) if frames else episodes_frame([], task="", method="", seed=0)
+    return Collected(episodes, good, corrupt, incomplete)
+
+
+def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True) -> pd.DataFrame:
+    """Every episode of every complete (verified) run below ``root``, as one table; with
+    ``pretrain`` also the shared stages' own episodes (method ``guide``, phase ``pretrain``).
+    Damaged runs are left out (:func:`collect` says which and why)."""
+    return collect(root, pretrain=pretrain, complete_only=complete_only).episodes
+
+
+def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
+    """Re-seal the runs below ``root`` whose DONE is of the old format (no checksums), each after
+    reading it back (config, table, checkpoint CRCs) under its lock; returns ``(run, outcome)``
+    for every such run: ``sealed``, or why it was not (corrupt: left for ``compare`` to redo)."""
+    root = Path(root)
+    out = []
+    for status in scan(root):
+        if status.state != "unverified":
+            continue
+        name = status.path.relative_to(root).as_posix()
+        claim = locking.acquire(status.path)
+        if claim is None:
+            out.append((name, "skipped: held by another process"))
+            continue
+        with claim:
+            forget(status.path)
+            verdict = verify_folder(status.path, name)
+            if verdict.state != "unverified":
+                out.append((name, f"not sealed: {verdict.reason}"))
+                continue
+            old = json.loads((status.path / "DONE").read_text(encoding="utf-8"))
+            write_seal(status.path, name, old, default=_json_default, sealed_from="an old-format DONE, after reading the run back")
+            out.append((name, "sealed"))
+    return out
+
+
+if __name__ == "__main__":  # python -m safectrl.experiments.results seal FOLDER
+    import sys
+
+    if len(sys.argv) != 3 or sys.argv[1] != "seal" or not Path(sys.argv[2]).is_dir():
+        sys.exit("usage: python -m safectrl.experiments.results seal FOLDER  (a comparison folder)")
+    for run, outcome in seal_legacy(sys.argv[2]):
+        print(f"{run}: {outcome}")
