@@ -199,7 +199,7 @@ def test_the_pulling_term_removes_the_inward_push_the_plain_update_keeps() -> No
 
 def test_named_variants_and_bad_configs() -> None:
     assert ser.variant("algorithm1") == ser.SERConfig(behaviour="guide", init="scratch", pull_weight=0.0)
-    assert ser.variant("own_actions_pull", xi=0.1).xi == 0.1
+    assert ser.variant("policy_pull", xi=0.1).xi == 0.1
     with pytest.raises(ConfigError, match="unknown"):
         ser.variant("nope")
     for bad in (dict(behaviour="whatever"), dict(mode="sideways"), dict(init="elsewhere"), dict(pull_weight=-1.0),

@@ -113,11 +113,11 @@ class SERConfig:
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "algorithm1": dict(behaviour="guide", init="scratch", pull_weight=0.0),
-    "own_actions": dict(behaviour="policy", init="scratch", pull_weight=0.0),
-    "own_actions_pull": dict(behaviour="policy", init="scratch", pull_weight=1.0),
-    "from_guide": dict(behaviour="policy", init="guide", pull_weight=0.0),
-    "from_guide_pull": dict(behaviour="policy", init="guide", pull_weight=1.0),
-    "schedule_pull": dict(behaviour="schedule", init="scratch", pull_weight=1.0),
+    "policy": dict(behaviour="policy", init="scratch", pull_weight=0.0),
+    "policy_pull": dict(behaviour="policy", init="scratch", pull_weight=5.0),
+    "policy_init_guide": dict(behaviour="policy", init="guide", pull_weight=0.0),
+    "policy_init_guide_pull": dict(behaviour="policy", init="guide", pull_weight=5.0),
+    "schedule_pull": dict(behaviour="schedule", init="scratch", pull_weight=5.0),
 }
 """Named variants (field overrides of :class:`SERConfig`); ``"algorithm1"`` is the paper's
 literal reading. The study (``scripts/ser_study.py``) measures them."""
