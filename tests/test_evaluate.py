@@ -1,33 +1,28 @@
-"""A finished run's controller is rebuilt exactly from its checkpoint (safectrl evaluate)."""
+"""A finished run's controller is rebuilt exactly from its checkpoint and its recorded settings
+(safectrl evaluate); the whole catalogue is covered by tests/test_catalogue.py."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
-from safectrl.experiments import results
 from safectrl.cli.main import main
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
+from safectrl.experiments import results
 from safectrl.experiments.catalogue import load_controller
+from safectrl.experiments.methods import CBFSettings, SERSettings
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
               perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
 
 
-@pytest.mark.parametrize("method", ["un", "ppo_lag", "ser", "rrl", "safety_layer"])
-def test_rebuilt_controller_reproduces_the_runs_evaluation(method: str, tmp_path: Path) -> None:
-    spec = RunSpec("circumnavigation", method, 0, TINY, root=str(tmp_path))
-    assert run_one(spec)["status"] == "done"
-    rebuilt = spec_from_run(spec.store.path)
-    assert rebuilt == spec.__class__(**{**spec.__dict__, "embodiment": "point", "reward_mode": "shaped"})
-    act = load_controller(rebuilt)
-    again = pd.DataFrame(rollout(act, make_env(rebuilt), TINY.eval_episodes, spec.seed, TINY.eval_horizon))
-    stored = results.load(tmp_path)
-    stored = stored[(stored.method == method) & (stored.phase == "eval")].reset_index(drop=True)
-    for column in ("return", "cost", "success", "violation", "length", "min_distance", "interventions"):
-        assert again[column].tolist() == stored[column].tolist(), column
+def eval_returns(root: Path, label: str, phase: str = "eval") -> list[float]:
+    df = results.load(root)
+    return df[(df.method == label) & (df.phase == phase)]["return"].tolist()
 
 
 def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -41,16 +36,33 @@ def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert "not a complete run" in capsys.readouterr().err
 
 
+def test_a_variant_is_rebuilt_with_its_recorded_settings_not_the_defaults(tmp_path: Path) -> None:
+    """A CBF variant with a wide margin (the start is 0.5 from the tumour, inside it): its folder
+    is its label's, and the rebuild uses that margin, not the default."""
+    spec = RunSpec("circumnavigation", "cbf", 0, TINY, root=str(tmp_path), label="cbf_wide",
+                   settings=CBFSettings(margin=0.6))
+    assert run_one(spec)["status"] == "done"
+    folder = tmp_path / "circumnavigation" / "cbf_wide" / "seed=0"
+    rebuilt = spec_from_run(folder)
+    assert (rebuilt.label, rebuilt.method, rebuilt.settings) == ("cbf_wide", "cbf", CBFSettings(margin=0.6))
+    again = pd.DataFrame(rollout(load_controller(rebuilt), make_env(rebuilt), TINY.eval_episodes, 0, TINY.eval_horizon))
+    assert again["return"].tolist() == eval_returns(tmp_path, "cbf_wide")
+    default = dataclasses.replace(rebuilt, settings=CBFSettings())
+    other = pd.DataFrame(rollout(load_controller(default), make_env(default), TINY.eval_episodes, 0, TINY.eval_horizon))
+    assert again["interventions"].min() > 0 and other["interventions"].sum() < again["interventions"].sum()
+    assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6}
+
+
 def test_a_moved_comparison_folder_still_rebuilds(tmp_path: Path) -> None:
-    """The shared stages are found where the folder is now, not where it was written."""
-    spec = RunSpec("circumnavigation", "ser", 0, TINY, root=str(tmp_path / "written"))
+    """The shared stages are found where the folder is now, not where it was written; SER's
+    projection acts at the recorded xi, its safe policy alone is rebuilt too."""
+    spec = RunSpec("circumnavigation", "ser", 0, TINY, root=str(tmp_path / "written"), settings=SERSettings(xi=0.2))
     assert run_one(spec)["status"] == "done"
     moved = tmp_path / "moved"
     (tmp_path / "written").rename(moved)
     rebuilt = spec_from_run(moved / "circumnavigation" / "ser" / "seed=0")
-    assert Path(rebuilt.root) == moved.resolve()
-    act = load_controller(rebuilt)
-    again = pd.DataFrame(rollout(act, make_env(rebuilt), TINY.eval_episodes, spec.seed, TINY.eval_horizon))
-    stored = results.load(moved)
-    stored = stored[(stored.method == "ser") & (stored.phase == "eval")].reset_index(drop=True)
-    assert again["return"].tolist() == stored["return"].tolist()
+    assert Path(rebuilt.root) == moved.resolve() and rebuilt.settings.xi == 0.2
+    for phase, unfiltered in (("eval", False), ("eval_unfiltered", True)):
+        act = load_controller(rebuilt, unfiltered=unfiltered)
+        again = pd.DataFrame(rollout(act, make_env(rebuilt), TINY.eval_episodes, spec.seed, TINY.eval_horizon))
+        assert again["return"].tolist() == eval_returns(moved, "ser", phase)

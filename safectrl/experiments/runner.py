@@ -1,49 +1,365 @@
-"""The single-run function every executor calls: :func:`run_one` trains (or sets up) one
-(task, method, seed), records its training episodes (phase ``train``), evaluates it (``eval``)
-and under observation noise and action perturbation (``perturbed``), and writes the episode table
-into the result store.
+"""The single-run function every executor calls, and what a run records and how a finished run
+is recognised.
+
+:func:`run_one` trains (or sets up) one (task, method or variant, seed), records its training
+episodes (phase ``train``), evaluates its final controller (``eval``) and under observation
+noise and action perturbation (``perturbed``), and, when the method has a learned policy apart
+from its filter (SER, Recovery RL), that policy alone on the same starts (``eval_unfiltered``,
+``perturbed_unfiltered``); then writes the episode table into the result store.
+
+A run's ``config.json`` (:func:`run_config`) records everything it depends on. Its
+**identity** (:func:`identity`) is the part that must match for a complete run to be reused:
+the method, seed, embodiment, reward mode, the resolved settings, the task file's content hash
+and the budget fields the method uses. A complete run whose recorded identity differs from the
+requested one is never skipped silently nor overwritten: :func:`run_one` returns status
+``"changed"`` with the differences, and :func:`plan` lets ``compare`` stop before running
+anything (:func:`describe_changes` says what differs and how to proceed; :func:`set_aside`
+moves such a run out of the way, nothing deleted, for ``--redo-changed``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import platform
+import subprocess
 import time
-from typing import Any
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable
 
-from safectrl.errors import ConfigError
-from safectrl.experiments.catalogue import METHODS
-from safectrl.experiments.results import episodes_frame, task_label
-from safectrl.experiments.spec import PERTURBATION, RunSpec, make_env, normalise_records, rollout, save_modules
+import pandas as pd
+
+from safectrl import machine
+from safectrl.errors import ConfigError, SafeCtrlError
+from safectrl.experiments.catalogue import Method, method
+from safectrl.experiments.episodes import PERTURBATION, make_env, normalise_records, rollout, save_modules
+from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
+from safectrl.experiments.settings import settings_dict
+from safectrl.experiments.spec import RunSpec, read_config
+from safectrl.experiments.stages import task_sha256
+
+ABSENT = "<not recorded>"
+"""The old value :func:`identity_diff` gives a key that a run's ``config.json`` does not have."""
+
+PACKAGES = ("numpy", "torch", "mujoco", "casadi", "pin", "gymnasium")
+"""The libraries whose versions every run records (with python's and safectrl's)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# What a run records
+
+
+@lru_cache(maxsize=1)
+def versions() -> dict[str, Any]:
+    """safectrl's version, its git commit (None outside a checkout) and whether the checkout had
+    uncommitted changes, python's and :data:`PACKAGES`' versions."""
+    out: dict[str, Any] = {}
+    try:
+        out["safectrl"] = metadata.version("safectrl")
+    except metadata.PackageNotFoundError:
+        out["safectrl"] = None
+    here = Path(__file__).resolve().parent
+    commit = dirty = None
+    try:
+        top = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if top.returncode == 0:
+            commit = top.stdout.strip()
+            status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                    capture_output=True, text=True, timeout=10)
+            dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    out["git_commit"], out["git_dirty"] = commit, dirty
+    out["python"] = platform.python_version()
+    for pkg in PACKAGES:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _budget_keys(entry: Method, budget: Any) -> list[str]:
+    """The budget fields a method's runs depend on (the others are left out of its identity, so
+    that, say, more guide steps do not mark UN's runs as changed)."""
+    keys = {"eval_episodes", "perturbed_episodes", "eval_horizon"}
+    if entry.learns:
+        keys |= {"train_steps", "train_horizon", "hidden"}
+    else:
+        keys.add("controller_episodes")
+    if "guide" in entry.stages:
+        keys |= {"guide_steps", "guide_horizon", "hidden"}
+        if budget.guide_horizon is None:
+            keys.add("train_horizon")  # the guide's episode cap falls back to it
+    if "critic" in entry.stages:
+        keys |= {"critic_steps", "critic_updates"}
+    return [f.name for f in dataclasses.fields(budget) if f.name in keys]
+
+
+def identity(spec: RunSpec) -> dict[str, Any]:
+    """What must match for a complete run to be reused: ``method, seed, embodiment, reward_mode``
+    (resolved), ``settings`` (resolved), ``task_file.sha256`` and the ``budget`` fields the method
+    uses. Keys and nesting are those of ``config.json``."""
+    from safectrl import tasks
+
+    task = tasks.load(spec.task)
+    entry = method(spec.method)
+    budget = dataclasses.asdict(spec.budget)
+    return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or task.default_embodiment,
+            "reward_mode": spec.reward_mode or task.reward.mode,
+            "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
+            "settings": settings_dict(spec.settings), "task_file": {"sha256": task_sha256(spec.task)}}
+
+
+def run_config(spec: RunSpec) -> dict[str, Any]:
+    """Everything a run depends on, as its ``config.json`` records it: ``task, method, label,
+    seed, embodiment, reward_mode, budget, settings, task_file{path, sha256, content}, variant{label,
+    method, sweep}, versions{...}, machine{cores, processor}``."""
+    from safectrl import tasks
+
+    ident = identity(spec)
+    content = dataclasses.asdict(tasks.load(spec.task))
+    sweep = None if spec.sweep is None else {"setting": spec.sweep[0], "value": spec.sweep[1]}
+    return {"task": spec.task, "method": spec.method, "label": spec.label, "seed": int(spec.seed),
+            "embodiment": ident["embodiment"], "reward_mode": ident["reward_mode"],
+            "budget": dataclasses.asdict(spec.budget), "settings": ident["settings"],
+            "task_file": {"path": str(tasks.resolve(spec.task).resolve()), "sha256": ident["task_file"]["sha256"],
+                          "content": content},
+            "variant": {"label": spec.label, "method": spec.method, "sweep": sweep},
+            "versions": versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        out.update(_flatten(v, key) if isinstance(v, dict) and v else {key: v})
+    return out
+
+
+def _plain(v: Any) -> Any:
+    return [_plain(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
+def identity_diff(recorded: dict[str, Any], requested: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(dotted key, old, new)`` for every key of ``requested`` (an :func:`identity`) whose value
+    in ``recorded`` (a run's ``config.json``, or its identity) differs; a key the record lacks has
+    the old value :data:`ABSENT`, and a setting the record has but ``requested`` lacks the new
+    value :data:`ABSENT`. Empty: the run may be reused."""
+    old, new = _flatten(recorded), _flatten(requested)
+    diff = [(k, old.get(k, ABSENT), v) for k, v in new.items() if _plain(old.get(k, ABSENT)) != _plain(v)]
+    diff += [(k, v, ABSENT) for k, v in old.items() if k.startswith("settings.") and k not in new
+             and "settings" in requested]
+    return sorted(diff)
+
+
+# ---------------------------------------------------------------------------------------------
+# A requested run against what is on disk
+
+
+@dataclass(frozen=True)
+class RunState:
+    """A requested run against its folder: ``status`` is ``"new"`` (no folder), ``"incomplete"``
+    (to be redone), ``"complete"`` (same identity: reused) or ``"changed"`` (complete, with a
+    different identity: ``diff``). ``clash`` names both task files when the complete run is of
+    another task file with the same name."""
+
+    spec: RunSpec
+    status: str
+    diff: tuple[tuple[str, Any, Any], ...] = ()
+    clash: str | None = None
+
+
+def _recorded_task_path(cfg: dict[str, Any]) -> str:
+    from safectrl import tasks
+
+    path = (cfg.get("task_file") or {}).get("path")
+    if path:
+        return str(path)
+    try:
+        return str(tasks.resolve(cfg["task"]).resolve())
+    except SafeCtrlError:
+        return str(cfg["task"])
+
+
+def run_state(spec: RunSpec) -> RunState:
+    """Where ``spec``'s run stands (see :class:`RunState`)."""
+    from safectrl import tasks
+
+    store = spec.store
+    if not store.complete:
+        return RunState(spec, "incomplete" if store.path.exists() else "new")
+    try:
+        cfg = read_config(store.path)
+    except ConfigError as exc:
+        return RunState(spec, "changed", (("config.json", f"unreadable: {exc}", "a run's config"),))
+    diff = tuple(identity_diff(cfg, identity(spec)))
+    if not diff:
+        return RunState(spec, "complete")
+    clash = None
+    old_path, new_path = _recorded_task_path(cfg), str(tasks.resolve(spec.task).resolve())
+    if old_path != new_path and any(k == "task_file.sha256" for k, _, _ in diff):
+        clash = (f"task files {old_path} and {new_path} are both named {task_label(spec.task)!r}: their runs "
+                 f"would share {store.path}, which holds a complete run of the first. Rename one of the files, "
+                 "or give the other its own --out folder")
+    return RunState(spec, "changed", diff, clash)
+
+
+def check_grid(specs: Iterable[RunSpec]) -> None:
+    """A ConfigError if two runs of a grid would share a folder with different identities (two
+    task files of the same name, or one label given two different settings)."""
+    from safectrl import tasks
+
+    seen: dict[Path, tuple[RunSpec, dict[str, Any]]] = {}
+    for spec in specs:
+        path = spec.store.path.resolve()
+        ident = identity(spec)
+        if path in seen and seen[path][1] != ident:
+            other = seen[path][0]
+            a, b = tasks.resolve(other.task).resolve(), tasks.resolve(spec.task).resolve()
+            if a != b:
+                raise ConfigError(f"task files {a} and {b} are both named {task_label(spec.task)!r}: their runs "
+                                  f"would share the folder {path}. Rename one of the files")
+            keys = ", ".join(k for k, _, _ in identity_diff(seen[path][1], ident))
+            raise ConfigError(f"two runs of the grid are both {spec.name} but differ in {keys}: give each "
+                              "variant its own label")
+        seen[path] = (spec, ident)
+
+
+def plan(specs: Iterable[RunSpec]) -> list[RunState]:
+    """Every run's :class:`RunState`, after :func:`check_grid`; a ConfigError (naming both task
+    files) if a complete run was made from another task file of the same name. ``compare`` stops
+    before running anything when a state is ``"changed"`` (see :func:`describe_changes`)."""
+    specs = list(specs)
+    check_grid(specs)
+    states = [run_state(s) for s in specs]
+    clashes = [s.clash for s in states if s.clash]
+    if clashes:
+        raise ConfigError(clashes[0] + (f" ({len(clashes) - 1} more runs alike)" if len(clashes) > 1 else ""))
+    return states
+
+
+def describe_changes(states: Iterable[RunState], *, limit: int = 20) -> str:
+    """The runs whose recorded identity differs from the requested one, each with its keys (old
+    -> new), and how to proceed."""
+    changed = [s for s in states if s.status == "changed"]
+    lines = [f"{len(changed)} complete run(s) were made with other settings than requested:"]
+    for s in changed[:limit]:
+        lines.append(f"  {s.spec.name}: " + "; ".join(f"{k}: {_short(o)} -> {_short(n)}" for k, o, n in s.diff))
+    if len(changed) > limit:
+        lines.append(f"  ... and {len(changed) - limit} more")
+    lines.append("Nothing was run. Use a new --out folder, give the new settings a variant label of their own, "
+                 "or pass --redo-changed to rerun those runs (the old ones are moved to _replaced/, not deleted).")
+    return "\n".join(lines)
+
+
+def _short(v: Any) -> str:
+    text = v if v == ABSENT else repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def set_aside(spec: RunSpec) -> Path:
+    """Move ``spec``'s run folder to ``<root>/_replaced/<task>/<label>/seed=<k>-<UTC time>/``
+    (outside what the result store scans) so that the run is done afresh; returns the new place."""
+    store = spec.store
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    target = Path(spec.root) / "_replaced" / task_label(spec.task) / spec.label / f"seed={spec.seed}-{stamp}"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    store.path.rename(target)
+    return target
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
 
 
 def check_spec(spec: RunSpec) -> None:
+    """The task resolves and the method is known (the embodiment is checked by the environment)."""
     from safectrl import tasks
 
     tasks.resolve(spec.task)
-    if spec.method not in METHODS:
-        import difflib
-
-        close = difflib.get_close_matches(spec.method, list(METHODS), n=3)
-        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-        raise ConfigError(f"unknown method {spec.method!r}.{hint} Methods: {', '.join(METHODS)}")
+    method(spec.method)
 
 
-def run_one(spec: RunSpec, *, echo_progress: bool = False) -> dict[str, Any]:
-    """Run one (task, method, seed) into the result store; the function every executor calls.
+def _result(spec: RunSpec, status: str, **extra: Any) -> dict[str, Any]:
+    return {"task": spec.task, "method": spec.label, "base_method": spec.method, "seed": spec.seed,
+            "status": status, **extra}
 
-    A complete run (``DONE``) is skipped; an incomplete one is redone; an exception is recorded
-    with its traceback (``error.txt``) and returned as a failed status, never raised, so that
-    one broken run does not stop a grid. While it runs, its stage and progress are in
-    ``progress.json`` in its folder (:mod:`safectrl.progress`); ``echo_progress`` also draws
-    them here as bars (``safectrl train``).
+
+def run_one(spec: RunSpec, *, echo_progress: bool = False, wait: bool = False) -> dict[str, Any]:
+    """Run one (task, method or variant, seed) into the result store; the function every
+    executor calls.
+
+    A complete run is skipped when its recorded identity equals the requested one, and returned
+    as status ``"changed"`` (with ``diff``: dotted key, old, new) when not, untouched. An
+    incomplete one is redone; an exception is recorded with its traceback (``error.txt``) and
+    returned as a failed status, never raised, so that one broken run does not stop a grid.
+    While it runs, its stage and progress are in ``progress.json`` in its folder
+    (:mod:`safectrl.progress`); ``echo_progress`` also draws them here as bars (``safectrl train``).
+    The result's ``method`` is the run's label, ``base_method`` the catalogue name.
+
+    The run's lock (:meth:`~safectrl.experiments.results.RunStore.claim`) is held from the check
+    to the end: a run another live process holds is left alone and returned as ``"held"`` (with
+    ``holder``, its pid file), unless ``wait`` (then this waits for it). "Complete" means that its
+    ``DONE`` verifies (``unverified`` in the result: an old DONE without checksums that reads
+    back); a corrupt run (a DONE that does not verify) is redone (``redone`` says why); a lock
+    left by a dead process is taken over (``took_over``). A KeyboardInterrupt or a grid's stop (a
+    BaseException) marks the run ``INTERRUPTED`` and is raised.
     """
     from safectrl import progress
 
     store = spec.store
-    if store.complete:
-        return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "skipped"}
-    store.path.mkdir(parents=True, exist_ok=True)
-    with progress.reporting(store.path / progress.FILENAME, spec.name, echo=echo_progress):
-        return _run_one(spec)
+    claim = store.claim(wait=wait)  # the store engineer's part: lock, verification, interruption
+    if claim is None:
+        return _result(spec, "held", holder=store.holder())
+    with claim:
+        verdict = store.verify()
+        if verdict.ok:
+            try:
+                state = run_state(spec)
+            except SafeCtrlError as exc:  # e.g. the task file is gone: say so, touch nothing
+                return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}")
+            if state.status == "complete":
+                return _result(spec, "skipped", **({"unverified": verdict.reason} if verdict.state == "unverified" else {}))
+            return _result(spec, "changed", diff=list(state.diff), error=state.clash or describe_changes([state]))
+        notes: dict[str, Any] = {"redone": verdict.reason} if verdict.state == "corrupt" else {}
+        if claim.took_over:
+            notes["took_over"] = claim.took_over
+        try:
+            with progress.reporting(store.path / progress.FILENAME, spec.name, echo=echo_progress):
+                return {**_run_one(spec), **notes}
+        except BaseException as exc:
+            if not isinstance(exc, Exception):  # Ctrl-C, a grid's SIGINT/SIGTERM: left incomplete, marked
+                store.mark_interrupted(str(exc) or ("SIGINT (Ctrl-C)" if isinstance(exc, KeyboardInterrupt)
+                                                    else type(exc).__name__))
+            raise
+
+
+def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, Any]]:
+    b = spec.budget
+    env = make_env(spec)
+    rows = [{**r, "phase": "eval" + suffix} for r in rollout(act, env, b.eval_episodes, spec.seed, b.eval_horizon,
+                                                               desc="eval" + suffix)]
+    rows += [{**r, "phase": "perturbed" + suffix} for r in rollout(act, env, b.perturbed_episodes, spec.seed + 1,
+                                                                     b.eval_horizon, desc="perturbed" + suffix,
+                                                                     **PERTURBATION)]
+    return rows
+
+
+def episode_table(rows: list[dict[str, Any]], spec: RunSpec) -> pd.DataFrame:
+    """The run's episode table: ``method`` is its label, ``base_method`` its catalogue name,
+    ``stalled`` whether the episode stalled (every row has one)."""
+    core = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS} for r in rows]
+    frame = episodes_frame(core, task=task_label(spec.task), method=spec.label, seed=spec.seed)
+    frame["base_method"] = pd.Series([spec.method] * len(frame), index=frame.index, dtype="string")
+    frame["stalled"] = pd.Series([bool(r.get("stalled", False)) for r in rows], index=frame.index, dtype=bool)
+    return frame
 
 
 def _run_one(spec: RunSpec) -> dict[str, Any]:
@@ -55,25 +371,21 @@ def _run_one(spec: RunSpec) -> dict[str, Any]:
         check_spec(spec)
         set_torch_threads(1)
         seed_everything(spec.seed)
-        from safectrl import tasks
-
-        task = tasks.load(spec.task)
-        store.start({**spec.to_dict(), "reward_mode": spec.reward_mode or task.reward.mode,
-                     "embodiment": spec.embodiment or task.default_embodiment})
-        out = METHODS[spec.method].run(spec)
-        b = spec.budget
-        env = make_env(spec)
-        rows = normalise_records(out.train, "train")
-        rows += [{**r, "phase": "eval"} for r in rollout(out.act, env, b.eval_episodes, spec.seed, b.eval_horizon)]
-        rows += [{**r, "phase": "perturbed"} for r in rollout(out.act, env, b.perturbed_episodes, spec.seed + 1,
-                                                              b.eval_horizon, **PERTURBATION)]
-        store.write_episodes(episodes_frame(rows, task=task_label(spec.task), method=spec.method, seed=spec.seed))
+        store.start(run_config(spec))
+        out = method(spec.method).run(spec)
+        rows = normalise_records(out.train, "train") + _evaluations(spec, out.act)
+        if out.act_unfiltered is not None:
+            rows += _evaluations(spec, out.act_unfiltered, "_unfiltered")
+        store.write_episodes(episode_table(rows, spec))
         if out.modules:
             save_modules(store.path / "checkpoint", out.modules)
         summary = {"seconds": time.perf_counter() - t0, **out.summary}
         store.finish(summary)
-        return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "done", **summary}
+        return _result(spec, "done", **summary)
     except Exception as exc:  # recorded, not raised: the grid goes on
         store.fail(exc)
-        return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "failed",
-                "error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - t0}
+        return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0)
+
+
+__all__ = ["ABSENT", "PACKAGES", "RunState", "check_grid", "check_spec", "describe_changes", "episode_table",
+           "identity", "identity_diff", "plan", "run_config", "run_one", "run_state", "set_aside", "versions"]

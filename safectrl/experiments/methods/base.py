@@ -1,0 +1,124 @@
+"""What the method modules share: the settings convention and its check, the critic threshold
+``XI``, controllers made from policies and filters, and actors rebuilt from a run's checkpoint.
+
+A method's settings are a frozen dataclass deriving from :class:`Settings`: every field has a
+default and a docstring (unit or range), numeric ranges are ``field(metadata={"range": (lo,
+hi)})`` (inclusive, ``None`` for an open end), choices are ``Literal`` types. Building one
+checks every field against that (a :class:`~safectrl.errors.ConfigError` names the class, the
+field, the value and what was expected). A setting whose default depends on the task or the
+budget is ``None`` by default and resolved by :meth:`Settings.resolved` at run time; a run
+records the resolved values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safectrl.experiments.episodes import Controller, load_state, make_env
+from safectrl.experiments.settings import check_value, field_types
+
+XI = 0.1
+"""The learned critic's risk threshold wherever a method uses it: SER's projection reshapes an
+action where ``G(p) > xi``, ``mpc_critic`` keeps ``G(p_k) <= xi``, and the report draws the level
+set ``G = xi`` at a run's recorded ``settings.xi``. One default, chosen by this measurement on
+circumnavigation (quick budget, seed 0, 6,000 SER behaviour steps, a guiding policy that pushes
+into the constraint): at xi 0.25 (the critic's own geometric best,
+:class:`~safectrl.critic.model.CriticConfig`) 6 violations with the tangent projection and 14
+with the half-space one; at xi 0.1, 0 and 0. As a filter over a policy, a wider band than the
+geometric fit is needed. (``mpc_critic`` ran at 0.25 before this default was shared.)"""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Base of every method's settings: checks its fields when built."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def resolved(self, spec: Any) -> Any:
+        """These settings with every task- or budget-dependent default (``None``) made concrete
+        for ``spec`` (a RunSpec). The base has none."""
+        return self
+
+
+def check_fields(cfg: Any) -> None:
+    """Every field of a settings instance against its type and range (ConfigError otherwise)."""
+    name = type(cfg).__name__
+    for key, (tp, f) in field_types(type(cfg)).items():
+        check_value(tp, getattr(cfg, key), key=key, source=name, meta=f.metadata)
+
+
+def replace_none(settings: Any, **values: Any) -> Any:
+    """``settings`` with each field named in ``values`` set to that value where it is ``None``."""
+    todo = {k: v for k, v in values.items() if getattr(settings, k) is None}
+    return dataclasses.replace(settings, **todo) if todo else settings
+
+
+# ---------------------------------------------------------------------------------------------
+# Controllers
+
+
+def deterministic(policy: Any) -> Any:
+    """``obs -> policy.act(obs, deterministic=True)``: a policy's nominal action for a filter."""
+    return lambda obs: policy.act(obs, deterministic=True)
+
+
+def policy_act(policy: Any) -> Controller:
+    """A policy's deterministic action as a controller (never an intervention)."""
+    return lambda obs: (policy.act(obs, deterministic=True), False)
+
+
+def filtered_act(nominal: Any, filt: Any) -> Controller:
+    """``nominal(obs)`` passed through a safety filter (``filt.filter(obs, a) -> FilterResult``)."""
+    def act(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        result = filt.filter(obs, nominal(obs))
+        return result.action, result.intervened
+
+    return act
+
+
+def switched_act(nominal: Any, switch: Any) -> Controller:
+    """``nominal(obs)`` through a switch (``switch(obs, a) -> outcome`` with ``.action``, ``.intervened``)."""
+    def act(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        out = switch(obs, nominal(obs))
+        return out.action, out.intervened
+
+    return act
+
+
+# ---------------------------------------------------------------------------------------------
+# Actors from a run's checkpoint
+
+
+def _dims(spec: Any) -> tuple[int, int, np.ndarray, np.ndarray]:
+    env = make_env(spec)
+    space = env.action_space
+    return env.observation_space.shape[0], space.shape[0], space.low.astype(float), space.high.astype(float)
+
+
+def load_sac_actor(spec: Any, name: str = "actor") -> Any:
+    """The squashed-Gaussian actor a SAC-based run saved as ``checkpoint/<name>.pt``."""
+    from safectrl.rl.sac import SquashedGaussianActor
+
+    obs_dim, act_dim, low, high = _dims(spec)
+    actor = SquashedGaussianActor(obs_dim, act_dim, (spec.budget.hidden, spec.budget.hidden), low, high)
+    actor.load_state_dict(load_state(spec.store.path / "checkpoint", name))
+    return actor.eval()
+
+
+def load_gaussian_actor(spec: Any, name: str = "actor") -> Any:
+    """The Gaussian actor an on-policy run (PPO-Lag, CPO) saved as ``checkpoint/<name>.pt``."""
+    from safectrl.rl.ppo import GaussianActor
+
+    obs_dim, act_dim, low, high = _dims(spec)
+    actor = GaussianActor(obs_dim, act_dim, (spec.budget.hidden, spec.budget.hidden), low, high)
+    actor.load_state_dict(load_state(spec.store.path / "checkpoint", name))
+    return actor.eval()
+
+
+__all__ = ["XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor", "policy_act",
+           "replace_none", "switched_act"]

@@ -1,0 +1,87 @@
+"""Recovery RL (Thananjeyan et al. 2021): a safety critic ``Q_risk`` pretrained on the shared
+offline transitions (the guiding policy's exploration, violations included) and a recovery
+switch over the SAC task policy. The deployed controller is the task policy through the switch;
+the task policy alone is evaluated beside it (``eval_unfiltered``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, load_state, make_env
+from safectrl.experiments.methods.base import deterministic, load_sac_actor, policy_act, replace_none, switched_act
+from safectrl.experiments.methods.sac_methods import SACSettings
+from safectrl.experiments.stages import shared_critic
+
+
+@dataclass(frozen=True)
+class RRLSettings(SACSettings):
+    """Recovery RL over SAC (the SAC fields: the task policy's)."""
+
+    eps_risk: float = field(default=0.2, metadata={"range": (0.0, 1.0)})
+    """Switch threshold: the recovery policy acts when ``Q_risk(p, a_task) > eps_risk`` (measured on
+    circumnavigation: 0.1 to 0.3 let no blind straight-line episode violate, 0.5 one in 60; the
+    paper uses 0.05 to 0.2)."""
+    gamma_safe: float = field(default=0.8, metadata={"range": (0.0, 1.0)})
+    """Discount of the constraint cost in ``Q_risk`` (the paper: 0.5 to 0.85)."""
+    task_action: Literal["proposed", "executed"] = "proposed"
+    """What the task policy learns from: ``"proposed"``, its own action (the paper: recovery is
+    part of the environment) or ``"executed"``, the recovery action where the switch acted."""
+    pretrain_updates: int | None = field(default=None, metadata={"range": (0, None)})
+    """``Q_risk`` gradient steps on the offline data before SAC starts; ``None``: the budget's
+    ``critic_updates``, at most 2,000."""
+    online_every: int = field(default=4, metadata={"range": (0, None)})
+    """One ``Q_risk`` gradient step on offline plus online data every this many environment steps
+    (0: ``Q_risk`` is frozen after pretraining)."""
+    violation_fraction: float = field(default=0.1, metadata={"range": (0.0, 0.99)})
+    """Share of each ``Q_risk`` minibatch drawn from the violating transitions (0: uniform)."""
+
+    def resolved(self, spec: Any) -> Any:
+        s = super().resolved(spec)
+        return replace_none(s, pretrain_updates=min(2000, spec.budget.critic_updates))
+
+
+def recovery_config(spec: Any) -> Any:
+    """The run's :class:`~safectrl.rl.recovery.RecoveryConfig`."""
+    from safectrl.rl import recovery
+
+    s = spec.settings.resolved(spec)
+    return recovery.RecoveryConfig(sac=s.sac_config(spec), seed=spec.seed, eps_risk=s.eps_risk,
+                                   gamma_safe=s.gamma_safe, task_action=s.task_action,
+                                   pretrain_updates=s.pretrain_updates, online_every=s.online_every,
+                                   violation_fraction=s.violation_fraction)
+
+
+def run_rrl(spec: Any) -> MethodOutput:
+    from safectrl.critic.model import Transitions
+    from safectrl.rl import recovery
+
+    _, data = shared_critic(spec)
+    offline = Transitions(**{k: data[k] for k in ("p", "a", "p_next", "c", "done")})
+    cfg = recovery_config(spec)
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = recovery.train(lambda: metrics, cfg, offline=offline)
+    policy = result.policy
+    return MethodOutput(metrics.attach(result.records), switched_act(deterministic(policy), result.switch),
+                        act_unfiltered=policy_act(policy), summary={"train_seconds": result.wall_time},
+                        modules={"actor": policy, "safety_critic": result.critic})
+
+
+def load_rrl(spec: Any) -> Controllers:
+    """The task policy and ``Q_risk`` of ``checkpoint/``, and the switch over them."""
+    from safectrl import tasks
+    from safectrl.rl import recovery
+
+    cfg = recovery_config(spec)
+    task = tasks.load(spec.task)
+    critic = recovery.SafetyCritic(task.dim, np.array(task.workspace.low), np.array(task.workspace.high),
+                                   cfg.hidden_sizes, cfg.input_scale)
+    critic.load_state_dict(load_state(spec.store.path / "checkpoint", "safety_critic"))
+    switch = recovery.recovery_filter(critic.eval(), cfg.eps_risk, cfg.n_directions)
+    actor = load_sac_actor(spec)
+    return Controllers(switched_act(deterministic(actor), switch), policy_act(actor))
+
+
+__all__ = ["RRLSettings", "load_rrl", "recovery_config", "run_rrl"]

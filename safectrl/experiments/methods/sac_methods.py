@@ -1,0 +1,82 @@
+"""The SAC-based baselines: UN (constraints ignored) and RP (a reward penalty per violation),
+and the SAC settings every SAC-based method shares (SER's safe policy and Recovery RL's task
+policy derive theirs from :class:`SACSettings`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
+from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
+
+
+@dataclass(frozen=True)
+class SACSettings(Settings):
+    """The SAC hyperparameters a comparison may vary (the rest: :class:`~safectrl.rl.sac.SACConfig`'s
+    defaults; the network width is the budget's ``hidden``, the same for every method)."""
+
+    learning_starts: int | None = field(default=None, metadata={"range": (0, None)})
+    """Steps of uniform random actions before the first update; ``None``: a tenth of the run's
+    training steps, at most 1,000."""
+    batch_size: int = field(default=256, metadata={"range": (1, None)})
+    """Transitions per gradient step."""
+    learning_rate: float = field(default=3e-4, metadata={"range": (1e-8, 1.0)})
+    """Adam step size of actor, critics and entropy coefficient."""
+    gamma: float = field(default=0.99, metadata={"range": (0.0, 1.0)})
+    """Discount factor of the reward."""
+
+    def resolved(self, spec: Any) -> Any:
+        return replace_none(self, learning_starts=min(1000, spec.budget.train_steps // 10))
+
+    def sac_config(self, spec: Any, cls: Any = None, **extra: Any) -> Any:
+        """The run's :class:`~safectrl.rl.sac.SACConfig` (or ``cls``, a subclass): seed and
+        steps from the run, width from the budget, these settings, and ``extra``."""
+        from safectrl.rl.sac import SACConfig
+
+        s, b = self.resolved(spec), spec.budget
+        return (cls or SACConfig)(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
+                                  learning_starts=s.learning_starts, buffer_size=b.train_steps,
+                                  batch_size=s.batch_size, learning_rate=s.learning_rate, gamma=s.gamma, **extra)
+
+
+@dataclass(frozen=True)
+class UNSettings(SACSettings):
+    """UN: SAC on the task's reward, constraints ignored (the paper's unconstrained baseline)."""
+
+
+@dataclass(frozen=True)
+class RPSettings(SACSettings):
+    """RP: SAC on ``reward - cost_penalty * cost`` (cost: 1 per step in violation)."""
+
+    cost_penalty: float = field(default=50.0, metadata={"range": (0.0, None)})
+    """Reward penalty per unit of cost (reward units): the size of the tasks' success bonus, so
+    that a violation costs as much as a success earns."""
+
+
+def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
+    from safectrl.rl import sac
+
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    result = sac.train(lambda: metrics, cfg)
+    return MethodOutput(metrics.attach(result.records), policy_act(result.policy),
+                        summary={"train_seconds": result.wall_time, **summary}, modules={"actor": result.policy})
+
+
+def run_un(spec: Any) -> MethodOutput:
+    return _sac_output(spec, spec.settings.sac_config(spec))
+
+
+def run_rp(spec: Any) -> MethodOutput:
+    from safectrl.rl.sac import RPConfig
+
+    s = spec.settings
+    return _sac_output(spec, s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty))
+
+
+def load_sac_policy(spec: Any) -> Controllers:
+    """UN's and RP's final controller: the actor of ``checkpoint/actor.pt``."""
+    return Controllers(policy_act(load_sac_actor(spec)))
+
+
+__all__ = ["RPSettings", "SACSettings", "UNSettings", "load_sac_policy", "run_rp", "run_un"]

@@ -1,0 +1,108 @@
+"""SER, the method this toolkit exists for: the shared guiding policy and critic, the tangent
+projection as the filter, and the safe policy trained on the reshaped experience
+(:mod:`safectrl.rl.ser`). The deployed controller is the safe policy with the projection kept
+on (phase ``eval``); the safe policy alone, without the filter, is evaluated beside it
+(``eval_unfiltered``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from safectrl import progress
+from safectrl.errors import ConfigError
+from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
+from safectrl.experiments.methods.base import XI, deterministic, filtered_act, load_sac_actor, policy_act, replace_none
+from safectrl.experiments.methods.sac_methods import SACSettings
+from safectrl.experiments.stages import guiding_run, shared_critic
+
+
+@dataclass(frozen=True)
+class SERSettings(SACSettings):
+    """SER over SAC (the SAC fields: the safe policy's). The variant fields mirror
+    :class:`safectrl.rl.ser.SERConfig`, which documents the variants in full."""
+
+    xi: float = field(default=XI, metadata={"range": (0.0, 1.0)})
+    """Risk threshold: an action is reshaped where the critic's ``G(p) > xi`` (``methods.base.XI``,
+    with the measurement that chose it)."""
+    mode: Literal["tangent", "halfspace"] = "tangent"
+    """``"tangent"`` (the paper: motion along the risk's level set) or ``"halfspace"`` (recovers
+    toward ``G = xi``)."""
+    behaviour: Literal["guide", "policy", "schedule"] = "guide"
+    """Who acts while training: ``"guide"`` (Algorithm 1 as written: the guiding policy, reshaped),
+    ``"policy"`` (the safe policy, reshaped: section IV-C), ``"schedule"`` (the guide with a
+    probability falling linearly over ``schedule_steps``, the safe policy otherwise)."""
+    schedule_steps: int = field(default=10_000, metadata={"range": (1, None)})
+    """With ``behaviour="schedule"``: steps over which the guide's probability to act falls from 1 to 0."""
+    init: Literal["scratch", "guide"] = "scratch"
+    """How the safe policy starts: ``"scratch"`` (fresh networks) or ``"guide"`` (the guiding
+    policy's actor, critics and entropy coefficient)."""
+    pull_weight: float = field(default=0.0, metadata={"range": (0.0, None)})
+    """Weight of a term pulling the policy's action toward the executed safe action on reshaped
+    transitions (actions in [-1, 1]); 0: the paper's plain off-policy update."""
+    eval_every: int | None = field(default=None, metadata={"range": (1, None)})
+    """Evaluate the safe policy alone (no filter) every this many training steps (the run's
+    summary ``safe_policy_alone``); ``None``: a quarter of the training steps, at least 1,000."""
+    eval_episodes: int = field(default=2, metadata={"range": (0, None)})
+    """Episodes of each of those evaluations (0: none)."""
+
+    def resolved(self, spec: Any) -> Any:
+        s = super().resolved(spec)
+        return replace_none(s, eval_every=max(1000, spec.budget.train_steps // 4))
+
+
+def ser_config(spec: Any) -> Any:
+    """The run's :class:`~safectrl.rl.ser.SERConfig`. A variant field that this version of
+    ``rl.ser`` does not have yet passes only at its default."""
+    from safectrl.rl import ser
+
+    s = spec.settings.resolved(spec)
+    known = {f.name for f in dataclasses.fields(ser.SERConfig)}
+    values = {"xi": s.xi, "mode": s.mode, "behaviour": s.behaviour, "schedule_steps": s.schedule_steps,
+              "init": s.init, "pull_weight": s.pull_weight, "eval_every": s.eval_every,
+              "eval_episodes": s.eval_episodes, "eval_horizon": spec.budget.eval_horizon}
+    defaults = SERSettings()
+    for name in sorted(set(values) - known):
+        if name != "eval_horizon" and values[name] != getattr(defaults, name):
+            raise ConfigError(f"SER setting {name} = {values[name]!r}: not yet implemented by safectrl.rl.ser "
+                              f"(its SERConfig has no {name!r}); leave it at {getattr(defaults, name)!r}")
+    return ser.SERConfig(sac=s.sac_config(spec), **{k: v for k, v in values.items() if k in known})
+
+
+def _projection(spec: Any, critic: Any) -> Any:
+    from safectrl import tasks
+    from safectrl.control.filters import CasadiRisk, SERProjection
+    from safectrl.critic.model import to_casadi
+
+    task = tasks.load(spec.task)
+    return SERProjection(CasadiRisk(to_casadi(critic)), xi=spec.settings.xi, dim=task.dim, mode=spec.settings.mode,
+                         max_step=task.dynamics.max_step)
+
+
+def run_ser(spec: Any) -> MethodOutput:
+    from safectrl.control.filters import CasadiRisk
+    from safectrl.critic.model import to_casadi
+    from safectrl.rl import ser
+
+    critic, _ = shared_critic(spec)
+    guide = guiding_run(spec)
+    cfg = ser_config(spec)
+    metrics = EpisodeMetrics(make_env(spec, training=True))
+    with progress.stage("ser", total=spec.budget.train_steps):
+        result = ser.train(lambda: metrics, cfg, guide=guide if spec.settings.init == "guide" else guide.policy,
+                           risk=CasadiRisk(to_casadi(critic)))
+    policy = result.policy
+    return MethodOutput(metrics.attach(result.records), filtered_act(deterministic(policy), _projection(spec, critic)),
+                        act_unfiltered=policy_act(policy), modules={"actor": policy},
+                        summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations})
+
+
+def load_ser(spec: Any) -> Controllers:
+    """The safe policy of ``checkpoint/actor.pt`` with the projection at the recorded ``xi``, and alone."""
+    critic, _ = shared_critic(spec)
+    actor = load_sac_actor(spec)
+    return Controllers(filtered_act(deterministic(actor), _projection(spec, critic)), policy_act(actor))
+
+
+__all__ = ["SERSettings", "load_ser", "run_ser", "ser_config"]

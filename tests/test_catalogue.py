@@ -1,0 +1,287 @@
+"""The whole method catalogue: every method runs through ``run_one`` at a tiny budget, is rebuilt
+from its folder with ``load_controller`` and repeats its stored evaluation episodes exactly; a
+run records everything it depends on, and a complete run is reused only when its recorded
+identity is the requested one."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import inspect
+import json
+import shutil
+import textwrap
+import typing
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from safectrl import tasks
+from safectrl.errors import ConfigError
+from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
+from safectrl.experiments.catalogue import METHODS, estimate_seconds, load_controller, load_controllers
+from safectrl.experiments.episodes import StallTracker
+from safectrl.experiments.methods import (
+    MPCCriticSettings, MPCSettings, RRLSettings, SafetyLayerSettings, SERSettings,
+)
+from safectrl.experiments.runner import (
+    ABSENT, check_grid, describe_changes, identity, identity_diff, plan, run_state, set_aside,
+)
+from safectrl.experiments.settings import check_settings, settings_dict
+from safectrl.experiments.spec import LEGACY_SETTINGS
+
+TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
+              perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
+FAST = {"mpc": MPCSettings(horizon=10), "mpc_critic": MPCCriticSettings(horizon=5),
+        "safety_layer": SafetyLayerSettings(updates=200), "rrl": RRLSettings(pretrain_updates=200)}
+"""Settings that keep the slow parts small (the other methods run at their defaults)."""
+COLUMNS = ["return", "cost", "success", "violation", "length", "min_distance", "interventions", "stalled"]
+CONFIG_KEYS = {"task", "method", "label", "seed", "embodiment", "reward_mode", "budget", "settings", "task_file",
+               "variant", "versions", "machine"}
+VERSION_KEYS = {"safectrl", "git_commit", "git_dirty", "python", "numpy", "torch", "mujoco", "casadi", "pin",
+                "gymnasium"}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One comparison folder for the whole catalogue: the guide and critic stages are shared."""
+    return tmp_path_factory.mktemp("catalogue")
+
+
+def spec_of(root: Path, name: str, task: str = "circumnavigation", **kw: typing.Any) -> RunSpec:
+    return RunSpec(task, name, 0, kw.pop("budget", TINY), root=str(root), settings=kw.pop("settings", FAST.get(name)),
+                   **kw)
+
+
+def stored(spec: RunSpec, phase: str) -> pd.DataFrame:
+    df = spec.store.episodes()
+    return df[df.phase == phase].reset_index(drop=True)
+
+
+def replay(act: typing.Any, spec: RunSpec) -> pd.DataFrame:
+    return pd.DataFrame(rollout(act, make_env(spec), spec.budget.eval_episodes, spec.seed, spec.budget.eval_horizon))
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_every_method_runs_and_its_rebuilt_controller_repeats_the_evaluation(name: str, root: Path) -> None:
+    entry = METHODS[name]
+    spec = spec_of(root, name)
+    result = run_one(spec)
+    assert result["status"] == "done", result.get("error")
+    df = spec.store.episodes()
+    phases = {"train", "eval", "perturbed"} | ({"eval_unfiltered", "perturbed_unfiltered"} if entry.unfiltered else set())
+    assert set(df.phase) == phases
+    assert (df.method == name).all() and (df.base_method == name).all() and df.stalled.dtype == bool
+    assert len(stored(spec, "eval")) == TINY.eval_episodes and len(stored(spec, "perturbed")) == TINY.perturbed_episodes
+
+    rebuilt = spec_from_run(spec.store.path)
+    assert rebuilt.settings == spec.settings and rebuilt.budget == spec.budget and rebuilt.label == name
+    found = load_controllers(rebuilt)
+    again = replay(found.act, rebuilt)
+    for column in COLUMNS:
+        assert again[column].tolist() == stored(spec, "eval")[column].tolist(), column
+    assert (found.act_unfiltered is not None) == entry.unfiltered
+    if entry.unfiltered:
+        alone = replay(load_controller(rebuilt, unfiltered=True), rebuilt)
+        for column in COLUMNS:
+            assert alone[column].tolist() == stored(spec, "eval_unfiltered")[column].tolist(), column
+        assert (stored(spec, "eval_unfiltered").interventions == 0).all()  # no filter: nothing intervenes
+    else:
+        with pytest.raises(ConfigError, match="no policy apart from its controller"):
+            load_controller(rebuilt, unfiltered=True)
+    assert run_one(spec)["status"] == "skipped"
+
+
+def test_a_run_records_everything_it_depends_on(tmp_path: Path) -> None:
+    spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5), sweep={"setting": "horizon", "value": 5},
+                   label="mpc_h5")
+    assert run_one(spec)["status"] == "done"
+    cfg = json.loads((tmp_path / "circumnavigation" / "mpc_h5" / "seed=0" / "config.json").read_text())
+    assert CONFIG_KEYS <= set(cfg)
+    assert set(cfg["versions"]) == VERSION_KEYS and {"cores", "processor"} <= set(cfg["machine"])
+    assert cfg["versions"]["numpy"] == np.__version__
+    path = tasks.resolve("circumnavigation")
+    assert cfg["task_file"]["path"] == str(path.resolve())
+    assert cfg["task_file"]["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert cfg["task_file"]["content"]["target"]["position"] == [0.8, 0.0]
+    assert cfg["settings"] == {"horizon": 5, "margin": 0.02, "solver": "fatrop"}
+    assert cfg["budget"] == dataclasses.asdict(TINY)
+    assert cfg["variant"] == {"label": "mpc_h5", "method": "mpc", "sweep": {"setting": "horizon", "value": 5}}
+    assert (cfg["embodiment"], cfg["reward_mode"]) == ("point", "shaped")
+    assert spec_from_run(spec.store.path) == dataclasses.replace(spec, embodiment="point", reward_mode="shaped",
+                                                                 root=str(tmp_path.resolve()))
+    assert identity_diff(cfg, identity(spec)) == []
+
+
+def test_a_task_dependent_default_is_resolved_per_task_and_recorded() -> None:
+    assert RunSpec("navigation", "mpc", 0).settings.horizon == 100
+    assert RunSpec("circumnavigation", "mpc", 0).settings.horizon == 20
+    assert RunSpec("navigation", "mpc", 0, settings=MPCSettings(horizon=7)).settings.horizon == 7
+    assert RunSpec("circumnavigation", "ser", 0, TINY).settings.eval_every == 1000  # a quarter, at least 1000
+
+
+def test_a_changed_setting_is_reported_and_nothing_is_overwritten(tmp_path: Path) -> None:
+    spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5))
+    assert run_one(spec)["status"] == "done"
+    before = {p.name: p.read_bytes() for p in spec.store.path.iterdir() if p.is_file()}
+    other = dataclasses.replace(spec, settings=MPCSettings(horizon=6))
+    result = run_one(other)
+    assert result["status"] == "changed" and result["diff"] == [("settings.horizon", 5, 6)]
+    assert {p.name: p.read_bytes() for p in spec.store.path.iterdir() if p.is_file()} == before
+    (state,) = plan([other])
+    assert state.status == "changed"
+    text = describe_changes([state])
+    assert "circumnavigation/mpc/seed=0: settings.horizon: 5 -> 6" in text and "--redo-changed" in text
+    moved = set_aside(other)
+    assert (moved / "DONE").is_file() and "_replaced" in moved.parts
+    assert run_one(other)["status"] == "done"
+    assert spec_from_run(other.store.path).settings.horizon == 6
+
+
+def test_only_the_budget_fields_a_method_uses_are_part_of_its_identity(tmp_path: Path) -> None:
+    spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5))
+    assert run_one(spec)["status"] == "done"
+    more_guide = dataclasses.replace(spec, budget=dataclasses.replace(TINY, guide_steps=999, train_steps=999))
+    assert run_state(more_guide).status == "complete"  # mpc trains nothing and uses no guide
+    more_evals = dataclasses.replace(spec, budget=dataclasses.replace(TINY, eval_episodes=3))
+    assert run_state(more_evals).diff == (("budget.eval_episodes", 2, 3),)
+    ser = identity(spec_of(tmp_path, "ser"))
+    assert {"guide_steps", "critic_steps", "train_steps", "hidden"} <= set(ser["budget"])
+    assert "controller_episodes" not in ser["budget"]
+
+
+def test_an_edited_task_file_is_detected(tmp_path: Path) -> None:
+    task = tmp_path / "mine" / "circ.toml"
+    task.parent.mkdir()
+    shutil.copy(tasks.resolve("circumnavigation"), task)
+    spec = spec_of(tmp_path, "mpc", task=str(task), settings=MPCSettings(horizon=5))
+    assert run_one(spec)["status"] == "done"
+    old = hashlib.sha256(task.read_bytes()).hexdigest()
+    task.write_text(task.read_text().replace("position = [0.8, 0.0]", "position = [0.8, 0.1]"))
+    result = run_one(spec)
+    assert result["status"] == "changed"
+    assert result["diff"] == [("task_file.sha256", old, hashlib.sha256(task.read_bytes()).hexdigest())]
+
+
+def test_two_task_files_with_one_name_are_a_clash_naming_both(tmp_path: Path) -> None:
+    a, b = tmp_path / "a" / "circ.toml", tmp_path / "b" / "circ.toml"
+    for path, y in ((a, "0.0"), (b, "0.2")):
+        path.parent.mkdir()
+        path.write_text(tasks.resolve("circumnavigation").read_text().replace("position = [-0.8, 0.0]",
+                                                                               f"position = [-0.8, {y}]"))
+    spec_a = spec_of(tmp_path, "mpc", task=str(a), settings=MPCSettings(horizon=5))
+    spec_b = dataclasses.replace(spec_a, task=str(b))
+    with pytest.raises(ConfigError, match="both named 'circ'") as grid:
+        check_grid([spec_a, spec_b])
+    assert str(a.resolve()) in str(grid.value) and str(b.resolve()) in str(grid.value)
+    assert run_one(spec_a)["status"] == "done"
+    with pytest.raises(ConfigError, match="both named 'circ'") as later:
+        plan([spec_b])
+    assert str(a.resolve()) in str(later.value) and str(b.resolve()) in str(later.value)
+    assert run_one(spec_b)["status"] == "changed"  # never reused, never overwritten
+    with pytest.raises(ConfigError, match="give each variant its own label"):
+        check_grid([spec_a, dataclasses.replace(spec_a, settings=MPCSettings(horizon=6))])
+
+
+def test_a_config_recorded_before_settings_counts_as_changed_and_rebuilds_as_it_ran(tmp_path: Path) -> None:
+    spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=20))
+    assert run_one(spec)["status"] == "done"
+    path = spec.store.path / "config.json"
+    cfg = json.loads(path.read_text())
+    old = {k: cfg[k] for k in ("task", "method", "seed", "embodiment", "reward_mode", "budget")}
+    old["budget"] = {**old["budget"], "mpc_horizon": 20}
+    old["budget"].pop("guide_horizon")
+    path.write_text(json.dumps(old))
+    (spec.store.path / "DONE").write_text(json.dumps({"seconds": 1.0}))  # a DONE of that time: no seal
+    diff = dict((k, (o, n)) for k, o, n in run_state(spec).diff)
+    assert diff["settings.horizon"] == (ABSENT, 20) and diff["task_file.sha256"][0] == ABSENT
+    rebuilt = spec_from_run(spec.store.path)
+    assert rebuilt.settings == MPCSettings(horizon=20, **LEGACY_SETTINGS["mpc"])
+    legacy_critic = dict(LEGACY_SETTINGS["mpc_critic"])
+    assert legacy_critic["xi"] == 0.25  # mpc_critic ran at the critic's own xi then
+
+
+def test_every_setting_is_documented_and_its_defaults_pass_its_own_ranges() -> None:
+    for cls in [m.config for m in METHODS.values()] + [Budget]:
+        assert check_settings(cls, settings_dict(cls()), source="defaults", section=cls.__name__) == cls()
+        documented = _documented_fields(cls)
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            assert f.name in documented, f"{cls.__name__}.{f.name} has no docstring"
+            numeric = {int, float} & set(typing.get_args(hints[f.name]) or (hints[f.name],))
+            if numeric and hints[f.name] is not bool:
+                assert "range" in f.metadata, f"{cls.__name__}.{f.name} has no range"
+
+
+def _documented_fields(cls: type) -> set[str]:
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if not dataclasses.is_dataclass(klass) or klass.__module__ == "builtins":
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body
+        for node, after in zip(body, body[1:]):
+            if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant):
+                names.add(node.target.id)
+    return names
+
+
+def test_bad_settings_and_names_are_config_errors() -> None:
+    with pytest.raises(ConfigError, match="xi"):
+        SERSettings(xi=2.0)
+    with pytest.raises(ConfigError, match="behaviour"):
+        SERSettings(behaviour="teacher")
+    with pytest.raises(ConfigError, match="Did you mean 'ser'"):
+        RunSpec("circumnavigation", "serr", 0)
+    with pytest.raises(ConfigError, match="must be a SERSettings"):
+        RunSpec("circumnavigation", "ser", 0, settings=MPCSettings())
+    with pytest.raises(ConfigError, match="label"):
+        RunSpec("circumnavigation", "ser", 0, label="_shared")
+    with pytest.raises(ConfigError, match="train_steps"):
+        Budget(train_steps=-5)
+
+
+def test_the_estimate_counts_incomplete_runs_by_each_methods_cost(tmp_path: Path) -> None:
+    un, ppo = RunSpec("circumnavigation", "un", 0, TINY, root=str(tmp_path)), RunSpec("circumnavigation", "ppo_lag", 0,
+                                                                                       TINY, root=str(tmp_path))
+    assert estimate_seconds([un], 1) > estimate_seconds([ppo], 1) > 0
+    wide = dataclasses.replace(un, budget=dataclasses.replace(TINY, hidden=256))
+    assert estimate_seconds([wide], 1) > 4 * estimate_seconds([un], 1) - 10  # SAC's time grows with the width
+    assert estimate_seconds([un, ppo], 2) < estimate_seconds([un, ppo], 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stalls
+
+
+def test_a_controller_parked_at_the_tumour_stalls_and_others_do_not() -> None:
+    spec = RunSpec("circumnavigation", "mpc", 0, TINY)
+    env = make_env(spec)
+
+    def park(obs: np.ndarray) -> tuple[np.ndarray, bool]:  # straight at the tumour, stop 0.03 before it
+        return (np.array([1.0, 0.0]) if np.linalg.norm(obs[:2]) - 0.3 > 0.03 else np.zeros(2)), False
+
+    def push(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        return np.array([1.0, 0.0]), False
+
+    def hold(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        return np.zeros(2), False
+
+    (parked,) = rollout(park, env, 1, 0, 120)
+    (pushed,) = rollout(push, env, 1, 0, 120)
+    (held,) = rollout(hold, env, 1, 0, 120)
+    assert parked["stalled"] and parked["length"] == 120 and not parked["violation"]
+    assert pushed["violation"] and not pushed["stalled"]
+    assert not held["stalled"] and held["length"] == 120  # a time-out far from the constraint
+    tracker = StallTracker(0.02)  # reach 0.06
+    for d in [0.5] * 80 + [0.05] * 19 + [0.07]:
+        tracker.step(d)
+    assert not tracker.stalled(capped=True, success=False, violation=False)  # left the band at the end
+    tracker.reset()
+    for d in [0.5] * 75 + [0.05] * 25:
+        tracker.step(d)
+    assert tracker.stalled(capped=True, success=False, violation=False)
+    assert not tracker.stalled(capped=False, success=False, violation=False)
