@@ -13,10 +13,10 @@ from typing import Literal
 import pytest
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.experiment import (
-    PROFILE_SEEDS, PROFILES, experiment_from_dict, load_experiment, sweep_label, value_text,
+from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, experiment_from_dict, load_experiment
+from safectrl.experiments.settings import (
+    apply_override, check_settings, parse_override, parse_value, sweep_label, value_text,
 )
-from safectrl.experiments.settings import apply_override, check_settings, parse_override, parse_value
 from safectrl.experiments.spec import Budget
 
 

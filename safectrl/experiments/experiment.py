@@ -36,19 +36,18 @@ The ``quick`` and ``paper`` profiles are experiment files shipped in the package
 
 from __future__ import annotations
 
-import dataclasses
 import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping, NamedTuple, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 from safectrl import tasks as task_files
 from safectrl.errors import ConfigError, SafeCtrlError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.experiments.settings import (
-    Override, apply_override, check_key, check_settings, check_value, closest, field_types, is_sequence_type,
-    is_table_type, parse_override, settings_dict,
+    Override, Run, apply_override, check_key, check_settings, check_value, closest, expand, field_types,
+    is_sequence_type, is_sweep, parse_override, settings_dict,
 )
 from safectrl.experiments.spec import Budget, RunSpec
 
@@ -85,16 +84,6 @@ class ExperimentTable:
     """Override every task's reward mode (default: each task file's own)."""
     embodiment: Literal["point", "psm", "ur5", "panda"] | None = None
     """Run every task on this embodiment (default: each task's own); each task must declare it."""
-
-
-class Run(NamedTuple):
-    """One column of the grid: a label, its catalogue method, its settings and, for a sweep's
-    variant, ``{"setting": name, "value": v}``."""
-
-    label: str
-    method: str
-    settings: Any
-    sweep: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -257,7 +246,7 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     for ov in given:
         section, cls = _override_target(ov, configs, variants)
         tp, f = check_key(cls, ov.key, source=ov.text, section=section)
-        values = ov.value if section.startswith(("methods.", "variants.")) and _is_sweep(tp, ov.value) else [ov.value]
+        values = ov.value if section.startswith(("methods.", "variants.")) and is_sweep(tp, ov.value) else [ov.value]
         for v in values:
             check_value(tp, v, key=f"{section}.{ov.key}", source=ov.text, meta=f.metadata)
         origin[(section, ov.key)] = ov.text
@@ -307,7 +296,7 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
 
     if select is not None:
         runs = _select(runs, made_by, select, select_source, configs, methods_now, source, origin)
-    used = set(made_by[r.label] for r in runs)
+    used = {made_by[r.label] for r in runs}
     for ov in given:
         section = _override_target(ov, configs, variants)[0]
         if section.startswith(("methods.", "variants.")) and section not in used:
@@ -403,76 +392,7 @@ def _override_target(ov: Override, configs: Mapping[str, Any], variants: Mapping
 
 
 # ---------------------------------------------------------------------------------------------
-# Sweeps
-
-
-def _is_sweep(tp: Any, value: Any) -> bool:
-    if not isinstance(value, list):
-        return False
-    if is_sequence_type(tp):
-        return bool(value) and all(isinstance(v, list) for v in value)
-    return True
-
-
-def value_text(value: Any) -> str:
-    """A swept value as it appears in a label: ``0.05``, ``true``, ``guide``, ``64x64``."""
-    if isinstance(value, bool):
-        text = "true" if value else "false"
-    elif isinstance(value, (list, tuple)):
-        text = "x".join(value_text(v) for v in value)
-    elif value is None:
-        text = "none"
-    else:
-        text = repr(value) if isinstance(value, float) else str(value)
-    return re.sub(r"[^A-Za-z0-9_.\-]", "-", text)
-
-
-def sweep_label(label: str, setting: str, value: Any) -> str:
-    """The label of a sweep's variant: ``ser`` swept over ``xi`` at 0.05 is ``ser_xi0.05``."""
-    return f"{label}_{setting}{value_text(value)}"
-
-
-def expand(label: str, method: str, cls: Any, table: Mapping[str, Any], *, source: str, section: str,
-           origin: Mapping[tuple[str, str], str] | None = None) -> list[Run]:
-    """The runs of one table: one run, or one per value of its swept setting."""
-    origin = origin or {}
-    types_ = field_types(cls)
-    swept = []
-    for key, value in table.items():
-        if key not in types_ or not isinstance(value, list):
-            continue
-        tp, f = types_[key]
-        where = origin.get((section, key), source)
-        if is_table_type(tp) or f.metadata.get("sweep") is False:
-            raise ConfigError(f"{where}: key '{section}.{key}': this setting cannot be swept; give one value")
-        if is_sequence_type(tp) and any(isinstance(v, list) for v in value) and not _is_sweep(tp, value):
-            raise ConfigError(f"{where}: key '{section}.{key}': mixes lists and single values; write one list "
-                              f"([64, 64]) for one value, or a list of lists ([[64, 64], [256, 256]]) to sweep it")
-        if _is_sweep(tp, value):
-            swept.append(key)
-    if not swept:
-        return [Run(label, method, check_settings(cls, table, source=source, section=section))]
-    if len(swept) > 1:
-        raise ConfigError(f"{source}: keys {', '.join(f'{section}.{k}' for k in swept)}: a table sweeps one setting; "
-                          f"give the others one value, or write one [variants.<label>] table per value of the others")
-    key = swept[0]
-    tp, f = types_[key]
-    where = origin.get((section, key), source)
-    values = table[key]
-    if not values:
-        raise ConfigError(f"{where}: key '{section}.{key}': an empty list sweeps nothing; give at least one value")
-    rest = {k: v for k, v in table.items() if k != key}
-    runs, seen = [], {}
-    for i, raw in enumerate(values):
-        value = check_value(tp, raw, key=f"{section}.{key}[{i}]", source=where, meta=f.metadata)
-        if repr(value) in seen:
-            raise ConfigError(f"{where}: key '{section}.{key}': the value {raw!r} is listed twice "
-                              f"(entries {seen[repr(value)]} and {i})")
-        seen[repr(value)] = i
-        settings = check_settings(cls, {**rest, key: raw}, source=source, section=section)
-        plain = list(value) if isinstance(value, tuple) else value
-        runs.append(Run(sweep_label(label, key, value), method, settings, {"setting": key, "value": plain}))
-    return runs
+# Labels
 
 
 def _add_runs(runs: list[Run], made_by: dict[str, str], new: list[Run], section: str, source: str) -> None:
@@ -529,6 +449,5 @@ cores). The files are ``safectrl/experiments/profiles/<name>.toml``."""
 PROFILE_SEEDS: dict[str, int] = {name: _profile(name)[1] for name in profile_names()}
 """Each shipped profile's number of seeds."""
 
-__all__ = ["Experiment", "ExperimentTable", "PROFILES", "PROFILES_DIR", "PROFILE_SEEDS", "Run", "expand",
-           "experiment_from_dict", "load_experiment", "method_configs", "profile_names", "read_toml",
-           "resolve_experiment", "sweep_label", "value_text"]
+__all__ = ["PROFILES", "PROFILES_DIR", "PROFILE_SEEDS", "Experiment", "ExperimentTable", "Run", "experiment_from_dict",
+           "load_experiment", "method_configs", "profile_names", "read_toml", "resolve_experiment"]

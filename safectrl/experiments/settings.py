@@ -1,4 +1,5 @@
-"""Strict validation of settings against a frozen config dataclass, and ``--set`` overrides.
+"""Strict validation of settings against a frozen config dataclass, ``--set`` overrides, and
+sweeps (the runs one table of settings makes: :func:`expand`).
 
 A method's settings (and the :class:`~safectrl.experiments.spec.Budget`) are a frozen dataclass:
 every field has a default and a docstring; a numeric range is field metadata
@@ -35,7 +36,7 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, NamedTuple
 
 from safectrl.errors import ConfigError
 
@@ -322,6 +323,91 @@ def apply_override(tables: Mapping[str, Any], override: Override | str) -> dict[
     return out
 
 
-__all__ = ["NONE", "Override", "apply_override", "check_key", "check_settings", "check_value", "closest",
-           "describe_type", "field_types", "is_sequence_type", "is_table_type", "parse_override", "parse_value",
-           "settings_dict"]
+# ---------------------------------------------------------------------------------------------
+# Sweeps: the runs of one table of settings
+
+
+class Run(NamedTuple):
+    """One column of the grid: a label, its catalogue method, its settings and, for a sweep's
+    variant, ``{"setting": name, "value": v}``."""
+
+    label: str
+    method: str
+    settings: Any
+    sweep: dict[str, Any] | None = None
+
+
+def is_sweep(tp: Any, value: Any) -> bool:
+    """Whether ``value`` given for a setting of type ``tp`` is a sweep: a list for a scalar
+    setting, a list of lists for a setting whose value is a list."""
+    if not isinstance(value, list):
+        return False
+    if is_sequence_type(tp):
+        return bool(value) and all(isinstance(v, list) for v in value)
+    return True
+
+
+def value_text(value: Any) -> str:
+    """A swept value as it appears in a label: ``0.05``, ``true``, ``guide``, ``64x64``."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, (list, tuple)):
+        text = "x".join(value_text(v) for v in value)
+    elif value is None:
+        text = "none"
+    else:
+        text = repr(value) if isinstance(value, float) else str(value)
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", text)
+
+
+def sweep_label(label: str, setting: str, value: Any) -> str:
+    """The label of a sweep's variant: ``ser`` swept over ``xi`` at 0.05 is ``ser_xi0.05``."""
+    return f"{label}_{setting}{value_text(value)}"
+
+
+def expand(label: str, method: str, cls: Any, table: Mapping[str, Any], *, source: str, section: str,
+           origin: Mapping[tuple[str, str], str] | None = None) -> list[Run]:
+    """The runs of one table: one run, or one per value of its swept setting."""
+    origin = origin or {}
+    types_ = field_types(cls)
+    swept = []
+    for key, value in table.items():
+        if key not in types_ or not isinstance(value, list):
+            continue
+        tp, f = types_[key]
+        where = origin.get((section, key), source)
+        if is_table_type(tp) or f.metadata.get("sweep") is False:
+            raise ConfigError(f"{where}: key '{section}.{key}': this setting cannot be swept; give one value")
+        if is_sequence_type(tp) and any(isinstance(v, list) for v in value) and not is_sweep(tp, value):
+            raise ConfigError(f"{where}: key '{section}.{key}': mixes lists and single values; write one list "
+                              f"([64, 64]) for one value, or a list of lists ([[64, 64], [256, 256]]) to sweep it")
+        if is_sweep(tp, value):
+            swept.append(key)
+    if not swept:
+        return [Run(label, method, check_settings(cls, table, source=source, section=section))]
+    if len(swept) > 1:
+        raise ConfigError(f"{source}: keys {', '.join(f'{section}.{k}' for k in swept)}: a table sweeps one setting; "
+                          f"give the others one value, or write one [variants.<label>] table per value of the others")
+    key = swept[0]
+    tp, f = types_[key]
+    where = origin.get((section, key), source)
+    values = table[key]
+    if not values:
+        raise ConfigError(f"{where}: key '{section}.{key}': an empty list sweeps nothing; give at least one value")
+    rest = {k: v for k, v in table.items() if k != key}
+    runs, seen = [], {}
+    for i, raw in enumerate(values):
+        value = check_value(tp, raw, key=f"{section}.{key}[{i}]", source=where, meta=f.metadata)
+        if repr(value) in seen:
+            raise ConfigError(f"{where}: key '{section}.{key}': the value {raw!r} is listed twice "
+                              f"(entries {seen[repr(value)]} and {i})")
+        seen[repr(value)] = i
+        settings = check_settings(cls, {**rest, key: raw}, source=source, section=section)
+        plain = list(value) if isinstance(value, tuple) else value
+        runs.append(Run(sweep_label(label, key, value), method, settings, {"setting": key, "value": plain}))
+    return runs
+
+
+__all__ = ["NONE", "Override", "Run", "apply_override", "check_key", "check_settings", "check_value", "closest",
+           "describe_type", "expand", "field_types", "is_sequence_type", "is_sweep", "is_table_type", "parse_override",
+           "parse_value", "settings_dict", "sweep_label", "value_text"]
