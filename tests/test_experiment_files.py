@@ -330,8 +330,11 @@ def assert_same_as_old(old: dict[str, dict[str, object]]) -> None:
 
 
 def test_profiles_are_files_with_the_old_budgets() -> None:
+    from safectrl import experiments
+
     assert_same_as_old(OLD_PROFILES)
     assert PROFILE_SEEDS == {"quick": 3, "paper": 10}
+    assert experiments.PROFILES is PROFILES, "the public import is the files' budgets"
 
 
 def _inline_profiles(source: str) -> dict[str, dict[str, object]]:

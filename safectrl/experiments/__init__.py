@@ -5,10 +5,9 @@ catalogue (:mod:`~safectrl.experiments.catalogue`), the shared stages
 the single-run function and run identity (:mod:`~safectrl.experiments.runner`), executors
 (:mod:`~safectrl.experiments.executors`) and the result store (:mod:`~safectrl.experiments.results`)."""
 
+from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, load_experiment
 from safectrl.experiments.runner import identity, identity_diff, run_one
-from safectrl.experiments.spec import (
-    PERTURBATION, PROFILE_SEEDS, PROFILES, Budget, MethodOutput, RunSpec, make_env, rollout, spec_from_run,
-)
+from safectrl.experiments.spec import PERTURBATION, Budget, MethodOutput, RunSpec, make_env, rollout, spec_from_run
 
 __all__ = ["PERTURBATION", "PROFILE_SEEDS", "PROFILES", "Budget", "MethodOutput", "RunSpec", "identity",
-           "identity_diff", "make_env", "rollout", "run_one", "spec_from_run"]
+           "identity_diff", "load_experiment", "make_env", "rollout", "run_one", "spec_from_run"]
