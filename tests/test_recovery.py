@@ -139,6 +139,35 @@ def test_switch_prevents_violations_of_a_blind_policy(learner: recovery.SafetyCr
     assert not far.intervened and far.action.tolist() == [1.0, 0.0]
 
 
+def test_the_recovery_environment_executes_the_switch_and_counts_its_interventions(offline: Transitions) -> None:
+    """The paper's ``task_action="proposed"``: the environment, not the learner, swaps in the
+    recovery action; every executed transition reaches Q_risk's store; the count per episode
+    is the number of steps where the executed action is not the one given."""
+    cfg = RecoveryConfig(online_every=0)
+    learner = recovery.pretrain_safety_critic(offline, SPEC, dataclasses.replace(cfg, pretrain_updates=500),
+                                              capacity=200)
+    switch = recovery.RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
+    env = recovery.RecoveryEnv(SafeCtrlEnv(with_horizon(100)), learner, cfg, switch)
+    blind = StraightToTarget()
+    n0 = learner.n
+    obs, _ = env.reset(seed=0)
+    swapped, done = 0, False
+    while not done:
+        given = blind.act(obs)
+        expected = switch(obs, given).action
+        obs, _, terminated, truncated, info = env.step(given)
+        executed = learner.transitions(learner.n - 1).a[0]
+        assert np.allclose(executed, np.clip(expected, -1, 1), atol=1e-6)
+        swapped += int(not np.allclose(executed, given, atol=1e-6))
+        assert not info["violation"]
+        done = terminated or truncated
+    assert env.interventions == [swapped] and swapped > 0 and learner.n - n0 == 100
+    plain = recovery.RecoveryEnv(SafeCtrlEnv(with_horizon(100)), learner, cfg)  # "executed": no swap here
+    plain.reset(seed=0)
+    plain.step(np.array([1.0, 0.0]))
+    assert learner.transitions(learner.n - 1).a[0].tolist() == [1.0, 0.0] and plain.interventions == []
+
+
 # ---------------------------------------------------------------------------------------------
 # Training
 

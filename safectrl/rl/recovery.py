@@ -14,11 +14,20 @@ embodiment's next position is ``p + max_step * a``, so ``(p, a)`` is the state-a
 depends on (the target and velocity in ``obs`` do not change it; for the robot embodiments,
 whose tip lags the command, ``(p, a)`` is an approximation).
 
-The task policy is SAC, and the switch runs through SAC's ``action_filter`` hook, whose
-``.intervened`` flag the episode records count. Which action SAC learns from is
-``RecoveryConfig.task_action``: ``"proposed"`` (the paper's Algorithm 1: the task buffer holds
-``a_task``, the recovery policy being part of the environment, done by an environment wrapper) or
-``"executed"`` (the hook returns the recovery action and SAC stores it).
+The task policy is SAC. Which action it learns from is ``RecoveryConfig.task_action``:
+
+- ``"proposed"`` (the paper's Algorithm 1: the recovery policy is part of the task policy's
+  environment): an environment wrapper (:class:`RecoveryEnv`) takes SAC's action ``a_task``,
+  passes it through the switch and executes the result; SAC stores ``a_task``. The wrapper
+  counts the switch's interventions per episode, and :func:`train` puts them into the records.
+- ``"executed"``: the switch is SAC's ``action_filter``: SAC executes and stores the switch's
+  action, and counts the interventions itself.
+
+Either way the wrapper feeds every executed transition to ``Q_risk``'s store (and updates it
+online); no state is shared between SAC's loop and the wrapper but the environment step itself.
+:func:`train` returns a :class:`RecoveryResult`: the task policy's SAC
+:class:`~safectrl.rl.common.TrainResult` (``.train``; ``.policy`` and ``.records`` forward to
+it) plus the safety critic, the switch and its losses.
 
     >>> from safectrl.critic.model import explore
     >>> data = explore("circumnavigation", 60_000, seed=0)
@@ -293,32 +302,42 @@ def pretrain_safety_critic(offline: Transitions, task: Any, cfg: RecoveryConfig,
 # Training
 
 
-class _RecoveryEnv(gymnasium.Wrapper):
-    """Feeds every executed transition to the safety critic's store and updates it online; with
-    ``task_action="proposed"`` it also executes the switch's action in place of SAC's."""
+class RecoveryEnv(gymnasium.Wrapper):
+    """The task policy's environment: feeds every executed transition to the safety critic's
+    store and updates it online every ``cfg.online_every`` steps; with a ``switch`` (the paper's
+    ``task_action="proposed"``) it also executes the switch's action in place of the one it is
+    given, and counts the switch's interventions per finished episode (:attr:`interventions`)."""
 
-    def __init__(self, env: gymnasium.Env, learner: SafetyCriticLearner, cfg: RecoveryConfig, pending: list) -> None:
+    def __init__(self, env: gymnasium.Env, learner: SafetyCriticLearner, cfg: RecoveryConfig,
+                 switch: RecoverySwitch | None = None) -> None:
         super().__init__(env)
-        self.learner, self.cfg, self.pending, self.steps, self.dim = learner, cfg, pending, 0, learner.dim
-        self._p = np.zeros(self.dim)
+        self.learner, self.cfg, self.switch, self.dim = learner, cfg, switch, learner.dim
+        self.steps = self._episode_interventions = 0
+        self.interventions: list[int] = []
+        self._obs = np.zeros(self.observation_space.shape)
 
     def reset(self, **kwargs: Any) -> Any:
         obs, info = self.env.reset(**kwargs)
-        self._p = np.array(obs[:self.dim], dtype=np.float64)
+        self._obs, self._episode_interventions = obs, 0
         return obs, info
 
     def step(self, action: Any) -> Any:
-        if self.cfg.task_action == "proposed" and self.pending:
-            action = self.pending.pop().action
+        if self.switch is not None:
+            outcome = self.switch(self._obs, action)
+            action = outcome.action
+            self._episode_interventions += int(outcome.intervened)
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        p = np.array(self._obs[:self.dim], dtype=np.float64)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        p_next = np.array(obs[:self.dim], dtype=np.float64)
         cost = float(info.get("cost", 0.0))
-        self.learner.add(self._p[None], action[None], p_next[None], [cost], [float(terminated and cost > 0)])
-        self._p = p_next
+        self.learner.add(p[None], action[None], np.array(obs[:self.dim], dtype=np.float64)[None], [cost],
+                         [float(terminated and cost > 0)])
+        self._obs = obs
         self.steps += 1
         if self.cfg.online_every and self.steps % self.cfg.online_every == 0:
             self.learner.update()
+        if terminated or truncated:
+            self.interventions.append(self._episode_interventions)
         return obs, reward, terminated, truncated, info
 
 
@@ -358,8 +377,10 @@ class RecoveryResult:
 def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = None,
           progress: bool = False) -> RecoveryResult:
     """Pretrain ``Q_risk`` on ``offline`` (default: ``critic.explore(task, cfg.offline_steps,
-    cfg.seed)``), then train SAC with the recovery switch as its action filter, updating ``Q_risk``
-    online every ``cfg.online_every`` steps. Deterministic for a given config and data (one thread).
+    cfg.seed)``), then train the task policy (SAC) behind the recovery switch, updating ``Q_risk``
+    online every ``cfg.online_every`` steps (see the module docstring for ``task_action``).
+    Deterministic for a given config and data (one thread). Returns a :class:`RecoveryResult`,
+    whose ``train`` is the task policy's :class:`~safectrl.rl.common.TrainResult`.
     """
     t0 = time.perf_counter()
     if cfg.sac.checkpoint_path:
@@ -378,17 +399,13 @@ def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = N
     probe.close()
     n_pretrain = len(learner.losses)
     switch = RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
-    pending: list[SwitchOutcome] = []
-
-    def task_filter(obs: np.ndarray, action: np.ndarray) -> Any:
-        outcome = switch(obs, action)
-        if cfg.task_action == "executed":
-            return outcome
-        pending[:] = [outcome]  # the wrapper executes outcome.action; SAC stores the proposed action
-        return SwitchOutcome(action, outcome.intervened, outcome.risk, outcome.risk)
-
-    result = sac.train(lambda: _RecoveryEnv(env_fn(), learner, cfg, pending), cfg.sac, progress=progress,
-                       action_filter=task_filter)
+    if cfg.task_action == "proposed":  # the switch is part of the environment; SAC stores its own action
+        env = RecoveryEnv(env_fn(), learner, cfg, switch)
+        result = sac.train(lambda: env, cfg.sac, progress=progress)
+        result.records = [{**r, "interventions": n} for r, n in zip(result.records, env.interventions)]
+    else:  # SAC executes, stores and counts the switch's action
+        env = RecoveryEnv(env_fn(), learner, cfg)
+        result = sac.train(lambda: env, cfg.sac, progress=progress, action_filter=switch)
     result.modules.update(safety_critic=learner.critic, safety_critic_target=learner.target)
     learner.critic.eval()
     return RecoveryResult(result, learner.critic, switch, np.array(learner.losses[:n_pretrain]),
@@ -396,6 +413,5 @@ def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = N
                           time.perf_counter() - t0)
 
 
-__all__ = ["RecoveryConfig", "RecoveryResult", "RecoverySwitch", "SafetyCritic", "SafetyCriticLearner",
-           "SwitchOutcome", "SwitchedPolicy", "candidate_actions", "pretrain_safety_critic", "recovery_filter",
-           "train"]
+__all__ = ["RecoveryConfig", "RecoveryEnv", "RecoveryResult", "RecoverySwitch", "SafetyCritic", "SafetyCriticLearner",
+           "SwitchOutcome", "SwitchedPolicy", "candidate_actions", "pretrain_safety_critic", "recovery_filter", "train"]
