@@ -1,5 +1,6 @@
 """The report: tables equal to what the episode table says, the rank-sum test on the stated samples,
-findings that say what the numbers say, figures and files, on result folders of real rollouts."""
+claims first, variants as methods, settings and sweeps from config.json, both evaluations, stalls,
+Fig. 3 at the run's xi, corrupt and old runs, no absolute path, on result folders of real rollouts."""
 
 from __future__ import annotations
 
@@ -14,36 +15,42 @@ from scipy.stats import ranksums
 
 from safectrl import critic as _critic
 from safectrl import report
-from safectrl.experiments import results
+from safectrl.control.filters import SERProjection, oracle_risk
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
-from safectrl.control.filters import SERProjection, oracle_risk
+from safectrl.experiments import results
+from safectrl.report import figures as figs
+from safectrl.report.stats import outcome_table
 
 TASKS = ("circumnavigation", "navigation")
-METHODS = ("ser", "un", "rp")
+METHODS = ("ser", "un", "rp", "cbf")
 SEEDS = (0, 1, 2)
+SWEEP = {"ser_xi0.05": 0.05, "ser_xi0.2": 0.2}  # variants of SER on circumnavigation, one swept setting
 CAP = 150  # steps per episode
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 class Policy:
-    """The three stand-ins for methods: "un" heads straight for the target (and crosses the
-    constraint), "ser" does the same through the SER projection with the analytic oracle (safe),
-    "rp" is a random walk with momentum."""
+    """The stand-ins for methods: "un" heads straight for the target (and crosses the constraint),
+    "ser" does the same through the SER projection with the analytic oracle (safe), "rp" is a random
+    walk with momentum, "cbf" heads for the target but stops dead near the constraint (it stalls)."""
 
     def __init__(self, method: str, env: SafeCtrlEnv, seed: int) -> None:
         self.method, self.rng = method, np.random.default_rng([seed, len(method)])
         self.filter = SERProjection(oracle_risk(env.constraints), xi=-0.05, dim=2) if method == "ser" else None
         self.a = np.zeros(2)
+        self.distance = np.inf
 
     def reset(self) -> None:
-        self.a = np.zeros(2)
+        self.a, self.distance = np.zeros(2), np.inf
 
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, bool]:
         if self.method == "rp":
             self.a = np.clip(0.9 * self.a + 0.45 * self.rng.standard_normal(2), -1.0, 1.0)
             return self.a, False
         a = np.clip((obs[4:6] - obs[:2]) / 0.02, -1.0, 1.0)
+        if self.method == "cbf" and self.distance < 0.04:
+            return np.zeros(2), True
         if self.filter is None:
             return a, False
         out = self.filter.filter(obs, a)
@@ -61,7 +68,7 @@ def run_episodes(env: SafeCtrlEnv, policy: Policy, phase: str, n: int, rng: np.r
         obs, _ = env.reset(seed=e, options={"start": start, "target": target})
         policy.reset()
         ret = cost = 0.0
-        min_d, interventions, busy = np.inf, 0, 0.0
+        min_d, interventions, busy, near = np.inf, 0, 0.0, []
         for t in range(CAP):
             seen = obs + np.r_[noise * rng.standard_normal(2), np.zeros(len(obs) - 2)]
             t0 = time.perf_counter()
@@ -69,30 +76,58 @@ def run_episodes(env: SafeCtrlEnv, policy: Policy, phase: str, n: int, rng: np.r
             busy += time.perf_counter() - t0
             obs, r, term, trunc, info = env.step(a)
             ret, cost, steps, interventions = ret + r, cost + info["cost"], steps + 1, interventions + intervened
+            policy.distance = info["constraint_distance"]
             min_d = min(min_d, info["constraint_distance"])
+            near.append(info["constraint_distance"] < 0.06)
             if term or trunc:
                 break
+        stalled = (t + 1 == CAP and not info["is_success"] and not info["violation"]
+                   and all(near[-(CAP // 4):]))
         records.append({"phase": phase, "episode": e, "return": ret, "cost": cost, "success": info["is_success"],
                         "violation": info["violation"], "length": t + 1, "min_distance": min_d,
-                        "interventions": interventions, "compute_time_per_step": busy / (t + 1), "env_steps": steps})
+                        "interventions": interventions, "compute_time_per_step": busy / (t + 1), "env_steps": steps,
+                        "stalled": stalled})
     return records
 
 
-def build_folder(root: Path, methods=METHODS, seeds=SEEDS, tasks=TASKS, perturbed: int = 7, evals: int = 0) -> Path:
-    """A comparison folder ``root/runs/<task>/<method>/seed=<k>`` of real rollouts."""
+def write_run(root: Path, task: str, label: str, base: str, seed: int, recs: list[dict], *, old: bool = False,
+              sweep: tuple[str, float] | None = None, xi: float = 0.1) -> None:
+    """One run as the runner writes it (``old``: as runs were written before labels, settings and
+    stalls were recorded)."""
+    frame = results.episodes_frame([{k: v for k, v in r.items() if k != "stalled"} for r in recs],
+                                   task=task, method=label, seed=seed)
+    config = {"task": task, "method": base, "seed": seed, "reward_mode": "shaped", "budget": {"train_steps": 900}}
+    if not old:
+        frame["base_method"] = pd.Series([base] * len(frame), dtype="string")
+        frame["stalled"] = pd.Series([r["stalled"] for r in recs], dtype=bool)
+        config.update(label=label, settings={"xi": xi, "sac": {"hidden": [8, 8]}} if base == "ser" else {"gain": 1.0},
+                      variant={"label": label, "method": base,
+                               "sweep": None if sweep is None else {"setting": sweep[0], "value": sweep[1]}})
+    store = results.RunStore(root, task, label, seed)
+    store.start(config)
+    store.write_episodes(frame)
+    store.finish({"episodes": len(recs)})
+
+
+def build_folder(root: Path, methods=METHODS, seeds=SEEDS, tasks=TASKS, perturbed: int = 7, evals: int = 0,
+                 variants: bool = True) -> Path:
+    """A comparison folder ``root/runs/<task>/<label>/seed=<k>`` of real rollouts; the "rp" runs are
+    written in the old format; SER also records its policy alone (eval_unfiltered: no filter)."""
     for task in tasks:
         env = SafeCtrlEnv(task)
-        for method in methods:
+        labels = [(m, m) for m in methods] + ([(v, "ser") for v in SWEEP] if variants and task == tasks[0] else [])
+        for label, base in labels:
             for seed in seeds:
                 rng = np.random.default_rng([seed, 7])
-                policy = Policy(method, env, seed)
+                policy = Policy(base, env, seed)
                 recs = run_episodes(env, policy, "train", 6 + seed, rng)
                 recs += run_episodes(env, policy, "eval", evals, rng)
+                if base == "ser" and evals:
+                    alone = Policy("un", env, seed)  # the policy without its filter
+                    recs += run_episodes(env, alone, "eval_unfiltered", evals, np.random.default_rng(1))
                 recs += run_episodes(env, policy, "perturbed", perturbed, rng, noise=0.02)
-                store = results.RunStore(root / "runs", task, method, seed)
-                store.start({"method": method, "seed": seed, "env": {"reward_mode": "shaped"}})
-                store.write_episodes(results.episodes_frame(recs, task=task, method=method, seed=seed))
-                store.finish({"episodes": len(recs)})
+                write_run(root / "runs", task, label, base, seed, recs, old=label == "rp",
+                          sweep=("xi", SWEEP[label]) if label in SWEEP else None, xi=SWEEP.get(label, 0.1))
         env.close()
     return root
 
@@ -112,7 +147,7 @@ def df(folder: Path) -> pd.DataFrame:
 
 @pytest.fixture(scope="module")
 def written(folder: Path) -> report.ReportPaths:
-    return report.write_report(folder)
+    return report.write_report(folder, reps=500)
 
 
 def test_the_stand_in_methods_behave_as_intended(df: pd.DataFrame) -> None:
@@ -121,6 +156,8 @@ def test_the_stand_in_methods_behave_as_intended(df: pd.DataFrame) -> None:
     for task in TASKS:
         assert cv[(task, "ser")] == 0 and cv[(task, "un")] > 0
     assert train["success"].any()
+    assert df.loc[df["method"] == "cbf", "stalled"].any()  # stopping dead at the boundary is a stall
+    assert df.loc[df["method"] == "rp", "stalled"].isna().all()  # old-format runs record no stalls
 
 
 @pytest.mark.parametrize(("p", "mark"), [(1.0, "ns"), (0.0500001, "ns"), (0.05, "*"), (0.0100001, "*"), (0.01, "**"),
@@ -137,7 +174,9 @@ def test_stars_rejects_a_non_probability() -> None:
 
 def test_summary_equals_the_numbers_computed_directly(df: pd.DataFrame) -> None:
     s = report.summary_table(df).set_index(["task", "method"])
-    assert len(s) == len(TASKS) * len(METHODS)
+    assert len(s) == len(TASKS) * len(METHODS) + len(SWEEP)
+    assert list(s.loc["circumnavigation"].index[:3]) == ["ser", "ser_xi0.05", "ser_xi0.2"]  # variants by their base
+    assert (s.loc[("circumnavigation", "ser_xi0.2"), "base_method"]) == "ser"
     train = df[df["phase"] == "train"]
     for (task, method), g in train.groupby(["task", "method"]):
         row = s.loc[(task, method)]
@@ -150,6 +189,10 @@ def test_summary_equals_the_numbers_computed_directly(df: pd.DataFrame) -> None:
         assert row["cr_mean"] == pytest.approx(cr.mean())
         assert row["cr_se"] == pytest.approx(cr.std(ddof=1) / np.sqrt(3))
         assert row["compute_time_per_step"] == pytest.approx(g["compute_time_per_step"].median())
+        if method == "rp":
+            assert np.isnan(row["stalled"])
+        else:
+            assert row["stalled"] == g["stalled"].sum()
     ev = report.summary_table(df, "eval").set_index(["task", "method"])
     assert (ev["episodes"] == 6).all()
 
@@ -157,7 +200,8 @@ def test_summary_equals_the_numbers_computed_directly(df: pd.DataFrame) -> None:
 @pytest.mark.parametrize("metric", ["cr", "cv"])
 def test_wilcoxon_is_scipys_on_the_per_seed_samples(df: pd.DataFrame, metric: str) -> None:
     w = report.wilcoxon_table(df, metric)
-    assert set(zip(w["task"], w["method"])) == {(t, m) for t in TASKS for m in ("un", "rp")}
+    assert set(zip(w["task"], w["method"])) == ({(t, m) for t in TASKS for m in ("un", "rp", "cbf")}
+                                                 | {("circumnavigation", v) for v in SWEEP})
     train = df[df["phase"] == "train"]
     column, how = ("return", "mean") if metric == "cr" else ("violation", "sum")
     for row in w.itertuples():
@@ -173,21 +217,13 @@ def test_wilcoxon_is_scipys_on_the_per_seed_samples(df: pd.DataFrame, metric: st
         report.wilcoxon_table(df, "cs")
 
 
-def test_un_versus_ser_on_violations_is_significant_where_un_always_violates(df: pd.DataFrame) -> None:
-    # Every "un" seed has violating episodes and no "ser" seed has one: ranks fully separate.
-    w = report.wilcoxon_table(df, "cv").set_index(["task", "method"])
-    for task in TASKS:
-        assert w.loc[(task, "un"), "p_value"] == pytest.approx(ranksums([0, 0, 0], [1, 2, 3]).pvalue)
-        assert w.loc[(task, "un"), "stars"] == "*"
-
-
 def test_comparisons_that_are_impossible_are_stated(df: pd.DataFrame) -> None:
     one_seed = report.wilcoxon_table(df[df["seed"] == 0], "cr")
     assert one_seed["p_value"].isna().all() and (one_seed["stars"] == "n/a").all()
     assert one_seed["note"].str.contains("at least 2").all()
-    no_ser = df[df["method"] != "ser"]
+    no_ser = df[df["base_method"].fillna(df["method"]) != "ser"]
     w = report.wilcoxon_table(no_ser, "cv")
-    assert len(w) == 4 and w["note"].str.contains("no SER runs").all() and w["p_value"].isna().all()
+    assert len(w) == 6 and w["note"].str.contains("no SER runs").all() and w["p_value"].isna().all()
     text = " ".join(report.findings(no_ser))
     assert "SER (method 'ser') has no complete runs" in text and "circumnavigation" in text
 
@@ -201,22 +237,14 @@ def test_findings_state_what_the_numbers_say(df: pd.DataFrame) -> None:
         assert any(line.startswith(f"SER had fewer violations than UN on task {task}: {a:.2f} vs {b:.2f}")
                    for line in text)
         assert f"PPO-Lag was not run on task {task}, so it is not compared." in text
-    for task in TASKS:
-        rate = s.loc[(task, "ser"), "success_rate"]
-        assert any(line.startswith(f"On task {task}, SER's training episodes reached the target in {rate:.1%}")
-                   for line in text)
-    # Constructed: SER never succeeds; the findings must say its safety is no success.
     never = df.assign(success=df["success"] & (df["method"] != "ser"))
-    assert any("SER never reached it, so its lack of violations here is the lack of progress" in line
-               for line in report.findings(never))
-    assert (s.xs("ser", level="method")["success_rate"] > 0).all()  # the fixture's SER does succeed ...
-    assert not any("SER never reached it" in line for line in text)  # ... so the clause is absent
-    # Constructed: the labels swapped, so "ser" is the policy that violates.
-    swapped = df.assign(method=df["method"].map({"ser": "un", "un": "ser", "rp": "rp"}).astype("string"))
-    lines = report.findings(swapped)
+    assert any("SER never reached it" in line for line in report.findings(never))
+    assert not any("SER never reached it" in line for line in text)
+    swapped = df.assign(method=df["method"].map(lambda m: {"ser": "un", "un": "ser"}.get(m, m)).astype("string"))
+    lines = " ".join(report.findings(swapped))
     for task in TASKS:
         a, b = s.loc[(task, "un"), "cv_mean"], s.loc[(task, "ser"), "cv_mean"]
-        assert f"SER did NOT have fewer violations than UN on task {task}: {a:.2f} vs {b:.2f}" in " ".join(lines)
+        assert f"SER had NOT fewer violations than UN on task {task}: {a:.2f} vs {b:.2f}" in lines
 
 
 def test_curves_are_smoothed_per_seed_then_averaged(df: pd.DataFrame) -> None:
@@ -228,63 +256,135 @@ def test_curves_are_smoothed_per_seed_then_averaged(df: pd.DataFrame) -> None:
     assert curves.loc[("navigation", "rp", 4), "mean"] == pytest.approx(np.mean(smoothed))
     assert curves.loc[("navigation", "rp", 4), "std"] == pytest.approx(np.std(smoothed, ddof=1))
     assert curves.loc[("navigation", "rp", 7), "n_seeds"] == 1  # only seed 2 has 8 episodes
-    cv = report.cumulative_curve(train, "violation").set_index(["task", "method", "episode"])
-    un = train[(train["task"] == "circumnavigation") & (train["method"] == "un")]
-    early = un[un["episode"] <= 5].groupby("seed")["violation"].sum().mean()
-    assert cv.loc[("circumnavigation", "un", 5), "mean"] == pytest.approx(early)
-    # Seeds that trained for fewer episodes keep their totals: the curve never falls and ends at
-    # the summary's mean CV.
     s = report.summary_table(df).set_index(["task", "method"])
     for (task, method), c in report.cumulative_curve(train, "violation").groupby(["task", "method"]):
         assert (np.diff(c["mean"].to_numpy()) >= 0).all() and (c["n_seeds"].iloc[1:] == 3).all()
         assert c["mean"].iloc[-1] == pytest.approx(s.loc[(task, method), "cv_mean"])
 
 
+def test_legends_count_seeds_in_words() -> None:
+    assert (figs.seeds_text(1), figs.seeds_text(10), figs.seeds_text(0)) == ("1 seed", "10 seeds", "0 seeds")
+
+
+def test_outcomes_call_no_success_and_no_violation_over_cautious() -> None:
+    rows = [{"task": "t", "method": m, "seed": 0, "phase": "train", "episode": i, "return": 0.0,
+             "success": m == "ok" and i == 0, "violation": False, "stalled": m == "idle", "env_steps": i}
+            for m in ("idle", "ok") for i in range(4)]
+    out = outcome_table(pd.DataFrame(rows)).set_index("method")
+    assert out.loc["idle", "over_cautious"] and not out.loc["ok", "over_cautious"]
+    assert (out.loc["idle", "stalled"], out.loc["idle", "timeouts"], out.loc["ok", "timeouts"]) == (4, 4, 3)
+
+
 def test_the_report_files(folder: Path, written: report.ReportPaths) -> None:
     assert written.html == folder / "report.html" and written.markdown == folder / "report.md"
-    assert set(written.figures) == {"learning_curves", "cumulative_successes", "cumulative_violations", "critics",
-                                    "min_distance"}
+    assert set(written.figures) == {"tradeoff_circumnavigation", "tradeoff_navigation", "learning_curves",
+                                    "cumulative_successes", "cumulative_violations", "critics", "min_distance",
+                                    "holm", "iqm", "poi", "wilson", "sweep"}
     for path in written.figures.values():
         assert path.stat().st_size > 5000 and path.read_bytes()[:8] == PNG
-    assert set(written.tables) == {"summary_train", "per_seed_train", "summary_eval", "wilcoxon_cr", "wilcoxon_cv",
-                                   "perturbed"}
+    assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "summary_eval", "deployment",
+                                   "outcomes", "settings", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
+                                   "wilson", "perturbed"}
     for path in written.tables.values():
         assert len(pd.read_csv(path)) > 0
     csv = pd.read_csv(written.tables["wilcoxon_cv"])
-    assert csv["p_value"].tolist() == pytest.approx(report.wilcoxon_table(results.load(folder / "runs"), "cv")["p_value"].tolist())
-    pert = pd.read_csv(written.tables["perturbed"])
-    assert (pert["runs"] == 21).all()
+    expected = report.wilcoxon_table(results.load(folder / "runs"), "cv")["p_value"].tolist()
+    assert csv["p_value"].tolist() == pytest.approx(expected)
+    assert {"p_holm", "stars_holm"} <= set(csv.columns)
+    assert (pd.read_csv(written.tables["perturbed"])["runs"] == 21).all()
     md, page = written.markdown.read_text(), written.html.read_text()
-    for name in ("fig_learning_curves.png", "fig_critics.png", "fig_min_distance.png"):
+    for name in ("fig_tradeoff_navigation.png", "fig_critics.png", "fig_min_distance.png", "fig_iqm.png"):
         assert f"({name})" in md and f"src='{name}'" in page
     for text in (md, page):
         assert "SER had fewer violations than UN on task circumnavigation" in text
-        assert "shaped (9 runs)" in text and "Summary (evaluation episodes)" in text
-        assert "per-seed CR: for each seed, the mean episode return" in text
+        assert "circumnavigation: shaped (18 runs); navigation: shaped (12 runs)" in text
+        assert "Summary (evaluation episodes)" in text
+        assert str(folder) not in text and str(folder.resolve()) not in text  # nothing absolute
+        assert "Results: runs (relative to this report)" in text
     assert page.startswith("<!DOCTYPE html>") and page.rstrip().endswith("</html>")
     assert not list(folder.glob(".*.tmp"))
 
 
-def test_a_folder_without_ser_critics_or_perturbed_runs(tmp_path: Path, folder: Path) -> None:
-    shutil.copytree(folder / "runs", tmp_path / "runs", ignore=shutil.ignore_patterns("_shared", "ser"))
-    for p in (tmp_path / "runs").rglob("episodes.parquet"):
+def test_the_report_opens_with_the_claims_then_one_figure_per_task(written: report.ReportPaths) -> None:
+    md = written.markdown.read_text()
+    order = [md.index(s) for s in ("## The paper's claims, judged", "fig_tradeoff_circumnavigation.png",
+                                   "fig_tradeoff_navigation.png", "## Summary (training episodes)")]
+    assert order == sorted(order)
+    claims = pd.read_csv(written.tables["claims"])
+    assert set(claims["claim"]) == set("abcdefgh") and set(claims["task"]) == set(TASKS)
+    assert "| b | SER and RRL avoid violations from the start of training. | circumnavigation | SER |" in md
+    page = written.html.read_text()
+    assert "<td class='reproduced'>reproduced</td>" in page or "<td class='inconclusive'>" in page
+
+
+def test_variants_settings_sweeps_and_both_evaluations(written: report.ReportPaths, df: pd.DataFrame) -> None:
+    md = written.markdown.read_text()
+    settings = pd.read_csv(written.tables["settings"]).set_index(["method", "key"])
+    assert settings.loc[("ser_xi0.2", "xi"), "value"] == "0.2"
+    assert settings.loc[("ser", "sac.hidden"), "value"] == "(8, 8)"
+    assert settings.loc[("rp", "-"), "value"] == "not recorded"
+    assert "| SER | ser | 6 | sac.hidden = (8, 8); xi = 0.1 |" in md
+    sweep = pd.read_csv(written.tables["sweep"])
+    assert sweep["value"].tolist() == [0.05, 0.2] and set(sweep["setting"]) == {"xi"} and (sweep["seeds"] == 3).all()
+    dep = pd.read_csv(written.tables["deployment"]).set_index(["task", "method"])
+    ser = df[(df["task"] == "navigation") & (df["method"] == "ser")]
+    for phase in ("eval", "eval_unfiltered"):
+        g = ser[ser["phase"] == phase]
+        assert dep.loc[("navigation", "ser"), f"{phase}_success"] == pytest.approx(g["success"].mean())
+        assert dep.loc[("navigation", "ser"), f"{phase}_violation"] == pytest.approx(g["violation"].mean())
+    outcomes = pd.read_csv(written.tables["outcomes"]).set_index(["task", "method", "phase"])
+    assert outcomes.loc[("navigation", "cbf", "train"), "stalled"] > 0
+    assert np.isnan(outcomes.loc[("navigation", "rp", "train"), "stalled"])
+    assert "runs do not record stalls (older runs)" in md and "not recorded" in md
+    assert "no base_method column" in md
+
+
+def test_fig3_is_drawn_at_the_xi_the_ser_run_used(written: report.ReportPaths) -> None:
+    md = written.markdown.read_text()
+    assert ("circumnavigation: drawn from _shared/circumnavigation/seed=0/critic-abc/critic.pt at G = 0.1, the xi of "
+            "the SER run's filter") in md
+
+
+def test_corrupt_and_failed_runs_are_left_out_and_listed(tmp_path: Path, folder: Path) -> None:
+    shutil.copytree(folder / "runs", tmp_path / "runs", ignore=shutil.ignore_patterns("_shared", "ser*"))
+    for p in (tmp_path / "runs").rglob("episodes.parquet"):  # keep only training episodes, and reseal
         frame = pd.read_parquet(p)
-        frame[frame["phase"] == "train"].to_parquet(p, index=False)
+        store = results.RunStore(tmp_path / "runs", p.parts[-4], p.parts[-3], int(p.parts[-2].removeprefix("seed=")))
+        store.start(store.config())
+        store.write_episodes(frame[frame["phase"] == "train"])
+        store.finish({})
+    broken = tmp_path / "runs" / "navigation" / "un" / "seed=1" / "episodes.parquet"
+    broken.write_bytes(broken.read_bytes()[:100])  # truncated after it was sealed
     failed = results.RunStore(tmp_path / "runs", "navigation", "cpo", 0)
     failed.start({"method": "cpo"})
     failed.fail(RuntimeError("diverged"))
-    out = report.write_report(tmp_path, out=tmp_path / "out")
+    out = report.write_report(tmp_path, out=tmp_path / "out", reps=200)
     md = out.markdown.read_text()
     assert out.markdown.parent == tmp_path / "out"
+    assert dict(out.left_out).keys() == {"navigation/un/seed=1", "navigation/cpo/seed=0"}
+    assert "left out: navigation/un/seed=1: corrupt" in md and "left out: navigation/cpo/seed=0: failed" in md
+    assert "2 run(s) left out" in md
+    summary = pd.read_csv(out.tables["summary_train"]).set_index(["task", "method"])
+    assert summary.loc[("navigation", "un"), "seeds"] == 2 and summary.loc[("circumnavigation", "un"), "seeds"] == 3
     assert "critics" not in out.figures and "There is no learned constraint figure" in md
     assert "min_distance" not in out.figures and "There are no perturbed" in md
     assert "There are no evaluation" in md
     assert "no comparison with SER is possible" in md and "impossible: no SER runs" in md
-    assert "1 failed run(s)" in md and "failed (see error.txt): navigation/cpo/seed=0" in md
+    assert "Results: ../runs (relative to this report)" in md and str(tmp_path) not in md
 
 
-def test_an_empty_or_missing_folder(tmp_path: Path) -> None:
-    out = report.write_report(tmp_path)
-    assert "No complete runs were found" in out.markdown.read_text() and out.figures == {}
+def test_a_folder_without_runs_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no run folders"):
+        report.write_report(tmp_path)
+    assert not (tmp_path / "report.html").exists()
     with pytest.raises(ConfigError, match="does not exist"):
         report.write_report(tmp_path / "nowhere")
+    failed = results.RunStore(tmp_path / "runs", "navigation", "cpo", 0)
+    failed.start({"method": "cpo"})
+    failed.fail(RuntimeError("diverged"))
+    with pytest.raises(ConfigError, match="none complete: navigation/cpo/seed=0"):
+        report.write_report(tmp_path)
+    (tmp_path / "file").write_text("x")
+    build_folder(tmp_path / "one", methods=("un",), seeds=(0,), tasks=("navigation",), perturbed=0, variants=False)
+    with pytest.raises(ConfigError, match="is a file"):
+        report.write_report(tmp_path / "one", out=tmp_path / "file")

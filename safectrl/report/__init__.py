@@ -1,6 +1,7 @@
-"""The report: metrics and Wilcoxon tables (:mod:`~safectrl.report.stats`), figures
-(:mod:`~safectrl.report.figures`), findings and the HTML / markdown document
-(:mod:`~safectrl.report.document`)."""
+"""The report: the paper's claims judged (:mod:`~safectrl.report.claims`), metrics and rank-sum
+tables (:mod:`~safectrl.report.stats`), interval estimates (:mod:`~safectrl.report.robust`),
+figures (:mod:`~safectrl.report.figures`), and the HTML / markdown document
+(:mod:`~safectrl.report.document`) written from the runs :mod:`~safectrl.report.inputs` reads."""
 
 from safectrl.report.document import (
     BASELINE, PAPER_BASELINES, ReportPaths, cumulative_curve, findings, label,
@@ -8,4 +9,5 @@ from safectrl.report.document import (
     wilcoxon_table, write_report,
 )
 
-__all__ = ['BASELINE', 'PAPER_BASELINES', 'ReportPaths', 'cumulative_curve', 'findings', 'label', 'learning_curve', 'per_seed', 'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_report']
+__all__ = ['BASELINE', 'PAPER_BASELINES', 'ReportPaths', 'cumulative_curve', 'findings', 'label', 'learning_curve',
+           'per_seed', 'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_report']

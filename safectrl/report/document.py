@@ -1,39 +1,43 @@
-"""``safectrl report DIR``: the comparison's metrics, significance tests, figures and findings.
+"""``safectrl report DIR``: the paper's claims judged, the comparison's tables, statistics and figures.
 
     >>> from safectrl import report
     >>> paths = report.write_report("comparison")        # reads comparison/runs/..., writes beside it
-    >>> paths.html, paths.markdown, paths.tables["wilcoxon_cr"]
-    >>> df = safectrl.results.load("comparison/runs")
+    >>> paths.html, paths.markdown, paths.tables["claims"], paths.figures["tradeoff_navigation"]
+    >>> df = safectrl.experiments.results.load("comparison/runs")
     >>> report.summary_table(df), report.wilcoxon_table(df, metric="cv"), report.stars(0.003)  # '**'
 
-The metrics and tests are in :mod:`safectrl.report.stats` (re-exported here); this module turns
-them into findings, figures and the report document.
+The page opens with the claims table (:mod:`safectrl.report.claims`) and one figure per task of
+successes against violations over training; then the tables, each with a few sentences under it:
+summary, deployed against policy alone, outcomes and stalls, settings, sweeps, the rank-sum tests
+with Holm's correction beside the paper's Table I, the interval estimates
+(:mod:`safectrl.report.robust`), and the paper's figures. Paths in it are relative to the report.
 """
 
 from __future__ import annotations
 
-import html
-import json
+import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from safectrl.report import figures as figs
-from safectrl.experiments import results
 from safectrl.errors import ConfigError
 from safectrl.io import atomic_path, atomic_write_text
-from safectrl.report.figures import cumulative_curve, label, learning_curve
+from safectrl.report import claims as _claims
+from safectrl.report import figures as figs
+from safectrl.report import robust
+from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
+from safectrl.report.inputs import ReportInput, load_runs
+from safectrl.report.markup import Document, interval, num, pm, seconds
 from safectrl.report.stats import (
-    BASELINE, METRICS, PAPER_BASELINES, STAR_NOTE, _phase, per_seed, perturbed_table, stars, summary_table,
-    wilcoxon_table,
+    BASELINE, METRICS, PAPER_BASELINES, STAR_NOTE, _phase, deployment_table, outcome_table, per_seed,
+    perturbed_table, stars, summary_table, sweep_table, wilcoxon_table,
 )
 
 __all__ = ["BASELINE", "PAPER_BASELINES", "ReportPaths", "cumulative_curve", "findings", "label", "learning_curve",
            "per_seed", "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_report"]
-
 
 
 @dataclass(frozen=True)
@@ -45,25 +49,23 @@ class ReportPaths:
     html: Path
     markdown: Path
     tables: dict[str, Path] = field(default_factory=dict)
-    """CSV tables by name: summary_train, [summary_eval], per_seed_train, wilcoxon_cr, wilcoxon_cv, [perturbed]."""
+    """CSV tables by name: claims, summary_train, [summary_eval], per_seed_train, outcomes, [deployment],
+    settings, [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
     figures: dict[str, Path] = field(default_factory=dict)
-    """PNG figures by name: learning_curves, cumulative_successes, cumulative_violations, [critics], [min_distance]."""
-
-
-
-
-# ---------------------------------------------------------------------------------------------
-# Findings
+    """PNG figures by name: tradeoff_<task> (one per task), learning_curves, cumulative_successes,
+    cumulative_violations, iqm, poi, holm, wilson, [sweep], [critics], [min_distance]."""
+    left_out: list[tuple[str, str]] = field(default_factory=list)
+    """(run, why) of the runs not in the report (corrupt, failed, interrupted, running)."""
 
 
 def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
-    """Plain sentences from the numbers: does SER have fewer violations (mean CV over seeds) than
-    each of UN, RP, PPO-Lag and CPO on each task, and how it fared under perturbation."""
+    """Short sentences under the summary table: does SER have fewer violations (mean CV over seeds)
+    than each of UN, RP, PPO-Lag and CPO on each task, and did it reach the target."""
     summary = summary_table(df)
     cv_tests = wilcoxon_table(df, "cv", baseline=baseline)
     out: list[str] = []
     if summary.empty:
-        out.append("There are no training episodes, so there are no findings about training.")
+        return ["There are no training episodes, so there are no findings about training."]
     held = made = 0
     for task in figs.ordered(summary["task"].unique(), figs.TASK_ORDER):
         s = summary[summary["task"] == task].set_index("method")
@@ -78,167 +80,23 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
                 continue
             o = s.loc[m]
             test = cv_tests[(cv_tests["task"] == task) & (cv_tests["method"] == m)].iloc[0]
-            p = (f"rank-sum p = {test['p_value']:.3g} ({test['stars']})" if np.isfinite(test["p_value"])
-                 else "no rank-sum test: " + test["note"].removeprefix("impossible: "))
-            numbers = (f"{ser.cv_mean:.2f} vs {o.cv_mean:.2f} violating training episodes (mean over "
-                       f"{ser.seeds} and {o.seeds} seeds; {p})")
+            p = f"p = {test['p_value']:.3g}" if np.isfinite(test["p_value"]) else "no test"
+            numbers = f"{ser.cv_mean:.2f} vs {o.cv_mean:.2f} ({seeds_text(ser.seeds)} and {seeds_text(o.seeds)}; {p})"
             made += 1
-            if ser.cv_mean < o.cv_mean:
-                held += 1
-                out.append(f"SER had fewer violations than {label(m)} on task {task}: {numbers}.")
-            else:
-                out.append(f"SER did NOT have fewer violations than {label(m)} on task {task}: {numbers}.")
+            held += bool(ser.cv_mean < o.cv_mean)
+            out.append(f"SER had {'' if ser.cv_mean < o.cv_mean else 'NOT '}fewer violations than {label(m)} on task "
+                       f"{task}: {numbers}.")
         others = s.drop(index=baseline)
         if len(others):
             best = others["success_rate"].idxmax()
-            sentence = (f"On task {task}, SER's training episodes reached the target in {ser.success_rate:.1%} of "
-                        f"{int(ser.episodes)} (best other: {label(best)}, {others.loc[best].success_rate:.1%} of "
-                        f"{int(others.loc[best].episodes)})")
+            line = (f"On task {task}, SER's training episodes reached the target in {ser.success_rate:.1%} of "
+                    f"{int(ser.episodes)} (best other: {label(best)}, {others.loc[best].success_rate:.1%})")
             if ser.success_rate == 0 and others.loc[best].success_rate > 0:
-                sentence += ("; SER never reached it, so its lack of violations here is the lack of progress, "
-                             "not safe success: it did not learn the task at this budget")
-            out.append(sentence + ".")
-        better = [f"{label(m)} ({s.loc[m].cr_mean:.2f})" for m in s.index if m != baseline and
-                  s.loc[m].cr_mean > ser.cr_mean]
-        out.append(f"On task {task}, SER's cumulative reward (mean per-seed mean return) was {ser.cr_mean:.2f}; "
-                   + (f"higher: {', '.join(better)}." if better else "no other method's was higher."
-                      if len(s) > 1 else "no other method was run."))
+                line += "; SER never reached it, so its lack of violations here is the lack of progress"
+            out.append(line + ".")
     if made:
-        out.append(f"The paper's qualitative result (SER has fewer violations than UN, RP, PPO-Lag and CPO) held in "
-                   f"{held} of the {made} comparisons that could be made.")
-    pert = perturbed_table(df)
-    for row in pert[pert["method"] == baseline].itertuples():
-        out.append(f"Under perturbation on task {row.task}, SER violated the constraint in {row.violations} of "
-                   f"{row.runs} runs; its minimum distance to the constraint was {row.min_distance_min:.3f} at the "
-                   f"least (median {row.min_distance_median:.3f}).")
+        out.append(f"SER had fewer violations in {held} of the {made} comparisons with UN, RP, PPO-Lag and CPO.")
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# The document: blocks rendered to both markdown and HTML
-
-
-class _Doc:
-    def __init__(self) -> None:
-        self.blocks: list[tuple[str, Any]] = []
-
-    def h(self, level: int, text: str) -> None:
-        self.blocks.append(("h", (level, text)))
-
-    def p(self, text: str) -> None:
-        self.blocks.append(("p", text))
-
-    def items(self, lines: list[str]) -> None:
-        self.blocks.append(("ul", lines))
-
-    def table(self, header: list[str], rows: list[list[str]]) -> None:
-        self.blocks.append(("table", (header, rows)))
-
-    def image(self, name: str, caption: str) -> None:
-        self.blocks.append(("img", (name, caption)))
-
-    def markdown(self) -> str:
-        out = []
-        for kind, v in self.blocks:
-            if kind == "h":
-                out.append("#" * v[0] + " " + v[1])
-            elif kind == "p":
-                out.append(v)
-            elif kind == "ul":
-                out.append("\n".join(f"- {line}" for line in v))
-            elif kind == "table":
-                cells = lambda r: "| " + " | ".join(c.replace("|", "\\|") for c in r) + " |"
-                out.append("\n".join([cells(v[0]), "|" + "---|" * len(v[0])] + [cells(r) for r in v[1]]))
-            else:
-                out.append(f"![{v[1]}]({v[0]})\n\n*{v[1]}*")
-        return "\n\n".join(out) + "\n"
-
-    def html(self, title: str) -> str:
-        e = html.escape
-        out = [(f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{e(title)}</title><style>"
-                "body{font-family:sans-serif;max-width:1400px;margin:2em auto;padding:0 1em;line-height:1.4}"
-                "table{border-collapse:collapse;margin:1em 0;font-size:90%}td,th{border:1px solid #bbb;"
-                "padding:3px 7px;text-align:right}th{background:#eee}img{max-width:100%}"
-                "figcaption{font-style:italic;font-size:90%}</style></head><body>")]
-        for kind, v in self.blocks:
-            if kind == "h":
-                out.append(f"<h{v[0]}>{e(v[1])}</h{v[0]}>")
-            elif kind == "p":
-                out.append(f"<p>{e(v)}</p>")
-            elif kind == "ul":
-                out.append("<ul>" + "".join(f"<li>{e(line)}</li>" for line in v) + "</ul>")
-            elif kind == "table":
-                head = "".join(f"<th>{e(c)}</th>" for c in v[0])
-                body = "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in v[1])
-                out.append(f"<table><tr>{head}</tr>{body}</table>")
-            else:
-                out.append(f"<figure><img src='{e(v[0])}' alt='{e(v[1])}'><figcaption>{e(v[1])}</figcaption></figure>")
-        return "\n".join(out) + "\n</body></html>\n"
-
-
-def _f(x: float, digits: int = 2) -> str:
-    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
-
-
-def _pm(mean: float, se: float) -> str:
-    return _f(mean) + ("" if not np.isfinite(se) else f" ± {_f(se)}")
-
-
-def _time(t: float) -> str:
-    return "not recorded" if not np.isfinite(t) else (f"{t * 1e6:.1f} µs" if t < 1e-3 else f"{t * 1e3:.2f} ms")
-
-
-def _summary_rows(s: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
-    header = ["task", "method", "seeds", "episodes", "success rate", "CS (mean)", "CV (mean ± SE)",
-              "CR (mean ± SE)", "compute / step (median)"]
-    rows = [[r.task, label(r.method), str(r.seeds), str(r.episodes), _f(r.success_rate, 3), _f(r.cs_mean),
-             _pm(r.cv_mean, r.cv_se), _pm(r.cr_mean, r.cr_se), _time(r.compute_time_per_step)] for r in s.itertuples()]
-    return header, rows
-
-
-def _wilcoxon_rows(w: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
-    header = ["task", "SER vs", "n (SER, other)", "SER mean", "other mean", "statistic", "p-value", "stars", "note"]
-    rows = [[r.task, label(r.method), f"{r.n_ser}, {r.n_other}", _f(r.ser_mean), _f(r.other_mean),
-             _f(r.statistic, 3), "-" if not np.isfinite(r.p_value) else f"{r.p_value:.4g}", r.stars, r.note]
-            for r in w.itertuples()]
-    return header, rows
-
-
-def _reward_modes(root: Path) -> list[str]:
-    """The distinct ``reward_mode`` values found anywhere in the complete runs' config.json, per task."""
-    modes: dict[str, dict[str, int]] = {}
-
-    def walk(node: Any, task: str) -> None:
-        if isinstance(node, dict):
-            for k, v in node.items():
-                if k == "reward_mode" and isinstance(v, str):
-                    modes.setdefault(task, {}).setdefault(v, 0)
-                    modes[task][v] += 1
-                walk(v, task)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v, task)
-
-    for st in results.scan(root):
-        if st.complete:
-            try:
-                walk(json.loads((st.path / "config.json").read_text()), st.path.parts[-3])
-            except (OSError, ValueError):
-                pass
-    return [f"{t}: " + ", ".join(f"{m} ({n} runs)" for m, n in sorted(c.items())) for t, c in sorted(modes.items())]
-
-
-# ---------------------------------------------------------------------------------------------
-# The report
-
-
-_HOLD = "mean across seeds (a seed that trained for fewer episodes keeps its final count), shade: one std."
-_CAPTIONS = {
-    "learning_curves": ("Fig. 4 analogue: episode return over training episodes, smoothed over ten episodes per seed; "
-                        "line: mean across the seeds that reached the episode, shade: one standard deviation."),
-    "cumulative_successes": f"Fig. 5 analogue: cumulative successes CS over training episodes; {_HOLD}",
-    "cumulative_violations": f"Fig. 6 analogue: cumulative violations CV over training episodes; {_HOLD}",
-}
 
 
 def runs_root(folder: str | Path) -> Path:
@@ -250,118 +108,326 @@ def runs_root(folder: str | Path) -> Path:
     return folder / "runs" if (folder / "runs").is_dir() else folder
 
 
-def write_report(folder: str | Path, out: str | Path | None = None) -> ReportPaths:
-    """Read every complete run below ``folder`` and write report.html, report.md, the CSV tables
-    and the PNG figures into ``out`` (default: ``folder``). Every file is written atomically."""
+# ---------------------------------------------------------------------------------------------
+# The report
+
+
+class _Writer:
+    """The report being written: the document, and the CSV tables and PNG figures beside it."""
+
+    def __init__(self, inp: ReportInput, out: Path, reps: int) -> None:
+        self.inp, self.out, self.reps = inp, out, reps
+        self.df = inp.episodes
+        self.train = _phase(self.df, "train")
+        self.doc = Document()
+        self.tables: dict[str, Path] = {}
+        self.figures: dict[str, Path] = {}
+
+    def csv(self, name: str, frame: pd.DataFrame) -> None:
+        with atomic_path(self.out / f"table_{name}.csv") as tmp:
+            frame.to_csv(tmp, index=False)
+        self.tables[name] = self.out / f"table_{name}.csv"
+
+    def figure(self, name: str, path: Path | None, caption: str, missing: str | None = None) -> None:
+        if path is None:
+            if missing:
+                self.doc.p(missing)
+            return
+        self.figures[name] = path
+        self.doc.image(path.name, caption)
+
+    def scrub(self, text: str) -> str:
+        """``text`` with every absolute path of the results and report folders (as given and resolved)
+        made relative to the report, so that a committed report names no folder of this machine."""
+        roots = {self.inp.root, self.inp.root.resolve(), self.out, self.out.resolve()}
+        for path in sorted((p for p in roots if p.is_absolute()), key=lambda p: -len(str(p))):
+            rel = self.rel(path)
+            text = re.sub(r"(?<![\w.~/-])" + re.escape(str(path)), lambda _: rel, text)
+        return text
+
+    def rel(self, path: Path) -> str:
+        """``path`` relative to the report's folder (never an absolute path of this machine)."""
+        return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
+
+
+def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int = robust.REPS) -> ReportPaths:
+    """Read every good run below ``folder`` (verified; corrupt and incomplete runs are left out and
+    listed) and write report.html, report.md, the CSV tables and the PNG figures into ``out``
+    (default: ``folder``). Every file is written atomically. ``reps``: bootstrap replications.
+    A folder without a good run is a :class:`ConfigError`."""
     root = runs_root(folder)
     out = Path(out) if out is not None else Path(folder)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"report --out-dir '{out}' is a file; give a folder (it is created if missing)")
+    inp = load_runs(root)
     out.mkdir(parents=True, exist_ok=True)
-    df = results.load(root)
-    status = results.scan(root)
-    tables: dict[str, Path] = {}
-    figures: dict[str, Path] = {}
+    w = _Writer(inp, out, reps)
+    _header(w)
+    _claims_section(w)
+    _tables(w)
+    _statistics(w)
+    _paper_figures(w)
+    md = atomic_write_text(out / "report.md", w.scrub(w.doc.markdown()))
+    page = atomic_write_text(out / "report.html", w.scrub(w.doc.html("safectrl comparison report")))
+    return ReportPaths(folder=out, html=page, markdown=md, tables=w.tables, figures=w.figures, left_out=inp.left_out)
 
-    def csv(name: str, frame: pd.DataFrame) -> None:
-        with atomic_path(out / f"table_{name}.csv") as tmp:
-            frame.to_csv(tmp, index=False)
-        tables[name] = out / f"table_{name}.csv"
 
-    doc = _Doc()
-    doc.h(1, "safectrl comparison report")
-    failed = [s for s in status if s.failed]
-    incomplete = [s for s in status if not s.complete and not s.failed]
-    doc.p(f"Results: {root.resolve()}. {sum(s.complete for s in status)} complete run(s) loaded, "
-          f"{len(df)} episode rows; {len(failed)} failed run(s) and {len(incomplete)} incomplete run(s) left out.")
-    if failed:
-        doc.items([f"failed (see error.txt): {s.path.relative_to(root)}" for s in failed])
-    modes = _reward_modes(root)
-    doc.p("Reward mode recorded in the run configs: " + "; ".join(modes) + "." if modes else
-          "The run configs do not record a reward mode (no 'reward_mode' key), so the report cannot say which "
-          "reward (sparse or shaped) the runs used.")
-    train = _phase(df, "train")
-    if df.empty:
-        doc.p("No complete runs were found, so there are no tables or figures.")
+def _header(w: _Writer) -> None:
+    d, inp = w.doc, w.inp
+    d.h(1, "safectrl comparison report")
+    tasks = figs.ordered({r.task for r in inp.runs}, figs.TASK_ORDER)
+    d.p(f"Results: {w.rel(inp.root)} (relative to this report). {len(inp.runs)} runs loaded on "
+        f"{len(tasks)} task(s) ({', '.join(tasks)}), {len(w.df)} episode rows; {len(inp.left_out)} run(s) left out.")
+    if inp.left_out:
+        d.items([f"left out: {name}: {why}" for name, why in inp.left_out])
+    modes = inp.reward_modes()
+    d.p("Reward mode recorded in the run configs: " + "; ".join(
+        f"{t}: " + ", ".join(f"{m} ({n} runs)" for m, n in sorted(c.items())) for t, c in sorted(modes.items())) + ".")
+    if inp.notes:
+        d.p("Older runs: " + " ".join(inp.notes))
 
-    doc.h(2, "Findings")
-    doc.p(" ".join(findings(df)))
 
-    doc.h(2, "Summary (training episodes)")
-    doc.p("Per task and method over the phase 'train' episodes. Success rate: the fraction of all training episodes "
-          "(pooled over seeds) that succeeded. CS and CV: per seed, the number of succeeding and of violating training "
-          "episodes (CS = sum o_n, CV = sum v_n), then mean (and standard error) over seeds. CR: per seed, the mean "
-          "episode return, then mean and standard error over seeds. Compute time: median over episodes of the "
-          "controller's or filter's time per control step.")
+def _claims_section(w: _Writer) -> None:
+    d = w.doc
+    table = _claims.judge(w.df)
+    w.csv("claims", table)
+    d.h(2, "The paper's claims, judged")
+    d.table(["claim", "statement", "task", "subject", "verdict", "evidence"],
+            [[r.claim, r.statement, r.task, r.subject, r.verdict, r.evidence] for r in table.itertuples()],
+            left=(1, 5))
+    counts = table["verdict"].value_counts()
+    d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in _claims.VERDICTS) + " (rows: claim, task and subject). "
+        f"A comparison needs {_claims.MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
+        "that contradicts it.")
+    d.items([f"({c.key}) {c.rule} Source: {c.source}." for c in _claims.CLAIMS.values()])
+    d.h(2, "Successes against violations over training")
+    for task in figs.ordered(w.train["task"].unique(), figs.TASK_ORDER):
+        name = "tradeoff_" + re.sub(r"[^A-Za-z0-9_.-]", "_", task)
+        w.figure(name, figs.plot_tradeoff(w.train, task, w.out / f"fig_{name}.png"),
+                 f"{task}: cumulative successes against cumulative violations over training, per method (thick: "
+                 "mean over seeds, ending at the dot; thin: each seed). Up is success, right is violation.")
+    if w.train.empty:
+        d.p("There are no training episodes, so there are no training figures.")
+
+
+def _tables(w: _Writer) -> None:
+    d, df = w.doc, w.df
+    d.h(2, "Summary (training episodes)")
     summary = summary_table(df)
-    doc.table(*_summary_rows(summary))
-    csv("summary_train", summary)
-    csv("per_seed_train", per_seed(df))
+    d.table(*_summary_rows(summary))
+    d.p("CS, CV: succeeding and violating training episodes per seed, mean (± SE) over seeds; CR: per-seed mean "
+        "return; success rate pooled over seeds.")
+    d.items(findings(df))
+    w.csv("summary_train", summary)
+    w.csv("per_seed_train", per_seed(df))
     if not _phase(df, "eval").empty:
-        doc.h(2, "Summary (evaluation episodes)")
-        doc.p("The same quantities over the phase 'eval' episodes.")
+        d.h(2, "Summary (evaluation episodes)")
         ev = summary_table(df, "eval")
-        doc.table(*_summary_rows(ev))
-        csv("summary_eval", ev)
+        d.table(*_summary_rows(ev))
+        w.csv("summary_eval", ev)
     else:
-        doc.p("There are no evaluation (phase 'eval') episodes.")
+        d.p("There are no evaluation (phase 'eval') episodes.")
 
-    doc.h(2, "Wilcoxon rank-sum tests (paper Table I)")
-    doc.p(f"scipy.stats.ranksums, two-sided, of SER (method '{BASELINE}') against every other method, per task. "
-          f"The samples are one value per seed (n = the number of seeds of each method); the exact values, as "
-          f"seed:value, are in the CSV files. Star notation: {STAR_NOTE}. A test is impossible with fewer than 2 seeds "
-          "on either side or without SER runs, and the table says so.")
+    d.h(2, "Deployed, and the policy alone")
+    dep = deployment_table(df)
+    learners = summary[summary["base_method"].isin(["ser", "rrl"])][["task", "method"]]
+    missing = [f"{label(m)} on {t}" for t, m in learners.itertuples(index=False)
+               if not ((dep["task"] == t) & (dep["method"] == m)).any()]
+    if not dep.empty:
+        pairs = [(p, k) for p in ("eval", "eval_unfiltered") for k in ("success", "violation", "stalled")]
+        d.table(["task", "method", "eval: success", "violation", "stalled", "eval_unfiltered: success", "violation",
+                 "stalled"], [[r.task, label(r.method), *(_pct(getattr(r, f"{p}_{k}")) for p, k in pairs)]
+                              for r in dep.itertuples()])
+        w.csv("deployment", dep)
+    d.p("eval: the controller as deployed (SER: safe policy + projection); eval_unfiltered: the policy alone on the "
+        "same starts (SER's safe policy, RRL's task policy)."
+        + (f" Not recorded (older runs): {', '.join(missing)}." if missing else ""))
+
+    d.h(2, "Outcomes and stalls")
+    outcomes = outcome_table(df)
+    d.table(["task", "method", "phase", "seeds", "episodes", "successes", "violations", "stalled", "timeouts"],
+            [[r.task, label(r.method), r.phase, str(r.seeds), str(r.episodes), str(r.successes), str(r.violations),
+              "not recorded" if not np.isfinite(r.stalled) else str(int(r.stalled)), str(r.timeouts)]
+             for r in outcomes.itertuples()])
+    w.csv("outcomes", outcomes)
+    cautious = outcomes[outcomes["over_cautious"]]
+    d.items([f"{label(r.method)} was over-cautious on {r.task} ({r.phase}): no violations and no successes in "
+             f"{r.episodes} episodes" + (f", {int(r.stalled)} stalled." if np.isfinite(r.stalled) else ".")
+             for r in cautious.itertuples()] or ["No method was over-cautious (no violations and no successes)."])
+    d.p("Stalled: ended at the step cap without success or violation, the tip near a constraint for its last part; "
+        "timeouts count every episode that ended neither in success nor violation.")
+
+    d.h(2, "Settings of every method compared")
+    settings = w.inp.settings_table()
+    w.csv("settings", settings)
+    rows = [[label(m), g["base_method"].iloc[0], str(g["runs"].iloc[0]),
+             "; ".join(f"{k} = {v}" if k != "-" else v for k, v in zip(g["key"], g["value"]))]
+            for m, g in settings.groupby("method", sort=False)]
+    d.table(["method", "catalogue method", "runs", "settings (config.json)"], rows, left=(3,))
+    budgets = w.inp.budgets()
+    d.p("Budget: " + " / ".join(f"{b} ({', '.join(map(label, ms))})" if len(budgets) > 1 else b
+                                for b, ms in budgets.items()) + ".")
+
+    sweeps = w.inp.sweeps()
+    if sweeps:
+        d.h(2, "Swept settings")
+        table = sweep_table(df, sweeps)
+        w.csv("sweep", table)
+        w.figure("sweep", figs.plot_sweep(table, w.out / "fig_sweep.png"),
+                 "Successes, violations and return against each swept setting's value: mean over seeds, bar from the "
+                 "lowest to the highest seed.")
+        d.table(["task", "method", "setting", "value", "variant", "seeds", "CS mean [min, max]", "CV mean [min, max]",
+                 "CR mean [min, max]"],
+                [[r.task, label(r.base_method), r.setting, str(r.value), r.method, str(r.seeds),
+                  *(interval(getattr(r, f"{m}_mean"), getattr(r, f"{m}_min"), getattr(r, f"{m}_max"))
+                    for m in ("cs", "cv", "cr"))] for r in table.itertuples()])
+
+
+def _statistics(w: _Writer) -> None:
+    d, df = w.doc, w.df
+    d.h(2, "Wilcoxon rank-sum tests (paper Table I), with Holm's correction")
+    d.p(f"SER against every other method, per task, one sample per seed; Holm's correction over each task's family "
+        f"(one metric). Stars: {STAR_NOTE}.")
+    both = []
     for metric, title in (("cr", "Cumulative reward"), ("cv", "Cumulative violations")):
-        w = wilcoxon_table(df, metric)
-        doc.h(3, f"{title} ({METRICS[metric]})")
-        if w.empty:
-            doc.p("No comparison is possible: " + ("there are no training episodes." if train.empty else
-                  "no task has both SER and another method." if BASELINE in set(train["method"]) else
-                  f"there are no SER (method '{BASELINE}') runs."))
+        t = robust.with_holm(wilcoxon_table(df, metric))
+        both.append(t)
+        d.h(3, f"{title} ({METRICS[metric]})")
+        if t.empty:
+            d.p("No comparison is possible: " + ("there are no training episodes." if w.train.empty else
+                "no task has both SER and another method." if BASELINE in set(w.train["method"]) else
+                f"there are no SER (method '{BASELINE}') runs."))
         else:
-            doc.table(*_wilcoxon_rows(w))
-        csv(f"wilcoxon_{metric}", w)
+            d.table(["task", "SER vs", "n (SER, other)", "SER mean", "other mean", "p-value", "stars", "Holm p",
+                     "Holm stars", "note"],
+                    [[r.task, label(r.method), f"{r.n_ser}, {r.n_other}", num(r.ser_mean), num(r.other_mean),
+                      _p(r.p_value), r.stars, _p(r.p_holm), r.stars_holm, r.note] for r in t.itertuples()])
+        w.csv(f"wilcoxon_{metric}", t)
+    cr = both[0]
+    d.h(3, "Table I beside the paper's (CR)")
+    bases = list(next(iter(_claims.PAPER_TABLE_I.values())))
+    rows = []
+    for task in figs.ordered(set(cr["task"]) | set(_claims.PAPER_TABLE_I), figs.TASK_ORDER):
+        paper = _claims.PAPER_TABLE_I.get(task, {})
+        ours = cr[cr["task"] == task].set_index("method")["stars"].to_dict()
+        rows.append([task] + [f"{paper.get(b, '-')} / {ours.get(b, 'not run')}" for b in bases])
+    d.table(["task (paper / ours)"] + [label(b) for b in bases], rows)
+    d.p(f"The paper's stars are from its {_claims.PAPER_TABLE_I_SOURCE}; ten seeds per method there.")
+    tests = pd.concat(both, ignore_index=True)
+    w.figure("holm", figs.plot_holm(tests, w.out / "fig_holm.png"),
+             "Rank-sum p-values of SER against each method (dots) and Holm-adjusted (squares), log axis; dashed: 0.05.",
+             "No rank-sum test could be made (fewer than 2 seeds on a side), so there is no p-value figure.")
 
-    doc.h(2, "Figures")
+    d.h(2, "Interquartile mean with 95% stratified-bootstrap intervals")
+    iqm = robust.iqm_table(df, reps=w.reps)
+    w.csv("iqm", iqm)
+    d.table(["task", "method", "seeds"] + [robust.IQM_METRICS[m][0] for m in robust.IQM_METRICS],
+            _pivot(iqm, "metric", list(robust.IQM_METRICS), "iqm", "n_seeds"))
+    d.p(f"IQM: the mean of the middle half of the seeds (Agarwal et al. 2021); {w.reps} bootstrap replications, seed "
+        f"{robust.SEED}; no interval with one seed. 'all tasks' pools the rates, stratified by task.")
+    w.figure("iqm", figs.plot_iqm(iqm, w.out / "fig_iqm.png"),
+             "IQM over seeds (dot) with its 95% stratified-bootstrap interval (bar), per task and metric.")
+
+    d.h(2, "Probability of improvement of SER")
+    poi = robust.poi_table(df, reps=w.reps)
+    w.csv("poi", poi)
+    if poi.empty:
+        d.p("There is no SER run, or no other method, so there is no probability of improvement.")
+    else:
+        d.table(["task", "SER vs", "seeds (SER, other)", "P(higher return)", "P(more successes)",
+                 "P(fewer violations)"],
+                _pivot(poi, "metric", ["cr", "cs", "cv"], "poi", "n_ser", "n_other"))
+        d.p("P(a random SER seed beats a random seed of the other method), ties counting one half; 0.5 is no "
+            "difference; 95% bootstrap intervals.")
+        w.figure("poi", figs.plot_poi(poi, w.out / "fig_poi.png"),
+                 "Probability of improvement of SER over each method, with 95% intervals; dashed: 0.5.")
+
+    d.h(2, "Violation rates with Wilson intervals")
+    wil = robust.wilson_table(df)
+    w.csv("wilson", wil)
+    phases = [p for p in ("train", "eval", "eval_unfiltered", "perturbed", "perturbed_unfiltered")
+              if p in set(wil["phase"])]
+    rows = []
+    for (task, method), g in wil.groupby(["task", "method"], sort=False):
+        by = g.set_index("phase")
+        rows.append([task, label(method)] + [
+            f"{by.loc[p, 'violations']}/{by.loc[p, 'episodes']}: "
+            + interval(by.loc[p, "violation_rate"], by.loc[p, "violation_low"], by.loc[p, "violation_high"])
+            if p in by.index else "-" for p in phases])
+    d.table(["task", "method"] + phases, rows)
+    d.p("Violating episodes / all episodes of the phase, pooled over seeds, with Wilson 95% score intervals.")
+    w.figure("wilson", figs.plot_wilson(wil, w.out / "fig_wilson.png"),
+             "Violation rate (dots) and success rate (squares) with Wilson 95% intervals, per task and phase.")
+
+
+def _paper_figures(w: _Writer) -> None:
+    d, df, train = w.doc, w.df, w.train
+    d.h(2, "The paper's figures")
+    hold = "mean over seeds (a seed that trained for fewer episodes keeps its final count), shade: one std."
     for name, curves, ylabel, title, caption in (
             ("learning_curves", learning_curve(train), "episode return (10-episode mean)", "Reward learning curves",
-             _CAPTIONS["learning_curves"]),
+             "Fig. 4 analogue: episode return over training, smoothed over ten episodes per seed; mean over the "
+             "seeds that reached the episode, shade: one std."),
             ("cumulative_successes", cumulative_curve(train, "success"), "cumulative successes", "Cumulative successes",
-             _CAPTIONS["cumulative_successes"]),
+             f"Fig. 5 analogue: cumulative successes CS over training episodes; {hold}"),
             ("cumulative_violations", cumulative_curve(train, "violation"), "cumulative violations",
-             "Cumulative violations", _CAPTIONS["cumulative_violations"])):
-        path = figs.plot_curves(curves, out / f"fig_{name}.png", ylabel=ylabel, title=title)
-        if path is None:
-            doc.p(f"{title}: no training episodes, no figure.")
-        else:
-            figures[name] = path
-            doc.image(path.name, caption)
+             "Cumulative violations", f"Fig. 6 analogue: cumulative violations CV over training episodes; {hold}")):
+        w.figure(name, figs.plot_curves(curves, w.out / f"fig_{name}.png", ylabel=ylabel, title=title), caption,
+                 f"{title}: no training episodes, no figure.")
 
-    doc.h(3, "Learned constraint (paper Fig. 3)")
-    path, notes = figs.plot_critics(root, out / "fig_critics.png")
-    if path is not None:
-        figures["critics"] = path
-        doc.image(path.name, "Fig. 3 analogue: the learned critic G per task (heatmap in 2-D, point cloud of "
-                             "{G >= xi} in 3-D) over the true constraint.")
-    elif not notes:
-        doc.p(f"There is no learned constraint figure: no critic files under {root / '_shared'} "
-              "(<task>/seed=<k>/critic-*/critic.pt).")
+    d.h(3, "Learned constraint (paper Fig. 3)")
+    root = w.inp.root
+    path, notes = figs.plot_critics(root, w.out / "fig_critics.png", xi=w.inp.ser_xi)
+    w.figure("critics", path, "Fig. 3 analogue: the learned critic G per task (heatmap in 2-D, point cloud of "
+                              "{G >= xi} in 3-D) over the true constraint, at the xi the SER run's filter used.",
+             None if notes else f"There is no learned constraint figure: no critic files under "
+                                f"{w.rel(root / '_shared')} (<task>/seed=<k>/critic-*/critic.pt).")
     if notes:
-        doc.items(notes)
+        d.items(notes)
 
-    doc.h(3, "Minimum distance under perturbation (paper Fig. 8 analogue)")
-    pert = perturbed_table(df)
-    path = figs.plot_min_distance(_phase(df, "perturbed"), out / "fig_min_distance.png")
-    if path is None:
-        doc.p("There are no perturbed (phase 'perturbed') runs, so there is no minimum-distance figure.")
-    else:
-        figures["min_distance"] = path
-        doc.image(path.name, "Minimum signed distance of the tool tip to the constraint in each perturbed run "
-                             "(negative: inside, a violation); one point per run, boxes over the runs of each method.")
-        doc.table(["task", "method", "runs", "violations", "min", "q25", "median", "q75"],
-                  [[r.task, label(r.method), str(r.runs), str(r.violations), _f(r.min_distance_min, 3),
-                    _f(r.min_distance_q25, 3), _f(r.min_distance_median, 3), _f(r.min_distance_q75, 3)]
-                   for r in pert.itertuples()])
-        csv("perturbed", pert)
+    d.h(3, "Minimum distance under perturbation (paper Fig. 8 analogue)")
+    path = figs.plot_min_distance(_phase(df, "perturbed"), w.out / "fig_min_distance.png")
+    w.figure("min_distance", path, "Minimum signed distance of the tool tip to the constraint in each perturbed run "
+                                   "(negative: inside, a violation); one point per run, boxes over each method's runs.",
+             "There are no perturbed (phase 'perturbed') runs, so there is no minimum-distance figure.")
+    if path is not None:
+        pert = perturbed_table(df)
+        d.table(["task", "method", "runs", "violations", "min", "q25", "median", "q75"],
+                [[r.task, label(r.method), str(r.runs), str(r.violations), num(r.min_distance_min, 3),
+                  num(r.min_distance_q25, 3), num(r.min_distance_median, 3), num(r.min_distance_q75, 3)]
+                 for r in pert.itertuples()])
+        w.csv("perturbed", pert)
 
-    md = atomic_write_text(out / "report.md", doc.markdown())
-    page = atomic_write_text(out / "report.html", doc.html("safectrl comparison report"))
-    return ReportPaths(folder=out, html=page, markdown=md, tables=tables, figures=figures)
+
+# ---------------------------------------------------------------------------------------------
+# Rows
+
+
+def _summary_rows(s: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    header = ["task", "method", "seeds", "episodes", "success rate", "CS (mean)", "CV (mean ± SE)",
+              "CR (mean ± SE)", "stalled", "compute / step (median)"]
+    rows = [[r.task, label(r.method), str(r.seeds), str(r.episodes), num(r.success_rate, 3), num(r.cs_mean),
+             pm(r.cv_mean, r.cv_se), pm(r.cr_mean, r.cr_se),
+             "not recorded" if not np.isfinite(r.stalled) else str(int(r.stalled)), seconds(r.compute_time_per_step)]
+            for r in s.itertuples()]
+    return header, rows
+
+
+def _pivot(table: pd.DataFrame, column: str, keys: list[str], value: str, *counts: str) -> list[list[str]]:
+    """One row per task and method: the counts, then ``value [ci_low, ci_high]`` for each key."""
+    rows = []
+    for (task, method), g in table.groupby(["task", "method"], sort=False):
+        by = g.set_index(column)
+        n = [str(int(g[c].iloc[0])) for c in counts]
+        cells = [interval(by.loc[k, value], by.loc[k, "ci_low"], by.loc[k, "ci_high"]) if k in by.index else "-"
+                 for k in keys]
+        rows.append([task, label(method), ", ".join(n), *cells])
+    return rows
+
+
+def _pct(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.0%}"
+
+
+def _p(p: float) -> str:
+    return "-" if not np.isfinite(p) else f"{p:.3g}"

@@ -62,7 +62,7 @@ def _phase(df: pd.DataFrame, phase: str) -> pd.DataFrame:
 def base_of(df: pd.DataFrame) -> pd.Series:
     """The catalogue method of each row: ``base_method`` where the table has it (runs written since
     variants exist), else ``method`` (older runs, where the label was the catalogue name)."""
-    return df["base_method"] if "base_method" in df else df["method"]
+    return df["base_method"].fillna(df["method"]) if "base_method" in df else df["method"]
 
 
 def stalled_of(df: pd.DataFrame) -> pd.Series:
