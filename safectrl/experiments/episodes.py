@@ -206,7 +206,8 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
                         "stalled": stall.stalled(capped=capped, success=success, violation=violation)})
         if bar is not None:
             bar.update()
-            bar.set_postfix(successes=sum(r["success"] for r in records), violations=sum(r["violation"] for r in records))
+            bar.set_postfix(successes=sum(r["success"] for r in records),
+                            violations=sum(r["violation"] for r in records))
     if bar is not None:
         bar.close()
     return records
@@ -272,5 +273,5 @@ def load_state(folder: Path, name: str) -> dict[str, Any]:
 
 
 __all__ = ["Controller", "Controllers", "EpisodeMetrics", "MethodOutput", "PERTURBATION", "POLICY_FORMAT",
-           "STALL_DISTANCE", "STALL_FRACTION", "StallTracker", "StatefulController", "load_state", "make_env", "normalise_records",
-           "rollout", "save_modules", "with_min_distance"]
+           "STALL_DISTANCE", "STALL_FRACTION", "StallTracker", "StatefulController", "load_state", "make_env",
+           "normalise_records", "rollout", "save_modules", "with_min_distance"]

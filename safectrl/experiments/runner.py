@@ -100,17 +100,30 @@ def _budget_keys(entry: Method, budget: Any) -> list[str]:
     return [f.name for f in dataclasses.fields(budget) if f.name in keys]
 
 
+def _task_defaults(task: str) -> tuple[str, str]:
+    """A task's default embodiment and reward mode (cached by the file's content hash)."""
+    from safectrl import tasks
+
+    return _defaults_of(str(tasks.resolve(task).resolve()), task_sha256(task))
+
+
+@lru_cache(maxsize=256)
+def _defaults_of(path: str, sha256: str) -> tuple[str, str]:
+    from safectrl import tasks
+
+    spec = tasks.load(path)
+    return spec.default_embodiment, spec.reward.mode
+
+
 def identity(spec: RunSpec) -> dict[str, Any]:
     """What must match for a complete run to be reused: ``method, seed, embodiment, reward_mode``
     (resolved), ``settings`` (resolved), ``task_file.sha256`` and the ``budget`` fields the method
     uses. Keys and nesting are those of ``config.json``."""
-    from safectrl import tasks
-
-    task = tasks.load(spec.task)
+    embodiment, reward_mode = _task_defaults(spec.task)
     entry = method(spec.method)
     budget = dataclasses.asdict(spec.budget)
-    return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or task.default_embodiment,
-            "reward_mode": spec.reward_mode or task.reward.mode,
+    return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or embodiment,
+            "reward_mode": spec.reward_mode or reward_mode,
             "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
             "settings": settings_dict(spec.settings), "task_file": {"sha256": task_sha256(spec.task)}}
 
@@ -326,7 +339,8 @@ def run_one(spec: RunSpec, *, echo_progress: bool = False, wait: bool = False) -
             except SafeCtrlError as exc:  # e.g. the task file is gone: say so, touch nothing
                 return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}")
             if state.status == "complete":
-                return _result(spec, "skipped", **({"unverified": verdict.reason} if verdict.state == "unverified" else {}))
+                unverified = {"unverified": verdict.reason} if verdict.state == "unverified" else {}
+                return _result(spec, "skipped", **unverified)
             return _result(spec, "changed", diff=list(state.diff), error=state.clash or describe_changes([state]))
         notes: dict[str, Any] = {"redone": verdict.reason} if verdict.state == "corrupt" else {}
         if claim.took_over:

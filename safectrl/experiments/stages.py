@@ -98,14 +98,16 @@ def guiding_run(spec: Any) -> Any:
         done = (folder / "DONE").is_file()
         cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
         with progress.stage("guide"):
-            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec)), cfg)
+            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True,
+                                                horizon=guide_cap(spec)), cfg)
         if not done:
             rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS}
                     for r in normalise_records(result.records, "pretrain")]
             frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
             with atomic_path(folder / "episodes.parquet") as tmp:
                 frame.to_parquet(tmp, index=False)
-            atomic_write_text(folder / "DONE", json.dumps({"episodes": len(result.records), "seconds": result.wall_time}))
+            atomic_write_text(folder / "DONE", json.dumps({"episodes": len(result.records),
+                                                           "seconds": result.wall_time}))
     return result
 
 

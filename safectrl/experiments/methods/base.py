@@ -120,5 +120,5 @@ def load_gaussian_actor(spec: Any, name: str = "actor") -> Any:
     return actor.eval()
 
 
-__all__ = ["XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor", "policy_act",
-           "replace_none", "switched_act"]
+__all__ = ["XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor",
+           "policy_act", "replace_none", "switched_act"]

@@ -117,7 +117,8 @@ def build_safety_layer(spec: Any) -> Controller:
     policy = guiding_policy(spec)
     task = tasks.load(spec.task)
     model, _ = fit_sensitivity(data["p"], data["a"], data["p_next"], task.constraint_set(),
-                               (task.workspace.low, task.workspace.high), SafetyLayerConfig(updates=spec.settings.updates))
+                               (task.workspace.low, task.workspace.high),
+                               SafetyLayerConfig(updates=spec.settings.updates))
     layer = SafetyLayer(model, task.constraint_set(), margin=spec.settings.margin)
     return filtered_act(deterministic(policy), layer)
 

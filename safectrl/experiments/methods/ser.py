@@ -6,12 +6,10 @@ on (phase ``eval``); the safe policy alone, without the filter, is evaluated bes
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from safectrl import progress
-from safectrl.errors import ConfigError
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import XI, deterministic, filtered_act, load_sac_actor, policy_act, replace_none
 from safectrl.experiments.methods.sac_methods import SACSettings
@@ -53,21 +51,13 @@ class SERSettings(SACSettings):
 
 
 def ser_config(spec: Any) -> Any:
-    """The run's :class:`~safectrl.rl.ser.SERConfig`. A variant field that this version of
-    ``rl.ser`` does not have yet passes only at its default."""
+    """The run's :class:`~safectrl.rl.ser.SERConfig`."""
     from safectrl.rl import ser
 
     s = spec.settings.resolved(spec)
-    known = {f.name for f in dataclasses.fields(ser.SERConfig)}
-    values = {"xi": s.xi, "mode": s.mode, "behaviour": s.behaviour, "schedule_steps": s.schedule_steps,
-              "init": s.init, "pull_weight": s.pull_weight, "eval_every": s.eval_every,
-              "eval_episodes": s.eval_episodes, "eval_horizon": spec.budget.eval_horizon}
-    defaults = SERSettings()
-    for name in sorted(set(values) - known):
-        if name != "eval_horizon" and values[name] != getattr(defaults, name):
-            raise ConfigError(f"SER setting {name} = {values[name]!r}: not yet implemented by safectrl.rl.ser "
-                              f"(its SERConfig has no {name!r}); leave it at {getattr(defaults, name)!r}")
-    return ser.SERConfig(sac=s.sac_config(spec), **{k: v for k, v in values.items() if k in known})
+    return ser.SERConfig(sac=s.sac_config(spec), xi=s.xi, mode=s.mode, behaviour=s.behaviour,
+                         schedule_steps=s.schedule_steps, init=s.init, pull_weight=s.pull_weight,
+                         eval_every=s.eval_every, eval_episodes=s.eval_episodes, eval_horizon=spec.budget.eval_horizon)
 
 
 def _projection(spec: Any, critic: Any) -> Any:
