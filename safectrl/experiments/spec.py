@@ -72,18 +72,6 @@ class Budget:
         check_fields(self)
 
 
-PROFILES: dict[str, Budget] = {
-    "quick": Budget(train_steps=3_000, guide_steps=3_000, critic_steps=20_000, critic_updates=1_500,
-                    eval_episodes=2, perturbed_episodes=4, eval_horizon=300, train_horizon=300,
-                    controller_episodes=3, hidden=32),
-    "paper": Budget(train_steps=300_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
-                    eval_episodes=20, perturbed_episodes=20, eval_horizon=3000, hidden=256, guide_horizon=600),
-}
-"""``quick``: every method, task and 3 seeds in minutes (curves are short: it shows the pipeline,
-not converged policies). ``paper``: the paper's scale (10 seeds); hours per task on 2 cores."""
-
-PROFILE_SEEDS = {"quick": 3, "paper": 10}
-
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 
 
@@ -221,6 +209,6 @@ def spec_from_run(folder: str | Path) -> RunSpec:
                    sweep=None if not sweep else (sweep["setting"], sweep["value"]))
 
 
-__all__ = ["Budget", "LEGACY_SETTINGS", "PERTURBATION", "PROFILES", "PROFILE_SEEDS", "RunSpec", "STALL_DISTANCE",
+__all__ = ["Budget", "LEGACY_SETTINGS", "PERTURBATION", "RunSpec", "STALL_DISTANCE",
            "STALL_FRACTION", "Controllers", "EpisodeMetrics", "MethodOutput", "make_env", "read_config", "rollout",
            "spec_from_run"]
