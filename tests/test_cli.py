@@ -26,12 +26,31 @@ def test_mistyped_task_suggests_the_closest(capsys: pytest.CaptureFixture[str]) 
     assert "Did you mean 'debridement'" in err
 
 
+def _subcommands() -> list[str]:
+    import argparse
+
+    from safectrl.cli.main import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return sorted(sub.choices)
+
+
 def test_help_explains_every_subcommand(capsys: pytest.CaptureFixture[str]) -> None:
-    for cmd in ("tasks", "demo", "bench"):
+    commands = _subcommands()
+    assert {"tasks", "demo", "bench", "compare", "train", "status", "report", "evaluate"} <= set(commands)
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    top = capsys.readouterr().out
+    assert "--debug" in top
+    for cmd in commands:
+        assert f"safectrl {cmd}" in top, f"the top-level help names {cmd}"
         with pytest.raises(SystemExit) as exit_:
             main([cmd, "--help"])
-        assert exit_.value.code == 0
-        assert "usage: safectrl" in capsys.readouterr().out
+        assert exit_.value.code == 0, cmd
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: safectrl {cmd}"), cmd
+        assert "options:" in out and len(out.splitlines()) > 4, cmd
 
 
 def test_demo_writes_pictures_and_a_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

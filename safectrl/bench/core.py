@@ -17,6 +17,14 @@ import gymnasium
 import numpy as np
 
 from safectrl.envs.env import SafeCtrlEnv
+from safectrl.errors import ConfigError
+
+def _at_least_one(**counts: int) -> None:
+    """Refuse a count below 1 (steps, repeats, calls) before anything is timed."""
+    for name, value in counts.items():
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ConfigError(f"{name}={value!r}: expected an integer >= 1")
+
 
 ENV_TARGETS = {"point": 50_000.0, "psm": 10_000.0}
 """Steps per second the issue asks for, by embodiment (the point on the planar tasks)."""
@@ -55,6 +63,9 @@ def _time_steps(env: gymnasium.Env, actions: np.ndarray) -> float:
 
 def bench_env(task: str, embodiment: str, steps: int, repeats: int = 5, route: str = "SafeCtrlEnv",
               seed: int = 0) -> EnvTiming:
+    _at_least_one(steps=steps, repeats=repeats)
+    if route not in ("SafeCtrlEnv", "gymnasium.make"):
+        raise ConfigError(f"route={route!r}: expected 'SafeCtrlEnv' or 'gymnasium.make'")
     if route == "SafeCtrlEnv":
         env: gymnasium.Env = SafeCtrlEnv(task, embodiment=embodiment)
     else:
@@ -90,6 +101,8 @@ def env_table(results: list[EnvTiming]) -> str:
 def run_env_bench(tasks: list[str], steps_point: int = 20_000, steps_robot: int = 4_000, repeats: int = 5,
                   progress: bool = True) -> list[EnvTiming]:
     from safectrl import tasks as _tasks
+
+    _at_least_one(steps_point=steps_point, steps_robot=steps_robot, repeats=repeats)
 
     combos = [(t, e) for t in tasks for e in _tasks.load(t).embodiments]
     results = []
@@ -186,6 +199,8 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
 
     from safectrl import tasks as _tasks
     from safectrl.critic.model import make_critic, to_casadi
+
+    _at_least_one(calls=calls)
     from safectrl.control.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
     from safectrl.control.safety_layer import SafetyLayer
 
@@ -263,6 +278,7 @@ def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> li
 
     from safectrl.control.filters import Projection, installed_qp_solvers
 
+    _at_least_one(dim=dim, problems=problems)
     rng = np.random.default_rng(seed)
     cases = []
     while len(cases) < problems:
@@ -308,6 +324,9 @@ def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tup
     from safectrl.control.mpc import mpc, safe_starts
     from safectrl.tasks.spec import TaskSpec
 
+    _at_least_one(horizon=horizon, steps=steps, episode_steps=episode_steps)
+    if not solvers:
+        raise ConfigError("solvers=(): give at least one MPC solver, such as ('fatrop', 'ipopt')")
     spec = task if isinstance(task, TaskSpec) else _tasks.load(task)
     starts = safe_starts(spec, max(1, steps // 20), seed=seed)
     envs = [SafeCtrlEnv(spec, embodiment="point") for _ in solvers]

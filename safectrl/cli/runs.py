@@ -7,18 +7,31 @@ import argparse
 import time
 from typing import Any
 
-from safectrl.errors import ConfigError
+from safectrl.cli.args import (
+    existing_folder,
+    non_negative_float,
+    non_negative_int,
+    positive_int,
+    writable_folder,
+)
+from safectrl.errors import ConfigError, ModelError
+
+FOLDER_HINT = "give the --out folder of 'safectrl compare'"
 
 STALE_SECONDS = 300.0
 """A run whose progress file has not changed for this long is shown as interrupted, not running."""
 
 
 def status_lines(folder: Any, now: float | None = None) -> list[str]:
-    """One line per run of a comparison folder: complete, failed, running (stage, steps, elapsed,
-    ETA, from its progress file) or interrupted; then the counts."""
+    """One line per run of a comparison folder, verified (:func:`safectrl.experiments.results.scan`):
+    complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
+    not verify: the reason, and that compare redoes it), failed, running (held by a live process:
+    its stage, steps, elapsed and ETA from its progress file) or interrupted (the signal that
+    stopped it, or its last progress); then the counts."""
     from pathlib import Path
 
     from safectrl import progress
+    from safectrl.experiments.locking import describe_owner
     from safectrl.experiments.results import scan
 
     now = time.time() if now is None else now
@@ -30,16 +43,21 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     for run in scan(root):
         name = str(run.path.relative_to(root))
         state = progress.read(run.path / progress.FILENAME)
-        if run.complete:
-            kind, text = "complete", ""
-        elif run.failed:
-            kind, text = "failed", f"(traceback in {run.path / 'error.txt'})"
-        elif state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS:
-            kind, text = "running", progress.describe(state, now)
+        kind = run.state or ("complete" if run.complete else "failed" if run.failed else "interrupted")
+        if kind == "complete":
+            text = ""
+        elif kind == "unverified":
+            text = f"(loaded; {run.reason.replace('FOLDER', str(root))})"
+        elif kind == "corrupt":
+            text = f"({run.reason}; compare redoes it)"
+        elif kind == "failed":
+            text = f"(traceback in {run.path / 'error.txt'})"
+        elif kind == "running":
+            fresh = state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS
+            text = (progress.describe(state, now) + " " if fresh else "") + f"({describe_owner(run.holder)})"
         else:
-            kind = "interrupted"
-            text = ("(last progress " + progress.describe(state, float(state.get("updated", now))) + "; rerun compare to redo it)"
-                    if state else "(rerun compare to redo it)")
+            last = ("last progress " + progress.describe(state, float(state.get("updated", now))) + "; ") if state else ""
+            text = f"({run.reason}; {last}rerun compare to redo it)"
         counts[kind] = counts.get(kind, 0) + 1
         lines.append(f"{name:45s} {kind:11s} {text}".rstrip())
     if not lines:
@@ -49,6 +67,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    existing_folder("results folder", args.folder, FOLDER_HINT)
     print("\n".join(status_lines(args.folder)))
     return 0
 
@@ -58,6 +77,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from safectrl.report.document import write_report
 
+    existing_folder("results folder", args.folder, FOLDER_HINT)
+    if args.out_dir:
+        writable_folder("--out-dir", args.out_dir)
+    else:
+        writable_folder("results folder", args.folder)  # the report goes there: say so now, not after the figures
     paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None)
     print(f"report: {Path(paths.html).resolve()}")
     print(f"        {Path(paths.markdown).resolve()}")
@@ -70,16 +94,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     import pandas as pd
 
+    from safectrl.experiments.catalogue import load_controller
+    from safectrl.experiments.results import RunStore
     from safectrl.experiments.spec import make_env, rollout, spec_from_run
     from safectrl.io import atomic_path
-    from safectrl.experiments.catalogue import load_controller
-    from safectrl.experiments.results import run_dir
 
-    folder = run_dir(args.folder, args.task, args.method, args.seed)
-    if not (folder / "DONE").is_file():
-        raise ConfigError(f"{folder} is not a complete run (no DONE); run 'safectrl compare' or 'safectrl train' first")
+    existing_folder("results folder", args.folder, FOLDER_HINT)
+    store = RunStore(args.folder, args.task, args.method, args.seed)
+    folder = store.path
+    verdict = store.verify()
+    if not verdict.ok:
+        why = "no DONE" if verdict.state == "absent" else verdict.reason or verdict.state
+        raise ConfigError(f"{folder} is not a complete run ({why}); run 'safectrl compare' or 'safectrl train' "
+                          "first (compare redoes a corrupt run)")
+    writable_folder("the run folder", folder)  # the episodes are written there
     spec = spec_from_run(folder)
-    act = load_controller(spec)
+    act = _load_controller(load_controller, spec, folder)
     records = rollout(act, make_env(spec), args.episodes, args.seed + 101, spec.budget.eval_horizon,
                       obs_noise=args.obs_noise, action_noise=args.action_noise)
     table = pd.DataFrame(records)
@@ -93,6 +123,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"episodes: {Path(folder / name).resolve()}")
     return 0
 
+
+def _load_controller(load: Any, spec: Any, folder: Any) -> Any:
+    """``load(spec)``, with torch's refusal of weights that do not fit the network (a checkpoint of
+    other shapes than the run's recorded settings build) as a ModelError naming the run."""
+    try:
+        return load(spec)
+    except RuntimeError as exc:
+        text = str(exc)
+        if "Error(s) in loading state_dict" not in text:
+            raise
+        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
+        raise ModelError(f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json "
+                         f"builds ({detail}); the checkpoint is from another run or other settings: rerun the run") from None
 
 
 def add_parsers(sub: Any) -> None:
@@ -111,8 +154,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("folder", help="the comparison folder")
     p.add_argument("--task", required=True, help="the run's task")
     p.add_argument("--method", required=True, help="the run's method")
-    p.add_argument("--seed", type=int, default=0, help="the run's seed (default: 0)")
-    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (default: 20, as the paper's Fig. 8)")
-    p.add_argument("--obs-noise", type=float, default=0.01, help="std of the position noise on the observation (task units)")
-    p.add_argument("--action-noise", type=float, default=0.2, help="std of the noise on the executed action (action units)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the run's seed (default: 0)")
+    p.add_argument("--episodes", type=positive_int, default=20,
+                   help="evaluation episodes (default: 20, as the paper's Fig. 8)")
+    p.add_argument("--obs-noise", type=non_negative_float, default=0.01,
+                   help="std of the position noise on the observation, >= 0 (task units; default: 0.01)")
+    p.add_argument("--action-noise", type=non_negative_float, default=0.2,
+                   help="std of the noise on the executed action, >= 0 (action units; default: 0.2)")
     p.set_defaults(func=cmd_evaluate)
