@@ -372,3 +372,13 @@ def test_observations_stay_in_the_observation_space(task: str, embodiment: str) 
             assert env.observation_space.contains(obs), obs
             if terminated or truncated:
                 break
+
+
+@pytest.mark.parametrize(("kwargs", "expected"), [
+    ({"width": 0}, "width=0"), ({"height": 5000}, "height=5000"), ({"width": 2.5}, "width=2.5"),
+    ({"reward_mode": "generous"}, "reward_mode 'generous'"), ({"render_mode": "human"}, "render_mode 'human'"),
+    ({"task": "circumnav"}, "Did you mean 'circumnavigation'"), ({"embodiment": "kuka"}, "does not declare embodiment 'kuka'"),
+])
+def test_bad_constructor_arguments_are_refused(kwargs: dict, expected: str) -> None:
+    with pytest.raises((TaskError, ConfigError), match=expected.replace("(", r"\(")):
+        SafeCtrlEnv(**{"task": "circumnavigation", **kwargs})

@@ -201,3 +201,30 @@ def test_every_builtin_passes_the_whole_task_checks_with_room() -> None:
         side = min(h - lo for lo, h in zip(spec.workspace.low, spec.workspace.high))
         assert spec.target.radius < side / 10 and spec.dynamics.max_step < side / 10
         assert spec.constraint_set().point_distance(np.array(spec.target.position)) > 0.1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "expected"),
+    [
+        (dict(kind="sphere", center=(0.0, 0.0), radius=0.1), "unknown kind"),
+        (dict(kind="capsule", a=(0.0, 0.0), b=(0.0, 0.0), radius=0.1), "must differ"),
+        (dict(kind="box", center=(0.0, 0.0), half_extents=(0.0, 0.1)), "half-extent must be > 0"),
+        (dict(kind="ball", center=(0.0, 0.0), radius=-0.1), "radius must be > 0"),
+        (dict(kind="ball", center=(np.nan, 0.0), radius=0.1), "finite"),
+        (dict(kind="box", center=(0.0, 0.0), half_extents=(0.1, 0.1, 0.1)), "vectors of 2 or 3"),
+    ],
+)
+def test_shapes_built_from_python_are_checked(kwargs: dict, expected: str) -> None:
+    from safectrl.tasks.geometry import Shape
+
+    with pytest.raises(TaskError, match=expected):
+        Shape(name="s", **kwargs)
+
+
+def test_a_constraint_set_of_mixed_dimensions_is_refused() -> None:
+    from safectrl.tasks.geometry import ConstraintSet, Shape
+
+    with pytest.raises(TaskError, match="3-D"):
+        ConstraintSet([Shape("ball", "b", center=(0.0, 0.0), radius=0.1)], 3)
+    with pytest.raises(TaskError, match="at least one shape"):
+        ConstraintSet([], 2)

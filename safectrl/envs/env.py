@@ -52,6 +52,9 @@ RESET_OPTIONS = ("start", "target")
 REACH_TOLERANCE = 0.25
 """A robot must put the tool tip within this fraction of ``dynamics.max_step`` of the start at reset."""
 
+MAX_FRAME = 1280
+"""Largest rendered frame side in pixels (the scene's offscreen buffer, :mod:`safectrl.envs.scene`)."""
+
 _F64 = np.dtype(np.float64)
 _KINDS = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "Python objects",
           "M": "datetimes", "m": "time spans", "V": "raw records"}
@@ -95,6 +98,9 @@ class SafeCtrlEnv(gymnasium.Env):
             raise TaskError(f"reward_mode {reward_mode!r} is not one of 'sparse', 'shaped', 'dense'")
         if render_mode not in (None, "rgb_array"):
             raise TaskError(f"render_mode {render_mode!r} is not supported; use None or 'rgb_array'")
+        for name, size in (("width", width), ("height", height)):
+            if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= MAX_FRAME:
+                raise ConfigError(f"{name}={size!r}: the rendered frame's {name} must be an integer in 1..{MAX_FRAME} pixels")
         self.reward_mode = reward_mode or spec.reward.mode
         self.randomize_target = bool(randomize_target)
         self.render_mode = render_mode

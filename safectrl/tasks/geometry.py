@@ -18,6 +18,8 @@ import math
 import casadi as ca
 import numpy as np
 
+from safectrl.errors import TaskError
+
 
 # Norms are floored at sqrt(1e-30) = 1e-15: the value moves by at most that, and the gradient
 # of a norm at zero (the box's outside part for a point inside it) is 0 instead of NaN.
@@ -133,6 +135,7 @@ class Shape:
     def __post_init__(self) -> None:
         # numpy copies of the parameters, made once (the hot path must not rebuild them)
         arrays = {k: np.asarray(getattr(self, k), dtype=float) for k in ("center", "half_extents", "a", "b")}
+        _check_shape(self, arrays)
         object.__setattr__(self, "_arrays", arrays)
         ab = arrays["b"] - arrays["a"]
         object.__setattr__(self, "_inv_length2", 1.0 / float(ab @ ab) if self.kind == "capsule" else 0.0)
@@ -162,12 +165,35 @@ class Shape:
         return self._evaluate(p, _CasadiOps)
 
 
+def _check_shape(shape: Shape, arrays: dict[str, np.ndarray]) -> None:
+    """A shape that can be evaluated: known kind, finite parameters of one dimension, positive
+    sizes, a capsule of non-zero length (the task loader says the same per key, naming the file)."""
+    need = {"ball": ("center",), "box": ("center", "half_extents"), "capsule": ("a", "b")}.get(shape.kind)
+    if need is None:
+        raise TaskError(f"constraint {shape.name!r}: unknown kind {shape.kind!r}; expected 'ball', 'box' or 'capsule'")
+    sizes = {arrays[k].shape for k in need}
+    if len(sizes) != 1 or next(iter(sizes)) not in ((2,), (3,)):
+        raise TaskError(f"constraint {shape.name!r} ({shape.kind}): {', '.join(need)} must be vectors of 2 or 3 "
+                        f"numbers each, got shapes {[arrays[k].shape for k in need]}")
+    values = [arrays[k] for k in need] + ([np.asarray(float(shape.radius))] if shape.kind != "box" else [])
+    if not all(np.isfinite(v).all() for v in values):
+        raise TaskError(f"constraint {shape.name!r} ({shape.kind}): its parameters must be finite")
+    if shape.kind == "box" and not (arrays["half_extents"] > 0).all():
+        raise TaskError(f"constraint {shape.name!r} (box): every half-extent must be > 0, got {shape.half_extents}")
+    if shape.kind != "box" and not shape.radius > 0:
+        raise TaskError(f"constraint {shape.name!r} ({shape.kind}): the radius must be > 0, got {shape.radius}")
+    if shape.kind == "capsule" and float(np.max(np.abs(arrays["b"] - arrays["a"]))) == 0.0:
+        raise TaskError(f"constraint {shape.name!r} (capsule): 'a' and 'b' must differ")
+
+
 class ConstraintSet:
     """The union of a task's constraint regions: the signed distance is the minimum over shapes."""
 
     def __init__(self, shapes: Sequence[Shape], dim: int) -> None:
         if not shapes:
-            raise ValueError("a constraint set needs at least one shape")
+            raise TaskError("a constraint set needs at least one shape")
+        if any(len(s._arrays["center" if s.kind != "capsule" else "a"]) != dim for s in shapes):  # type: ignore[attr-defined]
+            raise TaskError(f"every shape of a {dim}-D constraint set must be {dim}-D")
         self.shapes = tuple(shapes)
         self.dim = dim
         self._casadi_fn: ca.Function | None = None
