@@ -104,7 +104,8 @@ def test_bad_paths_are_refused_before_any_work(tmp_path: Path, a_file: Path, cap
         (["status", str(tmp_path / "missing")], ["does not exist"]),
         (["status", str(a_file)], ["is a file, not a folder"]),
         (["evaluate", str(tmp_path / "missing"), "--task", "navigation", "--method", "un"], ["does not exist"]),
-        (["evaluate", str(tmp_path), "--task", "navigation", "--method", "un"], ["not a complete run", "no DONE"]),
+        (["evaluate", str(tmp_path), "--task", "navigation", "--method", "un"],
+         ["no run navigation/un/seed=0", "not a complete run"]),
         (["demo", "--out", str(a_file)], ["--out", "names a file"]),
         (["demo", "--out", UNWRITABLE], ["--out", "cannot write"]),
         (["bench", "env", "--json", UNWRITABLE + "/bench.json"], ["--json", "cannot write in /proc"]),
@@ -335,6 +336,19 @@ def test_a_corrupt_run_is_refused_by_evaluate(finished_run: Path, tmp_path: Path
     code, _, err = run(["evaluate", str(copy), "--task", "circumnavigation", "--method", "un"], capsys)
     assert code == 2
     assert_one_line(err, "not a complete run", "config.json")
+
+
+def test_evaluate_names_the_closest_run_or_the_missing_done(finished_run: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(["evaluate", str(finished_run), "--task", "circumnavigation", "--method", "uu"], capsys)
+    assert code == 2
+    assert_one_line(err, "no run circumnavigation/uu/seed=0", "did you mean circumnavigation/un/seed=0?")
+    copy = tmp_path / "runs"
+    shutil.copytree(finished_run, copy)
+    (RunStore(copy, "circumnavigation", "un", 0).path / "DONE").unlink()
+    code, _, err = run(["evaluate", str(copy), "--task", "circumnavigation", "--method", "un"], capsys)
+    assert code == 2
+    assert_one_line(err, "is not a complete run (no DONE)")
 
 
 def test_evaluate_still_works_on_a_good_run(finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -102,6 +102,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     existing_folder("results folder", args.folder, FOLDER_HINT)
     store = RunStore(args.folder, args.task, args.method, args.seed)
     folder = store.path
+    if not folder.is_dir():
+        raise ConfigError(_no_such_run(args.folder, store.name))
     verdict = store.verify()
     if not verdict.ok:
         why = "no DONE" if verdict.state == "absent" else verdict.reason or verdict.state
@@ -122,6 +124,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
           f"(median {table['min_distance'].median():.4f}), {1e6 * table['compute_time_per_step'].median():.0f} us/step")
     print(f"episodes: {Path(folder / name).resolve()}")
     return 0
+
+
+def _no_such_run(root: Any, name: str) -> str:
+    """The error for a run that is not in the folder: the closest runs that are."""
+    import difflib
+    from pathlib import Path
+
+    from safectrl.experiments.results import scan
+
+    names = [r.path.relative_to(root).as_posix() for r in scan(Path(root))]
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
+    found = (f"did you mean {' or '.join(close)}?" if close else
+             f"it has {len(names)} run(s)" + (f", like {names[0]}" if names else "") + ".")
+    return (f"no run {name} in {root}, so it is not a complete run: {found} Give the --task, --method (its label) "
+            "and --seed of a run there")
 
 
 def _load_controller(load: Any, spec: Any, folder: Any) -> Any:

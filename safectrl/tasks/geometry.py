@@ -10,16 +10,15 @@ CasADi inputs are column vectors ``(dim, 1)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Sequence
-
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from safectrl.errors import TaskError
-
 
 # Norms are floored at sqrt(1e-30) = 1e-15: the value moves by at most that, and the gradient
 # of a norm at zero (the box's outside part for a point inside it) is 0 instead of NaN.
