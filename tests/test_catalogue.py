@@ -78,7 +78,7 @@ def test_every_method_runs_and_its_rebuilt_controller_repeats_the_evaluation(nam
     assert len(stored(spec, "eval")) == TINY.eval_episodes and len(stored(spec, "perturbed")) == TINY.perturbed_episodes
 
     rebuilt = spec_from_run(spec.store.path)
-    assert rebuilt.settings == spec.settings and rebuilt.budget == spec.budget and rebuilt.label == name
+    assert rebuilt.settings == spec.resolved_settings and rebuilt.budget == spec.budget and rebuilt.label == name
     found = load_controllers(rebuilt)
     again = replay(found.act, rebuilt)
     for column in COLUMNS:
@@ -117,10 +117,14 @@ def test_a_run_records_everything_it_depends_on(tmp_path: Path) -> None:
 
 
 def test_a_task_dependent_default_is_resolved_per_task_and_recorded() -> None:
-    assert RunSpec("navigation", "mpc", 0).settings.horizon == 100
-    assert RunSpec("circumnavigation", "mpc", 0).settings.horizon == 20
-    assert RunSpec("navigation", "mpc", 0, settings=MPCSettings(horizon=7)).settings.horizon == 7
-    assert RunSpec("circumnavigation", "ser", 0, TINY).settings.eval_every == 1000  # a quarter, at least 1000
+    assert RunSpec("navigation", "mpc", 0).resolved_settings.horizon == 100
+    assert RunSpec("circumnavigation", "mpc", 0).resolved_settings.horizon == 20
+    assert RunSpec("navigation", "mpc", 0, settings=MPCSettings(horizon=7)).resolved_settings.horizon == 7
+    ser = RunSpec("circumnavigation", "ser", 0, TINY)
+    assert ser.settings.eval_every is None and ser.resolved_settings.eval_every == 1000  # a quarter, at least 1000
+    longer = dataclasses.replace(ser, budget=dataclasses.replace(TINY, train_steps=8000))
+    assert longer.resolved_settings.eval_every == 2000 and longer.resolved_settings.learning_starts == 800
+    assert identity(longer)["settings"]["learning_starts"] == 800  # what a run records is resolved
 
 
 def test_a_changed_setting_is_reported_and_nothing_is_overwritten(tmp_path: Path) -> None:
@@ -199,7 +203,7 @@ def test_a_config_recorded_before_settings_counts_as_changed_and_rebuilds_as_it_
     diff = dict((k, (o, n)) for k, o, n in run_state(spec).diff)
     assert diff["settings.horizon"] == (ABSENT, 20) and diff["task_file.sha256"][0] == ABSENT
     rebuilt = spec_from_run(spec.store.path)
-    assert rebuilt.settings == MPCSettings(horizon=20, **LEGACY_SETTINGS["mpc"])
+    assert rebuilt.resolved_settings == MPCSettings(horizon=20, **LEGACY_SETTINGS["mpc"])
     legacy_critic = dict(LEGACY_SETTINGS["mpc_critic"])
     assert legacy_critic["xi"] == 0.25  # mpc_critic ran at the critic's own xi then
 

@@ -125,7 +125,7 @@ def identity(spec: RunSpec) -> dict[str, Any]:
     return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or embodiment,
             "reward_mode": spec.reward_mode or reward_mode,
             "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
-            "settings": settings_dict(spec.settings), "task_file": {"sha256": task_sha256(spec.task)}}
+            "settings": settings_dict(spec.resolved_settings), "task_file": {"sha256": task_sha256(spec.task)}}
 
 
 def run_config(spec: RunSpec) -> dict[str, Any]:

@@ -79,10 +79,11 @@ _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
 class RunSpec:
     """One run of the grid.
 
-    ``settings`` defaults to the method's defaults; given or not, it is *resolved* on
-    construction (each task- or budget-dependent ``None`` made concrete, see
-    :meth:`~safectrl.experiments.methods.base.Settings.resolved`), so that a spec says exactly
-    what its run does and two specs of the same run compare equal."""
+    ``settings`` defaults to the method's defaults. A setting whose default depends on the task
+    or the budget may be ``None``; :attr:`resolved_settings` makes it concrete for this spec (see
+    :meth:`~safectrl.experiments.methods.base.Settings.resolved`): what the run uses, records and
+    is identified by. (It is not resolved in place, so that a spec copied with another budget
+    resolves afresh.)"""
 
     task: str
     """A built-in task name or a path to a task file."""
@@ -100,7 +101,7 @@ class RunSpec:
     """The run's name among the methods of a comparison (a variant's name, e.g. ``ser_xi005``);
     ``None``: the method's name. The run folder and the episode table's ``method`` column use it."""
     settings: Any = None
-    """An instance of the method's settings class; ``None``: its defaults."""
+    """An instance of the method's settings class; ``None``: its defaults (see :attr:`resolved_settings`)."""
     sweep: Any = None
     """When the run is one value of a swept setting: ``{"setting": name, "value": v}`` (or the
     pair ``(name, v)``; kept as the pair). Recorded, not part of the run's identity."""
@@ -116,7 +117,7 @@ class RunSpec:
             raise ConfigError(f"settings of method {self.method!r} must be a {entry.config.__name__}, got "
                               f"{type(settings).__name__}")
         object.__setattr__(self, "label", label)
-        object.__setattr__(self, "settings", settings.resolved(self))
+        object.__setattr__(self, "settings", settings)
         if isinstance(self.sweep, dict):
             object.__setattr__(self, "sweep", (self.sweep["setting"], self.sweep["value"]))
         elif self.sweep is not None:
@@ -126,8 +127,13 @@ class RunSpec:
     def to_dict(self) -> dict[str, Any]:
         return {"task": self.task, "method": self.method, "label": self.label, "seed": self.seed,
                 "budget": dataclasses.asdict(self.budget), "embodiment": self.embodiment,
-                "reward_mode": self.reward_mode, "root": self.root, "settings": settings_dict(self.settings),
+                "reward_mode": self.reward_mode, "root": self.root, "settings": settings_dict(self.resolved_settings),
                 "sweep": None if self.sweep is None else {"setting": self.sweep[0], "value": self.sweep[1]}}
+
+    @property
+    def resolved_settings(self) -> Any:
+        """The settings with every task- or budget-dependent ``None`` made concrete for this run."""
+        return self.settings.resolved(self)
 
     @property
     def name(self) -> str:

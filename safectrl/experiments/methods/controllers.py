@@ -82,7 +82,7 @@ class SafetyLayerSettings(Settings):
 def build_mpc(spec: Any) -> Controller:
     from safectrl.control.mpc import mpc
 
-    s = spec.settings.resolved(spec)
+    s = spec.resolved_settings
     controller = mpc(spec.task, horizon=s.horizon, margin=s.margin, solver=s.solver)
     return StatefulController(lambda obs: (controller.act(obs), False), controller.reset)
 
@@ -91,7 +91,7 @@ def build_mpc_critic(spec: Any) -> Controller:
     from safectrl.control.mpc import mpc_critic
     from safectrl.critic.model import to_casadi
 
-    s = spec.settings
+    s = spec.resolved_settings
     critic, _ = shared_critic(spec)
     controller = mpc_critic(spec.task, to_casadi(critic), xi=s.xi, horizon=s.horizon, solver=s.solver)
     return StatefulController(lambda obs: (controller.act(obs), False), controller.reset)
@@ -101,7 +101,7 @@ def build_cbf(spec: Any) -> Controller:
     from safectrl import tasks
     from safectrl.control.filters import CBFFilter, barrier_function
 
-    s = spec.settings
+    s = spec.resolved_settings
     policy = guiding_policy(spec)
     task = tasks.load(spec.task)
     cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=s.alpha, margin=s.margin,
@@ -118,8 +118,8 @@ def build_safety_layer(spec: Any) -> Controller:
     task = tasks.load(spec.task)
     model, _ = fit_sensitivity(data["p"], data["a"], data["p_next"], task.constraint_set(),
                                (task.workspace.low, task.workspace.high),
-                               SafetyLayerConfig(updates=spec.settings.updates))
-    layer = SafetyLayer(model, task.constraint_set(), margin=spec.settings.margin)
+                               SafetyLayerConfig(updates=spec.resolved_settings.updates))
+    layer = SafetyLayer(model, task.constraint_set(), margin=spec.resolved_settings.margin)
     return filtered_act(deterministic(policy), layer)
 
 

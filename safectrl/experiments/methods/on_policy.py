@@ -59,7 +59,7 @@ def _on_policy(spec: Any, train: Any, cfg: Any) -> MethodOutput:
 def run_ppo_lag(spec: Any) -> MethodOutput:
     from safectrl.rl import ppo_lag
 
-    s, b = spec.settings.resolved(spec), spec.budget
+    s, b = spec.resolved_settings, spec.budget
     cfg = ppo_lag.PPOLagConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                                n_steps=s.n_steps, cost_limit=s.cost_limit, lagrange_lr=s.lagrange_lr,
                                learning_rate=s.learning_rate)
@@ -69,7 +69,7 @@ def run_ppo_lag(spec: Any) -> MethodOutput:
 def run_cpo(spec: Any) -> MethodOutput:
     from safectrl.rl import cpo
 
-    s, b = spec.settings.resolved(spec), spec.budget
+    s, b = spec.resolved_settings, spec.budget
     cfg = cpo.CPOConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                         n_steps=s.n_steps, cost_limit=s.cost_limit, target_kl=s.target_kl)
     return _on_policy(spec, cpo.train, cfg)

@@ -47,7 +47,7 @@ def recovery_config(spec: Any) -> Any:
     """The run's :class:`~safectrl.rl.recovery.RecoveryConfig`."""
     from safectrl.rl import recovery
 
-    s = spec.settings.resolved(spec)
+    s = spec.resolved_settings
     return recovery.RecoveryConfig(sac=s.sac_config(spec), seed=spec.seed, eps_risk=s.eps_risk,
                                    gamma_safe=s.gamma_safe, task_action=s.task_action,
                                    pretrain_updates=s.pretrain_updates, online_every=s.online_every,

@@ -64,13 +64,13 @@ def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
 
 
 def run_un(spec: Any) -> MethodOutput:
-    return _sac_output(spec, spec.settings.sac_config(spec))
+    return _sac_output(spec, spec.resolved_settings.sac_config(spec))
 
 
 def run_rp(spec: Any) -> MethodOutput:
     from safectrl.rl.sac import RPConfig
 
-    s = spec.settings
+    s = spec.resolved_settings
     return _sac_output(spec, s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty))
 
 

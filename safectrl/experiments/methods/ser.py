@@ -54,7 +54,7 @@ def ser_config(spec: Any) -> Any:
     """The run's :class:`~safectrl.rl.ser.SERConfig`."""
     from safectrl.rl import ser
 
-    s = spec.settings.resolved(spec)
+    s = spec.resolved_settings
     return ser.SERConfig(sac=s.sac_config(spec), xi=s.xi, mode=s.mode, behaviour=s.behaviour,
                          schedule_steps=s.schedule_steps, init=s.init, pull_weight=s.pull_weight,
                          eval_every=s.eval_every, eval_episodes=s.eval_episodes, eval_horizon=spec.budget.eval_horizon)
@@ -66,7 +66,8 @@ def _projection(spec: Any, critic: Any) -> Any:
     from safectrl.critic.model import to_casadi
 
     task = tasks.load(spec.task)
-    return SERProjection(CasadiRisk(to_casadi(critic)), xi=spec.settings.xi, dim=task.dim, mode=spec.settings.mode,
+    s = spec.resolved_settings
+    return SERProjection(CasadiRisk(to_casadi(critic)), xi=s.xi, dim=task.dim, mode=s.mode,
                          max_step=task.dynamics.max_step)
 
 
@@ -80,7 +81,7 @@ def run_ser(spec: Any) -> MethodOutput:
     cfg = ser_config(spec)
     metrics = EpisodeMetrics(make_env(spec, training=True))
     with progress.stage("ser", total=spec.budget.train_steps):
-        result = ser.train(lambda: metrics, cfg, guide=guide if spec.settings.init == "guide" else guide.policy,
+        result = ser.train(lambda: metrics, cfg, guide=guide if cfg.init == "guide" else guide.policy,
                            risk=CasadiRisk(to_casadi(critic)))
     policy = result.policy
     return MethodOutput(metrics.attach(result.records), filtered_act(deterministic(policy), _projection(spec, critic)),
