@@ -334,6 +334,13 @@ def test_reset_options_are_validated(options, error: type, expected: str) -> Non
     assert expected in str(err.value)
 
 
+@pytest.mark.parametrize("seed", [-1, 1.5, "7", True])
+def test_a_bad_reset_seed_is_a_config_error(seed) -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    with pytest.raises(ConfigError, match="reset seed"):
+        env.reset(seed=seed)
+
+
 def test_good_reset_options_are_used_and_none_means_the_default() -> None:
     env = SafeCtrlEnv("circumnavigation")
     obs, info = env.reset(options={"start": [0.9, 0.9], "target": [-0.9, 0.9]})

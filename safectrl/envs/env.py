@@ -185,6 +185,8 @@ class SafeCtrlEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set
         them; each is checked (see the module docstring) before anything is simulated."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ConfigError(f"reset seed {_short(seed)}: expected an integer >= 0 or None")
         super().reset(seed=seed)
         chosen = self._reset_options(options)
         spec = self.task
