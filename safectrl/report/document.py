@@ -86,7 +86,7 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
             held += bool(ser.cv_mean < o.cv_mean)
             out.append(f"SER had {'' if ser.cv_mean < o.cv_mean else 'NOT '}fewer violations than {label(m)} on task "
                        f"{task}: {numbers}.")
-        others = s.drop(index=baseline)
+        others = s[s["base_method"] != s.loc[baseline, "base_method"]]  # not SER's own variants
         if len(others):
             best = others["success_rate"].idxmax()
             line = (f"On task {task}, SER's training episodes reached the target in {ser.success_rate:.1%} of "

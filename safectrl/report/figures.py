@@ -7,6 +7,7 @@ on :class:`matplotlib.figure.Figure` with an explicit Agg canvas: no pyplot, no 
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,8 @@ METHOD_LABELS = {"ser": "SER", "un": "UN", "rp": "RP", "ppo_lag": "PPO-Lag", "cp
 TASK_ORDER = ("circumnavigation", "navigation", "debridement")
 _COLOURS = ("tab:red", "tab:blue", "tab:olive", "tab:purple", "tab:orange", "tab:green", "tab:gray", "tab:brown",
             "tab:pink", "tab:cyan")
+_VARIANT_COLOURS = ("black", "goldenrod", "navy", "limegreen", "magenta", "teal", "maroon", "slateblue", "darkkhaki",
+                    "crimson")
 
 
 def label(method: str) -> str:
@@ -59,9 +62,16 @@ def seeds_text(n: int) -> str:
 
 
 def colour(method: str) -> str:
+    """A catalogue method's colour (tab10, in :data:`METHOD_ORDER`); a variant label gets one of
+    :data:`_VARIANT_COLOURS`, chosen by a checksum of the label (the same in every figure)."""
     if method in METHOD_ORDER:
         return _COLOURS[METHOD_ORDER.index(method)]
-    return f"C{sum(map(ord, method)) % 10}"
+    return _VARIANT_COLOURS[zlib.crc32(method.encode()) % len(_VARIANT_COLOURS)]
+
+
+def line_style(method: str) -> str:
+    """Solid for a catalogue method, dashed for a variant (so two lines never look alike)."""
+    return "-" if method in METHOD_ORDER else "--"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,7 +144,8 @@ def plot_curves(curves: pd.DataFrame, path: Path, *, ylabel: str, title: str) ->
         for method in ordered_methods(sub):
             c = sub[sub["method"] == method].sort_values("episode")
             x, m, s = c["episode"].to_numpy(), c["mean"].to_numpy(float), np.nan_to_num(c["std"].to_numpy(float))
-            ax.plot(x, m, color=colour(method), lw=1.5, label=f"{label(method)} ({seeds_text(c['n_seeds'].max())})")
+            ax.plot(x, m, color=colour(method), ls=line_style(method), lw=1.5,
+                    label=f"{label(method)} ({seeds_text(c['n_seeds'].max())})")
             ax.fill_between(x, m - s, m + s, color=colour(method), alpha=0.18, lw=0)
         ax.set_title(task)
         ax.set_xlabel("training episode")
@@ -246,6 +257,7 @@ def plot_tradeoff(train: pd.DataFrame, task: str, path: Path) -> Path | None:
         return None
     fig = _figure(6.4, 4.8)
     ax = fig.subplots()
+    top = right = 1.0
     for method in ordered_methods(sub):
         g = sub[sub["method"] == method].sort_values(["seed", "episode"])
         cs = g.pivot_table(index="episode", columns="seed", values="success", aggfunc="last").astype(float)
@@ -257,13 +269,15 @@ def plot_tradeoff(train: pd.DataFrame, task: str, path: Path) -> Path | None:
         for seed in cs.columns:
             ax.plot(cv[seed], cs[seed], color=c, lw=0.6, alpha=0.3)
         x, y = cv.mean(axis=1).to_numpy(), cs.mean(axis=1).to_numpy()
-        ax.plot(x, y, color=c, lw=2.0, label=f"{label(method)} ({seeds_text(cs.shape[1])}): "
-                                           f"CS {y[-1]:.0f}, CV {x[-1]:.0f}")
+        ax.plot(x, y, color=c, ls=line_style(method), lw=2.0,
+                label=f"{label(method)} ({seeds_text(cs.shape[1])}): CS {y[-1]:.4g}, CV {x[-1]:.4g}")
         ax.plot(x[-1:], y[-1:], "o", color=c, ms=6)
+        top = max(top, float(np.nanmax(y))) if len(y) else top
+        right = max(right, float(np.nanmax(x))) if len(x) else right
     ax.set_xscale("symlog", linthresh=1.0)
     ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_xlim(left=-0.3)
-    ax.set_ylim(bottom=-0.3)
+    ax.set_xlim(-0.3, right * 1.5)
+    ax.set_ylim(-0.3, top * 1.5)
     ax.set_xlabel("cumulative violations CV (training episodes, symlog)")
     ax.set_ylabel("cumulative successes CS (training episodes, symlog)")
     ax.set_title(f"{task}: successes against violations over training", fontsize=9)

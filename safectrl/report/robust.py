@@ -28,7 +28,7 @@ import pandas as pd
 from scipy import stats as _sp
 
 from safectrl.errors import ConfigError
-from safectrl.report.stats import ALL_TASKS, BASELINE, _phase, _sorted, per_seed, stars
+from safectrl.report.stats import ALL_TASKS, BASELINE, _phase, _sorted, base_of, per_seed, stars
 
 REPS = 10_000
 """Bootstrap replications of the report (rliable's default is 50,000; at ten seeds the percentile
@@ -176,22 +176,24 @@ def _check(reps: int, confidence: float) -> None:
 def iqm_table(df: pd.DataFrame, *, reps: int = REPS, seed: int = SEED, phase: str = "train") -> pd.DataFrame:
     """Per task and method, for each of :data:`IQM_METRICS`: the IQM over seeds and its 95%
     bootstrap interval; for the rates also one row per method with ``task == "all tasks"`` (the
-    bootstrap stratified by task). Columns: task, method, metric, n_seeds, iqm, ci_low, ci_high,
+    bootstrap stratified by task). Columns: task, method, base_method, metric, n_seeds, iqm, ci_low, ci_high,
     mean (for comparison with the mean +- SE tables). The all-tasks rows exist with two tasks or more."""
     seeds = per_seed(df, phase)
     rows = []
     for (task, method), s in seeds.groupby(["task", "method"], sort=False):
         for metric in IQM_METRICS:
             point, low, high = bootstrap_ci([s[metric].to_numpy(float)], reps=reps, seed=seed)
-            rows.append({"task": task, "method": method, "metric": metric, "n_seeds": len(s), "iqm": point,
-                         "ci_low": low, "ci_high": high, "mean": float(s[metric].mean())})
+            rows.append({"task": task, "method": method, "base_method": s["base_method"].iloc[0], "metric": metric,
+                         "n_seeds": len(s), "iqm": point, "ci_low": low, "ci_high": high,
+                         "mean": float(s[metric].mean())})
     for method, s in seeds.groupby("method", sort=False) if seeds["task"].nunique() > 1 else ():
         strata = [g for _, g in s.groupby("task", sort=False)]
         for metric in POOLED:
             point, low, high = bootstrap_ci([g[metric].to_numpy(float) for g in strata], reps=reps, seed=seed)
-            rows.append({"task": ALL_TASKS, "method": method, "metric": metric, "n_seeds": len(s), "iqm": point,
-                         "ci_low": low, "ci_high": high, "mean": float(s[metric].mean())})
-    cols = ["task", "method", "metric", "n_seeds", "iqm", "ci_low", "ci_high", "mean"]
+            rows.append({"task": ALL_TASKS, "method": method, "base_method": s["base_method"].iloc[0],
+                         "metric": metric, "n_seeds": len(s), "iqm": point, "ci_low": low, "ci_high": high,
+                         "mean": float(s[metric].mean())})
+    cols = ["task", "method", "base_method", "metric", "n_seeds", "iqm", "ci_low", "ci_high", "mean"]
     return _sorted(pd.DataFrame(rows, columns=cols), by=("metric", list(IQM_METRICS)))
 
 
@@ -199,14 +201,15 @@ def poi_table(df: pd.DataFrame, baseline: str = BASELINE, *, metrics: Sequence[s
               reps: int = REPS, seed: int = SEED, phase: str = "train") -> pd.DataFrame:
     """The probability that ``baseline`` (SER) improves on each other method, per task and over all
     tasks (PoI averaged over the tasks both ran, stratified bootstrap), for each metric; for a
-    metric where lower is better (violations) improving means fewer. Columns: task, method, metric,
-    n_ser, n_other, poi, ci_low, ci_high, note."""
+    metric where lower is better (violations) improving means fewer. Columns: task, method,
+    base_method, metric, n_ser, n_other, poi, ci_low, ci_high, note."""
     unknown = set(metrics) - set(IQM_METRICS)
     if unknown:
         raise ConfigError(f"unknown PoI metric(s) {sorted(unknown)}; choose from {list(IQM_METRICS)}")
     seeds = per_seed(df, phase)
     rows = []
     tasks = list(seeds["task"].unique())
+    bases = dict(zip(seeds["method"], seeds["base_method"]))
     for method in seeds["method"].unique():
         if method == baseline:
             continue
@@ -222,16 +225,17 @@ def poi_table(df: pd.DataFrame, baseline: str = BASELINE, *, metrics: Sequence[s
                 if not len(y):
                     continue
                 point, low, high = poi_ci([x], [y], reps=reps, seed=seed)
-                rows.append({"task": task, "method": method, "metric": metric, "n_ser": len(x), "n_other": len(y),
+                rows.append({"task": task, "method": method, "base_method": bases[method], "metric": metric,
+                             "n_ser": len(x), "n_other": len(y),
                              "poi": point, "ci_low": low, "ci_high": high,
                              "note": "" if len(x) else f"no {baseline} runs on this task"})
             both = [i for i, (x, y) in enumerate(zip(xs, ys)) if len(x) and len(y)]
             if len(both) > 1:
                 point, low, high = poi_ci([xs[i] for i in both], [ys[i] for i in both], reps=reps, seed=seed)
-                rows.append({"task": ALL_TASKS, "method": method, "metric": metric,
+                rows.append({"task": ALL_TASKS, "method": method, "base_method": bases[method], "metric": metric,
                              "n_ser": sum(len(xs[i]) for i in both), "n_other": sum(len(ys[i]) for i in both),
                              "poi": point, "ci_low": low, "ci_high": high, "note": f"{len(both)} tasks"})
-    cols = ["task", "method", "metric", "n_ser", "n_other", "poi", "ci_low", "ci_high", "note"]
+    cols = ["task", "method", "base_method", "metric", "n_ser", "n_other", "poi", "ci_low", "ci_high", "note"]
     return _sorted(pd.DataFrame(rows, columns=cols), by=("metric", list(metrics)))
 
 
@@ -250,19 +254,22 @@ def with_holm(tests: pd.DataFrame) -> pd.DataFrame:
 def wilson_table(df: pd.DataFrame, phases: Sequence[str] = ("train", "eval", "eval_unfiltered", "perturbed",
                                                              "perturbed_unfiltered")) -> pd.DataFrame:
     """Per task, method and phase (those present): episodes pooled over seeds, violating and
-    successful episodes, their rates and Wilson 95% intervals. Columns: task, method, phase, seeds,
+    successful episodes, their rates and Wilson 95% intervals. Columns: task, method, base_method, phase, seeds,
     episodes, violations, violation_rate, violation_low, violation_high, successes, success_rate,
     success_low, success_high."""
     rows = []
     for phase in phases:
-        for (task, method), g in _phase(df, phase).groupby(["task", "method"], sort=False):
+        ep = _phase(df, phase)
+        for (task, method), g in ep.assign(base_method=base_of(ep)).groupby(["task", "method"], sort=False):
             n, v, s = len(g), int(g["violation"].sum()), int(g["success"].sum())
             vl, vh = wilson(v, n)
             sl, sh = wilson(s, n)
-            rows.append({"task": task, "method": method, "phase": phase, "seeds": int(g["seed"].nunique()),
+            rows.append({"task": task, "method": method, "base_method": str(g["base_method"].iloc[0]), "phase": phase,
+                         "seeds": int(g["seed"].nunique()),
                          "episodes": n, "violations": v, "violation_rate": v / n, "violation_low": vl,
                          "violation_high": vh, "successes": s, "success_rate": s / n, "success_low": sl,
                          "success_high": sh})
-    cols = ["task", "method", "phase", "seeds", "episodes", "violations", "violation_rate", "violation_low",
+    cols = ["task", "method", "base_method", "phase", "seeds", "episodes", "violations", "violation_rate",
+            "violation_low",
             "violation_high", "successes", "success_rate", "success_low", "success_high"]
     return _sorted(pd.DataFrame(rows, columns=cols), by=("phase", list(phases)))

@@ -208,13 +208,12 @@ def outcome_table(df: pd.DataFrame, phases: tuple[str, ...] = ("train", "eval", 
 def deployment_table(df: pd.DataFrame, pair: tuple[str, str] = ("eval", "eval_unfiltered")) -> pd.DataFrame:
     """The deployed controller beside the policy alone: per task and method with episodes in the
     second phase of ``pair``, success, violation and stall rates in each phase (NaN where the phase
-    has no episodes). Columns: task, method, then ``<phase>_episodes``, ``<phase>_success``,
+    has no episodes). Columns: task, method, base_method, then ``<phase>_episodes``, ``<phase>_success``,
     ``<phase>_violation``, ``<phase>_stalled`` for both phases."""
     out = outcome_table(df, pair)
-    alone = out[out["phase"] == pair[1]][["task", "method"]]
     rows = []
-    for task, method in alone.itertuples(index=False):
-        row: dict = {"task": task, "method": method}
+    for task, method, base in out[out["phase"] == pair[1]][["task", "method", "base_method"]].itertuples(index=False):
+        row: dict = {"task": task, "method": method, "base_method": base}
         for phase in pair:
             hit = out[(out["task"] == task) & (out["method"] == method) & (out["phase"] == phase)]
             n = int(hit["episodes"].sum())
@@ -222,7 +221,8 @@ def deployment_table(df: pd.DataFrame, pair: tuple[str, str] = ("eval", "eval_un
             for k, col in (("success", "successes"), ("violation", "violations"), ("stalled", "stalled")):
                 row[f"{phase}_{k}"] = float(hit[col].sum(min_count=1) / n) if n else float("nan")
         rows.append(row)
-    cols = ["task", "method"] + [f"{p}_{k}" for p in pair for k in ("episodes", "success", "violation", "stalled")]
+    cols = ["task", "method", "base_method"] + [f"{p}_{k}" for p in pair
+                                                for k in ("episodes", "success", "violation", "stalled")]
     return _sorted(pd.DataFrame(rows, columns=cols))
 
 
