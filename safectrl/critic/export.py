@@ -26,7 +26,7 @@ from safectrl.io import atomic_path
 if TYPE_CHECKING:
     from safectrl.critic.model import ConstraintCritic
 
-FORMAT = "safectrl.critic.model/1"
+FORMAT = "safectrl.critic/1"
 
 # Compiled to CasADi
 
