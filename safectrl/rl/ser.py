@@ -213,6 +213,11 @@ class PulledActorOptimizer:
         """The minibatch the next step pulls on (actions in [-1, 1]; ``reshaped`` 0/1)."""
         self._batch = (obs, executed, reshaped)
 
+    @property
+    def armed(self) -> bool:
+        """Whether a minibatch waits for the next step (after ``update``: the hook was missed)."""
+        return self._batch is not None
+
     def loss(self, obs: torch.Tensor, executed: torch.Tensor, reshaped: torch.Tensor) -> torch.Tensor:
         mean_action = torch.tanh(self.actor(obs)[0])
         return self.weight * (reshaped * (mean_action - executed).square().sum(-1)).mean()
@@ -341,6 +346,9 @@ def train(env_fn: EnvFn, cfg: SERConfig, *, guide: Any, risk: Any, callback: Cal
                 if pull is not None:
                     pull.arm(batch.observations, batch.actions, flags)
                 learner.update(batch)
+                if pull is not None and pull.armed:
+                    raise RuntimeError("SACLearner.update did not step learner.actor_opt: the pulling term "
+                                       "was not applied (see PulledActorOptimizer)")
             if step % sc.log_every == 0:
                 extra = {"pull_loss": float(pull.last)} if pull is not None else {}
                 updates.append({"step": step, **learner.diagnostics(), **extra})
