@@ -29,7 +29,10 @@ circumnavigation (quick budget, seed 0, 6,000 SER behaviour steps, a guiding pol
 into the constraint): at xi 0.25 (the critic's own geometric best,
 :class:`~safectrl.critic.model.CriticConfig`) 6 violations with the tangent projection and 14
 with the half-space one; at xi 0.1, 0 and 0. As a filter over a policy, a wider band than the
-geometric fit is needed. (``mpc_critic`` ran at 0.25 before this default was shared.)"""
+geometric fit is needed. ``mpc_critic`` ran at 0.25 before this default was shared; measured at
+both (circumnavigation, seed 0, guide 20,000 SAC steps on 600-step episodes, the critic's default
+exploration and updates, horizon 20, 10 episodes of 600 steps): 10 of 10 reached the target with
+0 violations at either, the closest approach 0.020 task units at 0.1 and 0.011 at 0.25."""
 
 
 @dataclass(frozen=True)
