@@ -155,6 +155,10 @@ GRASP_2D = '\n[grasp]\ntissue_position = [0.5, 0.5]\ntissue_half_size = [0.1, 0.
          "too large a number"),
         ("circumnavigation", lambda t: t.replace("origin = [0.0, 0.0, -0.12]", "origin = [0.0, 0.0, -1e9]"),
          "embodiments.psm.origin", "out of range"),
+        ("circumnavigation", lambda t: t.replace("center = [0.0, 0.0]", "center = [-1e308, 0.0]"),
+         "constraints[0].center", "out of range"),  # found by the slow fuzz test: overflow in the distance
+        ("debridement", lambda t: t.replace("tissue_low = [-0.1, -0.5, -0.93]", "tissue_low = [-1e308, -0.5, -0.93]"),
+         "grasp.tissue_low", "out of range"),
     ],
 )
 def test_task_files_that_make_no_sense_are_refused(tmp_path: Path, task: str, edit, key: str, expected: str) -> None:

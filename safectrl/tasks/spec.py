@@ -42,7 +42,7 @@ EMBODIMENTS = ("point", "psm", "ur5", "panda")
 """Embodiments a task may declare: a bare tool-tip body, the dVRK PSM, or an example-robot-data arm."""
 
 BOUND = 1e4
-"""Largest magnitude of a coordinate in task units (the workspace bounds)."""
+"""Largest magnitude of a coordinate in task units (workspace bounds, points, constraint centres)."""
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, length: str | None = None) -> Any:
@@ -76,14 +76,14 @@ class Dynamics:
 
 @dataclass(frozen=True)
 class Start:
-    position: Vector = field(metadata=_rng(length="dim"))
+    position: Vector = field(metadata=_rng(-BOUND, BOUND, length="dim"))
     noise: float = field(default=0.0, metadata=_rng(0.0, 1.0))
     """Half-width of uniform noise added to the start at reset."""
 
 
 @dataclass(frozen=True)
 class Target:
-    position: Vector = field(metadata=_rng(length="dim"))
+    position: Vector = field(metadata=_rng(-BOUND, BOUND, length="dim"))
     radius: float = field(metadata=_rng(1e-6, 10.0))
     random_margin: float = field(default=0.1, metadata=_rng(0.0, 10.0))
     """With ``randomize_target=True``: minimum clearance of a drawn target from every constraint."""
@@ -114,23 +114,23 @@ class ConstraintSpec:
 
     kind: Literal["ball", "box", "capsule"]
     name: str = "constraint"
-    center: Vector = field(default=(), metadata=_rng(length="dim"))
+    center: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
     radius: float = field(default=0.0, metadata=_rng(0.0, 10.0))
     half_extents: Vector = field(default=(), metadata=_rng(0.0, 10.0, length="dim"))
-    a: Vector = field(default=(), metadata=_rng(length="dim"))
-    b: Vector = field(default=(), metadata=_rng(length="dim"))
+    a: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
+    b: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
 
 
 @dataclass(frozen=True)
 class Grasp:
     """Grasp-and-retract: reach the tissue, grasp it, bring it to the target."""
 
-    tissue_position: Vector = field(metadata=_rng(length="dim"))
+    tissue_position: Vector = field(metadata=_rng(-BOUND, BOUND, length="dim"))
     tissue_half_size: Vector = field(metadata=_rng(1e-4, 1.0, length="dim"))
     grasp_radius: float = field(metadata=_rng(1e-4, 1.0))
-    tissue_low: Vector = field(default=(), metadata=_rng(length="dim"))
+    tissue_low: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
     """With ``randomize_target=True``: the tissue is drawn uniformly in [tissue_low, tissue_high]."""
-    tissue_high: Vector = field(default=(), metadata=_rng(length="dim"))
+    tissue_high: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
     floor: float = field(default=-1.0, metadata=_rng(-10.0, 10.0))
     """Height of the tissue bed (last coordinate)."""
 
