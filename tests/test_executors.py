@@ -115,3 +115,41 @@ def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
     assert folders(dataclasses.replace(TINY, train_horizon=300, guide_horizon=150)) == base
     more_updates = folders(dataclasses.replace(TINY, critic_updates=400))
     assert more_updates[0] == base[0] and more_updates[1] != base[1]
+
+
+def test_descendants_are_found_and_killed_but_never_a_reused_pid() -> None:
+    from safectrl.experiments.executors import descendants, kill_listed
+
+    shell = subprocess.Popen(["sh", "-c", "sleep 60 & sleep 60 & wait"], start_new_session=True)
+    try:
+        deadline = time.time() + 10
+        while len(descendants(shell.pid)) < 2 and time.time() < deadline:
+            time.sleep(0.05)
+        family = descendants(shell.pid)
+        assert len(family) == 2
+        kill_listed({**family, shell.pid: -1})  # a wrong start time: not the process listed, left alone
+        assert shell.poll() is None
+        kill_listed(family)
+        deadline = time.time() + 10
+        while descendants(shell.pid) and time.time() < deadline:
+            time.sleep(0.05)
+        assert descendants(shell.pid) == {}
+    finally:
+        shell.kill()
+        shell.wait()
+
+
+def test_a_stopped_pool_leaves_no_process(tmp_path: Path) -> None:
+    from safectrl.experiments.executors import _Pool, descendants
+
+    pool = _Pool(2)
+    workers = [pool._start_worker(), pool._start_worker()]  # stopped while they are still starting
+    for w in workers:
+        w["job"] = (0, None)
+    assert pool.idle() is None, "two workers, both busy, no third"
+    pids = [w["proc"].pid for w in workers]
+    started = time.monotonic()
+    pool.terminate()
+    assert time.monotonic() - started < 8, "they stop on SIGTERM, not after the grace period"
+    assert all(w["proc"].exitcode is not None for w in workers) and pool.workers == []
+    assert not [p for p in descendants(os.getpid()) if p in pids]

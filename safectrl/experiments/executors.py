@@ -58,31 +58,42 @@ class GridStop(BaseException):
         self.in_flight: list[int] = []
 
 
-def _raise_stop(signum: int, frame: Any) -> None:
-    raise GridStop(signal.Signals(signum).name)
+_STOP: list[str] = []
+"""The signal that stopped the grid, once one has: set by the handler, checked by the loops (an
+exception raised inside a C extension's code can come out as another exception, or not at all)."""
 
 
 @contextmanager
 def stop_on_signals() -> Iterator[None]:
-    """While inside: the first SIGINT or SIGTERM raises :class:`GridStop` in the main thread, and
-    later ones are ignored (the clean-up that follows must not be cut short)."""
+    """While inside: the first SIGINT or SIGTERM raises :class:`GridStop` in the main thread (and
+    is remembered for :func:`check_stop`); later ones are ignored (the clean-up that follows must
+    not be cut short)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    fired = []
 
     def handler(signum: int, frame: Any) -> None:
-        if fired:
+        if _STOP:
             return
-        fired.append(signum)
-        raise GridStop(signal.Signals(signum).name)
+        _STOP.append(signal.Signals(signum).name)
+        raise GridStop(_STOP[0])
 
+    _STOP.clear()
     previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        _STOP.clear()
+
+
+def check_stop(in_flight: Iterable[int] = ()) -> None:
+    """Raise :class:`GridStop` if a signal has stopped the grid (``in_flight``: the runs it caught)."""
+    if _STOP:
+        stop = GridStop(_STOP[0])
+        stop.in_flight = list(in_flight)
+        raise stop
 
 
 def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
@@ -154,11 +165,28 @@ def _die_with_parent() -> None:
 # Local processes
 
 
+_current: list[RunSpec] = []
+"""The run a worker is doing (for its SIGTERM handler)."""
+
+
+def _worker_stop(signum: int, frame: Any) -> None:
+    """A worker's SIGTERM (from the grid's process, or from the kernel when that process died):
+    leave the run in flight now, marked interrupted, without its temporary files; stop the
+    worker's own children; exit. Not by an exception: code inside a C extension can swallow one."""
+    signal.signal(signum, signal.SIG_IGN)
+    try:
+        if _current:
+            _current[0].store.abandon(f"{signal.Signals(signum).name} to its worker (pid {os.getpid()})")
+        kill_listed(descendants(os.getpid()))
+    finally:
+        os._exit(128 + signum)
+
+
 def _worker_main(conn: Any, parent: int) -> None:
     """A worker: one run at a time from the grid's process, until told to stop. SIGINT is the
     grid's to handle (Ctrl-C reaches the whole process group); SIGTERM stops the run in flight."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGTERM, _worker_stop)
     _die_with_parent()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # blocked by the parent until now
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -171,12 +199,15 @@ def _worker_main(conn: Any, parent: int) -> None:
             if job is None:
                 return
             i, spec = job
+            _current[:] = [spec]
             try:
                 result = run_one(spec)
             except Exception as exc:  # run_one records its own errors; this is the machinery failing
                 result = _failed(spec, f"worker: {type(exc).__name__}: {exc}")
+            finally:
+                _current.clear()
             conn.send((i, result))
-    except (GridStop, EOFError, OSError):
+    except (EOFError, OSError):
         pass
     finally:
         kill_listed(descendants(os.getpid()))
@@ -290,6 +321,7 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
             except GridStop as stop:
                 stop.in_flight = [i]
                 raise
+            check_stop([i] if results[i]["status"] != "done" else [])  # a stop that came out as a failure
             if on_result:
                 on_result(results[i])
         return [results[i] for i in range(len(specs))]
@@ -304,6 +336,7 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
                 results[i] = result
                 if on_result:
                     on_result(result)
+            check_stop(w["job"][0] for w in pool.busy())
         pool.close()
     except GridStop as stop:
         stop.in_flight = [w["job"][0] for w in pool.busy()]
@@ -337,7 +370,8 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
         results: dict[int, dict[str, Any]] = {}
         pending = list(refs)
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
+            check_stop()
+            ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             for ref in ready:
                 i = refs[ref]
                 try:
@@ -363,17 +397,16 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
 # The grid
 
 
-def _stopped(stop: GridStop, specs: list[RunSpec], results: dict[int, dict[str, Any]]) -> Interrupted:
+def _stopped(stop: GridStop, specs: list[RunSpec], ran: int) -> Interrupted:
     """Mark the runs in flight interrupted; the one-line account of the stop."""
     why = f"{stop.signame} to the grid (pid {os.getpid()})"
     interrupted = []
     for i in stop.in_flight:
         store = specs[i].store
         if not store.complete:
-            store.mark_interrupted(why)  # a worker killed before marking its run
+            store.mark_interrupted(why, stopped=True)  # also when its worker was killed before it could
             interrupted.append(specs[i].name)
     complete = sum(s.store.complete for s in specs)
-    ran = sum(r["status"] == "done" for r in results.values())
     left = len(specs) - complete - len(interrupted)
     shown = ", ".join(interrupted[:3]) + (", ..." if len(interrupted) > 3 else "")
     return Interrupted(f"stopped by {stop.signame}: {complete} of {len(specs)} runs complete ({ran} finished now), "
@@ -459,10 +492,11 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
                     waiting = [i for i in waiting if i not in todo]
                     if not todo:
                         time.sleep(HELD_POLL)
+                        check_stop()
         except GridStop as stop:
             per_run.close()
             bar.close()
-            raise _stopped(stop, specs, {i: r for i, r in results.items() if r["status"] != "held"}) from None
+            raise _stopped(stop, specs, counts.get("done", 0)) from None
         finally:
             per_run.close()
             bar.close()

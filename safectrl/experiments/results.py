@@ -223,16 +223,36 @@ class RunStore:
         atomic_write_text(self.path / "error.txt", text)
         self._release_implicit()
 
-    def mark_interrupted(self, why: str) -> None:
-        """Record that the run was stopped (``INTERRUPTED``: why, when, by which process)."""
+    def mark_interrupted(self, why: str, *, stopped: bool = False) -> None:
+        """Record that the run was stopped (``INTERRUPTED``: why, when, by which process), under
+        its lock (a run another process holds now is not marked). ``stopped``: the run was in
+        flight when its grid was stopped, so an ``error.txt`` it wrote meanwhile is the stop's
+        doing (a signal inside a C extension can come out as an ImportError): it is moved to
+        ``.error-at-stop.txt``."""
         if not self.path.is_dir() or (self.path / "DONE").exists():
             return
         if not locking.held_here(self.path):
             if self.claim() is None:
                 return  # another process holds the run now: not ours to mark
             self._implicit = True
-        atomic_write_text(self.path / "INTERRUPTED", json.dumps({"why": why, "at": time.time(), "pid": os.getpid()}))
-        self._release_implicit()
+        try:
+            if stopped and (self.path / "error.txt").exists():
+                os.replace(self.path / "error.txt", self.path / ".error-at-stop.txt")
+            atomic_write_text(self.path / "INTERRUPTED", json.dumps({"why": why, "at": time.time(), "pid": os.getpid()}))
+        finally:
+            self._release_implicit()
+
+    def abandon(self, why: str) -> None:
+        """Leave the run at once (this process is about to exit, from a signal handler): mark it
+        interrupted, remove its temporary and progress files, then the pid file; the lock goes
+        with the process. Only for a run this process holds."""
+        if not locking.held_here(self.path):
+            return
+        self.mark_interrupted(why)
+        for tmp in self.path.rglob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+        (self.path / "progress.json").unlink(missing_ok=True)
+        (self.path / locking.OWNER_FILE).unlink(missing_ok=True)
 
 
 def _json_default(value: Any) -> Any:

@@ -105,7 +105,7 @@ def _stat_key(folder: Path, names: Iterable[str]) -> tuple:
 
 def _check_legacy(folder: Path, name: str) -> Verdict:
     """An old-format DONE: accepted as unverified when the run reads back."""
-    fix = "re-seal it with 'python -m safectrl.experiments.results seal FOLDER' (reads it back first)"
+    fix = "seal it with 'python -m safectrl.experiments.results seal FOLDER'"
     try:
         cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -133,11 +133,12 @@ def _check_legacy(folder: Path, name: str) -> Verdict:
             return Verdict("corrupt", f"checkpoint/{pt.name} is not a readable checkpoint ({exc})")
         if bad is not None:
             return Verdict("corrupt", f"checkpoint/{pt.name} fails its CRC check at {bad}")
-    return Verdict("unverified", f"DONE of the old format without checksums; the run reads back: {fix}")
+    return Verdict("unverified", f"an old DONE without checksums (the run reads back): {fix}")
 
 
-def verify_folder(folder: Path, name: str) -> Verdict:
-    """Check the ``DONE`` of run ``name`` in ``folder`` against the files it lists."""
+def verify_folder(folder: Path, name: str, *, required: tuple[str, ...] = REQUIRED_FILES) -> Verdict:
+    """Check the ``DONE`` of run ``name`` in ``folder`` against the files it lists (which must
+    include ``required``; a shared stage passes its own)."""
     done = folder / "DONE"
     try:
         record = json.loads(done.read_text(encoding="utf-8"))
@@ -153,12 +154,12 @@ def verify_folder(folder: Path, name: str) -> Verdict:
     cached = _verified.get(folder)
     if cached is not None and cached[0] == key:
         return cached[1]
-    verdict = _check_sealed(folder, name, record) if "format" in record else _check_legacy(folder, name)
+    verdict = _check_sealed(folder, name, record, required) if "format" in record else _check_legacy(folder, name)
     _verified[folder] = (key, verdict)
     return verdict
 
 
-def _check_sealed(folder: Path, name: str, record: dict[str, Any]) -> Verdict:
+def _check_sealed(folder: Path, name: str, record: dict[str, Any], required: tuple[str, ...]) -> Verdict:
     if record.get("format") != DONE_FORMAT:
         return Verdict("corrupt", f"DONE has format {record.get('format')!r}; this safectrl reads {DONE_FORMAT!r}")
     if record.get("run") != name:
@@ -166,7 +167,7 @@ def _check_sealed(folder: Path, name: str, record: dict[str, Any]) -> Verdict:
     files = record.get("files")
     if not isinstance(files, dict):
         return Verdict("corrupt", "DONE lists no files")
-    missing = [f for f in REQUIRED_FILES if f not in files]
+    missing = [f for f in required if f not in files]
     if missing:
         return Verdict("corrupt", f"DONE does not list {missing}")
     for rel, seal in sorted(files.items()):
@@ -185,9 +186,9 @@ def _check_sealed(folder: Path, name: str, record: dict[str, Any]) -> Verdict:
 
 
 def write_seal(folder: Path, name: str, summary: dict[str, Any], *, default: Callable[[Any], Any] | None = None,
-               **extra: Any) -> None:
+               required: tuple[str, ...] = REQUIRED_FILES, **extra: Any) -> None:
     """Write ``DONE`` (last, atomically): the size and sha256 of every file of the run."""
-    missing = [f for f in REQUIRED_FILES if not (folder / f).is_file()]
+    missing = [f for f in required if not (folder / f).is_file()]
     if missing:
         raise SafeCtrlError(f"run {name} cannot be marked complete: {missing} not written in {folder}")
     files = {rel: {"size": (folder / rel).stat().st_size, "sha256": sha256_of(folder / rel)}

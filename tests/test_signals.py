@@ -1,0 +1,99 @@
+"""SIGINT (Ctrl-C: to the whole process group, as a terminal sends it) and SIGTERM (``kill``: to
+the compare process alone) stop a real ``safectrl compare`` mid-run cleanly: exit code 130, one
+line that says what finished and how to resume, no traceback, no process of it left, the runs in
+flight marked interrupted (and ``status`` says so), no half-written file; and the rerun completes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from safectrl.cli.main import main
+from safectrl.cli.runs import status_lines
+from safectrl.experiments import results
+from test_store_safety import TINY, environment, process_group, safectrl_command, wait_until_gone
+
+GRID = [*TINY, "--seeds", "3"]
+"""Three cheap runs of the analytic MPC (a few seconds each, from the moment a run is claimed)."""
+
+
+def in_flight(out: Path) -> list[dict]:
+    """The pid files of the runs being written now (their holders)."""
+    owners = []
+    for pid_file in out.glob("*/*/seed=*/.owner.json"):
+        try:
+            owners.append(json.loads(pid_file.read_text()))
+        except (OSError, ValueError):
+            pass
+    return owners
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, sig: signal.Signals) -> None:
+    out = tmp_path / "runs"
+    argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(argv, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # its own process group: pgid == pid
+    deadline = time.time() + 240
+    while not in_flight(out) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.3)  # inside a run: claimed, setting up or running its episodes
+    holders = [o["pid"] for o in in_flight(out)]
+    assert proc.poll() is None and holders, "a run is in flight"
+    workers = [p for p in process_group(proc.pid) if p != proc.pid]
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)  # Ctrl-C in a terminal: every process of the group gets it
+    else:
+        os.kill(proc.pid, sig)  # kill PID: the compare process alone
+    stdout, stderr = proc.communicate(timeout=60)
+
+    assert proc.returncode == 130, (stdout, stderr)
+    assert "Traceback" not in stderr, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert f"stopped by {sig.name}" in last and "rerun the same command to resume" in last, stderr
+    assert "of 3 runs complete" in last and "interrupted (circumnavigation/mpc/seed=" in last, last
+    assert wait_until_gone(pids=workers + holders, pgid=proc.pid) == [], "no worker (nor its children) survives"
+
+    states = {s.path.name: s for s in results.scan(out)}
+    stopped = [s for s in states.values() if s.state == "interrupted"]
+    assert stopped and all(f"stopped by {sig.name} to the grid" in s.reason for s in stopped), states
+    assert all(s.state in ("complete", "interrupted") for s in states.values()), states
+    assert not list(out.rglob("*.tmp")), "no half-written file left"
+    assert not list(out.glob("*/*/seed=*/.owner.json")), "every run's lock released"
+    lines = status_lines(out)
+    assert any(" interrupted " in line and f"stopped by {sig.name}" in line for line in lines), lines
+    assert not any(" running " in line for line in lines), lines
+
+    assert main(["compare", *GRID, "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert [s.state for s in results.scan(out)] == ["complete"] * 3
+    assert all(results.RunStore(out, "circumnavigation", "mpc", k).verify().state == "sealed" for k in range(3))
+
+
+def test_a_compare_killed_outright_takes_its_workers_with_it(tmp_path: Path) -> None:
+    """SIGKILL to the compare process alone (no clean-up possible there): the kernel tells its
+    workers (PR_SET_PDEATHSIG), which leave their runs marked interrupted and exit; no orphan
+    finishes its run and hangs on a pipe."""
+    out = tmp_path / "runs"
+    argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(argv, env=environment(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 240
+    while not in_flight(out) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    holders = [o["pid"] for o in in_flight(out)]
+    assert holders and proc.poll() is None
+    workers = [p for p in process_group(proc.pid) if p != proc.pid]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert wait_until_gone(pids=workers + holders, pgid=proc.pid) == [], "the workers went with their parent"
+    states = [s for s in results.scan(out)]
+    assert states and all(s.state in ("complete", "interrupted") for s in states), states
+    assert any("to its worker" in s.reason for s in states if s.state == "interrupted"), states
+    assert not list(out.glob("*/*/seed=*/.owner.json")) and not list(out.rglob("*.tmp"))
