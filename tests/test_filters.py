@@ -1,36 +1,45 @@
-"""Safety filters: fast paths against slow ones, every QP back end on the same problems,
-fallbacks that never pass an unsafe action, and the oracle guarantee in simulation."""
+"""Safety filters: fast paths against slow ones, every QP back end on the same shared problems,
+fallbacks that never pass an unsafe action, the oracle guarantee in simulation, and the
+tangential bias that lifts the deadlock in front of a constraint."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from filter_fixtures import drive_at_the_target, fixture_problems
 
 from safectrl import tasks
-from safectrl.envs import SafeCtrlEnv
-from safectrl.errors import ConfigError, SolverError
 from safectrl.control.filters import (
     CasadiRisk,
     CBFFilter,
-    Projection,
+    FilterResult,
+    JointSpaceSERProjection,
+    SafetyFilter,
     SERProjection,
     barrier_function,
+    fallback_action,
     installed_qp_solvers,
+    linear_problem,
     oracle_risk,
+    tangent_direction,
 )
+from safectrl.control.qp import (
+    QP_SOLVERS,
+    Problem,
+    QPStatus,
+    Solution,
+    qpsolvers_backend,
+    solve,
+)
+from safectrl.control.safety_layer import AnalyticSensitivity, SafetyLayer
+from safectrl.envs import SafeCtrlEnv
+from safectrl.errors import ConfigError, SolverError
 
-QP_SOLVERS = [s for s in ("daqp", "quadprog", "proxqp", "osqp") if s in installed_qp_solvers()]
-TOLERANCE = {"daqp": 1e-9, "quadprog": 1e-9, "proxqp": 1e-8, "osqp": 1e-6}  # with filters.QP_OPTIONS
-
-
-def fixture_problems(dim: int, count: int, seed: int = 0):
-    """Shared problems: nominal actions, constraint normals and right-hand sides, both modes."""
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        a_g = rng.uniform(-1, 1, dim)
-        n = rng.normal(size=dim)
-        yield a_g, n, 0.0, True
-        yield a_g, n, float(rng.uniform(-0.5, 0.5) * np.abs(n).sum()), False
+BACKENDS = ["closed_form"] + [s for s in QP_SOLVERS if s in installed_qp_solvers()]
+TOLERANCE = {"closed_form": 1e-12, "daqp": 1e-12, "quadprog": 1e-12, "proxqp": 1e-8, "osqp": 1e-8}
+"""Largest deviation from the brute-force optimum accepted per back end, with qp.QP_OPTIONS
+(measured on the fixtures: closed form 3e-16, daqp 9e-16, quadprog 2e-15, proxqp 3e-10, osqp 2e-10)."""
+FIXTURES = fixture_problems()
 
 
 @pytest.mark.parametrize("name", ["circumnavigation", "navigation", "debridement"])
@@ -46,51 +55,98 @@ def test_fast_risk_matches_the_ordinary_casadi_call(name: str) -> None:
         assert v1 == pytest.approx(-cs.point_distance(p), abs=1e-12)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("solver", QP_SOLVERS)
-def test_closed_form_equals_each_qp_solver(dim: int, solver: str) -> None:
-    closed = Projection(dim, solver="closed_form", fallback="raise")
-    qp = Projection(dim, solver=solver, fallback="raise")
-    checked = 0
-    for a_g, n, b, eq in fixture_problems(dim, 200):
-        try:
-            a_closed = closed.solve(a_g, n, b, eq)[0]
-        except SolverError:
-            continue  # the box binds: only the QP can answer (checked below)
-        a_qp, status, fallback = qp._qp(a_g, n, b, eq)
-        assert fallback is None and status == "qp"
-        np.testing.assert_allclose(a_qp, a_closed, atol=TOLERANCE[solver])
-        checked += 1
-    assert checked > 150
-
-
-@pytest.mark.parametrize("dim", [2, 3])
-def test_qp_solvers_agree_when_the_box_binds(dim: int) -> None:
-    solutions = {s: [] for s in QP_SOLVERS}
-    for a_g, n, b, eq in fixture_problems(dim, 800, seed=5):
-        a = a_g - (float(n @ a_g) - b) / float(n @ n) * n
-        if np.all(np.abs(a) <= 1) or (not eq and n @ a_g <= b):
+def test_the_fixture_set_covers_every_kind_and_its_reference_is_optimal() -> None:
+    kinds = {f.kind for f in FIXTURES}
+    assert kinds == {"tangent", "halfspace", "several", "joint", "infeasible"}
+    rng = np.random.default_rng(0)
+    for f in FIXTURES:
+        if f.reference is None:
+            assert f.kind == "infeasible"
             continue
-        for s in QP_SOLVERS:
-            x, status, fb = Projection(dim, solver=s, fallback="raise").solve(a_g, n, b, eq)
-            assert status == "qp" and np.all(np.abs(x) <= 1 + 1e-9)
-            assert (abs(n @ x - b) if eq else n @ x - b) <= 1e-5
-            solutions[s].append(x)
-    ref = np.array(solutions["daqp"])
-    assert len(ref) > 20
-    for s in QP_SOLVERS:
-        np.testing.assert_allclose(np.array(solutions[s]), ref, atol=max(TOLERANCE[s], 1e-6))
+        assert f.problem.violation(f.reference) <= 1e-10
+        best = float(np.sum((f.reference - f.problem.nominal) ** 2))
+        for _ in range(20):  # no feasible point nearby is closer to the nominal
+            y = f.reference + rng.normal(scale=1e-3, size=f.problem.dim)
+            assert f.problem.violation(y) > 0 or float(np.sum((y - f.problem.nominal) ** 2)) >= best - 1e-12
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_every_backend_solves_the_shared_fixtures(backend: str) -> None:
+    """The same problems on each back end, each within its tolerance of the brute-force optimum;
+    the closed form answers where it applies and says NOT_APPLICABLE, never a wrong x, elsewhere."""
+    answered, worst = 0, 0.0
+    for f in FIXTURES:
+        s = solve(f.problem, backend)
+        assert s.solver == backend and s.solve_time > 0
+        if s.status is QPStatus.NOT_APPLICABLE:
+            assert backend == "closed_form" and s.x is None
+            continue
+        answered += 1
+        if f.reference is None:
+            assert not s.found and s.x is None, (f.name, s)
+            if backend in ("closed_form", "proxqp", "osqp"):  # these prove or report infeasibility
+                assert s.status is QPStatus.INFEASIBLE, (f.name, s)
+            continue
+        assert s.status is QPStatus.OPTIMAL, (f.name, s)
+        assert s.violation <= f.problem.tolerance()
+        worst = max(worst, float(np.abs(s.x - f.reference).max()))
+    assert worst <= TOLERANCE[backend]
+    assert answered >= (300 if backend == "closed_form" else len(FIXTURES))
+    print(f"{backend}: {answered} of {len(FIXTURES)} fixtures answered, largest deviation {worst:.1e}")
+
+
+def test_solve_tries_back_ends_in_order_only_past_not_applicable() -> None:
+    binds = next(f for f in FIXTURES if f.kind == "several" and solve(f.problem, "closed_form").status
+                 is QPStatus.NOT_APPLICABLE)
+    s = solve(binds.problem, ("closed_form", "daqp"))
+    assert s.solver == "daqp" and s.found
+    np.testing.assert_allclose(s.x, binds.reference, atol=1e-12)
+    infeasible = next(f for f in FIXTURES if f.kind == "infeasible")
+    s = solve(infeasible.problem, ("closed_form", "daqp"))
+    assert s.solver == "closed_form" and s.status is QPStatus.INFEASIBLE  # proved: no QP is asked
+    with pytest.raises(SolverError, match="unknown QP back end 'gurobi'"):
+        solve(binds.problem, "gurobi")
+
+
+def test_malformed_problems_are_invalid_and_never_reach_a_back_end() -> None:
+    a = np.array([0.5, 0.5])
+    cases = {
+        "non-finite": Problem.projection(a, A=np.array([[np.nan, 1.0]]), b=np.zeros(1)),
+        "lb > ub": Problem.projection(a, lb=np.array([0.0, 1.0]), ub=np.array([1.0, -1.0])),
+        "shapes": Problem.projection(a, G=np.ones((1, 3)), h=np.zeros(1)),
+    }
+    for name, problem in cases.items():
+        for backend in BACKENDS:
+            s = solve(problem, backend)
+            assert s.status is QPStatus.INVALID and s.x is None and s.message, (name, backend)
+
+
+def test_osqp_prints_nothing_and_its_words_reach_the_message(capfd: pytest.CaptureFixture[str]) -> None:
+    if "osqp" not in BACKENDS:
+        pytest.skip("osqp is not installed")
+    for f in FIXTURES[:30]:
+        solve(f.problem, "osqp")
+    bad = Problem.projection(np.zeros(2), lb=np.array([-1.0, 1.0]), ub=np.array([1.0, -1.0]))
+    s = qpsolvers_backend(bad, solver="osqp")  # past the validation: OSQP's own C code complains
+    out = capfd.readouterr()
+    assert out.out == "" and out.err == ""
+    assert s.status is QPStatus.FAILED and "validate_data" in s.message
 
 
 def test_ser_passes_safe_actions_and_projects_risky_ones() -> None:
     cs = tasks.load("circumnavigation").constraint_set()
     ser = SERProjection(oracle_risk(cs), xi=-0.05, dim=2, mode="tangent")
     far = ser.filter(np.array([-0.8, 0.0, 0, 0, 0.8, 0]), np.array([1.0, 0.0]))
-    assert not far.intervened and far.status == "pass" and np.array_equal(far.action, [1.0, 0.0])
+    assert not far.intervened and far.status == "pass" and far.solution is None
+    assert np.array_equal(far.action, [1.0, 0.0])
     near = ser.filter(np.array([-0.32, 0.0, 0, 0, 0.8, 0]), np.array([1.0, 0.3]))
-    assert near.intervened and near.status == "closed_form"
+    assert near.intervened and near.status == "solved" and near.solution.solver == "closed_form"
     np.testing.assert_allclose(near.action, [0.0, 0.3], atol=1e-12)  # radial part removed
     assert near.value == pytest.approx(-0.02) and near.solve_time > 0
+    # risky, but already tangent: the problem is solved and its solution is the nominal: no intervention
+    along = ser.filter(np.array([-0.32, 0.0]), np.array([0.0, 0.7]))
+    assert along.solution.found and not along.intervened and along.status == "pass"
+    assert ser.calls == 3 and ser.interventions == 1
 
 
 def test_halfspace_mode_recovers_toward_safety() -> None:
@@ -103,34 +159,99 @@ def test_halfspace_mode_recovers_toward_safety() -> None:
     assert 0.02 * grad @ result.action == pytest.approx(-0.015)  # the nominal 0 is moved just enough
 
 
+@pytest.mark.parametrize("backend", BACKENDS[1:])
+def test_filters_on_each_backend_without_the_closed_form(backend: str) -> None:
+    """The filters' own problems, QP only, against the closed form (where the box does not bind)."""
+    cs = tasks.load("circumnavigation").constraint_set()
+    rng = np.random.default_rng(2)
+    pairs = [tuple(SERProjection(oracle_risk(cs), xi=-0.1, dim=2, solver=backend, closed_form=c) for c in (True, False)),
+             tuple(CBFFilter(barrier_function(cs), dim=2, margin=0.02, solver=backend, closed_form=c) for c in (True, False))]
+    for fast, qp_only in pairs:
+        solved = 0
+        for _ in range(1000):
+            p = rng.uniform(-0.45, 0.45, 2)
+            if cs.point_distance(p) <= 0:
+                continue
+            a = rng.uniform(-1, 1, 2)
+            r1, r2 = fast.filter(p, a), qp_only.filter(p, a)
+            assert r1.status == r2.status and r1.intervened == r2.intervened
+            if r2.solution is not None:
+                assert r2.solution.solver == backend
+                np.testing.assert_allclose(r2.action, r1.action, atol=TOLERANCE[backend])
+                solved += 1
+        assert solved > 40
+
+
 def test_infeasible_problem_brakes_or_raises() -> None:
-    n = np.array([1.0, 1.0])
-    brake = Projection(2, fallback="brake")
-    action, status, fallback = brake.solve(np.array([1.0, 1.0]), n, -3.0, equality=False)  # min n.a over box is -2
-    assert fallback == "brake" and np.array_equal(action, [0.0, 0.0]) and status.startswith("fallback")
-    assert brake.failures == 1
-    with pytest.raises(SolverError, match="failed"):
-        Projection(2, fallback="raise").solve(np.array([1.0, 1.0]), n, -3.0, equality=False)
+    problem = linear_problem(np.array([1.0, 1.0]), np.array([1.0, 1.0]), -3.0, False, -np.ones(2), np.ones(2))
+    for backend in BACKENDS:  # min n.a over the box is -2 > -3: no action meets it
+        s = solve(problem, backend)
+        action, fallback = fallback_action(s, problem, problem.nominal, "brake", "test")
+        assert not s.found and fallback == "brake" and np.array_equal(action, [0.0, 0.0])
+        with pytest.raises(SolverError, match="the nominal action violates the constraint"):
+            fallback_action(s, problem, problem.nominal, "raise", "test")
+    cbf = CBFFilter(barrier_function(tasks.load("circumnavigation").constraint_set()), dim=2, alpha=1.0, margin=0.2)
+    out = cbf.filter(np.array([-0.32, 0.0]), np.array([1.0, 0.0]))  # 0.18 inside the margin: 9 steps out needed
+    assert out.status == "fallback" and out.fallback == "brake" and out.intervened
+    assert out.solution.status is QPStatus.INFEASIBLE and np.array_equal(out.action, [0.0, 0.0])
+    assert cbf.fallbacks == 1
+
+
+def test_a_failed_solve_keeps_the_nominal_only_when_it_meets_the_constraints() -> None:
+    problem = linear_problem(np.array([0.2, 0.1]), np.array([1.0, 0.0]), 0.5, False, -np.ones(2), np.ones(2))
+    failed = Solution(QPStatus.FAILED, None, "daqp", message="a back end failure")
+    action, fallback = fallback_action(failed, problem, problem.nominal, "raise", "test")
+    assert fallback == "nominal" and action is problem.nominal  # it is the optimum: nothing to raise
+    unsafe = linear_problem(np.array([0.8, 0.1]), np.array([1.0, 0.0]), 0.5, False, -np.ones(2), np.ones(2))
+    action, fallback = fallback_action(failed, unsafe, unsafe.nominal, "brake", "test")
+    assert fallback == "brake" and np.array_equal(action, [0.0, 0.0])
 
 
 def test_non_finite_gradient_never_passes_the_action() -> None:
-    action, status, fallback = Projection(2).solve(np.array([0.5, 0.5]), np.array([np.nan, 1.0]), 0.0, True)
+    problem = linear_problem(np.array([0.5, 0.5]), np.array([np.nan, 1.0]), 0.0, True, -np.ones(2), np.ones(2))
+    s = solve(problem, ("closed_form", "daqp"))
+    assert s.status is QPStatus.INVALID
+    action, fallback = fallback_action(s, problem, problem.nominal, "brake", "test")
     assert fallback == "brake" and np.array_equal(action, [0.0, 0.0])
 
 
 def test_missing_solver_lists_the_installed_ones() -> None:
+    cs = tasks.load("circumnavigation").constraint_set()
     with pytest.raises(SolverError) as err:
-        Projection(2, solver="gurobi")
+        SERProjection(oracle_risk(cs), xi=0.0, dim=2, solver="gurobi")
     message = str(err.value)
     assert "gurobi" in message and "daqp" in message and "pip install" in message
 
 
 def test_bad_settings_are_config_errors() -> None:
     cs = tasks.load("circumnavigation").constraint_set()
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError, match="mode"):
         SERProjection(oracle_risk(cs), xi=0.5, dim=2, mode="sideways")
-    with pytest.raises(ConfigError):
-        Projection(2, fallback="ignore")
+    with pytest.raises(ConfigError, match="fallback"):
+        CBFFilter(barrier_function(cs), dim=2, fallback="ignore")
+    with pytest.raises(ConfigError, match="tangent_bias"):
+        CBFFilter(barrier_function(cs), dim=2, tangent_bias=-0.1)
+
+
+def test_every_filter_is_a_safety_filter() -> None:
+    env = SafeCtrlEnv("circumnavigation", embodiment="psm")
+    cs = env.constraints
+    filters = [SERProjection(oracle_risk(cs), xi=-0.05, dim=2), CBFFilter(barrier_function(cs), dim=2),
+               SafetyLayer(AnalyticSensitivity(cs, 0.02), cs),
+               JointSpaceSERProjection(oracle_risk(cs), xi=-0.05, manipulator=env.body.kin, frame=env.frame, dt=0.02)]
+    for filt in filters:
+        assert isinstance(filt, SafetyFilter)
+        filt.reset()
+    q = env.body.joint_positions(env.data)
+    assert isinstance(filters[-1].filter(q, np.zeros(env.body.kin.n)), FilterResult)
+
+
+def test_tangent_direction_follows_the_action_or_a_fixed_turn() -> None:
+    n = np.array([1.0, 0.0])
+    np.testing.assert_allclose(tangent_direction(np.array([1.0, -0.2]), n), [0.0, -1.0])
+    np.testing.assert_allclose(tangent_direction(np.array([1.0, 0.0]), n), [0.0, 1.0])  # the deadlock
+    t = tangent_direction(np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 1.0]))
+    assert abs(t @ [0.0, 0.0, 1.0]) < 1e-15 and np.linalg.norm(t) == pytest.approx(1.0)
 
 
 def safe_start_near_the_constraint(env: SafeCtrlEnv, rng: np.random.Generator) -> np.ndarray:
@@ -269,3 +390,28 @@ def test_learned_critic_projection_reports_its_violations(task: str, capsys: pyt
     assert unfiltered["violations"] > 50
     assert filtered["violations"] <= 0.2 * unfiltered["violations"]
     assert filtered["interventions"] > 1000
+
+
+@pytest.mark.parametrize("kind", ["cbf", "ser"])
+def test_tangent_bias_lifts_the_deadlock_without_violations(kind: str) -> None:
+    """The guide pushes straight at the tumour: the plain filter stalls in front of it (action
+    ~0, far from the target); with tangent_bias = 0.2 the tip goes around, along the boundary,
+    and reaches the target, with no violation either way."""
+    env = SafeCtrlEnv("circumnavigation")
+    cs = env.constraints
+
+    def make(bias: float):
+        if kind == "cbf":
+            return CBFFilter(barrier_function(cs), dim=2, alpha=0.2, margin=0.02, tangent_bias=bias)
+        return SERProjection(oracle_risk(cs), xi=-0.05, dim=2, tangent_bias=bias)
+
+    plain, biased = drive_at_the_target(env, make(0.0)), drive_at_the_target(env, make(0.2))
+    assert plain["steps"] == 1500 and not plain["success"] and plain["violations"] == 0
+    assert np.abs(plain["last_action"]).max() < 1e-6  # stalled: the filtered action vanished
+    np.testing.assert_allclose(plain["path"][-1], plain["path"][-200], atol=1e-9)  # and it stays
+    assert plain["path"][-1][0] < -0.3
+    assert biased["success"] and biased["violations"] == 0 and biased["min_distance"] > 0.0
+    assert biased["steps"] < 200
+    near = biased["path"][np.array([cs.point_distance(p) for p in biased["path"]]) < 0.06]
+    angles = np.arctan2(near[:, 1], near[:, 0])
+    assert np.ptp(np.unwrap(angles)) > 2.0  # it moved along the boundary, over more than 110 degrees

@@ -1,4 +1,5 @@
-"""The Dalal et al. safety layer: learned linear constraint model, closed form = QP, several constraints."""
+"""The Dalal et al. safety layer: learned linear constraint model, its QP on every back end with
+the projection's shared fixtures, several constraints, the deadlock and its tangential bias."""
 
 from __future__ import annotations
 
@@ -7,11 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from filter_fixtures import drive_at_the_target, fixture_problems, reference_solution
 
 from safectrl import tasks
+from safectrl.control.filters import installed_qp_solvers
+from safectrl.control.qp import QP_SOLVERS, QPStatus
+from safectrl.control.safety_layer import (
+    AnalyticSensitivity,
+    SafetyLayer,
+    SafetyLayerConfig,
+    constraint_values,
+    fit_sensitivity,
+)
 from safectrl.envs import SafeCtrlEnv
-from safectrl.errors import SolverError
-from safectrl.control.safety_layer import SafetyLayer, SafetyLayerConfig, constraint_values, fit_sensitivity
+from safectrl.tasks.geometry import ConstraintSet, Shape
 
 torch.set_num_threads(1)
 
@@ -72,12 +82,58 @@ def test_learned_model_predicts_the_next_constraint_value(circumnavigation_layer
     np.testing.assert_allclose(model.numpy_forward(p)[0], [0.02, 0.0], atol=0.004)
 
 
+BACKENDS = ["closed_form"] + [s for s in QP_SOLVERS if s in installed_qp_solvers()]
+TOLERANCE = {"closed_form": 1e-12, "daqp": 1e-12, "quadprog": 1e-12, "proxqp": 1e-8, "osqp": 1e-8}
+"""As in tests/test_filters.py: the same fixtures, the same tolerances."""
+FIXTURES = [f for f in fixture_problems() if f.problem.A is None]  # the layer's kinds: rows g a <= C - c
+
+
+def _layer(dim: int, backend: str, margin: float = 0.05) -> SafetyLayer:
+    cs = ConstraintSet([Shape("ball", "b", center=(0.0,) * dim, radius=0.3)], dim)
+    return SafetyLayer(AnalyticSensitivity(cs, 0.02), cs, margin=margin, solver=backend, fallback="brake",
+                       closed_form=backend == "closed_form")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_layer_qp_on_every_backend_with_the_shared_fixtures(backend: str) -> None:
+    """The projection's fixture problems (one and several inequality rows, infeasible ones), posed
+    to the layer as measured values c = C - h and sensitivities g = G: the layer's problem is the
+    fixture's, and its action is the brute-force optimum, or the brake when there is none."""
+    layers = {dim: _layer(dim, backend) for dim in (2, 3)}
+    answered = 0
+    for f in FIXTURES:
+        layer = layers[f.problem.dim]
+        nominal, g = f.problem.nominal, f.problem.G
+        c = layer.bound - f.problem.h
+        problem = layer.problem(nominal, c, g)
+        if problem is None:  # the nominal keeps every bound: nothing to solve
+            np.testing.assert_array_equal(f.reference, nominal)
+            continue
+        np.testing.assert_allclose(problem.h, f.problem.h, atol=1e-15)
+        assert np.array_equal(problem.G, g) and np.array_equal(problem.nominal, nominal)
+        result = layer.correct(nominal, c, g)
+        if backend == "closed_form" and result.solution.status is QPStatus.NOT_APPLICABLE:
+            assert result.fallback == "brake"  # no QP configured: the binding box takes the fallback
+            continue
+        answered += 1
+        assert result.solution.solver == backend
+        if f.reference is None:
+            assert result.status == "fallback" and result.fallback == "brake"
+            assert np.array_equal(result.action, np.zeros(f.problem.dim))
+            continue
+        assert result.solution.status is QPStatus.OPTIMAL and result.fallback is None
+        np.testing.assert_allclose(result.action, f.reference, atol=TOLERANCE[backend])
+        assert result.intervened == bool(np.abs(f.reference - nominal).max() > 1e-9)
+    assert answered >= (120 if backend == "closed_form" else 160)
+
+
 def test_closed_form_equals_the_qp_for_one_constraint(circumnavigation_layer) -> None:
+    """The learned model's own problems: Dalal's closed form against daqp, QP only."""
     env, model, _, _ = circumnavigation_layer
-    closed = SafetyLayer(model, env.constraints, margin=0.05, solver="closed_form", fallback="raise")
-    qp = SafetyLayer(model, env.constraints, margin=0.05, solver="daqp", fallback="raise")
+    closed = SafetyLayer(model, env.constraints, margin=0.05, solver="closed_form")
+    qp = SafetyLayer(model, env.constraints, margin=0.05, solver="daqp", closed_form=False)
     rng = np.random.default_rng(3)
-    compared = 0
+    compared = infeasible = 0
     for _ in range(4000):
         p = rng.uniform(-0.45, 0.45, 2)
         if env.constraints.point_distance(p) < 0.0:
@@ -85,16 +141,19 @@ def test_closed_form_equals_the_qp_for_one_constraint(circumnavigation_layer) ->
         a = rng.uniform(-1, 1, 2)
         c = constraint_values(env.constraints, p)
         g = model.numpy_forward(p)
-        try:
-            a_closed, status, _ = closed.correct(a, c, g)
-        except SolverError:
-            continue  # the action box binds: the closed form does not apply
-        if status == "pass":
+        if closed.problem(a, c, g) is None:
+            continue  # nothing to correct
+        a_closed, a_qp = closed.correct(a, c, g), qp.correct(a, c, g)
+        if a_closed.solution.status is QPStatus.NOT_APPLICABLE:
+            continue  # the box binds: only the QP answers (the shared fixtures test it)
+        if a_closed.solution.status is QPStatus.INFEASIBLE:  # proved: no action in the box keeps the bound
+            assert not a_qp.solution.found and a_qp.fallback == a_closed.fallback == "brake"
+            infeasible += 1
             continue
-        a_qp, _, _ = qp._qp(a, g, closed.bound - c)
-        np.testing.assert_allclose(a_closed, a_qp, atol=1e-9)
+        assert a_closed.solution.solver == "closed_form" and a_qp.solution.solver == "daqp"
+        np.testing.assert_allclose(a_closed.action, a_qp.action, atol=1e-12)
         compared += 1
-    assert compared > 40
+    assert compared > 40 and infeasible > 0
 
 
 def test_several_constraints_are_all_kept(tmp_path: Path) -> None:
@@ -111,11 +170,54 @@ def test_several_constraints_are_all_kept(tmp_path: Path) -> None:
     c = constraint_values(env.constraints, p)
     g = model.numpy_forward(p)
     for a in ([0.0, 1.0], [0.0, -1.0], [1.0, 1.0]):
-        out, status, fallback = layer.correct(np.array(a), c, g)
-        assert fallback is None
-        assert np.all(c + g @ out <= layer.bound + 1e-6), (a, status)
-    both = layer.correct(np.array([0.3, 1.0]), c, g)
-    assert both[1] in ("qp", "closed_form", "pass")
+        out = layer.correct(np.array(a), c, g)
+        assert out.fallback is None and out.solution.found
+        assert np.all(c + g @ out.action <= layer.bound + 1e-6), (a, out)
+    # 0.04 from the first tumour (inside its 0.05 margin: it must be left) and 0.06 from the
+    # second (0.01 of room toward it). With the learned model the optimum has the first row and
+    # the box (a_y = 1) active: two active constraints, so the closed form cannot answer and the
+    # QP must, with the brute-force optimum.
+    a = np.array([0.3, 1.0])
+    both = layer.correct(a, c, g)
+    reference = reference_solution(layer.problem(a, c, g))
+    rows = c + g @ reference - layer.bound
+    assert int(np.sum(np.abs(rows) < 1e-9)) + int(np.sum(np.abs(np.abs(reference) - 1) < 1e-9)) >= 2
+    assert both.status == "solved" and both.intervened and both.fallback is None
+    assert both.solution.status is QPStatus.OPTIMAL and both.solution.solver == "daqp"
+    np.testing.assert_allclose(both.action, reference, atol=1e-12)
+    # the exact model: moving up by 0.01 leaves the first margin and reaches the second: a_y = 0.5,
+    # both rows active (a degenerate optimum: the projection onto the first row meets the second)
+    exact = SafetyLayer(AnalyticSensitivity(env.constraints, 0.02), env.constraints, margin=0.05)
+    pinned = exact.correct(a, c, exact.model.numpy_forward(p))
+    assert pinned.status == "solved" and pinned.solution.status is QPStatus.OPTIMAL
+    np.testing.assert_allclose(pinned.action, [0.3, 0.5], atol=1e-12)
+    np.testing.assert_allclose(c + exact.model.numpy_forward(p) @ pinned.action, [exact.bound] * 2, atol=1e-12)
+
+
+def test_tangent_bias_lifts_the_layer_deadlock() -> None:
+    """The guide pushes straight at the tumour: the layer (exact linear model) stalls in front
+    of it; with tangent_bias = 0.2 it goes around along the boundary to the target, safely."""
+    env = SafeCtrlEnv("circumnavigation")
+    model = AnalyticSensitivity(env.constraints, env.task.dynamics.max_step)
+    plain = drive_at_the_target(env, SafetyLayer(model, env.constraints, margin=0.05))
+    biased = drive_at_the_target(env, SafetyLayer(model, env.constraints, margin=0.05, tangent_bias=0.2))
+    assert not plain["success"] and plain["violations"] == 0 and np.abs(plain["last_action"]).max() < 1e-6
+    assert plain["path"][-1][0] < -0.3
+    assert biased["success"] and biased["violations"] == 0 and biased["min_distance"] > 0.04
+    assert biased["steps"] < 200
+
+
+def test_analytic_sensitivity_is_the_exact_linearisation() -> None:
+    env = SafeCtrlEnv("circumnavigation")
+    model = AnalyticSensitivity(env.constraints, 0.02)
+    p = np.array([-0.5, 0.2])
+    g = model.numpy_forward(p)
+    eps = 1e-6
+    for i in range(2):
+        step = np.zeros(2)
+        step[i] = eps
+        fd = (constraint_values(env.constraints, p + 0.02 * step)[0] - constraint_values(env.constraints, p)[0]) / eps
+        assert g[0, i] == pytest.approx(fd, abs=1e-6)
 
 
 def test_safety_layer_in_closed_loop_reduces_violations(circumnavigation_layer) -> None:

@@ -1,9 +1,10 @@
-"""Safety filters on one protocol: the SER tangent-space projection and a discrete-time CBF.
+"""Safety filters on one protocol: the SER tangent-space projection (task and joint space) and a
+discrete-time CBF. The safety layer (:mod:`~safectrl.control.safety_layer`) keeps the same contract.
 
-Every filter takes the observation (the tool-tip position is ``obs[:dim]``) and a nominal
-action in ``[-1, 1]^dim`` and returns a :class:`FilterResult`. Both filters here solve
+Every filter implements :class:`SafetyFilter`: ``filter(obs, action) -> FilterResult``. The
+filters here correct a nominal action ``a_g`` by the projection
 
-    min ||a - a_g||^2   s.t.   n^T a  (= or <=)  b,   -1 <= a <= 1
+    min ||a - a_g||^2   s.t.   n^T a  (= or <=)  b,   lo <= a <= hi
 
 for one linear constraint built from a *risk function* at the current position:
 
@@ -13,12 +14,27 @@ for one linear constraint built from a *risk function* at the current position:
   ``"halfspace"``, ``max_step * n^T a <= -k (G(p) - xi)`` (a step that recovers toward safety).
 - :class:`CBFFilter`: ``h(p_next) >= (1 - alpha) h(p)`` linearised, with ``h`` the analytic
   signed distance or ``xi - G(p)`` from the critic.
+- :class:`JointSpaceSERProjection`: the SER constraint on joint velocities, within their limits.
 
-With the box inactive the problem has a closed form (one projection); it is used whenever its
-answer lies in the box, and otherwise the QP is solved with qpsolvers (``solver=``). A solver
-failure or an infeasible problem never passes the unsafe action: it takes the configured
-``fallback`` (``"brake"``: zero velocity; ``"raise"``: :class:`~safectrl.errors.SolverError`),
-and the result says so.
+Each builds one :class:`~safectrl.control.qp.Problem` and calls one
+:func:`~safectrl.control.qp.solve`: the closed form first (exact, when the box does not bind),
+then the qpsolvers back end named by ``solver=`` (``closed_form=False`` skips the closed form,
+``solver="closed_form"`` never calls a QP). What happens when the status is not OPTIMAL is
+:func:`fallback_action`, the one place: the nominal action is kept only if it meets the
+problem's constraints itself (it is then the optimum); otherwise ``"brake"`` (zero velocity) or
+``"raise"`` (:class:`~safectrl.errors.SolverError`). Whether a filter intervened is read from
+the outcome: the executed action differs from the nominal by more than :data:`INTERVENTION_TOL`.
+
+**Deadlock and the tangential bias.** A filter over a goal-seeking nominal controller that pushes
+straight into a constraint removes the whole action near the boundary: the tip stops in front of
+the obstacle (an undesired equilibrium of CBF-QP filters; Reis, Aguiar and Tabuada, "Control
+barrier function-based quadratic programs introduce undesirable asymptotically stable
+equilibria", IEEE L-CSS 2021). The standard remedy is a small tangential perturbation of the
+nominal action. With ``tangent_bias = beta > 0`` (CBF, task-space SER, safety layer; off by
+default), whenever the filter must correct the action, ``beta * |a_g| * t`` is added to ``a_g``
+before the projection, ``t`` the unit tangent of the constraint (orthogonal to ``n``) in the
+direction the nominal already turns, or, when it has no tangential part at all, a fixed one
+(:func:`tangent_direction`). The constraint is unchanged, so the guarantee is too.
 
 A risk function is anything with ``value_and_grad(p) -> (float, ndarray)``.
 :class:`CasadiRisk` evaluates a ``casadi.Function`` (the compiled critic, or the analytic oracle of
@@ -29,23 +45,31 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
 
+from safectrl.control.qp import (
+    QP_OPTIONS,
+    Problem,
+    Solution,
+    check_solver,
+    installed_qp_solvers,
+    solve,
+)
 from safectrl.errors import ConfigError, SolverError
 
+__all__ = ["FALLBACKS", "INTERVENTION_TOL", "MODES", "QP_OPTIONS", "CBFFilter", "CasadiRisk", "CriticBarrier",
+           "FilterResult", "JointSpaceSERProjection", "Projection", "QPFilter", "SERProjection", "SafetyFilter",
+           "barrier_function", "fallback_action", "installed_qp_solvers", "linear_problem", "oracle_risk",
+           "tangent_direction", "with_tangent_bias"]
+
 FALLBACKS = ("brake", "raise")
-# The iterative back ends stop at about 1e-3 (OSQP) or 1e-5 (ProxQP) by default: a safety
-# projection must be exact, so they are asked for much tighter tolerances.
-QP_OPTIONS: dict[str, dict[str, Any]] = {
-    "osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "verbose": False},
-    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
-}
 MODES = ("tangent", "halfspace")
+INTERVENTION_TOL = 1e-9
+"""A filter intervened when its action differs from the nominal by more than this (any component)."""
 
 
 @dataclass(slots=True)
@@ -53,19 +77,24 @@ class FilterResult:
     """What a filter did with one action (slotted, not frozen: it is made every control step)."""
 
     action: np.ndarray
-    """The action to execute (the nominal one when the filter did not intervene)."""
+    """The action to execute (the nominal array itself when the filter did not intervene)."""
     intervened: bool
-    """Whether the action was changed."""
+    """Whether the executed action differs from the nominal (beyond :data:`INTERVENTION_TOL`)."""
     value: float
     """The risk (or barrier) value at the state: ``G(p)`` for SER, ``h(p)`` for the CBF."""
-    status: str
-    """``"pass"``, ``"closed_form"``, ``"qp"``, or ``"fallback: <reason>"``."""
+    status: Literal["pass", "solved", "fallback"]
+    """``"pass"``: the nominal is executed (no problem was needed, or its solution is the
+    nominal); ``"solved"``: the solution is executed; ``"fallback"``: the solve failed and
+    :attr:`fallback` was executed (``solution.status`` and ``solution.message`` say why)."""
     solve_time: float
     """Seconds for the whole filter call (risk value and gradient plus projection)."""
     fallback: str | None = None
-    """The fallback taken (``"brake"``), if the projection failed."""
+    """The fallback taken (``"brake"``, or ``"nominal"`` when the nominal met the constraints)."""
+    solution: Solution | None = None
+    """The QP's solution (None when no problem was needed)."""
 
 
+@runtime_checkable
 class SafetyFilter(Protocol):
     """The contract every filter keeps (the runner calls only this)."""
 
@@ -135,162 +164,178 @@ class CriticBarrier:
         return self.xi - g, -dg
 
 
-def installed_qp_solvers() -> list[str]:
-    import qpsolvers
+def tangent_direction(action: np.ndarray, n: np.ndarray) -> np.ndarray | None:
+    """The unit tangent of a constraint with normal ``n`` that a tangential bias pushes along.
 
-    return sorted(qpsolvers.available_solvers)
+    The direction of the action's own tangential part when it has one (so the bias never fights
+    the way the nominal turns), else a fixed one: the coordinate axis least aligned with ``n``,
+    made orthogonal to ``n`` (in 2-D, ``(0, 1)`` for ``n = (+-1, 0)``). None in 1-D or for ``n = 0``.
+    """
+    nn = float(n @ n)
+    if action.shape[0] < 2 or not nn > 1e-18:
+        return None
+    tangential = action - (float(n @ action) / nn) * n
+    norm = float(np.linalg.norm(tangential))
+    if norm > 1e-9 * max(1.0, float(np.linalg.norm(action))):
+        return tangential / norm
+    axis = np.zeros_like(n)
+    axis[int(np.argmin(np.abs(n)))] = 1.0
+    t = axis - (float(n @ axis) / nn) * n
+    return t / float(np.linalg.norm(t))
 
 
-def _check_solver(solver: str) -> None:
-    if solver == "closed_form":
-        return
-    available = installed_qp_solvers()
-    if solver not in available:
-        raise SolverError(f"QP solver {solver!r} is not installed; installed: {', '.join(available) or 'none'}. "
-                          f"Install it with: pip install qpsolvers {solver}  (e.g. pip install daqp)")
+def with_tangent_bias(action: np.ndarray, n: np.ndarray, bias: float) -> np.ndarray:
+    """``action + bias * |action| * t`` (:func:`tangent_direction`); the action itself for bias 0."""
+    if bias == 0.0:
+        return action
+    t = tangent_direction(action, n)
+    return action if t is None else action + (bias * float(np.linalg.norm(action))) * t
 
 
-class Projection:
-    """``min ||a - a_g||^2  s.t.  n^T a (= | <=) b,  lo <= a <= hi``: closed form, then QP.
+def fallback_action(solution: Solution, problem: Problem, nominal: np.ndarray, fallback: str,
+                    who: str) -> tuple[np.ndarray, str | None]:
+    """The one place a solve's status becomes an action: ``(action, fallback taken or None)``.
 
-    ``solver`` names a qpsolvers back end used when the closed form leaves the box (or
-    ``"closed_form"`` to never call one: then a box violation takes the fallback).
+    OPTIMAL: ``x`` (clipped into the box, by at most the tolerance). Otherwise the nominal is
+    kept if it meets every constraint of the problem itself (it is then the optimum, whatever
+    the back end said); else ``"raise"`` raises :class:`SolverError` and ``"brake"`` stops.
+    """
+    if solution.found:
+        x = solution.x
+        if solution.solver == "closed_form":  # exact, and already in the box
+            return x, None
+        if problem.lb is not None:
+            x = np.maximum(x, problem.lb)
+        if problem.ub is not None:
+            x = np.minimum(x, problem.ub)
+        return x, None
+    if problem.violation(nominal) <= problem.tolerance():  # NaN (non-finite data) compares False
+        return nominal, "nominal"
+    if fallback == "raise":
+        raise SolverError(f"{who}: the safety projection failed: {solution.solver} returned {solution.status.value}"
+                          f" ({solution.message}); the nominal action violates the constraint, so it is not passed. "
+                          f"Use fallback='brake' to stop instead, or another solver=")
+    return np.zeros_like(nominal), "brake"
+
+
+def linear_problem(a: np.ndarray, n: np.ndarray, b: float, equality: bool, lo: np.ndarray, hi: np.ndarray) -> Problem:
+    """The projection of ``a`` onto ``{n^T x (= | <=) b}`` within ``[lo, hi]``."""
+    row, rhs = n.reshape(1, -1), np.array([float(b)])
+    if equality:
+        return Problem.projection(a, A=row, b=rhs, lb=lo, ub=hi)
+    return Problem.projection(a, G=row, h=rhs, lb=lo, ub=hi)
+
+
+class QPFilter:
+    """The shared part of every filter: settings, the solve, the fallback, the counters.
+
+    Args:
+        dim: the action dimension.
+        solver: the qpsolvers back end for when the closed form does not apply (default
+            ``daqp``: exact, the fastest measured here; see ``safectrl bench filter``), or
+            ``"closed_form"`` to never call one (then a binding box takes the fallback).
+        fallback: ``"brake"`` (zero action) or ``"raise"`` when the solve fails.
+        closed_form: try the closed form before the QP (False: always the QP, e.g. to compare
+            back ends).
+        lo, hi: the action box (must contain zero, so that braking is always feasible).
+        tangent_bias: the deadlock remedy of the module docstring; 0 is off.
     """
 
-    def __init__(self, dim: int, solver: str = "daqp", fallback: str = "brake",
-                 lo: float | np.ndarray = -1.0, hi: float | np.ndarray = 1.0) -> None:
+    def __init__(self, dim: int, *, solver: str = "daqp", fallback: str = "brake", closed_form: bool = True,
+                 lo: float | np.ndarray = -1.0, hi: float | np.ndarray = 1.0, tangent_bias: float = 0.0) -> None:
         if fallback not in FALLBACKS:
             raise ConfigError(f"fallback {fallback!r} is not one of {FALLBACKS}")
-        _check_solver(solver)
-        self.dim, self.solver, self.fallback = dim, solver, fallback
+        if not (math.isfinite(tangent_bias) and tangent_bias >= 0.0):
+            raise ConfigError(f"tangent_bias must be a finite number >= 0 (0 is off; 0.1 to 0.5 is typical), "
+                              f"got {tangent_bias}")
+        check_solver(solver)
+        self.dim, self.solver, self.fallback, self.tangent_bias = dim, solver, fallback, float(tangent_bias)
+        if solver == "closed_form":
+            self.solvers: tuple[str, ...] = ("closed_form",)
+        else:
+            self.solvers = ("closed_form", solver) if closed_form else (solver,)
         self.lo = np.broadcast_to(np.asarray(lo, dtype=float), (dim,)).copy()
         self.hi = np.broadcast_to(np.asarray(hi, dtype=float), (dim,)).copy()
         if np.any(self.lo > 0) or np.any(self.hi < 0):
             raise ConfigError("the action box must contain zero (lo <= 0 <= hi), so that braking is always feasible")
-        self._eye = np.eye(dim)
-        self.qp_calls = 0
-        self.failures = 0
-
-    def solve(self, a_g: np.ndarray, n: np.ndarray, b: float, equality: bool) -> tuple[np.ndarray, str, str | None]:
-        """Return ``(action, status, fallback)``; an unchanged action is ``a_g`` itself."""
-        nn = float(n @ n)
-        if not math.isfinite(nn) or not math.isfinite(b):
-            return self._fail(f"non-finite constraint (|n|^2={nn}, b={b})")
-        if nn < 1e-18:  # no gradient: the constraint says nothing about the action
-            if equality or b >= 0.0:
-                return a_g, "closed_form", None  # unchanged: the very same array
-            return self._fail("zero gradient with a recovery demand: infeasible")
-        excess = float(n @ a_g) - b
-        if not equality and excess <= 0.0:
-            return a_g, "closed_form", None
-        a = a_g - (excess / nn) * n
-        if np.all(a >= self.lo - 1e-12) and np.all(a <= self.hi + 1e-12):
-            return np.minimum(np.maximum(a, self.lo), self.hi), "closed_form", None
-        if self.solver == "closed_form":
-            return self._fail("the closed form leaves the action box and no QP solver is configured")
-        return self._qp(a_g, n, b, equality)
-
-    def _qp(self, a_g: np.ndarray, n: np.ndarray, b: float, equality: bool) -> tuple[np.ndarray, str, str | None]:
-        import qpsolvers
-
-        self.qp_calls += 1
-        row, rhs = n.reshape(1, -1), np.array([b])
-        eye = self._eye
-        if self.solver == "osqp":  # OSQP takes sparse matrices (qpsolvers converts, and warns, otherwise)
-            import scipy.sparse as sp
-
-            eye, row = sp.csc_matrix(eye), sp.csc_matrix(row)
-        problem = qpsolvers.Problem(eye, -a_g, None if equality else row, None if equality else rhs,
-                                    row if equality else None, rhs if equality else None, self.lo, self.hi)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", PendingDeprecationWarning)  # osqp's raise_error notice
-                solution = qpsolvers.solve_problem(problem, solver=self.solver, **QP_OPTIONS.get(self.solver, {}))
-        except Exception as exc:  # a back end's own error is a solver failure, never a pass
-            return self._fail(f"{self.solver} raised {type(exc).__name__}: {exc}")
-        x = solution.x
-        if not solution.found or x is None or not np.all(np.isfinite(x)):
-            return self._fail(f"{self.solver} found no solution (infeasible or failed)")
-        viol = float(n @ x) - b
-        if (abs(viol) if equality else viol) > 1e-6 * max(1.0, math.sqrt(float(n @ n))):
-            return self._fail(f"{self.solver} returned a point violating the constraint by {viol:.2e}")
-        return np.minimum(np.maximum(x, self.lo), self.hi), "qp", None
-
-    def _fail(self, reason: str) -> tuple[np.ndarray, str, str | None]:
-        self.failures += 1
-        if self.fallback == "raise":
-            raise SolverError(f"safety projection failed: {reason}")
-        return np.zeros(self.dim), f"fallback: {reason}", "brake"
-
-
-class _LinearConstraintFilter:
-    """Shared loop of the filters: read the position, evaluate, project, time it, count."""
-
-    def __init__(self, dim: int, solver: str, fallback: str) -> None:
-        self.dim = dim
-        self.projection = Projection(dim, solver=solver, fallback=fallback)
-        self.calls = 0
-        self.interventions = 0
-        self.fallbacks = 0
+        self.calls = self.interventions = self.fallbacks = 0
 
     def reset(self) -> None:
         """Per-episode state: none (counters accumulate over the filter's life)."""
 
-    def _finish(self, t0: float, a_g: np.ndarray, value: float, out: tuple[np.ndarray, str, str | None] | None) -> FilterResult:
+    def _nominal(self, action: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(np.asarray(action, dtype=float), self.lo), self.hi)
+
+    def _result(self, t0: float, nominal: np.ndarray, value: float, problem: Problem | None) -> FilterResult:
+        """Solve ``problem`` (None: nothing to correct), apply the fallback, count, time."""
         self.calls += 1
-        if out is None:
-            return FilterResult(a_g, False, value, "pass", time.perf_counter() - t0)
-        action, status, fallback = out
-        changed = action is not a_g
+        if problem is None:
+            return FilterResult(nominal, False, value, "pass", time.perf_counter() - t0)
+        solution = solve(problem, self.solvers)
+        action, fallback = fallback_action(solution, problem, nominal, self.fallback, type(self).__name__)
+        changed = action is not nominal and any(abs(a - b) > INTERVENTION_TOL
+                                                for a, b in zip(action.tolist(), nominal.tolist()))
+        if not changed:
+            action = nominal
+        status = "fallback" if fallback is not None else ("solved" if changed else "pass")
         self.interventions += int(changed)
         self.fallbacks += int(fallback is not None)
-        return FilterResult(action, changed, value, status, time.perf_counter() - t0, fallback)
-
-    @staticmethod
-    def _nominal(action: np.ndarray) -> np.ndarray:
-        a = np.asarray(action, dtype=float)
-        return np.minimum(np.maximum(a, -1.0), 1.0)
+        return FilterResult(action, changed, value, status, time.perf_counter() - t0, fallback, solution)
 
 
-class SERProjection(_LinearConstraintFilter):
+def _check_mode(mode: str, k: float) -> None:
+    if mode not in MODES:
+        raise ConfigError(f"mode {mode!r} is not one of {MODES}")
+    if not (math.isfinite(k) and k > 0):
+        raise ConfigError(f"the halfspace recovery rate k must be finite and > 0, got {k}")
+
+
+class SERProjection(QPFilter):
     """Safe Experience Reshaping: project risky actions onto the tangent space of ``{G = G(p)}``.
 
     Args:
         risk: the critic (``value_and_grad``), e.g. ``CasadiRisk(to_casadi(critic))``, or
             :func:`oracle_risk` for the analytic oracle.
         xi: the safety threshold: the action passes unchanged while ``G(p) <= xi``.
+        dim: the task's dimension.
         mode: ``"tangent"`` (``grad G^T a = 0``, the paper) or ``"halfspace"``
             (``max_step * grad G^T a <= -k (G - xi)``: moves back toward ``G = xi``).
         k: recovery rate of the halfspace mode (fraction of the excess removed per step).
         max_step: the task's ``dynamics.max_step`` (task units per step at full action).
-        solver: qpsolvers back end for when the box binds (default ``daqp``: exact and the
-            fastest measured here; see ``safectrl bench filter``), or ``"closed_form"``.
-        fallback: ``"brake"`` (zero action) or ``"raise"`` on an infeasible or failed QP.
+        solver, fallback, closed_form: as :class:`QPFilter`.
+        tangent_bias: deadlock remedy (module docstring): while ``G(p) > xi`` (tangent mode) or
+            the halfspace binds, ``tangent_bias * |a|`` is added along the level set's tangent.
+            0 (the default) is the paper.
     """
 
     def __init__(self, risk: RiskFunction, xi: float, *, dim: int, mode: str = "tangent", k: float = 0.5,
-                 max_step: float = 0.02, solver: str = "daqp", fallback: str = "brake") -> None:
-        if mode not in MODES:
-            raise ConfigError(f"mode {mode!r} is not one of {MODES}")
-        if not (math.isfinite(xi) and math.isfinite(k) and k > 0 and max_step > 0):
-            raise ConfigError(f"need finite xi, k > 0 and max_step > 0; got xi={xi}, k={k}, max_step={max_step}")
-        super().__init__(dim, solver, fallback)
+                 max_step: float = 0.02, solver: str = "daqp", fallback: str = "brake", closed_form: bool = True,
+                 tangent_bias: float = 0.0) -> None:
+        _check_mode(mode, k)
+        if not (math.isfinite(xi) and max_step > 0):
+            raise ConfigError(f"need a finite xi and max_step > 0; got xi={xi}, max_step={max_step}")
+        super().__init__(dim, solver=solver, fallback=fallback, closed_form=closed_form, tangent_bias=tangent_bias)
         self.risk, self.xi, self.mode, self.k, self.max_step = risk, float(xi), mode, float(k), float(max_step)
+
+    def problem(self, a_g: np.ndarray, value: float, grad: np.ndarray) -> Problem | None:
+        """The projection problem at a state with risk ``value`` and gradient ``grad`` (None: safe)."""
+        if value <= self.xi:
+            return None
+        if self.mode == "tangent":
+            return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), grad, 0.0, True, self.lo, self.hi)
+        b = -self.k * (value - self.xi) / self.max_step
+        if float(grad @ a_g) <= b:
+            return None
+        return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), grad, b, False, self.lo, self.hi)
 
     def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
         a_g = self._nominal(action)
         value, grad = self.risk.value_and_grad(obs[: self.dim])
-        if value <= self.xi:
-            return self._finish(t0, a_g, value, None)
-        if self.mode == "tangent":
-            out = self.projection.solve(a_g, grad, 0.0, equality=True)
-        else:
-            out = self.projection.solve(a_g, grad, -self.k * (value - self.xi) / self.max_step, equality=False)
-        return self._finish(t0, a_g, value, out)
+        return self._result(t0, a_g, value, self.problem(a_g, value, grad))
 
 
-class CBFFilter(_LinearConstraintFilter):
+class CBFFilter(QPFilter):
     """Discrete-time control barrier function filter, linearised at each step.
 
     Keeps ``h(p_next) >= (1 - alpha) h(p)`` with ``p_next = p + max_step * a``, to first order:
@@ -298,63 +343,94 @@ class CBFFilter(_LinearConstraintFilter):
     distance is convex outside it, so the linearisation under-estimates ``h(p_next)`` and the
     true condition holds too. ``barrier`` is :func:`barrier_function` (analytic) or
     :class:`CriticBarrier` (``xi - G``). ``margin`` shifts the barrier: ``h - margin``.
+    ``tangent_bias`` (default 0, off): when the condition binds, ``tangent_bias * |a|`` is added
+    along the barrier's tangent (the deadlock remedy of the module docstring).
     """
 
     def __init__(self, barrier: RiskFunction, *, dim: int, alpha: float = 0.2, max_step: float = 0.02,
-                 margin: float = 0.0, solver: str = "daqp", fallback: str = "brake") -> None:
+                 margin: float = 0.0, solver: str = "daqp", fallback: str = "brake", closed_form: bool = True,
+                 tangent_bias: float = 0.0) -> None:
         if not (0.0 < alpha <= 1.0 and max_step > 0 and math.isfinite(margin)):
             raise ConfigError(f"need 0 < alpha <= 1, max_step > 0, finite margin; got {alpha}, {max_step}, {margin}")
-        super().__init__(dim, solver, fallback)
+        super().__init__(dim, solver=solver, fallback=fallback, closed_form=closed_form, tangent_bias=tangent_bias)
         self.barrier, self.alpha, self.max_step, self.margin = barrier, float(alpha), float(max_step), float(margin)
+
+    def problem(self, a_g: np.ndarray, h: float, grad: np.ndarray) -> Problem | None:
+        """The barrier condition's projection at a state with (shifted) barrier ``h`` (None: it holds)."""
+        b = self.alpha * h / self.max_step
+        if -float(grad @ a_g) <= b:
+            return None
+        return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), -grad, b, False, self.lo, self.hi)
 
     def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
         a_g = self._nominal(action)
         h, grad = self.barrier.value_and_grad(obs[: self.dim])
         h -= self.margin
-        out = self.projection.solve(a_g, -grad, self.alpha * h / self.max_step, equality=False)
-        if out[0] is a_g:
-            out = None  # the nominal action already satisfies the barrier condition
-        return self._finish(t0, a_g, h, out)
+        return self._result(t0, a_g, h, self.problem(a_g, h, grad))
 
 
-class JointSpaceSERProjection:
+class JointSpaceSERProjection(QPFilter):
     """The SER projection imposed on joint velocities: ``grad G(p)^T (J(q) / scale) qdot = 0``.
 
     For a robot embodiment (the PSM): ``p`` is the tool tip in task units, ``J`` the Pinocchio
     tip Jacobian (robot frame, metres), ``scale`` metres per task unit, and the box is the
     joint velocity limits. The projected joint velocity moves the tip along the tangent space
     of the learned constraint, like the task-space projection, whatever the arm's redundancy.
+    As a :class:`SafetyFilter`, ``filter(obs, action)`` reads ``obs`` as the joint positions
+    ``q`` and ``action`` as ``qdot``. No tangential bias here: the tangent in joint space is a
+    whole null space, not a direction.
 
     Args:
-        risk, xi, mode, k, solver, fallback: as :class:`SERProjection`.
-        manipulator: a :class:`~safectrl.kinematics.Manipulator`.
+        risk, xi, mode, k, solver, fallback, closed_form: as :class:`SERProjection`.
+        manipulator: a :class:`~safectrl.envs.kinematics.Manipulator`.
         frame: the task frame of the environment (``env.frame``).
         dt: the control period (for the halfspace mode's rate).
     """
 
     def __init__(self, risk: RiskFunction, xi: float, *, manipulator: Any, frame: Any, dt: float,
-                 mode: str = "tangent", k: float = 0.5, solver: str = "daqp", fallback: str = "brake") -> None:
-        if mode not in MODES:
-            raise ConfigError(f"mode {mode!r} is not one of {MODES}")
+                 mode: str = "tangent", k: float = 0.5, solver: str = "daqp", fallback: str = "brake",
+                 closed_form: bool = True) -> None:
+        _check_mode(mode, k)
+        v = np.asarray(manipulator.velocity_limits, dtype=float)
+        super().__init__(manipulator.n, solver=solver, fallback=fallback, closed_form=closed_form, lo=-v, hi=v)
         self.risk, self.xi, self.mode, self.k, self.dt = risk, float(xi), mode, float(k), float(dt)
         self.kin, self.frame = manipulator, frame
-        v = np.asarray(manipulator.velocity_limits, dtype=float)
-        self.projection = Projection(manipulator.n, solver=solver, fallback=fallback, lo=-v, hi=v)
 
     def filter_joint_velocity(self, q: np.ndarray, qdot: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
-        qdot = np.asarray(qdot, dtype=float)
+        qdot = self._nominal(qdot)
         tip, jac = self.kin.tip_kinematics(q)
-        dim = self.frame.dim
-        p = self.frame.to_task(tip)
-        value, grad = self.risk.value_and_grad(p)
+        value, grad = self.risk.value_and_grad(self.frame.to_task(tip))
         if value <= self.xi:
-            return FilterResult(qdot, False, value, "pass", time.perf_counter() - t0)
-        n_q = jac[:dim].T @ grad / self.frame.scale  # dG/dq
+            return self._result(t0, qdot, value, None)
+        n_q = jac[: self.frame.dim].T @ grad / self.frame.scale  # dG/dq
         if self.mode == "tangent":
-            action, status, fallback = self.projection.solve(qdot, n_q, 0.0, equality=True)
-        else:
-            action, status, fallback = self.projection.solve(qdot, n_q, -self.k * (value - self.xi) / self.dt, equality=False)
-        changed = action is not qdot
-        return FilterResult(action, changed, value, status, time.perf_counter() - t0, fallback)
+            return self._result(t0, qdot, value, linear_problem(qdot, n_q, 0.0, True, self.lo, self.hi))
+        b = -self.k * (value - self.xi) / self.dt
+        problem = None if float(n_q @ qdot) <= b else linear_problem(qdot, n_q, b, False, self.lo, self.hi)
+        return self._result(t0, qdot, value, problem)
+
+    def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
+        """:meth:`filter_joint_velocity` with ``obs = q`` and ``action = qdot``."""
+        return self.filter_joint_velocity(obs, action)
+
+
+class Projection(QPFilter):
+    """``min ||a - a_g||^2  s.t.  n^T a (= | <=) b`` in the box, as a tuple: kept for
+    ``safectrl.bench.core.run_qp_backend_bench``; new code calls :func:`~safectrl.control.qp.solve`
+    on :func:`linear_problem` directly."""
+
+    def solve(self, a_g: np.ndarray, n: np.ndarray, b: float, equality: bool) -> tuple[np.ndarray, str, str | None]:
+        """``(action, status, fallback)`` for one linear constraint (closed form first)."""
+        out = self._result(time.perf_counter(), np.asarray(a_g, dtype=float), 0.0,
+                           linear_problem(np.asarray(a_g, dtype=float), n, b, equality, self.lo, self.hi))
+        return out.action, out.status, out.fallback
+
+    def _qp(self, a_g: np.ndarray, n: np.ndarray, b: float, equality: bool) -> tuple[np.ndarray, str, str | None]:
+        """The same with the QP back end only."""
+        solvers, self.solvers = self.solvers, (self.solver,)
+        try:
+            return self.solve(a_g, n, b, equality)
+        finally:
+            self.solvers = solvers

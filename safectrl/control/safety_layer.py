@@ -11,11 +11,18 @@ from logged transitions (``fit``, a least-squares loss), and the layer corrects 
 
     min ||a - a_g||^2   s.t.   c_i(s) + g_i(s)^T a <= C_i  for every i   (and -1 <= a <= 1).
 
-With one constraint the correction has Dalal's closed form,
-``a = a_g - lambda g``, ``lambda = max(0, (g^T a_g + c - C) / (g^T g))``; with several (which
-safe-control-gym does not handle) it is a QP solved with qpsolvers. The network's forward pass is
-done in numpy from its weights (a torch call costs more than the whole budget); it is tested
-against torch.
+The correction is one :class:`~safectrl.control.qp.Problem` solved by
+:func:`~safectrl.control.qp.solve`, like every filter's: with one active constraint it has Dalal's
+closed form, ``a = a_g - lambda g``, ``lambda = max(0, (g^T a_g + c - C) / (g^T g))`` (the
+``closed_form`` back end, cross-checked against every QP back end); with several (which
+safe-control-gym does not handle) or a binding box, a qpsolvers back end solves it. The fallback
+and the intervention flag are :class:`~safectrl.control.filters.QPFilter`'s. ``tangent_bias``
+(default 0, off) is the deadlock remedy of :mod:`~safectrl.control.filters`, along the tangent
+of the most violated constraint.
+
+The network's forward pass is done in numpy from its weights (a torch call costs more than the
+whole budget); it is tested against torch. :class:`AnalyticSensitivity` is the exact
+linearisation ``g_i = -max_step grad h_i`` of the point embodiment, the layer's oracle.
 """
 
 from __future__ import annotations
@@ -25,11 +32,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import casadi as ca
 import numpy as np
 import torch
 
+from safectrl.control.filters import FilterResult, QPFilter, with_tangent_bias
+from safectrl.control.qp import Problem
 from safectrl.errors import ConfigError
-from safectrl.control.filters import FALLBACKS, FilterResult, Projection, _check_solver
 
 
 @dataclass(frozen=True)
@@ -120,73 +129,64 @@ def fit_sensitivity(p: np.ndarray, a: np.ndarray, p_next: np.ndarray, constraint
     return model, losses
 
 
-class SafetyLayer:
-    """The safety layer as a :class:`~safectrl.filters.SafetyFilter`.
+class AnalyticSensitivity:
+    """The exact first-order model ``g_i(p) = -max_step * grad h_i(p)`` (for ``c_i = -h_i`` and
+    ``p' = p + max_step a``, the point embodiment): a drop-in for :class:`SensitivityModel`."""
+
+    def __init__(self, constraint_set: Any, max_step: float) -> None:
+        p = ca.SX.sym("p", constraint_set.dim)
+        h = ca.vertcat(*[s.casadi(p) for s in constraint_set.shapes])
+        self.dim, self.m = constraint_set.dim, len(constraint_set.shapes)
+        self._jac = ca.Function("dh", [p], [-float(max_step) * ca.jacobian(h, p)])
+
+    def numpy_forward(self, p: np.ndarray) -> np.ndarray:
+        """``g(p)``, shape ``(m, dim)``."""
+        return np.asarray(self._jac(np.asarray(p, dtype=float)), dtype=float).reshape(self.m, self.dim)
+
+
+class SafetyLayer(QPFilter):
+    """The safety layer as a :class:`~safectrl.control.filters.SafetyFilter`.
 
     Args:
-        model: the learned sensitivities (:func:`fit_sensitivity`).
+        model: the learned sensitivities (:func:`fit_sensitivity`), or :class:`AnalyticSensitivity`.
         constraint_set: the task's constraints; each region's value is measured at the state.
         margin: every region's bound is ``C_i = -margin``.
         solver: qpsolvers back end for several active constraints or a binding box;
-            ``"closed_form"`` uses only Dalal's one-constraint closed form.
+            ``"closed_form"`` uses only Dalal's closed form (one active constraint).
         fallback: ``"brake"`` or ``"raise"`` when the correction is infeasible or fails.
+        closed_form: try the closed form first (False: always the QP).
+        tangent_bias: deadlock remedy: when a constraint binds, ``tangent_bias * |a|`` is added
+            along the tangent of the most violated one before the correction. 0 (default) is Dalal's.
     """
 
-    def __init__(self, model: SensitivityModel, constraint_set: Any, *, margin: float = 0.05,
-                 solver: str = "daqp", fallback: str = "brake") -> None:
-        if fallback not in FALLBACKS:
-            raise ConfigError(f"fallback {fallback!r} is not one of {FALLBACKS}")
+    def __init__(self, model: Any, constraint_set: Any, *, margin: float = 0.05, solver: str = "daqp",
+                 fallback: str = "brake", closed_form: bool = True, tangent_bias: float = 0.0) -> None:
         if not math.isfinite(margin):
             raise ConfigError(f"margin must be finite, got {margin}")
-        _check_solver(solver)
+        super().__init__(model.dim, solver=solver, fallback=fallback, closed_form=closed_form, tangent_bias=tangent_bias)
         self.model, self.cs, self.bound = model, constraint_set, -float(margin)
-        self.dim, self.solver, self.fallback = model.dim, solver, fallback
-        self.projection = Projection(self.dim, solver=solver if solver != "closed_form" else "closed_form", fallback=fallback)
-        self.calls = self.interventions = self.fallbacks = 0
 
-    def reset(self) -> None:
-        """No per-episode state."""
+    def problem(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> Problem | None:
+        """``min ||a - a_g||^2  s.t.  g a <= C - c`` in the box, for measured values ``c`` (m,) and
+        sensitivities ``g`` (m, dim); None when ``a_g`` already keeps every bound."""
+        slack = self.bound - c
+        excess = g @ a_g - slack
+        if float(excess.max()) <= 0.0:
+            return None
+        if self.tangent_bias:
+            worst = int(np.argmax(excess / np.maximum(np.linalg.norm(g, axis=1), 1e-12)))  # in distance units
+            a_g = with_tangent_bias(a_g, g[worst], self.tangent_bias)
+        return Problem.projection(a_g, G=g, h=slack, lb=self.lo, ub=self.hi)
 
-    def correct(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, str, str | None]:
-        """The correction for measured values ``c`` (m,) and sensitivities ``g`` (m, dim)."""
-        if len(c) == 1:  # one constraint: scalar logic, Dalal's closed form
-            slack0 = self.bound - float(c[0])
-            if float(g[0] @ a_g) <= slack0:
-                return a_g, "pass", None
-            return self.projection.solve(a_g, g[0], slack0, equality=False)
-        slack = self.bound - c  # g_i^T a <= slack_i
-        violated = g @ a_g > slack
-        if not violated.any():
-            return a_g, "pass", None
-        if violated.sum() == 1 and (len(c) == 1 or self.solver == "closed_form"):
-            i = int(np.flatnonzero(violated)[0])
-            return self.projection.solve(a_g, g[i], float(slack[i]), equality=False)
-        return self._qp(a_g, g, slack)
-
-    def _qp(self, a_g: np.ndarray, g: np.ndarray, slack: np.ndarray) -> tuple[np.ndarray, str, str | None]:
-        import qpsolvers
-
-        if self.solver == "closed_form":
-            return self.projection._fail("several active constraints need a QP solver")
-        problem = qpsolvers.Problem(np.eye(self.dim), -a_g, g, slack, None, None, self.projection.lo, self.projection.hi)
-        try:
-            solution = qpsolvers.solve_problem(problem, solver=self.solver)
-        except Exception as exc:
-            return self.projection._fail(f"{self.solver} raised {type(exc).__name__}: {exc}")
-        x = solution.x
-        if not solution.found or x is None or not np.all(np.isfinite(x)) or np.any(g @ x - slack > 1e-6):
-            return self.projection._fail(f"{self.solver} found no feasible correction")
-        return np.clip(x, -1.0, 1.0), "qp", None
+    def correct(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> FilterResult:
+        """The correction of ``a_g`` for measured values ``c`` and sensitivities ``g``."""
+        t0 = time.perf_counter()
+        a_g = self._nominal(a_g)
+        return self._result(t0, a_g, float(np.max(c)), self.problem(a_g, np.asarray(c, dtype=float), g))
 
     def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
-        a_g = np.minimum(np.maximum(np.asarray(action, dtype=float), -1.0), 1.0)
+        a_g = self._nominal(action)
         p = obs[: self.dim]
         c = np.array([-s.point_distance(p) for s in self.cs.shapes])
-        g = self.model.numpy_forward(p)
-        action_out, status, fallback = self.correct(a_g, c, g)
-        self.calls += 1
-        changed = action_out is not a_g
-        self.interventions += int(changed)
-        self.fallbacks += int(fallback is not None)
-        return FilterResult(action_out, changed, float(c.max()), status, time.perf_counter() - t0, fallback)
+        return self._result(t0, a_g, float(c.max()), self.problem(a_g, c, self.model.numpy_forward(p)))
