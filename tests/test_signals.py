@@ -34,10 +34,12 @@ def in_flight(out: Path) -> list[dict]:
     return owners
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, sig: signal.Signals) -> None:
+@pytest.mark.parametrize("sig, workers", [(signal.SIGINT, "2"), (signal.SIGTERM, "2"), (signal.SIGTERM, "1")],
+                         ids=["SIGINT-pool", "SIGTERM-pool", "SIGTERM-in-process"])
+def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, sig: signal.Signals,
+                                                                workers: str) -> None:
     out = tmp_path / "runs"
-    argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", "2", "--quiet"]
+    argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", workers, "--quiet"]
     proc = subprocess.Popen(argv, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # its own process group: pgid == pid
     deadline = time.time() + 240
