@@ -246,10 +246,12 @@ def test_every_filter_is_a_safety_filter() -> None:
     assert isinstance(filters[-1].filter(q, np.zeros(env.body.kin.n)), FilterResult)
 
 
-def test_tangent_direction_follows_the_action_or_a_fixed_turn() -> None:
+def test_tangent_direction_keeps_its_sense_else_follows_the_action_else_a_fixed_turn() -> None:
     n = np.array([1.0, 0.0])
     np.testing.assert_allclose(tangent_direction(np.array([1.0, -0.2]), n), [0.0, -1.0])
     np.testing.assert_allclose(tangent_direction(np.array([1.0, 0.0]), n), [0.0, 1.0])  # the deadlock
+    np.testing.assert_allclose(tangent_direction(np.array([1.0, -0.2]), n, previous=np.array([0.3, 0.9])), [0.0, 1.0])
+    np.testing.assert_allclose(tangent_direction(np.array([1.0, -0.2]), n, previous=np.array([1.0, 0.05])), [0.0, -1.0])
     t = tangent_direction(np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 1.0]))
     assert abs(t @ [0.0, 0.0, 1.0]) < 1e-15 and np.linalg.norm(t) == pytest.approx(1.0)
 
@@ -392,26 +394,50 @@ def test_learned_critic_projection_reports_its_violations(task: str, capsys: pyt
     assert filtered["interventions"] > 1000
 
 
+def _bias_filter(kind: str, env: SafeCtrlEnv, bias: float):
+    cs = env.constraints
+    if kind == "cbf":
+        return CBFFilter(barrier_function(cs), dim=2, alpha=0.2, margin=0.02, tangent_bias=bias)
+    return SERProjection(oracle_risk(cs), xi=-0.05, dim=2, tangent_bias=bias)
+
+
 @pytest.mark.parametrize("kind", ["cbf", "ser"])
 def test_tangent_bias_lifts_the_deadlock_without_violations(kind: str) -> None:
     """The guide pushes straight at the tumour: the plain filter stalls in front of it (action
     ~0, far from the target); with tangent_bias = 0.2 the tip goes around, along the boundary,
     and reaches the target, with no violation either way."""
     env = SafeCtrlEnv("circumnavigation")
-    cs = env.constraints
-
-    def make(bias: float):
-        if kind == "cbf":
-            return CBFFilter(barrier_function(cs), dim=2, alpha=0.2, margin=0.02, tangent_bias=bias)
-        return SERProjection(oracle_risk(cs), xi=-0.05, dim=2, tangent_bias=bias)
-
-    plain, biased = drive_at_the_target(env, make(0.0)), drive_at_the_target(env, make(0.2))
+    plain = drive_at_the_target(env, _bias_filter(kind, env, 0.0))
+    biased = drive_at_the_target(env, _bias_filter(kind, env, 0.2))
     assert plain["steps"] == 1500 and not plain["success"] and plain["violations"] == 0
     assert np.abs(plain["last_action"]).max() < 1e-6  # stalled: the filtered action vanished
     np.testing.assert_allclose(plain["path"][-1], plain["path"][-200], atol=1e-9)  # and it stays
     assert plain["path"][-1][0] < -0.3
     assert biased["success"] and biased["violations"] == 0 and biased["min_distance"] > 0.0
     assert biased["steps"] < 200
-    near = biased["path"][np.array([cs.point_distance(p) for p in biased["path"]]) < 0.06]
+    near = biased["path"][np.array([env.constraints.point_distance(p) for p in biased["path"]]) < 0.06]
     angles = np.arctan2(near[:, 1], near[:, 0])
     assert np.ptp(np.unwrap(angles)) > 2.0  # it moved along the boundary, over more than 110 degrees
+
+
+@pytest.mark.parametrize("kind", ["cbf", "ser"])
+def test_tangent_bias_behind_a_wall_needs_to_beat_the_pull_back(kind: str) -> None:
+    """Navigation: the wall's gap is 0.5 above the straight line. Sliding up the flat face, the
+    guide's pull back toward the line grows to about 0.5 of its action at the gap, so a bias of
+    0.2 or 0.4 stops on the face (a local minimum, not the symmetric deadlock: the documented
+    limit) and 0.6 gets over; never a violation. The filter keeps its turning sense (else it
+    chatters about the line); reset() forgets it."""
+    env = SafeCtrlEnv("navigation")
+    for bias in (0.2, 0.4):
+        stuck = drive_at_the_target(env, _bias_filter(kind, env, bias))
+        assert not stuck["success"] and stuck["violations"] == 0
+        assert 0.05 < stuck["path"][-1][1] < 0.5 and stuck["path"][-1][0] < 0.0  # up the face, short of the gap
+    filt = _bias_filter(kind, env, 0.6)
+    over = drive_at_the_target(env, filt)
+    assert over["success"] and over["violations"] == 0 and over["min_distance"] > 0.0
+    assert over["path"][:, 1].max() > 0.5  # through the gap above the wall
+    assert filt._tangent is not None
+    filt.reset()
+    assert filt._tangent is None
+
+

@@ -32,9 +32,14 @@ barrier function-based quadratic programs introduce undesirable asymptotically s
 equilibria", IEEE L-CSS 2021). The standard remedy is a small tangential perturbation of the
 nominal action. With ``tangent_bias = beta > 0`` (CBF, task-space SER, safety layer; off by
 default), whenever the filter must correct the action, ``beta * |a_g| * t`` is added to ``a_g``
-before the projection, ``t`` the unit tangent of the constraint (orthogonal to ``n``) in the
-direction the nominal already turns, or, when it has no tangential part at all, a fixed one
-(:func:`tangent_direction`). The constraint is unchanged, so the guarantee is too.
+before the projection, ``t`` the unit tangent of the constraint (orthogonal to ``n``): the sense
+the filter took at the last step while it is still tangent, else the way the nominal already
+turns, else a fixed one (:func:`tangent_direction`); :meth:`QPFilter.reset` forgets the sense
+(call it at each episode start). The constraint is unchanged, so the guarantee is too. It lifts
+the symmetric deadlock (on circumnavigation, beta = 0.2 goes round the tumour); it cannot undo a
+local minimum: along a flat wall the nominal's pull back toward the straight line grows as the
+tip slides, and the tip stops where that pull equals ``beta * |a_g|`` (on navigation, beta must
+exceed about 0.5 to reach the gap 0.5 above the line; measured in tests/test_filters.py).
 
 A risk function is anything with ``value_and_grad(p) -> (float, ndarray)``.
 :class:`CasadiRisk` evaluates a ``casadi.Function`` (the compiled critic, or the analytic oracle of
@@ -64,7 +69,7 @@ from safectrl.errors import ConfigError, SolverError
 __all__ = ["FALLBACKS", "INTERVENTION_TOL", "MODES", "QP_OPTIONS", "CBFFilter", "CasadiRisk", "CriticBarrier",
            "FilterResult", "JointSpaceSERProjection", "Projection", "QPFilter", "SERProjection", "SafetyFilter",
            "barrier_function", "fallback_action", "installed_qp_solvers", "linear_problem", "oracle_risk",
-           "tangent_direction", "with_tangent_bias"]
+           "tangent_direction"]
 
 FALLBACKS = ("brake", "raise")
 MODES = ("tangent", "halfspace")
@@ -164,16 +169,24 @@ class CriticBarrier:
         return self.xi - g, -dg
 
 
-def tangent_direction(action: np.ndarray, n: np.ndarray) -> np.ndarray | None:
+def tangent_direction(action: np.ndarray, n: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray | None:
     """The unit tangent of a constraint with normal ``n`` that a tangential bias pushes along.
 
-    The direction of the action's own tangential part when it has one (so the bias never fights
-    the way the nominal turns), else a fixed one: the coordinate axis least aligned with ``n``,
-    made orthogonal to ``n`` (in 2-D, ``(0, 1)`` for ``n = (+-1, 0)``). None in 1-D or for ``n = 0``.
+    In order: the sense of ``previous`` (the last step's direction) while it is still mostly
+    tangent (its tangential part longer than 0.1), so the tip keeps going round the way it
+    started instead of chattering where the nominal's pull reverses (a flat wall with the
+    target behind it); else the direction of the action's own tangential part; else, at an
+    exact deadlock, a fixed one: the coordinate axis least aligned with ``n``, made orthogonal
+    to ``n`` (in 2-D, ``(0, 1)`` for ``n = (+-1, 0)``). None in 1-D or for ``n = 0``.
     """
     nn = float(n @ n)
     if action.shape[0] < 2 or not nn > 1e-18:
         return None
+    if previous is not None:
+        kept = previous - (float(n @ previous) / nn) * n
+        norm = float(np.linalg.norm(kept))
+        if norm > 0.1:
+            return kept / norm
     tangential = action - (float(n @ action) / nn) * n
     norm = float(np.linalg.norm(tangential))
     if norm > 1e-9 * max(1.0, float(np.linalg.norm(action))):
@@ -182,14 +195,6 @@ def tangent_direction(action: np.ndarray, n: np.ndarray) -> np.ndarray | None:
     axis[int(np.argmin(np.abs(n)))] = 1.0
     t = axis - (float(n @ axis) / nn) * n
     return t / float(np.linalg.norm(t))
-
-
-def with_tangent_bias(action: np.ndarray, n: np.ndarray, bias: float) -> np.ndarray:
-    """``action + bias * |action| * t`` (:func:`tangent_direction`); the action itself for bias 0."""
-    if bias == 0.0:
-        return action
-    t = tangent_direction(action, n)
-    return action if t is None else action + (bias * float(np.linalg.norm(action))) * t
 
 
 def fallback_action(solution: Solution, problem: Problem, nominal: np.ndarray, fallback: str,
@@ -259,9 +264,22 @@ class QPFilter:
         if np.any(self.lo > 0) or np.any(self.hi < 0):
             raise ConfigError("the action box must contain zero (lo <= 0 <= hi), so that braking is always feasible")
         self.calls = self.interventions = self.fallbacks = 0
+        self._tangent: np.ndarray | None = None
 
     def reset(self) -> None:
-        """Per-episode state: none (counters accumulate over the filter's life)."""
+        """Start an episode: forget the tangential bias's turning sense (counters accumulate)."""
+        self._tangent = None
+
+    def _biased(self, action: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """``action + tangent_bias * |action| * t`` (:func:`tangent_direction`, remembering its
+        sense until :meth:`reset`); the action itself when the bias is off."""
+        if self.tangent_bias == 0.0:
+            return action
+        t = tangent_direction(action, n, self._tangent)
+        if t is None:
+            return action
+        self._tangent = t
+        return action + (self.tangent_bias * float(np.linalg.norm(action))) * t
 
     def _nominal(self, action: np.ndarray) -> np.ndarray:
         return np.minimum(np.maximum(np.asarray(action, dtype=float), self.lo), self.hi)
@@ -322,11 +340,11 @@ class SERProjection(QPFilter):
         if value <= self.xi:
             return None
         if self.mode == "tangent":
-            return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), grad, 0.0, True, self.lo, self.hi)
+            return linear_problem(self._biased(a_g, grad), grad, 0.0, True, self.lo, self.hi)
         b = -self.k * (value - self.xi) / self.max_step
         if float(grad @ a_g) <= b:
             return None
-        return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), grad, b, False, self.lo, self.hi)
+        return linear_problem(self._biased(a_g, grad), grad, b, False, self.lo, self.hi)
 
     def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()
@@ -360,7 +378,7 @@ class CBFFilter(QPFilter):
         b = self.alpha * h / self.max_step
         if -float(grad @ a_g) <= b:
             return None
-        return linear_problem(with_tangent_bias(a_g, grad, self.tangent_bias), -grad, b, False, self.lo, self.hi)
+        return linear_problem(self._biased(a_g, grad), -grad, b, False, self.lo, self.hi)
 
     def filter(self, obs: np.ndarray, action: np.ndarray) -> FilterResult:
         t0 = time.perf_counter()

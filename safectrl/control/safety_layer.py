@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 import torch
 
-from safectrl.control.filters import FilterResult, QPFilter, with_tangent_bias
+from safectrl.control.filters import FilterResult, QPFilter
 from safectrl.control.qp import Problem
 from safectrl.errors import ConfigError
 
@@ -175,7 +175,7 @@ class SafetyLayer(QPFilter):
             return None
         if self.tangent_bias:
             worst = int(np.argmax(excess / np.maximum(np.linalg.norm(g, axis=1), 1e-12)))  # in distance units
-            a_g = with_tangent_bias(a_g, g[worst], self.tangent_bias)
+            a_g = self._biased(a_g, g[worst])
         return Problem.projection(a_g, G=g, h=slack, lb=self.lo, ub=self.hi)
 
     def correct(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> FilterResult:
