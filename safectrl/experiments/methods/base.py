@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from safectrl.experiments.episodes import Controller, load_state, make_env
+from safectrl.experiments.episodes import Controller, StatefulController, load_state, make_env
 from safectrl.experiments.settings import check_value, field_types
 
 XI = 0.1
@@ -81,7 +81,8 @@ def filtered_act(nominal: Any, filt: Any) -> Controller:
         result = filt.filter(obs, nominal(obs))
         return result.action, result.intervened
 
-    return act
+    reset = getattr(filt, "reset", None)  # a filter with per-episode state (the tangent bias's direction)
+    return StatefulController(act, reset) if callable(reset) else act
 
 
 def switched_act(nominal: Any, switch: Any) -> Controller:

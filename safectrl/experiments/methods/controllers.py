@@ -61,6 +61,12 @@ class CBFSettings(Settings):
     """Barrier decay per step: ``h(p_next) >= (1 - alpha) h(p)`` (1: only ``h >= 0`` is kept)."""
     margin: float = field(default=0.02, metadata={"range": (0.0, None)})
     """Barrier shift (task units): the filter keeps ``h - margin`` (0.02: one full step of clearance)."""
+    tangent_bias: float = field(default=0.0, metadata={"range": (0.0, None)})
+    """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
+    added along the constraint's tangent before solving (the constraint is unchanged), keeping
+    the direction it first took for the episode. Measured with a guide pushing straight at the
+    constraint (point robot): 0 stalls on circumnavigation (the paper's baseline behaviour);
+    0.2 reaches the target in about 110 steps; navigation's wall needs about 0.6."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,12 @@ class SafetyLayerSettings(Settings):
 
     margin: float = field(default=0.05, metadata={"range": (0.0, None)})
     """Every constraint's bound is ``c_i(p_next) <= -margin`` (task units of signed distance)."""
+    tangent_bias: float = field(default=0.0, metadata={"range": (0.0, None)})
+    """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
+    added along the constraint's tangent before solving (the constraint is unchanged), keeping
+    the direction it first took for the episode. Measured with a guide pushing straight at the
+    constraint (point robot): 0 stalls on circumnavigation (the paper's baseline behaviour);
+    0.2 reaches the target in about 110 steps; navigation's wall needs about 0.6."""
     updates: int = field(default=5000, metadata={"range": (1, None)})
     """Gradient steps of the sensitivity fit (on circumnavigation, held-out R^2 of the linear
     model: 0.92 after 2,000, 0.98 after 5,000; the exact linearisation reaches 0.99)."""
@@ -105,7 +117,7 @@ def build_cbf(spec: Any) -> Controller:
     policy = guiding_policy(spec)
     task = tasks.load(spec.task)
     cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=s.alpha, margin=s.margin,
-                    max_step=task.dynamics.max_step)
+                    max_step=task.dynamics.max_step, tangent_bias=s.tangent_bias)
     return filtered_act(deterministic(policy), cbf)
 
 
@@ -119,7 +131,8 @@ def build_safety_layer(spec: Any) -> Controller:
     model, _ = fit_sensitivity(data["p"], data["a"], data["p_next"], task.constraint_set(),
                                (task.workspace.low, task.workspace.high),
                                SafetyLayerConfig(updates=spec.resolved_settings.updates))
-    layer = SafetyLayer(model, task.constraint_set(), margin=spec.resolved_settings.margin)
+    layer = SafetyLayer(model, task.constraint_set(), margin=spec.resolved_settings.margin,
+                        tangent_bias=spec.resolved_settings.tangent_bias)
     return filtered_act(deterministic(policy), layer)
 
 
