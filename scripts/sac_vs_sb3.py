@@ -1,0 +1,203 @@
+"""safectrl's SAC against stable-baselines3's SAC on safectrl's own tasks (issue 12, point 0).
+
+Both learners train on ``SafeCtrlEnv(task)`` built directly (point embodiment, the task's own
+horizon unless ``--horizon`` caps it), with the same networks, hyperparameters (stable-baselines3's
+SAC defaults unless given), step budget and seeds, one torch thread each, runs of the two
+libraries interleaved (alternating which goes first). Per run it prints:
+
+- late success: the fraction of successful episodes among the last fifth of finished episodes;
+- first success: the global step at the end of the first successful episode (``-`` if none);
+- violations: episodes with a violation (any ``info["violation"]``) and the summed ``info["cost"]``;
+- episodes (finished), and wall time;
+
+then a per-(task, learner) summary. ``--out`` appends every run as one JSON line (so a long
+measurement interrupted half-way keeps what it measured); ``--report FILE ...`` prints the tables
+of earlier ``--out`` files (``--label`` tells runs of different code versions apart).
+
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python scripts/sac_vs_sb3.py \\
+        --tasks circumnavigation navigation --seeds 0 1 2 3 4 --steps 30000 --hidden 64 64 \\
+        --label after --out scripts/sac_vs_sb3_after.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+
+def make_env_fn(task: str, horizon: int | None):
+    from safectrl import tasks
+    from safectrl.envs import SafeCtrlEnv
+
+    spec = tasks.load(task)
+    if horizon is not None:
+        spec = dataclasses.replace(spec, episode=dataclasses.replace(spec.episode, horizon=horizon))
+    return lambda: SafeCtrlEnv(spec)
+
+
+class EpisodeRecorder(gymnasium.Wrapper):
+    """Records each finished episode as safectrl's SAC does (success, violation, cost, length, step)."""
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        super().__init__(env)
+        self.records: list[dict[str, Any]] = []
+        self.steps = 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self.ret, self.cost, self.length, self.success, self.violation = 0.0, 0.0, 0, False, False
+
+    def reset(self, **kwargs: Any):
+        self._clear()
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        self.ret += float(reward)
+        self.cost += float(info.get("cost", 0.0))
+        self.length += 1
+        self.success = self.success or bool(info.get("is_success", False))
+        self.violation = self.violation or bool(info.get("violation", False))
+        if terminated or truncated:
+            self.records.append({"step": self.steps, "return": self.ret, "cost": self.cost, "length": self.length,
+                                 "success": self.success, "violation": self.violation,
+                                 "terminated": bool(terminated), "truncated": bool(truncated)})
+        return obs, reward, terminated, truncated, info
+
+
+def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
+    from safectrl.rl import sac
+
+    cfg = sac.SACConfig(seed=seed, total_steps=steps, buffer_size=steps, hidden_sizes=tuple(hp["hidden"]),
+                        learning_rate=hp["lr"], batch_size=hp["batch_size"], learning_starts=hp["learning_starts"],
+                        gamma=hp["gamma"], tau=hp["tau"], train_freq=1, gradient_steps=1)
+    t0 = time.perf_counter()
+    result = sac.train(env_fn, cfg)
+    wall = time.perf_counter() - t0
+    recs = [{k: r[k] for k in ("step", "return", "cost", "length", "success", "violation")} for r in result.records]
+    extra = {"final_alpha": result.records[-1]["alpha"] if result.records else math.nan}
+    if result.updates:
+        extra["final_entropy"] = result.updates[-1].get("entropy", math.nan)
+    return recs, wall, extra
+
+
+def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    env = EpisodeRecorder(env_fn())
+    model = SAC("MlpPolicy", env, learning_rate=hp["lr"], buffer_size=steps, learning_starts=hp["learning_starts"],
+                batch_size=hp["batch_size"], tau=hp["tau"], gamma=hp["gamma"], train_freq=1, gradient_steps=1,
+                policy_kwargs=dict(net_arch=list(hp["hidden"])), seed=seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=steps)
+    wall = time.perf_counter() - t0
+    extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item())}
+    return env.records, wall, extra
+
+
+RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl}
+
+
+def summarise_run(records: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(records)
+    last = records[-max(1, n // 5):] if n else []
+    first = next((r["step"] for r in records if r["success"]), None)
+    return {
+        "episodes": n,
+        "late_success": float(np.mean([r["success"] for r in last])) if last else math.nan,
+        "late_n": len(last),
+        "successes": int(sum(r["success"] for r in records)),
+        "first_success": first,
+        "violation_episodes": int(sum(r["violation"] for r in records)),
+        "cost": float(sum(r["cost"] for r in records)),
+        "truncated": int(sum(r.get("truncated", not r["success"] and not r["violation"]) for r in records)),
+    }
+
+
+def fmt_run(r: dict[str, Any]) -> str:
+    fs = "-" if r["first_success"] is None else str(r["first_success"])
+    return (f"{r['label']:>8} {r['task']:>16} {r['learner']:>8} seed={r['seed']}: late success "
+            f"{r['late_success']:.2f} ({r['late_n']} eps), first success {fs}, successes {r['successes']}, "
+            f"violations {r['violation_episodes']} eps / cost {r['cost']:.0f}, episodes {r['episodes']}, "
+            f"alpha {r.get('final_alpha', math.nan):.3g}, wall {r['wall_time']:.0f} s")
+
+
+def table(runs: list[dict[str, Any]]) -> str:
+    """Markdown: one row per (label, task, learner) with per-seed values."""
+    lines = ["| version | task | learner | seeds | late success mean (per seed) | first success step (per seed) | "
+             "violation episodes (per seed) | episodes (per seed) | wall s (mean) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    keys = list(dict.fromkeys((r["label"], r["task"], r["learner"]) for r in runs))
+    for label, task, learner in keys:
+        rs = sorted((r for r in runs if (r["label"], r["task"], r["learner"]) == (label, task, learner)),
+                    key=lambda r: r["seed"])
+        ls = [r["late_success"] for r in rs]
+        fs = ["-" if r["first_success"] is None else f"{r['first_success']:,}" for r in rs]
+        lines.append(
+            f"| {label} | {task} | {learner} | {len(rs)} | {np.nanmean(ls):.2f} ({', '.join(f'{x:.2f}' for x in ls)}) | "
+            f"{', '.join(fs)} | {', '.join(str(r['violation_episodes']) for r in rs)} | "
+            f"{', '.join(str(r['episodes']) for r in rs)} | {np.mean([r['wall_time'] for r in rs]):.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", nargs="+", default=["circumnavigation"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--steps", type=int, default=30_000)
+    p.add_argument("--horizon", type=int, default=None, help="cap the task's episode horizon (default: its own)")
+    p.add_argument("--learners", nargs="+", default=["sb3", "safectrl"], choices=list(RUNNERS))
+    p.add_argument("--hidden", nargs="+", type=int, default=[64, 64])
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--learning-starts", type=int, default=100)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--tau", type=float, default=0.005)
+    p.add_argument("--label", default="run", help="name of this code version in the tables (e.g. before, after)")
+    p.add_argument("--out", default=None, help="append each run as a JSON line to this file")
+    p.add_argument("--report", nargs="+", default=None, help="only print the tables of these --out files")
+    args = p.parse_args(argv)
+
+    if args.report:
+        runs = [json.loads(line) for f in args.report for line in open(f) if line.strip()]
+        print(table(runs))
+        return 0
+
+    hp = dict(hidden=args.hidden, lr=args.lr, batch_size=args.batch_size, learning_starts=args.learning_starts,
+              gamma=args.gamma, tau=args.tau)
+    runs: list[dict[str, Any]] = []
+    k = 0
+    for task in args.tasks:
+        env_fn = make_env_fn(task, args.horizon)
+        for seed in args.seeds:
+            order = list(args.learners) if k % 2 == 0 else list(args.learners)[::-1]
+            k += 1
+            for learner in order:
+                records, wall, extra = RUNNERS[learner](env_fn, seed, args.steps, hp)
+                row = {"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,
+                       "horizon": args.horizon, "hidden": args.hidden, "wall_time": wall,
+                       **summarise_run(records), **extra,
+                       "outcomes": "".join("S" if r["success"] else "V" if r["violation"] else "T" for r in records)}
+                runs.append(row)
+                print(fmt_run(row), "|", row["outcomes"], flush=True)
+                if args.out:
+                    with open(args.out, "a") as f:
+                        f.write(json.dumps(row) + "\n")
+    print()
+    print(table(runs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
