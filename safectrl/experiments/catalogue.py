@@ -7,11 +7,18 @@ Each runner takes a :class:`~safectrl.experiments.spec.RunSpec` (its ``settings`
 the entry's ``config``) and returns a :class:`~safectrl.experiments.episodes.MethodOutput`; each
 loader takes the RunSpec of a finished run (:func:`~safectrl.experiments.spec.spec_from_run`:
 the recorded settings) and returns its :class:`~safectrl.experiments.episodes.Controllers`.
+
+**Jobs.** A job is all runs of one (task, label) that differ only in seed (:func:`job_key`). An
+entry with a batched runner (``run_batched(specs) -> [MethodOutput]``: UN and RP, on
+:func:`safectrl.rl.batched_sac.train_batched`) trains a job's seeds together in one process;
+:func:`group_jobs` makes the jobs an executor schedules, and :func:`estimate_seconds` counts them.
+Methods without one are scheduled one seed per job (grouping them would only serialise them).
 """
 
 from __future__ import annotations
 
 import difflib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -61,6 +68,10 @@ class Method:
     """Its time per run, for the estimate."""
     unfiltered: bool = False
     """Whether its runs also evaluate the learned policy alone (``eval_unfiltered``)."""
+    run_batched: Callable[[list[Any]], list[MethodOutput]] | None = None
+    """``run_batched(specs) -> [MethodOutput]``: trains several seeds of one (task, label) together
+    (the specs differ only in seed), one output per spec in order, each as ``run`` would give it
+    for that seed (its own environment, episodes, networks); ``None``: seeds run one by one."""
 
 
 OFF_POLICY = 1.2
@@ -68,9 +79,11 @@ ON_POLICY = 0.1
 
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
-                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY)),
+                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
+                 run_batched=sac_methods.run_un_batched),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
-                 sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY)),
+                 sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
+                 run_batched=sac_methods.run_rp_batched),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
                       CostModel(0.7, ON_POLICY)),
@@ -108,7 +121,8 @@ def describe() -> str:
     lines = []
     for name, m in METHODS.items():
         uses = f"uses {'+'.join(m.stages)}" if m.stages else ""
-        lines.append(f"{name:13s} learns: {'yes' if m.learns else 'no':4s} {uses:17s} {m.description}")
+        batched = "; seeds batched" if m.run_batched is not None else ""
+        lines.append(f"{name:13s} learns: {'yes' if m.learns else 'no':4s} {uses:17s} {m.description}{batched}")
     return "\n".join(lines)
 
 
@@ -135,6 +149,49 @@ def load_controller(spec: Any, *, unfiltered: bool = False) -> Controller:
 
 
 # ---------------------------------------------------------------------------------------------
+# Jobs: the seeds of one (task, label)
+
+
+def job_key(spec: Any) -> tuple[Any, ...]:
+    """What the runs of one job share: everything of a RunSpec but its seed."""
+    return (str(spec.root), spec.task, spec.label, spec.method, spec.budget, spec.embodiment, spec.reward_mode,
+            repr(spec.settings), repr(spec.sweep))
+
+
+def check_job(specs: Sequence[Any]) -> None:
+    """A job is at least one run, of distinct seeds, that differ in nothing else (ConfigError)."""
+    if not specs:
+        raise ConfigError("a job needs at least one run")
+    seeds = [int(s.seed) for s in specs]
+    if len(set(seeds)) != len(seeds) or len({job_key(s) for s in specs}) != 1:
+        raise ConfigError(f"a job's runs must differ only in seed, each seed once; got {[s.name for s in specs]}: "
+                          "group them with group_jobs")
+
+
+def group_jobs(specs: Sequence[Any], *, batch: bool = True, workers: int = 1,
+               complete: Sequence[bool] | None = None) -> list[list[int]]:
+    """The jobs of a grid, as lists of indices into ``specs`` (in their order): with ``batch``, the
+    runs of a method with a batched runner that differ only in seed form one job; every other run
+    is a job of its own, and so is each run marked ``complete`` (it is only checked, not trained).
+    While there are fewer jobs to train than ``workers``, the largest is halved (a seed's numbers
+    do not depend on the seeds trained beside it, so this changes no table, and two half-batches
+    on two cores finish before one whole batch on one)."""
+    complete = list(complete) if complete is not None else [False] * len(specs)
+    jobs: dict[Any, list[int]] = {}
+    for i, spec in enumerate(specs):
+        together = batch and not complete[i] and method(spec.method).run_batched is not None
+        jobs.setdefault(job_key(spec) if together else ("one", i), []).append(i)
+    out = [j for j in jobs.values() if not complete[j[0]]]
+    while len(out) < workers:
+        largest = max(out, key=len, default=[])
+        if len(largest) < 2:
+            break
+        k, half = out.index(largest), (len(largest) + 1) // 2
+        out[k:k + 1] = [largest[:half], largest[half:]]
+    return out + [j for j in jobs.values() if complete[j[0]]]
+
+
+# ---------------------------------------------------------------------------------------------
 # The pre-grid estimate
 
 SHARED_SECONDS_PER_1K = 2.5
@@ -145,27 +202,54 @@ RUN_OVERHEAD_SECONDS = 2.0
 """Set-up of one run (imports, environment, writing its folder)."""
 EVAL_SECONDS_PER_STEP = 3e-4
 """One evaluation step (policy, filter, simulator)."""
+BATCH_SPEEDUP = 3.18
+"""How much faster 10 seeds of SAC train batched than one after another, measured on this machine
+by ``safectrl bench rl --algos batched`` (10 seeds x 3,000 steps, Pendulum-v1, 64 wide, batch
+256, one thread: 605.7 s one after another, 190.4 s batched)."""
+BATCH_SPEEDUP_SEEDS = 10
+"""The number of seeds :data:`BATCH_SPEEDUP` was measured at."""
 
 
-def estimate_seconds(specs: list[Any], workers: int) -> float:
+def batch_time(seeds: int) -> float:
+    """The training time of a batched job of ``seeds`` seeds, in one-seed runs. Modelled as a part
+    shared by the batch (the python loop, one kernel launch per layer) plus a part per seed (its
+    environment steps, its share of the arithmetic): ``f + (1 - f) * seeds``, with ``f`` fitted so
+    that 10 seeds take ``10 / BATCH_SPEEDUP`` runs (f = 0.76): 1 run for 1 seed, 1.48 for 3 (a
+    2.0x gain), 3.1 for 10 (3.18x). Measured at 64 wide on Pendulum only; wider networks (more
+    arithmetic per seed) and costlier environments gain less, and beyond 10 seeds it is an
+    extrapolation."""
+    s = BATCH_SPEEDUP_SEEDS
+    shared = (s / BATCH_SPEEDUP - s) / (1 - s)
+    return shared + (1 - shared) * max(1, int(seeds))
+
+
+def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> float:
     """A rough wall-time estimate (seconds) of the incomplete runs of ``specs`` on ``workers``
-    parallel workers, from each method's :class:`CostModel`."""
-    total = 0.0
-    shared = set()
-    for s in specs:
-        if s.store.complete:
-            continue
-        m, b = method(s.method), s.budget
-        total += m.cost.seconds(b.train_steps, b.hidden) + RUN_OVERHEAD_SECONDS
-        evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
-        total += EVAL_SECONDS_PER_STEP * evals
-        if m.stages:
-            shared.add((s.task, s.seed, s.budget))
+    parallel workers, from each method's :class:`CostModel`, counted by jobs
+    (:func:`group_jobs`): a batched job's training costs :func:`batch_time` one-seed runs, its
+    evaluations one per seed. The jobs share the workers (total / workers), but no grid is faster
+    than its longest job."""
+    todo = [s for s in specs if not s.store.complete]
+    jobs = group_jobs(todo, batch=batch, workers=workers)
+    times, shared = [], set()
+    for job in jobs:
+        seconds = 0.0
+        for k in job:
+            s = todo[k]
+            m, b = method(s.method), s.budget
+            train = m.cost.seconds(b.train_steps, b.hidden)
+            seconds += train * batch_time(len(job)) / len(job) + RUN_OVERHEAD_SECONDS
+            evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
+            seconds += EVAL_SECONDS_PER_STEP * evals
+            if m.stages:
+                shared.add((s.task, s.seed, s.budget))
+        times.append(seconds)
+    total = sum(times)
     for _, _, b in shared:
         total += SHARED_SECONDS_PER_1K * max(0.5, (b.hidden / 64) ** OFF_POLICY) * b.guide_steps / 1000
         total += SHARED_OVERHEAD_SECONDS
-    return total / max(1, min(workers, len(specs)))
+    return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
 
 
-__all__ = ["METHODS", "CostModel", "Method", "describe", "estimate_seconds", "load_controller", "load_controllers",
-           "method"]
+__all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Method", "batch_time", "check_job", "describe", "estimate_seconds",
+           "group_jobs", "job_key", "load_controller", "load_controllers", "method"]

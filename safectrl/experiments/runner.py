@@ -15,6 +15,10 @@ requested one is never skipped silently nor overwritten: :func:`run_one` returns
 ``"changed"`` with the differences, and :func:`plan` lets ``compare`` stop before running
 anything (:func:`describe_changes` says what differs and how to proceed; :func:`set_aside`
 moves such a run out of the way, nothing deleted, for ``--redo-changed``).
+
+:func:`run_job` runs a **job** (the runs of one task and label that differ only in seed): the
+pending seeds trained together where the method has a batched runner, each seed's folder then
+written as :func:`run_one` writes it.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import os
 import platform
 import subprocess
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -33,10 +38,13 @@ from typing import Any, Iterable
 
 import pandas as pd
 
-from safectrl import machine
+from safectrl import machine, progress
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.experiments.catalogue import Method, method
-from safectrl.experiments.episodes import PERTURBATION, make_env, normalise_records, rollout, save_modules
+from safectrl.experiments.catalogue import Method, check_job, method
+from safectrl.experiments.episodes import (
+    PERTURBATION, MethodOutput, make_env, normalise_records, rollout, save_modules,
+)
+from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.settings import settings_dict
 from safectrl.experiments.spec import RunSpec, read_config
@@ -128,10 +136,13 @@ def identity(spec: RunSpec) -> dict[str, Any]:
             "settings": settings_dict(spec.resolved_settings), "task_file": {"sha256": task_sha256(spec.task)}}
 
 
-def run_config(spec: RunSpec) -> dict[str, Any]:
+def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, Any]:
     """Everything a run depends on, as its ``config.json`` records it: ``task, method, label,
     seed, embodiment, reward_mode, budget, settings, task_file{path, sha256, content}, variant{label,
-    method, sweep}, versions{...}, machine{cores, processor}``."""
+    method, sweep}, batch, versions{...}, machine{cores, processor}``. ``batch``: the seeds it was
+    trained with in one batch (``{"seeds": [...]}``; ``null``: trained alone, by :func:`run_one`);
+    not part of its identity (a seed's numbers do not depend on its batch-mates, but do on whether
+    it was batched: see :mod:`safectrl.experiments.methods.sac_methods`)."""
     from safectrl import tasks
 
     ident = identity(spec)
@@ -143,7 +154,7 @@ def run_config(spec: RunSpec) -> dict[str, Any]:
             "task_file": {"path": str(tasks.resolve(spec.task).resolve()), "sha256": ident["task_file"]["sha256"],
                           "content": content},
             "variant": {"label": spec.label, "method": spec.method, "sweep": sweep},
-            "versions": versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
+            "batch": None if batch is None else {"seeds": [int(k) for k in batch]}, "versions": versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -307,7 +318,7 @@ def _result(spec: RunSpec, status: str, **extra: Any) -> dict[str, Any]:
 
 def run_one(spec: RunSpec, *, echo_progress: bool = False, wait: bool = False) -> dict[str, Any]:
     """Run one (task, method or variant, seed) into the result store; the function every
-    executor calls.
+    executor calls (through :func:`run_job`).
 
     A complete run is skipped when its recorded identity equals the requested one, and returned
     as status ``"changed"`` (with ``diff``: dotted key, old, new) when not, untouched. An
@@ -325,34 +336,125 @@ def run_one(spec: RunSpec, *, echo_progress: bool = False, wait: bool = False) -
     left by a dead process is taken over (``took_over``). A KeyboardInterrupt or a grid's stop (a
     BaseException) marks the run ``INTERRUPTED`` and is raised.
     """
-    from safectrl import progress
-
     store = spec.store
     claim = store.claim(wait=wait)  # the store engineer's part: lock, verification, interruption
     if claim is None:
         return _result(spec, "held", holder=store.holder())
     with claim:
-        verdict = store.verify()
-        if verdict.ok:
-            try:
-                state = run_state(spec)
-            except SafeCtrlError as exc:  # e.g. the task file is gone: say so, touch nothing
-                return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}")
-            if state.status == "complete":
-                unverified = {"unverified": verdict.reason} if verdict.state == "unverified" else {}
-                return _result(spec, "skipped", **unverified)
-            return _result(spec, "changed", diff=list(state.diff), error=state.clash or describe_changes([state]))
-        notes: dict[str, Any] = {"redone": verdict.reason} if verdict.state == "corrupt" else {}
-        if claim.took_over:
-            notes["took_over"] = claim.took_over
+        settled, notes = _settle(spec, claim)
+        if settled is not None:
+            return settled
         try:
             with progress.reporting(store.path / progress.FILENAME, spec.name, echo=echo_progress):
                 return {**_run_one(spec), **notes}
         except BaseException as exc:
             if not isinstance(exc, Exception):  # Ctrl-C, a grid's SIGINT/SIGTERM: left incomplete, marked
-                store.mark_interrupted(str(exc) or ("SIGINT (Ctrl-C)" if isinstance(exc, KeyboardInterrupt)
-                                                    else type(exc).__name__))
+                store.mark_interrupted(_why(exc))
             raise
+
+
+def _why(exc: BaseException) -> str:
+    return str(exc) or ("SIGINT (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else type(exc).__name__)
+
+
+def _settle(spec: RunSpec, claim: Any) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """Under the run's claim: the result when there is nothing to run (``skipped``, ``changed``, or
+    ``failed`` when its state cannot be read), else None and the notes for the result of running it
+    (``redone``: it was corrupt; ``took_over``: a dead process's lock)."""
+    verdict = spec.store.verify()
+    if verdict.ok:
+        try:
+            state = run_state(spec)
+        except SafeCtrlError as exc:  # e.g. the task file is gone: say so, touch nothing
+            return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}"), {}
+        if state.status == "complete":
+            unverified = {"unverified": verdict.reason} if verdict.state == "unverified" else {}
+            return _result(spec, "skipped", **unverified), {}
+        return _result(spec, "changed", diff=list(state.diff), error=state.clash or describe_changes([state])), {}
+    notes: dict[str, Any] = {"redone": verdict.reason} if verdict.state == "corrupt" else {}
+    if claim.took_over:
+        notes["took_over"] = claim.took_over
+    return None, notes
+
+
+def run_job(specs: Sequence[RunSpec], *, batched: bool = True, echo_progress: bool = False,
+            wait: bool = False) -> list[dict[str, Any]]:
+    """Run a job (:func:`~safectrl.experiments.catalogue.check_job`) into the result store: one
+    result per spec, in order, as :func:`run_one` gives it. Each seed's run is claimed (in seed
+    order); complete, changed and held seeds are left as :func:`run_one` leaves them (resume is per
+    seed). The pending seeds of a method with a batched runner train together, each with its own
+    progress file (the shared stage reported to each), then each is evaluated and written into its
+    own folder as :func:`run_one` writes it. A failure of the shared training is recorded in every
+    pending seed's folder, one after it in that seed's only. A seed's ``seconds`` is its share of
+    the training plus its own evaluation (``batch_seeds``, ``batch_train_seconds`` in its DONE).
+    Without a batched runner, or not ``batched``, the seeds run one by one (:func:`run_one`)."""
+    specs = list(specs)
+    check_job(specs)
+    entry = method(specs[0].method)
+    if entry.run_batched is None or not batched:
+        return [run_one(s, echo_progress=echo_progress, wait=wait) for s in specs]
+    results: dict[int, dict[str, Any]] = {}
+    pending: list[tuple[int, RunSpec, Any, dict[str, Any]]] = []
+    try:
+        for i in sorted(range(len(specs)), key=lambda k: specs[k].seed):  # one order: no deadlock with wait
+            spec = specs[i]
+            claim = spec.store.claim(wait=wait)
+            if claim is None:
+                results[i] = _result(spec, "held", holder=spec.store.holder())
+                continue
+            settled, notes = _settle(spec, claim)
+            if settled is not None:
+                claim.release()
+                results[i] = settled
+            else:
+                pending.append((i, spec, claim, notes))
+        if pending:
+            results.update(_train_job(entry, [(i, spec, notes) for i, spec, _, notes in pending], echo_progress))
+    except BaseException as exc:
+        if not isinstance(exc, Exception):  # a stop: every pending seed not sealed yet is marked
+            for _, spec, _, _ in pending:
+                spec.store.mark_interrupted(_why(exc))
+        raise
+    finally:
+        for _, _, claim, _ in pending:
+            claim.release()
+    return [results[i] for i in range(len(specs))]
+
+
+def _train_job(entry: Method, pending: list[tuple[int, RunSpec, dict[str, Any]]],
+               echo: bool) -> dict[int, dict[str, Any]]:
+    """Start every pending seed's folder, train them in one batch, complete each one."""
+    from safectrl.rl.common import seed_everything, set_torch_threads
+
+    t0 = time.perf_counter()
+    out: dict[int, dict[str, Any]] = {}
+    live = []
+    seeds = [spec.seed for _, spec, _ in pending]
+    for i, spec, notes in pending:
+        try:
+            check_spec(spec)
+            spec.store.start(run_config(spec, batch=seeds))
+            live.append((i, spec, notes))
+        except Exception as exc:
+            out[i] = {**_failed(spec, exc, t0), **notes}
+    if not live:
+        return out
+    with reporting_to_all({s.name: s.store.path / progress.FILENAME for _, s, _ in live}, echo=echo) as shared:
+        try:
+            set_torch_threads(1)
+            seed_everything(live[0][1].seed)
+            outputs = entry.run_batched([spec for _, spec, _ in live])
+            if len(outputs) != len(live):
+                raise SafeCtrlError(f"{entry.name}'s batched runner gave {len(outputs)} outputs for {len(live)} seeds")
+        except Exception as exc:  # the shared training failed: every seed of it records it
+            return {**out, **{i: {**_failed(spec, exc, t0), **notes} for i, spec, notes in live}}
+        share = (time.perf_counter() - t0) / len(live)
+        for (i, spec, notes), output in zip(live, outputs):
+            shared.drop(spec.name)
+            with progress.reporting(spec.store.path / progress.FILENAME, spec.name, echo=echo):
+                seed_everything(spec.seed)
+                out[i] = {**_complete(spec, output, time.perf_counter() - share), **notes}
+    return out
 
 
 def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, Any]]:
@@ -379,14 +481,22 @@ def episode_table(rows: list[dict[str, Any]], spec: RunSpec) -> pd.DataFrame:
 def _run_one(spec: RunSpec) -> dict[str, Any]:
     from safectrl.rl.common import seed_everything, set_torch_threads
 
-    store = spec.store
     t0 = time.perf_counter()
     try:
         check_spec(spec)
         set_torch_threads(1)
         seed_everything(spec.seed)
-        store.start(run_config(spec))
+        spec.store.start(run_config(spec))
         out = method(spec.method).run(spec)
+    except Exception as exc:  # recorded, not raised: the grid goes on
+        return _failed(spec, exc, t0)
+    return _complete(spec, out, t0)
+
+
+def _complete(spec: RunSpec, out: MethodOutput, t0: float) -> dict[str, Any]:
+    """Evaluate a trained run, write its episodes and checkpoint, seal it (``t0``: its start)."""
+    store = spec.store
+    try:
         rows = normalise_records(out.train, "train") + _evaluations(spec, out.act)
         if out.act_unfiltered is not None:
             rows += _evaluations(spec, out.act_unfiltered, "_unfiltered")
@@ -397,9 +507,14 @@ def _run_one(spec: RunSpec) -> dict[str, Any]:
         store.finish(summary)
         return _result(spec, "done", **summary)
     except Exception as exc:  # recorded, not raised: the grid goes on
-        store.fail(exc)
-        return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0)
+        return _failed(spec, exc, t0)
 
 
-__all__ = ["ABSENT", "PACKAGES", "RunState", "check_grid", "check_spec", "describe_changes", "episode_table",
-           "identity", "identity_diff", "plan", "run_config", "run_one", "run_state", "set_aside", "versions"]
+def _failed(spec: RunSpec, exc: Exception, t0: float) -> dict[str, Any]:
+    spec.store.fail(exc)
+    return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0)
+
+
+__all__ = ["ABSENT", "PACKAGES", "RunState", "check_grid", "check_spec", "describe_changes",
+           "episode_table", "identity", "identity_diff", "plan", "run_config", "run_job", "run_one", "run_state",
+           "set_aside", "versions"]

@@ -1,6 +1,13 @@
 """The SAC-based baselines: UN (constraints ignored) and RP (a reward penalty per violation),
 and the SAC settings every SAC-based method shares (SER's safe policy and Recovery RL's task
-policy derive theirs from :class:`SACSettings`)."""
+policy derive theirs from :class:`SACSettings`).
+
+Both have a one-seed runner (``run_un``, ``run_rp``: :func:`safectrl.rl.sac.train`) and a
+batched one (``run_un_batched``, ``run_rp_batched``: the seeds of one job trained together by
+:func:`safectrl.rl.batched_sac.train_batched`, with the same settings mapping and the same
+per-seed environment wrapper). The two are the same learner, not the same numbers: a seed trained
+batched draws its policy noise from its own stream (see :mod:`safectrl.rl.batched_sac`), and its
+numbers do not depend on which other seeds share its batch."""
 
 from __future__ import annotations
 
@@ -63,15 +70,47 @@ def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
                         summary={"train_seconds": result.wall_time, **summary}, modules={"actor": result.policy})
 
 
-def run_un(spec: Any) -> MethodOutput:
-    return _sac_output(spec, spec.resolved_settings.sac_config(spec))
+def _sac_outputs(specs: list[Any], cfg: Any) -> list[MethodOutput]:
+    """The seeds of one job trained together (``cfg``: the first spec's SAC config; its seed is
+    not used), one output per spec: its own wrapped environment, episodes and actor."""
+    from safectrl.rl.batched_sac import train_batched
+
+    metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
+    seeds = [int(spec.seed) for spec in specs]
+    results = train_batched([lambda m=m: m for m in metrics], cfg, seeds)
+    summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].wall_time,
+               "train_seconds": results[0].wall_time / len(specs)}  # its share of the batch
+    return [MethodOutput(m.attach(r.records), policy_act(r.policy), summary=dict(summary), modules={"actor": r.policy})
+            for m, r in zip(metrics, results)]
 
 
-def run_rp(spec: Any) -> MethodOutput:
+def _un_config(spec: Any) -> Any:
+    return spec.resolved_settings.sac_config(spec)
+
+
+def _rp_config(spec: Any) -> Any:
     from safectrl.rl.sac import RPConfig
 
     s = spec.resolved_settings
-    return _sac_output(spec, s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty))
+    return s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty)
+
+
+def run_un(spec: Any) -> MethodOutput:
+    return _sac_output(spec, _un_config(spec))
+
+
+def run_rp(spec: Any) -> MethodOutput:
+    return _sac_output(spec, _rp_config(spec))
+
+
+def run_un_batched(specs: list[Any]) -> list[MethodOutput]:
+    """UN for the seeds of one job, trained together."""
+    return _sac_outputs(specs, _un_config(specs[0]))
+
+
+def run_rp_batched(specs: list[Any]) -> list[MethodOutput]:
+    """RP for the seeds of one job, trained together."""
+    return _sac_outputs(specs, _rp_config(specs[0]))
 
 
 def load_sac_policy(spec: Any) -> Controllers:
@@ -79,4 +118,5 @@ def load_sac_policy(spec: Any) -> Controllers:
     return Controllers(policy_act(load_sac_actor(spec)))
 
 
-__all__ = ["RPSettings", "SACSettings", "UNSettings", "load_sac_policy", "run_rp", "run_un"]
+__all__ = ["RPSettings", "SACSettings", "UNSettings", "load_sac_policy", "run_rp", "run_rp_batched", "run_un",
+           "run_un_batched"]
