@@ -150,20 +150,24 @@ def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from safectrl.experiments.catalogue import estimate_seconds
+    from safectrl.experiments.catalogue import estimate_seconds, group_jobs
     from safectrl.experiments.executors import run_grid
     from safectrl.experiments.results import run_dir, run_name
 
     exp = load_for_cli(args, tasks=args.tasks, methods=args.methods, seeds=args.seeds)
     specs = exp.specs(args.out)
     states = prepare(specs, args)
-    todo = [s for s in states if s.status != "complete"]
-    eta = estimate_seconds(specs, args.workers)
-    print(f"{exp.name}: {len(specs)} runs ({len(specs) - len(todo)} already complete, {len(todo)} to do) on "
+    todo = [s.spec for s in states if s.status != "complete"]
+    jobs = group_jobs(todo, batch=args.batch_seeds, workers=args.workers)
+    batched = sum(len(j) for j in jobs if len(j) > 1)
+    eta = estimate_seconds(specs, args.workers, batch=args.batch_seeds)
+    print(f"{exp.name}: {len(specs)} runs ({len(specs) - len(todo)} already complete, {len(todo)} to do"
+          + (f", as {len(jobs)} job{'s' * (len(jobs) != 1)}: {batched} runs in seed batches" if batched else "")
+          + ") on "
           f"{args.workers} {args.executor} worker(s): estimated {eta / 60:.1f} min. Results: {args.out}/")
     t0 = time.perf_counter()
     results = run_grid(specs, executor=args.executor, workers=args.workers, address=args.address,
-                       progress=not args.quiet)
+                       progress=not args.quiet, batch_seeds=args.batch_seeds)
     failed = [r for r in results if r["status"] == "failed"]
     counts = Counter(r["status"] for r in results)
     parts = [f"{counts.pop('done', 0)} ran", f"{counts.pop('skipped', 0)} skipped (complete)", f"{counts.pop('failed', 0)} failed"]
@@ -238,6 +242,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local process pool (default) or Ray")
     p.add_argument("--address", default=None, help="with --executor ray: an existing cluster's address")
+    p.add_argument("--batch-seeds", action=argparse.BooleanOptionalAction, default=True,
+                   help="train the seeds of one task and method together in one process where the method can "
+                        "(un, rp: seed-batched SAC, about 2x faster for 3 seeds, 3x for 10); each seed keeps its "
+                        "own run folder. A seed's numbers depend on this choice, not on the executor or on which "
+                        "seeds share its batch (default: on)")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="one run: a method (or a variant) on a task with a seed, into the results folder")

@@ -1,14 +1,19 @@
 """Executors: run a grid of :class:`~safectrl.experiments.RunSpec` on local processes or Ray.
 
-Both call the same single-run function, :func:`safectrl.experiments.run_one`, which seeds
-everything from the run's seed, takes the run's lock and writes its own folder; so a grid gives
-the same tables whichever executor runs it, in whatever order the runs finish.
+Both schedule **jobs** (:func:`~safectrl.experiments.catalogue.group_jobs`): with ``batch_seeds``
+(the default) the runs of one (task, label) of a method with a batched runner (UN, RP) that
+differ only in seed form one job, trained together in one process; every other run is a job of
+its own (without ``batch_seeds``, every run is, run by the one-seed learner). Both call the same
+function, :func:`safectrl.experiments.runner.run_job`, which claims each seed's run, seeds
+everything from the runs' seeds and writes each seed's own folder; so a grid gives the same
+tables whichever executor runs it, in whatever order the jobs finish (a seed's numbers do not
+depend on the seeds batched with it; they do depend on ``batch_seeds``).
 
 - ``local`` (the default): ``workers`` processes (``spawn``: no state leaks from the parent, and
-  torch is safe), each with one torch thread, each given one run at a time (so nothing is queued
+  torch is safe), each with one torch thread, each given one job at a time (so nothing is queued
   in a worker that could start after a stop).
 - ``ray``: ``ray.init(address=...)`` for an existing cluster, or a local Ray instance with
-  ``workers`` CPUs; each run is a task asking for one CPU. Ray is the ``ray`` extra.
+  ``workers`` CPUs; each job is a task asking for one CPU. Ray is the ``ray`` extra.
 
 :func:`run_grid` adds what a grid needs around them: runs another process holds (a second
 ``compare`` on the same folder) are left to it and waited for at the end, never redone; SIGINT and
@@ -32,9 +37,11 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any
 
 from safectrl.errors import ConfigError, Interrupted
+from safectrl.experiments.catalogue import group_jobs
 from safectrl.experiments.locking import describe_owner
+from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
 from safectrl.experiments.results import run_name
-from safectrl.experiments.runner import run_one
+from safectrl.experiments.runner import run_job
 from safectrl.experiments.spec import RunSpec
 
 EXECUTORS = ("local", "ray")
@@ -98,67 +105,12 @@ def check_stop(in_flight: Iterable[int] = ()) -> None:
 
 def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
     """The result of a run whose worker (not the run itself) failed."""
-    return {"task": spec.task, "method": spec.method, "seed": spec.seed, "status": "failed", "error": error}
+    return {"task": spec.task, "method": spec.label, "base_method": spec.method, "seed": spec.seed,
+            "status": "failed", "error": error}
 
 
-# ---------------------------------------------------------------------------------------------
-# Processes: who descends from whom (Linux /proc; elsewhere nothing is known)
-
-
-def _proc_table() -> dict[int, tuple[int, int]]:
-    """pid -> (parent pid, start time in clock ticks) of every process."""
-    table = {}
-    try:
-        entries = os.listdir("/proc")
-    except OSError:
-        return table
-    for entry in entries:
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat", "rb") as fh:
-                fields = fh.read().rsplit(b")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        table[int(entry)] = (int(fields[1]), int(fields[19]))
-    return table
-
-
-def descendants(pid: int) -> dict[int, int]:
-    """The processes below ``pid`` (children, their children, ...), as pid -> start time."""
-    table = _proc_table()
-    out: dict[int, int] = {}
-    frontier = [pid]
-    while frontier:
-        parent = frontier.pop()
-        for child, (ppid, start) in table.items():
-            if ppid == parent and child not in out:
-                out[child] = start
-                frontier.append(child)
-    return out
-
-
-def kill_listed(processes: dict[int, int]) -> None:
-    """SIGKILL each listed process that still runs (checked by its start time: never a new process
-    that reused the pid)."""
-    table = _proc_table()
-    for pid, start in processes.items():
-        if table.get(pid, (None, None))[1] == start:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-
-
-def _die_with_parent() -> None:
-    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so that a grid
-    killed outright does not leave its workers running."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+def _job_failed(specs: list[RunSpec], error: str) -> list[dict[str, Any]]:
+    return [_failed(spec, error) for spec in specs]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -166,28 +118,29 @@ def _die_with_parent() -> None:
 
 
 _current: list[RunSpec] = []
-"""The run a worker is doing (for its SIGTERM handler)."""
+"""The runs of the job a worker is doing (for its SIGTERM handler)."""
 
 
 def _worker_stop(signum: int, frame: Any) -> None:
     """A worker's SIGTERM (from the grid's process, or from the kernel when that process died):
-    leave the run in flight now, marked interrupted, without its temporary files; stop the
-    worker's own children; exit. Not by an exception: code inside a C extension can swallow one."""
+    leave the runs in flight now (those of its job it holds), marked interrupted, without their
+    temporary files; stop the worker's own children; exit. Not by an exception: code inside a C
+    extension can swallow one."""
     signal.signal(signum, signal.SIG_IGN)
     try:
-        if _current:
-            _current[0].store.abandon(f"{signal.Signals(signum).name} to its worker (pid {os.getpid()})")
+        for spec in _current:
+            spec.store.abandon(f"{signal.Signals(signum).name} to its worker (pid {os.getpid()})")
         kill_listed(descendants(os.getpid()))
     finally:
         os._exit(128 + signum)
 
 
 def _worker_main(conn: Any, parent: int) -> None:
-    """A worker: one run at a time from the grid's process, until told to stop. SIGINT is the
-    grid's to handle (Ctrl-C reaches the whole process group); SIGTERM stops the run in flight."""
+    """A worker: one job at a time from the grid's process, until told to stop. SIGINT is the
+    grid's to handle (Ctrl-C reaches the whole process group); SIGTERM stops the job in flight."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _worker_stop)
-    _die_with_parent()
+    die_with_parent()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # blocked by the parent until now
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -198,12 +151,12 @@ def _worker_main(conn: Any, parent: int) -> None:
             job = conn.recv()
             if job is None:
                 return
-            i, spec = job
-            _current[:] = [spec]
+            i, specs, batched = job
+            _current[:] = specs
             try:
-                result = run_one(spec)
-            except Exception as exc:  # run_one records its own errors; this is the machinery failing
-                result = _failed(spec, f"worker: {type(exc).__name__}: {exc}")
+                result = run_job(specs, batched=batched)
+            except Exception as exc:  # run_job records its runs' errors; this is the machinery failing
+                result = _job_failed(specs, f"worker: {type(exc).__name__}: {exc}")
             finally:
                 _current.clear()
             conn.send((i, result))
@@ -214,7 +167,8 @@ def _worker_main(conn: Any, parent: int) -> None:
 
 
 class _Pool:
-    """``size`` spawned worker processes, each given one run at a time over its own pipe."""
+    """``size`` spawned worker processes, each given one job (a list of specs) at a time over its
+    own pipe."""
 
     def __init__(self, size: int) -> None:
         self.ctx = multiprocessing.get_context("spawn")
@@ -244,20 +198,20 @@ class _Pool:
         live = [w for w in self.workers if w["proc"].is_alive()]
         return self._start_worker() if len(live) < self.size else None
 
-    def dispatch(self, worker: dict[str, Any], i: int, spec: RunSpec) -> None:
-        worker["job"] = (i, spec)
-        worker["conn"].send((i, spec))
+    def dispatch(self, worker: dict[str, Any], i: int, specs: list[RunSpec], batched: bool = True) -> None:
+        worker["job"] = (i, specs)
+        worker["conn"].send((i, specs, batched))
 
     def busy(self) -> list[dict[str, Any]]:
         return [w for w in self.workers if w["job"] is not None]
 
-    def collect(self, timeout: float) -> list[tuple[int, dict[str, Any]]]:
-        """Results of runs that ended (a worker that died mid-run gives a failed result)."""
+    def collect(self, timeout: float) -> list[tuple[int, list[dict[str, Any]]]]:
+        """Results of the jobs that ended (a worker that died mid-job gives failed results)."""
         busy = self.busy()
         ready = wait_for([w["conn"] for w in busy] + [w["proc"].sentinel for w in busy], timeout)
         out = []
         for w in busy:
-            i, spec = w["job"]
+            i, specs = w["job"]
             if w["conn"] in ready:
                 try:
                     out.append(w["conn"].recv())
@@ -267,7 +221,7 @@ class _Pool:
                     pass
             if w["conn"] in ready or w["proc"].sentinel in ready:
                 w["proc"].join(1.0)
-                out.append((i, _failed(spec, f"worker crashed (exit code {w['proc'].exitcode})")))
+                out.append((i, _job_failed(specs, f"worker crashed (exit code {w['proc'].exitcode})")))
                 w["job"] = None
                 self._drop(w)
         return out
@@ -308,38 +262,50 @@ class _Pool:
             self._drop(w)
 
 
-def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None = None) -> list[dict[str, Any]]:
-    """Run ``specs`` on ``workers`` processes (``1``: in this process); results in the order of
-    ``specs``. A :class:`GridStop` stops the workers and is raised with ``in_flight`` set."""
+def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None = None, *,
+              batch_seeds: bool = True) -> list[dict[str, Any]]:
+    """Run ``specs`` as jobs (:func:`~safectrl.experiments.catalogue.group_jobs`) on ``workers``
+    processes (``1``: in this process); results in the order of ``specs``, ``on_result`` called for
+    each run as its job ends. A :class:`GridStop` stops the workers and is raised with
+    ``in_flight`` set (the runs of the jobs in flight)."""
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
+    jobs = group_jobs(specs, batch=batch_seeds, workers=workers, complete=[s.store.complete for s in specs])
     results: dict[int, dict[str, Any]] = {}
-    if workers == 1:  # in-process: simplest to debug, same numbers
-        for i, spec in enumerate(specs):
-            try:
-                results[i] = run_one(spec)
-            except GridStop as stop:
-                stop.in_flight = [i]
-                raise
-            check_stop([i] if results[i]["status"] != "done" else [])  # a stop that came out as a failure
+
+    def record(j: int, got: list[dict[str, Any]]) -> None:
+        for k, result in zip(jobs[j], got):
+            results[k] = result
             if on_result:
-                on_result(results[i])
+                on_result(result)
+
+    if workers == 1:  # in-process: simplest to debug, same numbers
+        for j, job in enumerate(jobs):
+            try:
+                got = run_job([specs[k] for k in job], batched=batch_seeds)
+            except GridStop as stop:
+                stop.in_flight = list(job)
+                raise
+            check_stop([k for k, r in zip(job, got) if r["status"] != "done"])  # a stop that came out as a failure
+            record(j, got)
         return [results[i] for i in range(len(specs))]
-    pool = _Pool(min(workers, len(specs)))
-    queue = deque(range(len(specs)))
+    pool = _Pool(min(workers, len(jobs)))
+    queue = deque(range(len(jobs)))
+
+    def in_flight() -> list[int]:
+        return [k for w in pool.busy() for k in jobs[w["job"][0]]]
+
     try:
         while queue or pool.busy():
             while queue and (worker := pool.idle()) is not None:
-                i = queue.popleft()
-                pool.dispatch(worker, i, specs[i])
-            for i, result in pool.collect(timeout=0.5):
-                results[i] = result
-                if on_result:
-                    on_result(result)
-            check_stop(w["job"][0] for w in pool.busy())
+                j = queue.popleft()
+                pool.dispatch(worker, j, [specs[k] for k in jobs[j]], batch_seeds)
+            for j, got in pool.collect(timeout=0.5):
+                record(j, got)
+            check_stop(in_flight())
         pool.close()
     except GridStop as stop:
-        stop.in_flight = [w["job"][0] for w in pool.busy()]
+        stop.in_flight = in_flight()
         pool.terminate()
         raise
     except BaseException:
@@ -349,8 +315,8 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
 
 
 def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
-            on_result: Progress | None = None) -> list[dict[str, Any]]:
-    """Run ``specs`` as Ray tasks (one CPU each) on a cluster or a local instance. A
+            on_result: Progress | None = None, *, batch_seeds: bool = True) -> list[dict[str, Any]]:
+    """Run ``specs`` as jobs, each a Ray task (one CPU), on a cluster or a local instance. A
     :class:`GridStop` cancels the tasks (force: their workers are killed) and is raised."""
     try:
         import ray
@@ -362,29 +328,33 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
         ray.init(log_to_driver=False, configure_logging=False, runtime_env={"env_vars": {
             "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}}, **kwargs)
         started = True
+    jobs = group_jobs(specs, batch=batch_seeds, workers=workers, complete=[s.store.complete for s in specs])
     pending: list[Any] = []
     refs: dict[Any, int] = {}
     try:
-        remote = ray.remote(num_cpus=1)(run_one)
-        refs = {remote.remote(spec): i for i, spec in enumerate(specs)}
+        remote = ray.remote(num_cpus=1)(run_job)
+        refs = {remote.remote([specs[k] for k in job], batched=batch_seeds): j for j, job in enumerate(jobs)}
         results: dict[int, dict[str, Any]] = {}
         pending = list(refs)
         while pending:
             check_stop()
             ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             for ref in ready:
-                i = refs[ref]
+                job = jobs[refs[ref]]
                 try:
-                    results[i] = ray.get(ref)
+                    got = ray.get(ref)
                 except Exception as exc:
-                    results[i] = _failed(specs[i], f"ray task failed: {type(exc).__name__}: {exc}")
-                if on_result:
-                    on_result(results[i])
+                    got = _job_failed([specs[k] for k in job], f"ray task failed: {type(exc).__name__}: {exc}")
+                for k, result in zip(job, got):
+                    results[k] = result
+                    if on_result:
+                        on_result(result)
         return [results[i] for i in range(len(specs))]
     except GridStop as stop:
         from safectrl import progress
 
-        stop.in_flight = [refs[r] for r in pending if (specs[refs[r]].store.path / progress.FILENAME).exists()]
+        stop.in_flight = [k for r in pending for k in jobs[refs[r]]
+                          if (specs[k].store.path / progress.FILENAME).exists()]
         for ref in pending:
             ray.cancel(ref, force=True)
         raise
@@ -415,12 +385,14 @@ def _stopped(stop: GridStop, specs: list[RunSpec], ran: int) -> Interrupted:
 
 
 def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2, address: str | None = None,
-             progress: bool = True, run_bars: bool | None = None, file: Any = None) -> list[dict[str, Any]]:
-    """Run a grid with a progress bar over runs (elapsed and estimated time) and, with
-    ``run_bars`` (default: when the output is a terminal), one bar per run in flight showing
-    its stage, steps, elapsed and estimated time (read from the runs' progress files, so the
-    same for every executor on this machine). ``file``: where the bars and notices go (default
-    stderr).
+             progress: bool = True, run_bars: bool | None = None, file: Any = None,
+             batch_seeds: bool = True) -> list[dict[str, Any]]:
+    """Run a grid, as jobs (``batch_seeds``: the seeds of a batched method's (task, label) trained
+    together; see the module docstring), with a progress bar over runs (elapsed and estimated
+    time) and, with ``run_bars`` (default: when the output is a terminal), one bar per run in
+    flight showing its stage, steps, elapsed and estimated time (read from the runs' progress
+    files, so the same for every executor on this machine; the seeds of a job in training all show
+    its shared stage). ``file``: where the bars and notices go (default stderr).
 
     Runs another live process holds are left to it, said so, and waited for once the rest is
     done (then skipped if it completed them, or run here if it did not). SIGINT or SIGTERM stops
@@ -465,9 +437,9 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
             batch = [specs[i] for i in indices]
             try:
                 if executor == "local":
-                    got = run_local(batch, workers, on_result)
+                    got = run_local(batch, workers, on_result, batch_seeds=batch_seeds)
                 else:
-                    got = run_ray(batch, workers, address, on_result)
+                    got = run_ray(batch, workers, address, on_result, batch_seeds=batch_seeds)
             except GridStop as stop:
                 stop.in_flight = [indices[k] for k in stop.in_flight]
                 raise

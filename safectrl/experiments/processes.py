@@ -1,0 +1,67 @@
+"""Processes: who descends from whom (Linux ``/proc``; elsewhere nothing is known), killing a
+listed family without ever hitting a reused pid, and a child that dies with its parent. The local
+executor's workers use these to leave no process behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+
+def _proc_table() -> dict[int, tuple[int, int]]:
+    """pid -> (parent pid, start time in clock ticks) of every process."""
+    table = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return table
+    for entry in entries:
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        table[int(entry)] = (int(fields[1]), int(fields[19]))
+    return table
+
+
+def descendants(pid: int) -> dict[int, int]:
+    """The processes below ``pid`` (children, their children, ...), as pid -> start time."""
+    table = _proc_table()
+    out: dict[int, int] = {}
+    frontier = [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, (ppid, start) in table.items():
+            if ppid == parent and child not in out:
+                out[child] = start
+                frontier.append(child)
+    return out
+
+
+def kill_listed(processes: dict[int, int]) -> None:
+    """SIGKILL each listed process that still runs (checked by its start time: never a new process
+    that reused the pid)."""
+    table = _proc_table()
+    for pid, start in processes.items():
+        if table.get(pid, (None, None))[1] == start:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so that a grid
+    killed outright does not leave its workers running."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+__all__ = ["descendants", "die_with_parent", "kill_listed"]

@@ -1,0 +1,233 @@
+"""Jobs: the seeds of one (task, label) run together by ``run_job``. A 3-seed UN job (seed-batched
+SAC) at a tiny budget writes each seed's own complete, verified folder; the same seed set gives
+identical tables run to run, in-process and on the local pool (which splits the job over its two
+workers); a deleted seed is retrained alone, the others untouched, and its table is the one it
+had in the batch of three; every seed is rebuilt from its folder and repeats its evaluation."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from safectrl import progress
+from safectrl.cli.runs import status_lines
+from safectrl.errors import ConfigError
+from safectrl.experiments import Budget, RunSpec, make_env, rollout, spec_from_run
+from safectrl.experiments import results
+from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, load_controller
+from safectrl.experiments.executors import run_grid
+from safectrl.experiments.job_progress import reporting_to_all
+from safectrl.experiments.runner import run_job
+
+TINY = Budget(train_steps=300, eval_episodes=2, perturbed_episodes=2, eval_horizon=60, hidden=16, train_horizon=60,
+              controller_episodes=1)
+SEEDS = (0, 1, 2)
+TIMING = ["compute_time_per_step"]  # wall-clock: the one column that may differ between runs
+COLUMNS = ["return", "cost", "success", "violation", "length", "min_distance", "interventions", "stalled"]
+
+
+def job(root: Path, method: str = "un", seeds: tuple[int, ...] = SEEDS) -> list[RunSpec]:
+    return [RunSpec("circumnavigation", method, s, TINY, embodiment="point", root=str(root)) for s in seeds]
+
+
+def table(root: Path, seed: int | None = None) -> pd.DataFrame:
+    df = results.load(root, pretrain=False).drop(columns=TIMING)
+    if seed is not None:
+        df = df[df.seed == seed]
+    return df.sort_values(["task", "method", "seed", "phase", "episode"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def batched(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("job")
+    out = run_job(job(root))
+    assert [r["status"] for r in out] == ["done"] * 3, out
+    assert [r["seed"] for r in out] == list(SEEDS) and all(r["batch_seeds"] == list(SEEDS) for r in out)
+    return root
+
+
+def test_each_seed_has_its_own_complete_verified_folder(batched: Path) -> None:
+    for spec in job(batched):
+        folder = spec.store.path
+        assert spec.store.verify().state == "sealed", spec.store.verify().reason
+        assert json.loads((folder / "config.json").read_text())["batch"] == {"seeds": list(SEEDS)}
+        assert (folder / "checkpoint" / "actor.pt").is_file() and not (folder / progress.FILENAME).exists()
+        done = json.loads((folder / "DONE").read_text())["summary"]
+        assert done["batch_seeds"] == list(SEEDS) and done["train_seconds"] < done["batch_train_seconds"]
+        df = spec.store.episodes()
+        assert set(df.phase) == {"train", "eval", "perturbed"} and (df.seed == spec.seed).all()
+        assert (df.method == "un").all() and (df.base_method == "un").all() and df.stalled.dtype == bool
+        assert len(df[df.phase == "train"]) >= 300 // TINY.train_horizon
+    trains = [table(batched, s).query("phase == 'train'")["return"].tolist() for s in SEEDS]
+    assert trains[0] != trains[1] != trains[2], "each seed learns from its own streams"
+    lines = status_lines(batched)
+    assert [line.split()[:2] for line in lines[:-1]] == [[f"circumnavigation/un/seed={s}", "complete"] for s in SEEDS]
+    assert lines[-1] == "3 complete"
+    assert [r["status"] for r in run_job(job(batched))] == ["skipped"] * 3
+
+
+def test_the_same_seed_set_gives_identical_tables_in_process_and_on_the_pool(batched: Path, tmp_path: Path) -> None:
+    again = run_grid(job(tmp_path / "in_process"), workers=1, progress=False)  # one job of three seeds
+    assert [r["batch_seeds"] for r in again] == [list(SEEDS)] * 3
+    pd.testing.assert_frame_equal(table(tmp_path / "in_process"), table(batched))
+    pool = run_grid(job(tmp_path / "pool"), workers=2, progress=False)  # split over the two workers
+    assert [r["batch_seeds"] for r in pool] == [[0, 1], [0, 1], [2]]
+    pd.testing.assert_frame_equal(table(tmp_path / "pool"), table(batched))
+
+
+def test_a_deleted_seed_is_retrained_alone_and_the_others_are_untouched(batched: Path, tmp_path: Path) -> None:
+    root = tmp_path / "copy"
+    shutil.copytree(batched, root)
+    specs = job(root)
+    before = {s.seed: (s.store.path / "DONE").stat().st_mtime_ns for s in specs}
+    shutil.rmtree(specs[1].store.path)
+    out = run_job(specs)
+    assert [r["status"] for r in out] == ["skipped", "done", "skipped"]
+    assert out[1]["batch_seeds"] == [1]
+    for s in (specs[0], specs[2]):
+        assert (s.store.path / "DONE").stat().st_mtime_ns == before[s.seed]
+    assert specs[1].store.verify().state == "sealed"
+    # A seed's numbers do not depend on its batch-mates: retrained as a batch of one, its table is
+    # the one it had in the batch of three (every value, timing aside)
+    pd.testing.assert_frame_equal(table(root, 1), table(batched, 1))
+    pd.testing.assert_frame_equal(table(root), table(batched))
+
+
+def test_every_seed_is_rebuilt_from_its_folder_and_repeats_its_evaluation(batched: Path) -> None:
+    for spec in job(batched):
+        rebuilt = spec_from_run(spec.store.path)
+        again = pd.DataFrame(rollout(load_controller(rebuilt), make_env(rebuilt), TINY.eval_episodes, spec.seed,
+                                     TINY.eval_horizon))
+        stored = table(batched, spec.seed).query("phase == 'eval'").reset_index(drop=True)
+        for column in COLUMNS:
+            assert again[column].tolist() == stored[column].tolist(), (spec.seed, column)
+
+
+def test_a_seed_held_by_another_process_is_left_to_it(tmp_path: Path) -> None:
+    specs = job(tmp_path, seeds=(0, 1))
+    folder = specs[1].store.path
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from pathlib import Path; from safectrl.experiments import locking\n"
+        f"locking.acquire(Path({str(folder)!r})); print('held', flush=True); time.sleep(120)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        out = run_job(specs)
+        assert [r["status"] for r in out] == ["done", "held"] and out[1]["holder"]["pid"] == holder.pid
+        assert out[0]["batch_seeds"] == [0] and not (folder / "config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_method_without_a_batched_runner_runs_its_seeds_one_by_one(tmp_path: Path) -> None:
+    specs = job(tmp_path, "mpc", (0, 1))
+    out = run_job(specs)
+    assert [r["status"] for r in out] == ["done", "done"] and "batch_seeds" not in out[0]
+    assert [json.loads((s.store.path / "config.json").read_text())["batch"] for s in specs] == [None, None]
+    assert group_jobs(specs) == [[0], [1]]  # nothing to share: one job each, in parallel
+
+
+def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:
+    un, rp, mpc = job(tmp_path), job(tmp_path, "rp"), job(tmp_path, "mpc", (0,))
+    wide = [RunSpec("circumnavigation", "un", 5, TINY, embodiment="point", root=str(tmp_path), label="un_b")]
+    specs = un + rp + mpc + wide
+    assert group_jobs(specs) == [[0, 1, 2], [3, 4, 5], [6], [7]]
+    assert group_jobs(specs, batch=False) == [[i] for i in range(8)]
+    assert group_jobs(un, workers=2) == [[0, 1], [2]] and group_jobs(un, workers=8) == [[0], [1], [2]]
+    ten = job(tmp_path, seeds=tuple(range(10)))  # resume: seeds 0-4 complete, 5-9 split over two workers
+    assert group_jobs(ten, workers=2, complete=[k < 5 for k in range(10)]) == [[5, 6, 7], [8, 9], [0], [1], [2], [3],
+                                                                                 [4]]
+    with pytest.raises(ConfigError, match="differ only in seed"):
+        check_job(un[:1] + rp[:1])
+    with pytest.raises(ConfigError, match="each seed once"):
+        run_job([un[0], un[0]])
+
+
+def test_the_estimate_counts_jobs(tmp_path: Path) -> None:
+    assert batch_time(1) == pytest.approx(1.0) and batch_time(10) == pytest.approx(10 / 3.18)
+    assert 1.4 < batch_time(3) < 1.6
+    ten = [RunSpec("circumnavigation", "un", s, Budget(train_steps=20_000), root=str(tmp_path)) for s in range(10)]
+    one_by_one, together = estimate_seconds(ten, 1, batch=False), estimate_seconds(ten, 1)
+    assert 2.0 < one_by_one / together < 3.18  # training 3.18x faster; evaluations and set-up are not
+    assert estimate_seconds(ten, 2) < together  # two half-batches on two workers
+
+
+def test_the_shared_stage_is_reported_to_each_seeds_own_progress_file(tmp_path: Path) -> None:
+    paths = {f"t/un/seed={s}": tmp_path / f"seed={s}" / progress.FILENAME for s in SEEDS}
+    for path in paths.values():
+        path.parent.mkdir()
+    with reporting_to_all(paths) as shared:
+        bar = progress.stage_bar("sac x3", 300)
+        bar.update(120)
+        bar.close()
+        for run, path in paths.items():
+            state = progress.read(path)
+            assert state["run"] == run and state["stage"] == "sac x3" and state["n"] == 120
+        shared.drop("t/un/seed=0")
+        with progress.reporting(paths["t/un/seed=0"], "t/un/seed=0"):
+            progress.stage_bar("eval", 2)
+            assert progress.read(paths["t/un/seed=0"])["stage"] == "eval"
+        assert not paths["t/un/seed=0"].exists()
+        assert progress.read(paths["t/un/seed=1"])["stage"] == "sac x3", "waiting seeds keep the shared stage"
+    assert not any(p.exists() for p in paths.values())
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()], "no temporary file left"
+
+
+def test_compare_batches_seeds_by_default_and_not_with_no_batch_seeds(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    from safectrl.cli.main import main
+
+    tiny = [f"budget.{k}={v}" for k, v in (("train_steps", 300), ("eval_episodes", 1), ("perturbed_episodes", 1),
+                                           ("eval_horizon", 30), ("hidden", 16), ("train_horizon", 60))]
+    argv = ["compare", "--methods", "un", "--tasks", "circumnavigation", "--seeds", "2", "--embodiment", "point",
+            "--workers", "1", "--quiet", *[a for t in tiny for a in ("--set", t)]]
+    for flag, out, batch in (([], "on", {"seeds": [0, 1]}), (["--no-batch-seeds"], "off", None)):
+        assert main([*argv, *flag, "--out", str(tmp_path / out)]) == 0
+        printed = capsys.readouterr().out
+        assert ("as 1 job: 2 runs in seed batches" in printed) == (batch is not None), printed
+        for seed in (0, 1):
+            folder = tmp_path / out / "circumnavigation" / "un" / f"seed={seed}"
+            assert json.loads((folder / "config.json").read_text())["batch"] == batch
+
+
+def test_a_job_in_flight_shows_each_seed_and_a_stop_marks_each_interrupted(tmp_path: Path) -> None:
+    """A real ``safectrl compare`` (in-process) training a 2-seed UN job: ``status`` shows each seed
+    running the shared stage from its own progress file; SIGTERM leaves both marked interrupted,
+    their locks released and no progress or temporary file behind."""
+    import signal
+
+    out = tmp_path / "runs"
+    sets = [f"budget.{k}={v}" for k, v in (("train_steps", 20_000), ("eval_episodes", 1), ("perturbed_episodes", 1),
+                                           ("eval_horizon", 30), ("hidden", 16), ("train_horizon", 60))]
+    argv = [sys.executable, "-m", "safectrl.cli.main", "compare", "--methods", "un", "--tasks", "circumnavigation",
+            "--seeds", "2", "--embodiment", "point", "--workers", "1", "--quiet", "--out", str(out),
+            *[a for s in sets for a in ("--set", s)]]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    files = [out / "circumnavigation" / "un" / f"seed={s}" / progress.FILENAME for s in (0, 1)]
+    deadline = time.time() + 120
+    while not all(progress.read(f) for f in files) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.1)
+    try:
+        lines = status_lines(out)
+        for seed in (0, 1):
+            line = next(line for line in lines if line.startswith(f"circumnavigation/un/seed={seed} "))
+            assert line.split()[1] == "running" and " sac x2 " in line, lines
+            assert progress.read(files[seed])["run"] == f"circumnavigation/un/seed={seed}"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "0 of 2 runs complete" in stderr and "2 interrupted" in stderr, stderr
+    assert [s.state for s in results.scan(out)] == ["interrupted", "interrupted"]
+    assert not list(out.rglob("progress.json")) and not list(out.rglob("*.tmp"))
+    assert not list(out.glob("*/*/seed=*/.owner.json")), "every seed's lock released"
