@@ -44,7 +44,7 @@ PPO_HPARAMS = dict(n_steps=2048, batch_size=64, n_epochs=10, learning_rate=3e-4,
 @dataclass
 class RLBenchResult:
     runs: list[dict[str, Any]]
-    """One row per (algo, library, seed): final_return, us_per_step, steps, episodes, wall_time."""
+    """Rows, one per algorithm, library and seed: final_return, us_per_step, steps, episodes, wall_time."""
     summary: list[dict[str, Any]] = field(default_factory=list)
     """One row per algorithm: both libraries' mean/std/min/max final return and us per step."""
     batched: dict[str, Any] | None = None

@@ -1,8 +1,8 @@
 """``safectrl demo``: every task on every embodiment it declares, rolled out with a random policy,
 with a rendered picture of each scene and a trajectory plot over the true constraint.
 
-(The comparison runner will replace this as ``make demo``'s main job; until then this shows that
-each task builds, simulates, renders and reports its cost signal.)
+It shows that each task builds, simulates, renders and reports its cost signal (``make scenes``);
+``make demo`` is the comparison itself.
 """
 
 from __future__ import annotations

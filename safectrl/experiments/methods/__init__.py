@@ -2,15 +2,15 @@
 method, :mod:`.base` for the convention), its runner and its loader (the final controller
 rebuilt from a run folder):
 
-=================  ===========================================================
-module             methods (settings class)
-=================  ===========================================================
+===================  =========================================================
+module               methods (settings class)
+===================  =========================================================
 :mod:`.sac_methods`  un (``UNSettings``), rp (``RPSettings``)
 :mod:`.on_policy`    ppo_lag (``PPOLagSettings``), cpo (``CPOSettings``)
 :mod:`.rrl`          rrl (``RRLSettings``)
 :mod:`.ser`          ser (``SERSettings``)
 :mod:`.controllers`  mpc, mpc_critic, cbf, safety_layer (``MPCSettings``, ...)
-=================  ===========================================================
+===================  =========================================================
 
 The catalogue (:data:`safectrl.experiments.catalogue.METHODS`) ties each name to these.
 """
