@@ -14,6 +14,7 @@ from safectrl import progress
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
+from safectrl.experiments.results import RunStore
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec
 
@@ -73,7 +74,7 @@ def test_grid_draws_a_bar_per_run_with_its_stage(tmp_path: Path) -> None:
     lines = re.split(r"[\r\n]|\x1b\[A", out.getvalue())
     for seed in (0, 1):
         ours = [line for line in lines if f"circumnavigation/un/seed={seed} |" in line]
-        assert any(re.search(r"\| sac \d+% \d+/1500 \| stage \d\d:\d\d, ETA", line) for line in ours), ours[:5]
+        assert any(re.search(r"\| sac( x\d+)? \d+% \d+/1500 \| stage \d\d:\d\d, ETA", line) for line in ours), ours[:5]
     assert any(re.search(r"^runs: 100%", line) for line in lines)
     assert not list(tmp_path.rglob("progress.json"))
     # off when the output is not a terminal (the default): the grid's bar only
@@ -95,7 +96,12 @@ def test_status_shows_each_run(tmp_path: Path, capsys: pytest.CaptureFixture[str
         state = {"stage": "sac", "n": 50, "total": 100, "stage_initial": 0, "stage_started": updated - 10.0,
                  "run_started": updated - 12.0, "updated": updated}
         (folder / progress.FILENAME).write_text(json.dumps(state))
-    lines = status_lines(tmp_path, now)
+    # a run is running while a live process holds its lock (here: this one); the other was left
+    claim = RunStore(str(tmp_path), "circumnavigation", "un", 0).claim()
+    try:
+        lines = status_lines(tmp_path, now)
+    finally:
+        claim.release()
     by_run = {line.split()[0]: line for line in lines[:-1]}
     assert by_run["circumnavigation/mpc/seed=0"].split()[1] == "complete"
     assert by_run["circumnavigation/mpc/seed=1"].split()[1] == "failed"
