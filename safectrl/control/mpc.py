@@ -44,6 +44,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from safectrl import tasks as _tasks
+from safectrl.defaults import FILTER_XI
 from safectrl.errors import ConfigError, SolverError
 from safectrl.tasks.spec import TaskSpec
 
@@ -62,8 +63,8 @@ class MPCConfig:
     """``"fatrop"`` (structure-exploiting interior point) or ``"ipopt"`` (the reference)."""
     margin: float = 0.02
     """``mpc``: required clearance ``h(p_k) >= margin`` (task units; 0.02 is one full step)."""
-    xi: float = 0.5
-    """``mpc_critic``: risk threshold, ``G(p_k) <= xi``."""
+    xi: float = FILTER_XI
+    """``mpc_critic``: risk threshold, ``G(p_k) <= xi`` (default: :data:`safectrl.defaults.FILTER_XI`)."""
     stage_weight: float = 1.0
     """Weight of the squared distance to the target at stages 1..N-1."""
     terminal_weight: float = 10.0

@@ -64,8 +64,10 @@ class CriticConfig:
     """Discount of the constraint cost, eq. (3). Low, so that ``G`` falls off within a few
     steps of the constraint (measured: 0.8 and 0.9 blur the wall of ``navigation``)."""
     xi: float = 0.25
-    """Safety threshold: ``G(p) > xi`` is risky. With ``gamma_c = 0.5`` and the default explorer,
-    0.25 puts the level set one control step out (measured best of 0.1 to 0.5)."""
+    """The level of the critic's *geometry score* only (:func:`geometry_score`: how well the set
+    ``G > xi`` matches the constraint dilated by one step): with ``gamma_c = 0.5`` and the default
+    explorer, 0.25 puts the level set one control step out (measured best of 0.1 to 0.5). Filters
+    and MPC do not read it: they use :data:`safectrl.defaults.FILTER_XI` (or a run's setting)."""
     input_scale: float = 3.0
     """The workspace box is mapped to ``[-input_scale, input_scale]`` per axis before the first
     layer (steeper first-layer features: the sharp boundary is learned in fewer updates)."""

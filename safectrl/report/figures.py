@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from safectrl.defaults import FILTER_XI
 from safectrl.io import atomic_path
 
 METHOD_ORDER = ("ser", "un", "rp", "ppo_lag", "cpo", "rrl", "mpc", "mpc_critic", "safety_layer", "cbf")
@@ -224,7 +225,7 @@ def plot_critics(root: Path, out: Path, xi: Any = None) -> tuple[Path | None, li
                 continue
             seed = file.parts[-3].removeprefix("seed=")
             level = xi(task, int(seed)) if xi is not None and seed.isdigit() else None
-            level, source = ((critic.config.xi, "the critic's own xi (no SER run of this seed records one)")
+            level, source = ((FILTER_XI, "the default filter threshold (no SER run of this seed records one)")
                              if level is None else (level, "the xi of the SER run's filter"))
             drawable.append((task, spec, critic, float(level)))
             rest = len(files) - i - 1

@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from safectrl.control.filters import SERProjection
+from safectrl.defaults import FILTER_XI
 from safectrl.envs.env import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.rl.buffers import ReplayBatch, ReplayBuffer
@@ -74,8 +75,9 @@ class SERConfig:
 
     sac: SACConfig = field(default_factory=SACConfig)
     """The safe policy's SAC; its ``total_steps`` is SER's training budget, its ``seed`` SER's seed."""
-    xi: float = field(default=0.25, metadata={"range": (None, None)})
-    """Safety threshold: actions are reshaped where the critic's risk ``G(p) > xi``."""
+    xi: float = field(default=FILTER_XI, metadata={"range": (None, None)})
+    """Safety threshold: actions are reshaped where the critic's risk ``G(p) > xi`` (default:
+    :data:`safectrl.defaults.FILTER_XI`, the one shared with the comparison runs and ``mpc_critic``)."""
     mode: Literal["tangent", "halfspace"] = "tangent"
     """``"tangent"`` (the paper: motion along the risk's level set) or ``"halfspace"`` (recovers
     toward ``G = xi``)."""
