@@ -45,6 +45,7 @@ from safectrl.experiments.episodes import (
     PERTURBATION, MethodOutput, make_env, normalise_records, rollout, save_modules,
 )
 from safectrl.experiments.job_progress import reporting_to_all
+from safectrl.experiments.locking import describe_owner
 from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.settings import settings_dict
 from safectrl.experiments.spec import RunSpec, read_config
@@ -292,10 +293,17 @@ def set_aside(spec: RunSpec) -> Path:
     """Move ``spec``'s run folder to ``<root>/_replaced/<task>/<label>/seed=<k>-<UTC time>/``
     (outside what the result store scans) so that the run is done afresh; returns the new place."""
     store = spec.store
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
-    target = Path(spec.root) / "_replaced" / task_label(spec.task) / spec.label / f"seed={spec.seed}-{stamp}"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    store.path.rename(target)
+    claim = store.claim()  # never move a run another process is writing
+    if claim is None:
+        raise ConfigError(f"{spec.name} is held by {describe_owner(store.holder())}: it cannot be set aside for "
+                          "--redo-changed while that process runs; wait for it or stop it, then rerun")
+    try:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+        target = Path(spec.root) / "_replaced" / task_label(spec.task) / spec.label / f"seed={spec.seed}-{stamp}"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        store.path.rename(target)
+    finally:
+        store.release()
     return target
 
 
