@@ -50,7 +50,7 @@ def test_a_variant_is_rebuilt_with_its_recorded_settings_not_the_defaults(tmp_pa
     default = dataclasses.replace(rebuilt, settings=CBFSettings())
     other = pd.DataFrame(rollout(load_controller(default), make_env(default), TINY.eval_episodes, 0, TINY.eval_horizon))
     assert again["interventions"].min() > 0 and other["interventions"].sum() < again["interventions"].sum()
-    assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6}
+    assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6, "tangent_bias": 0.0}
 
 
 def test_a_moved_comparison_folder_still_rebuilds(tmp_path: Path) -> None:
