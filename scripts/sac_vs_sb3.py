@@ -33,14 +33,18 @@ import gymnasium
 import numpy as np
 
 
-def make_env_fn(task: str, horizon: int | None):
+def make_env_fn(task: str, horizon: int | None, train_cap: int | None = None):
+    """``horizon`` changes the task's own episode horizon; ``train_cap`` wraps the environment in a
+    gymnasium ``TimeLimit`` (as ``Budget.train_horizon`` does in the runner)."""
     from safectrl import tasks
     from safectrl.envs import SafeCtrlEnv
 
     spec = tasks.load(task)
     if horizon is not None:
         spec = dataclasses.replace(spec, episode=dataclasses.replace(spec.episode, horizon=horizon))
-    return lambda: SafeCtrlEnv(spec)
+    if train_cap is None:
+        return lambda: SafeCtrlEnv(spec)
+    return lambda: gymnasium.wrappers.TimeLimit(SafeCtrlEnv(spec), max_episode_steps=train_cap)
 
 
 class EpisodeRecorder(gymnasium.Wrapper):
@@ -157,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
     p.add_argument("--steps", type=int, default=30_000)
     p.add_argument("--horizon", type=int, default=None, help="cap the task's episode horizon (default: its own)")
+    p.add_argument("--train-cap", type=int, default=None,
+                   help="wrap the environment in a gymnasium TimeLimit of this many steps (Budget.train_horizon)")
     p.add_argument("--learners", nargs="+", default=["sb3", "safectrl"], choices=list(RUNNERS))
     p.add_argument("--hidden", nargs="+", type=int, default=[64, 64])
     p.add_argument("--lr", type=float, default=3e-4)
@@ -179,14 +185,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs: list[dict[str, Any]] = []
     k = 0
     for task in args.tasks:
-        env_fn = make_env_fn(task, args.horizon)
+        env_fn = make_env_fn(task, args.horizon, args.train_cap)
         for seed in args.seeds:
             order = list(args.learners) if k % 2 == 0 else list(args.learners)[::-1]
             k += 1
             for learner in order:
                 records, wall, extra = RUNNERS[learner](env_fn, seed, args.steps, hp)
                 row = {"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,
-                       "horizon": args.horizon, "hidden": args.hidden, "wall_time": wall,
+                       "horizon": args.horizon, "train_cap": args.train_cap, "hidden": args.hidden, "wall_time": wall,
                        **summarise_run(records), **extra,
                        "outcomes": "".join("S" if r["success"] else "V" if r["violation"] else "T" for r in records)}
                 runs.append(row)

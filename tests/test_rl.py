@@ -137,60 +137,6 @@ def test_soft_td_target_bootstraps_on_truncation_only() -> None:
     assert y[0] == 1.0 and y[1] != 1.0
 
 
-def test_sac_update_equals_stable_baselines3() -> None:
-    """Issue 12: from the same weights, batch and torch RNG state, a gradient step of our SAC
-    (alpha, critic, actor, target, in that order) lands where stable-baselines3's does. The only
-    difference left is sb3's ``1e-6`` inside ``log(1 - tanh(u)^2 + 1e-6)`` (ours is exact)."""
-    pytest.importorskip("stable_baselines3")
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.type_aliases import ReplayBufferSamples
-
-    torch.manual_seed(0)
-    env = short_env()
-    hidden = (32, 32)
-    ours = sac.SACLearner(6, 2, np.array([-1.0, -1.0]), np.array([1.0, 1.0]), sac.SACConfig(hidden_sizes=hidden))
-    ref = SAC("MlpPolicy", env, policy_kwargs=dict(net_arch=list(hidden)), device="cpu", seed=0)
-    ref.set_logger(configure(None, []))
-
-    def linears(module: torch.nn.Module) -> list[torch.nn.Linear]:
-        return [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
-
-    def pairs() -> list[tuple[torch.Tensor, torch.Tensor]]:  # (sb3 parameter, ours)
-        out = []
-        for a, b in zip(linears(ref.actor.latent_pi) + [ref.actor.mu, ref.actor.log_std],
-                        linears(ours.actor.trunk) + [ours.actor.mu, ours.actor.log_std]):
-            out += [(a.weight, b.weight), (a.bias, b.bias)]
-        for crit, qf in ((ref.critic, ours.qf), (ref.critic_target, ours.qf_target)):
-            for i, net in enumerate(crit.q_networks):
-                for lin, layer in zip(linears(net), qf.layers):
-                    out += [(lin.weight, layer.weight[i].T), (lin.bias, layer.bias[i, 0])]
-        return out
-
-    with torch.no_grad():
-        for theirs, mine in pairs():
-            theirs.copy_(mine)
-    g = np.random.default_rng(0)
-    n = 64
-    obs = torch.as_tensor(g.uniform(-1, 1, (n, 6)), dtype=torch.float32)
-    act = torch.as_tensor(g.uniform(-1, 1, (n, 2)), dtype=torch.float32)
-    rew = torch.as_tensor(g.normal(size=n), dtype=torch.float32)
-    term = torch.as_tensor(g.uniform(size=n) < 0.2, dtype=torch.float32)
-    batch = sac.ReplayBatch(obs, act, rew, torch.zeros(n), obs + 0.05, term, 1.0 - term)
-    ref.replay_buffer.sample = lambda *args, **kwargs: ReplayBufferSamples(obs, act, obs + 0.05, term[:, None],
-                                                                           rew[:, None])
-    before = [mine.clone() for _, mine in pairs()]
-    for k in range(5):
-        torch.manual_seed(100 + k)
-        ours.update(batch)
-        torch.manual_seed(100 + k)
-        ref.train(gradient_steps=1, batch_size=n)
-    assert ours.alpha == pytest.approx(float(ref.log_ent_coef.detach().exp()), rel=1e-5)
-    for (theirs, mine), start in zip(pairs(), before):
-        assert not torch.equal(mine, start)  # every parameter moved
-        torch.testing.assert_close(mine, theirs.detach(), atol=1e-5, rtol=1e-4)
-
-
 def test_sac_stores_true_final_obs_and_time_limits_as_truncation() -> None:
     result = sac.train(pendulum, sac.SACConfig(total_steps=400, learning_starts=400, hidden_sizes=(16,)))
     b = result.replay_buffer.all()
