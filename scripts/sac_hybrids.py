@@ -5,6 +5,7 @@
   sampled from our actor.
 - ``oursloop_sb3``: our ``sac.train`` loop (buffer, warm-up, per-episode reset seeds), with the
   learner replaced by stable-baselines3's SAC policy and its ``train()`` on our minibatches.
+- ``safectrl_eps``: ours with sb3's ``+1e-6`` in the tanh correction of the log-density.
 - ``sb3`` and ``safectrl``: the two originals (as in ``sac_vs_sb3.py``).
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python scripts/sac_hybrids.py --variant sb3loop_ours \\
@@ -149,6 +150,22 @@ def run_safectrl(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: Al
     return result.records, result.records[-1]["alpha"]
 
 
+def run_safectrl_eps(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLog):
+    """Ours with sb3's log-density of the squashed Gaussian, ``log(1 - tanh(u)^2 + 1e-6)``."""
+    from safectrl.rl import sac
+
+    def sample(self, obs: torch.Tensor):
+        mu, log_std = self(obs)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        a = torch.tanh(u)
+        lp = torch.distributions.Normal(mu, std).log_prob(u).sum(-1) - torch.log(1 - a.square() + 1e-6).sum(-1)
+        return a, lp
+
+    sac.SquashedGaussianActor.sample = sample
+    return run_safectrl(env_fn, seed, steps, hidden, log)
+
+
 def run_sb3(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLog):
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -166,7 +183,7 @@ def run_sb3(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLo
 
 
 VARIANTS = {"sb3loop_ours": run_sb3loop_ours, "oursloop_sb3": run_oursloop_sb3, "safectrl": run_safectrl,
-            "sb3": run_sb3}
+            "safectrl_eps": run_safectrl_eps, "sb3": run_sb3}
 
 
 def main() -> int:

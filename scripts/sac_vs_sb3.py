@@ -83,7 +83,7 @@ def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[lis
 
     cfg = sac.SACConfig(seed=seed, total_steps=steps, buffer_size=steps, hidden_sizes=tuple(hp["hidden"]),
                         learning_rate=hp["lr"], batch_size=hp["batch_size"], learning_starts=hp["learning_starts"],
-                        gamma=hp["gamma"], tau=hp["tau"], train_freq=1, gradient_steps=1)
+                        gamma=hp["gamma"], tau=hp["tau"], train_freq=1, gradient_steps=1, alpha_init=hp["alpha_init"])
     t0 = time.perf_counter()
     result = sac.train(env_fn, cfg)
     wall = time.perf_counter() - t0
@@ -103,7 +103,8 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
     env = EpisodeRecorder(env_fn())
     model = SAC("MlpPolicy", env, learning_rate=hp["lr"], buffer_size=steps, learning_starts=hp["learning_starts"],
                 batch_size=hp["batch_size"], tau=hp["tau"], gamma=hp["gamma"], train_freq=1, gradient_steps=1,
-                policy_kwargs=dict(net_arch=list(hp["hidden"])), seed=seed, device="cpu", verbose=0)
+                ent_coef=f"auto_{hp['alpha_init']}", policy_kwargs={"net_arch": list(hp["hidden"])}, seed=seed,
+                device="cpu", verbose=0)
     model.learn(total_timesteps=steps)
     wall = time.perf_counter() - t0
     extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item())}
@@ -170,6 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--learning-starts", type=int, default=100)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--tau", type=float, default=0.005)
+    p.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy coefficient (sb3: ent_coef='auto_<x>')")
     p.add_argument("--label", default="run", help="name of this code version in the tables (e.g. before, after)")
     p.add_argument("--out", default=None, help="append each run as a JSON line to this file")
     p.add_argument("--report", nargs="+", default=None, help="only print the tables of these --out files")
@@ -181,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     hp = dict(hidden=args.hidden, lr=args.lr, batch_size=args.batch_size, learning_starts=args.learning_starts,
-              gamma=args.gamma, tau=args.tau)
+              gamma=args.gamma, tau=args.tau, alpha_init=args.alpha_init)
     runs: list[dict[str, Any]] = []
     k = 0
     for task in args.tasks:
@@ -192,7 +194,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for learner in order:
                 records, wall, extra = RUNNERS[learner](env_fn, seed, args.steps, hp)
                 row = {"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,
-                       "horizon": args.horizon, "train_cap": args.train_cap, "hidden": args.hidden, "wall_time": wall,
+                       "horizon": args.horizon, "train_cap": args.train_cap, "alpha_init": args.alpha_init,
+                       "hidden": args.hidden, "wall_time": wall,
                        **summarise_run(records), **extra,
                        "outcomes": "".join("S" if r["success"] else "V" if r["violation"] else "T" for r in records)}
                 runs.append(row)
