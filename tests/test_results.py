@@ -232,7 +232,9 @@ def test_an_old_done_is_unverified_when_the_run_reads_back_and_corrupt_when_not(
     assert json.loads((readable / "DONE").read_text())["summary"] == {"seconds": 12.0, "train_seconds": 11.0}
 
 
-def test_the_committed_paper_results_read_back_and_can_be_resealed(tmp_path: Path) -> None:
+def test_the_committed_paper_results_are_sealed_and_read_back(tmp_path: Path) -> None:
+    """Every committed run verifies against its checksummed DONE (no old-format DONE is left), a
+    second sealing pass has nothing to do, and a copy of the folder reads back the same table."""
     import shutil
 
     committed = Path(__file__).resolve().parents[1] / "results" / "paper"
@@ -241,10 +243,9 @@ def test_the_committed_paper_results_read_back_and_can_be_resealed(tmp_path: Pat
     copy = tmp_path / "paper"
     shutil.copytree(committed, copy)
     before = results.scan(copy)
-    assert before and all(s.state == "unverified" for s in before), before
-    assert all(outcome == "sealed" for _, outcome in results.seal_legacy(copy))
-    after = results.scan(copy)
-    assert [s.state for s in after] == ["complete"] * len(before)
+    assert before and all(s.state == "complete" for s in before), [(s.path, s.state, s.reason) for s in before]
+    assert results.seal_legacy(copy) == [], "only old-format runs are re-sealed"
+    assert [s.state for s in results.scan(copy)] == ["complete"] * len(before)
     pd.testing.assert_frame_equal(results.load(copy), results.load(committed))
 
 
