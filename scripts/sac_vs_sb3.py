@@ -111,7 +111,42 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
     return env.records, wall, extra
 
 
-RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl}
+class SB3LikeStreams:
+    """Where our loop draws its own random numbers, draw them as sb3 does: warm-up actions from
+    the environment's action space (seeded with the run's seed), minibatch indices from numpy's
+    global RNG (``randint``, then sb3's draw of env indices)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def uniform(self, low: float, high: float, size: int) -> np.ndarray:
+        return np.asarray(self.env.action_space.sample(), dtype=np.float64)
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        idx = np.random.randint(low, high, size=size)
+        np.random.randint(0, high=1, size=(size,))
+        return idx
+
+
+def run_safectrl_sb3streams(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """Our loop and learner with sb3's random streams and resets (seeded first reset only)."""
+    from safectrl.rl import sac
+
+    original_seed, original_episode_seed = sac.seed_everything, sac.episode_seed
+
+    def seed_everything(seed: int, env: Any = None) -> SB3LikeStreams:
+        original_seed(seed, env)
+        return SB3LikeStreams(env)
+
+    sac.seed_everything = seed_everything
+    sac.episode_seed = lambda seed, episode: seed if episode == 0 else None
+    try:
+        return run_safectrl(env_fn, seed, steps, hp)
+    finally:
+        sac.seed_everything, sac.episode_seed = original_seed, original_episode_seed
+
+
+RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams}
 
 
 def summarise_run(records: list[dict[str, Any]]) -> dict[str, Any]:

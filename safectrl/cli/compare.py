@@ -131,7 +131,7 @@ def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
     one name is an error). Complete runs made with other settings than requested stop the command,
     naming them and the keys that differ; with ``--redo-changed`` they are moved to
     ``OUT/_replaced/`` and redone. Nothing has run when this raises."""
-    from safectrl.experiments.runner import describe_changes, plan, set_aside
+    from safectrl.experiments.runner import code_changes, describe_changes, plan, set_aside
 
     states = plan(specs)
     changed = [s for s in states if s.status == "changed"]
@@ -142,6 +142,9 @@ def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
     if changed:
         print(f"--redo-changed: {len(changed)} run(s) made with other settings will be redone; their old folders "
               f"are in {Path(args.out) / REPLACED}/")
+    note = code_changes(states)
+    if note:
+        print(note)
     return states
 
 

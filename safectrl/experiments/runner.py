@@ -56,6 +56,10 @@ ABSENT = "<not recorded>"
 
 PACKAGES = ("numpy", "torch", "mujoco", "casadi", "pin", "gymnasium")
 """The libraries whose versions every run records (with python's and safectrl's)."""
+IDENTITY_VERSIONS = ("python", *PACKAGES)
+"""The recorded versions that are part of a run's identity: a run made with another torch or
+MuJoCo is "changed", not reused. The code's own commit is not (every commit would invalidate every
+run): reusing runs made by another commit is announced by :func:`code_changes` instead."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -126,15 +130,18 @@ def _defaults_of(path: str, sha256: str) -> tuple[str, str]:
 
 def identity(spec: RunSpec) -> dict[str, Any]:
     """What must match for a complete run to be reused: ``method, seed, embodiment, reward_mode``
-    (resolved), ``settings`` (resolved), ``task_file.sha256`` and the ``budget`` fields the method
-    uses. Keys and nesting are those of ``config.json``."""
+    (resolved), ``settings`` (resolved), ``task_file.sha256``, the ``budget`` fields the method
+    uses and the :data:`IDENTITY_VERSIONS` of python and the libraries. Keys and nesting are those
+    of ``config.json``."""
     embodiment, reward_mode = _task_defaults(spec.task)
     entry = method(spec.method)
     budget = dataclasses.asdict(spec.budget)
+    here = versions()
     return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or embodiment,
             "reward_mode": spec.reward_mode or reward_mode,
             "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
-            "settings": settings_dict(spec.resolved_settings), "task_file": {"sha256": task_sha256(spec.task)}}
+            "settings": settings_dict(spec.resolved_settings), "task_file": {"sha256": task_sha256(spec.task)},
+            "versions": {k: here[k] for k in IDENTITY_VERSIONS}}
 
 
 def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, Any]:
@@ -282,6 +289,37 @@ def describe_changes(states: Iterable[RunState], *, limit: int = 20) -> str:
     lines.append("Nothing was run. Use a new --out folder, give the new settings a variant label of their own, "
                  "or pass --redo-changed to rerun those runs (the old ones are moved to _replaced/, not deleted).")
     return "\n".join(lines)
+
+
+def code_changes(states: Iterable[RunState]) -> str | None:
+    """A note on the complete runs to be reused that another state of safectrl's code made (another
+    git commit, or a checkout with uncommitted changes), grouped by commit; None if there are none
+    or this checkout is not a git one. Their numbers are that code's: the note says so, and how to
+    redo them."""
+    here = versions()
+    if here["git_commit"] is None:
+        return None
+    by_commit: dict[str, int] = {}
+    for state in states:
+        if state.status != "complete":
+            continue
+        try:
+            rec = read_config(state.spec.store.path).get("versions") or {}
+        except ConfigError:
+            continue
+        commit = rec.get("git_commit")
+        if commit == here["git_commit"] and not rec.get("git_dirty"):
+            continue
+        key = "unknown" if commit is None else commit[:10] + (" (with uncommitted changes)" if rec.get("git_dirty") else "")
+        by_commit[key] = by_commit.get(key, 0) + 1
+    if not by_commit:
+        return None
+    n = sum(by_commit.values())
+    groups = ", ".join(f"{c}: {k}" for c, k in sorted(by_commit.items(), key=lambda kv: -kv[1]))
+    return (f"note: {n} complete run(s) are reused that other code made (commit {groups}; this checkout: "
+            f"{here['git_commit'][:10]}{' with uncommitted changes' if here['git_dirty'] else ''}). Their settings, "
+            "task and libraries match; their numbers are as that code made them. To redo them, delete their "
+            "folders (or use a new --out).")
 
 
 def _short(v: Any) -> str:
@@ -525,4 +563,4 @@ def _failed(spec: RunSpec, exc: Exception, t0: float) -> dict[str, Any]:
 
 __all__ = ["ABSENT", "PACKAGES", "RunState", "check_grid", "check_spec", "describe_changes",
            "episode_table", "identity", "identity_diff", "plan", "run_config", "run_job", "run_one", "run_state",
-           "set_aside", "versions"]
+           "set_aside", "versions", "code_changes", "IDENTITY_VERSIONS"]
