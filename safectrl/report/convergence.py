@@ -84,14 +84,16 @@ def budget_table(steps: pd.DataFrame, *, margin: float = 1.5, round_to: int = RO
 
 def to_markdown(table: pd.DataFrame) -> str:
     """``budget_table`` as a markdown table (steps with thousands separators, '-' for none)."""
-    def cell(v: object) -> str:
-        if isinstance(v, float):
-            return "-" if not math.isfinite(v) else f"{v:,.0f}"
-        return str(v)
+    steps = {"median", "largest", "budget", "converged_at", "trained_steps"}
+
+    def cell(col: str, v: object) -> str:
+        if isinstance(v, (float, np.floating)) and not math.isfinite(v):
+            return "-"
+        return f"{v:,.0f}" if col in steps else str(v)
 
     cols = list(table.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    lines += ["| " + " | ".join(cell(c, v) for c, v in zip(cols, row)) + " |" for row in table.itertuples(index=False)]
     return "\n".join(lines)
 
 
