@@ -27,16 +27,24 @@ class SERSettings(SACSettings):
     mode: Literal["tangent", "halfspace"] = "tangent"
     """``"tangent"`` (the paper: motion along the risk's level set) or ``"halfspace"`` (recovers
     toward ``G = xi``)."""
-    behaviour: Literal["guide", "policy", "schedule"] = "guide"
+    behaviour: Literal["guide", "policy", "schedule"] = "policy"
     """Who acts while training: ``"guide"`` (Algorithm 1 as written: the guiding policy, reshaped),
     ``"policy"`` (the safe policy, reshaped: section IV-C), ``"schedule"`` (the guide with a
-    probability falling linearly over ``schedule_steps``, the safe policy otherwise)."""
+    probability falling linearly over ``schedule_steps``, the safe policy otherwise).
+
+    The default variant (``behaviour="policy"``, ``init="guide"``, ``pull_weight=5``: the study's
+    ``policy_init_guide_pull``) was chosen by ``scripts/ser_study.py`` (docs/results.md): on
+    circumnavigation, 3 seeds, it was the only variant with 100% ``eval`` and 100%
+    ``eval_unfiltered`` success and no violation on every seed (the paper's literal
+    ``algorithm1``: 0% success alone and with the filter). The paper's reading stays selectable:
+    ``behaviour="guide", init="scratch", pull_weight=0`` (the paper profile runs it as the variant
+    ``ser_algorithm1``)."""
     schedule_steps: int = field(default=10_000, metadata={"range": (1, None)})
     """With ``behaviour="schedule"``: steps over which the guide's probability to act falls from 1 to 0."""
-    init: Literal["scratch", "guide"] = "scratch"
+    init: Literal["scratch", "guide"] = "guide"
     """How the safe policy starts: ``"scratch"`` (fresh networks) or ``"guide"`` (the guiding
     policy's actor, critics and entropy coefficient)."""
-    pull_weight: float = field(default=0.0, metadata={"range": (0.0, None)})
+    pull_weight: float = field(default=5.0, metadata={"range": (0.0, None)})
     """Weight of a term pulling the policy's action toward the executed safe action on reshaped
     transitions (actions in [-1, 1]); 0: the paper's plain off-policy update."""
     eval_every: int | None = field(default=None, metadata={"range": (1, None)})
