@@ -5,8 +5,9 @@ SER against UN: cumulative successes and violations
 A short Safe Experience Reshaping run beside unconstrained SAC (the paper's UN) on
 circumnavigation, through the comparison runner (:func:`safectrl.experiments.run_one`): the
 guiding policy (SAC on random targets) and the critic learned from its transitions are the
-shared pretraining; SER then trains its safe policy on the guiding policy's actions, reshaped
-by the tangent projection wherever the critic says ``G(p) > xi``.
+shared pretraining; SER's safe policy then starts from the guide's networks and acts, its
+actions reshaped by the tangent projection wherever the critic says ``G(p) > xi`` (SER's default
+variant; the paper's Algorithm 1, where the guide acts, is ``behaviour="guide"``).
 
 Budget here: 2,000 training steps per method and 2,000 for the guiding policy, one seed, under
 a minute in all. That is far too short for either policy to learn to reach the target: what it
