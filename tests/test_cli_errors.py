@@ -247,7 +247,16 @@ def test_ctrl_c_is_one_line_and_exit_130() -> None:
         started += os.read(proc.stderr.fileno(), 256)
     time.sleep(1.0)  # well inside the timing loop (not in the bar's own first display)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:  # seen once under a load of 5+: say why it did not stop
+        status = Path(f"/proc/{proc.pid}/status")
+        masks = [ln for ln in status.read_text().splitlines() if ln.startswith("Sig")] if status.exists() else []
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"safectrl bench did not stop within 60 s of SIGINT; its signal masks: {masks} "
+                    f"(bit 2 of SigBlk/SigIgn: SIGINT blocked/ignored); this process: blocked "
+                    f"{sorted(signal.pthread_sigmask(signal.SIG_BLOCK, []))}, SIGINT handler {signal.getsignal(signal.SIGINT)}")
     assert proc.returncode == 130
     text = (started + err).decode()
     assert "Traceback" not in text
