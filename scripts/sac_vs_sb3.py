@@ -146,7 +146,35 @@ def run_safectrl_sb3streams(env_fn, seed: int, steps: int, hp: dict[str, Any]):
         sac.seed_everything, sac.episode_seed = original_seed, original_episode_seed
 
 
-RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams}
+class SB3LikeMinibatches:
+    """Our own warm-up actions (the run's Generator), minibatch indices as sb3 draws them."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def uniform(self, low: float, high: float, size: int) -> np.ndarray:
+        return self.rng.uniform(low, high, size)
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        idx = np.random.randint(low, high, size=size)
+        np.random.randint(0, high=1, size=(size,))
+        return idx
+
+
+def run_safectrl_sb3minibatch(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """Our loop and learner, our warm-up and reset seeds; only the minibatch indices as sb3's."""
+    from safectrl.rl import sac
+
+    original_seed = sac.seed_everything
+    sac.seed_everything = lambda seed, env=None: SB3LikeMinibatches(original_seed(seed, env))
+    try:
+        return run_safectrl(env_fn, seed, steps, hp)
+    finally:
+        sac.seed_everything = original_seed
+
+
+RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams,
+           "safectrl_sb3minibatch": run_safectrl_sb3minibatch}
 
 
 def summarise_run(records: list[dict[str, Any]]) -> dict[str, Any]:
