@@ -160,7 +160,7 @@ def test_only_the_budget_fields_a_method_uses_are_part_of_its_identity(tmp_path:
 def test_another_library_version_changes_a_run_and_other_code_is_announced(tmp_path: Path, monkeypatch) -> None:
     """A complete run made with another torch is "changed" (not reused); one made by another commit
     of safectrl is reused, and code_changes says so, naming the commit."""
-    from safectrl.experiments import runner
+    from safectrl.experiments import provenance, runner
 
     spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5))
     assert run_one(spec)["status"] == "done"
@@ -168,11 +168,11 @@ def test_another_library_version_changes_a_run_and_other_code_is_announced(tmp_p
     assert run_state(spec).status == "complete"
     assert runner.code_changes(plan([spec])) is None or real["git_dirty"]
 
-    monkeypatch.setattr(runner, "versions", lambda: {**real, "torch": "9.9.9"})
+    monkeypatch.setattr(provenance, "versions", lambda: {**real, "torch": "9.9.9"})
     state = run_state(spec)
     assert state.status == "changed" and state.diff == (("versions.torch", real["torch"], "9.9.9"),)
 
-    monkeypatch.setattr(runner, "versions", lambda: {**real, "git_commit": "f" * 40, "git_dirty": False})
+    monkeypatch.setattr(provenance, "versions", lambda: {**real, "git_commit": "f" * 40, "git_dirty": False})
     (state,) = plan([spec])
     assert state.status == "complete"
     note = runner.code_changes([state])

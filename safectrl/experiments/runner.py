@@ -25,14 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import platform
-import subprocess
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import lru_cache
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -49,52 +46,12 @@ from safectrl.experiments.locking import describe_owner
 from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.settings import settings_dict
 from safectrl.experiments.spec import RunSpec, read_config
+from safectrl.experiments import provenance
+from safectrl.experiments.provenance import IDENTITY_VERSIONS, PACKAGES, code_changes, versions
 from safectrl.experiments.stages import task_sha256
 
 ABSENT = "<not recorded>"
 """The old value :func:`identity_diff` gives a key that a run's ``config.json`` does not have."""
-
-PACKAGES = ("numpy", "torch", "mujoco", "casadi", "pin", "gymnasium")
-"""The libraries whose versions every run records (with python's and safectrl's)."""
-IDENTITY_VERSIONS = ("python", *PACKAGES)
-"""The recorded versions that are part of a run's identity: a run made with another torch or
-MuJoCo is "changed", not reused. The code's own commit is not (every commit would invalidate every
-run): reusing runs made by another commit is announced by :func:`code_changes` instead."""
-
-
-# ---------------------------------------------------------------------------------------------
-# What a run records
-
-
-@lru_cache(maxsize=1)
-def versions() -> dict[str, Any]:
-    """safectrl's version, its git commit (None outside a checkout) and whether the checkout had
-    uncommitted changes, python's and :data:`PACKAGES`' versions."""
-    out: dict[str, Any] = {}
-    try:
-        out["safectrl"] = metadata.version("safectrl")
-    except metadata.PackageNotFoundError:
-        out["safectrl"] = None
-    here = Path(__file__).resolve().parent
-    commit = dirty = None
-    try:
-        top = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        if top.returncode == 0:
-            commit = top.stdout.strip()
-            status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True, timeout=10)
-            dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        pass
-    out["git_commit"], out["git_dirty"] = commit, dirty
-    out["python"] = platform.python_version()
-    for pkg in PACKAGES:
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
-
 
 def _budget_keys(entry: Method, budget: Any) -> list[str]:
     """The budget fields a method's runs depend on (the others are left out of its identity, so
@@ -136,7 +93,7 @@ def identity(spec: RunSpec) -> dict[str, Any]:
     embodiment, reward_mode = _task_defaults(spec.task)
     entry = method(spec.method)
     budget = dataclasses.asdict(spec.budget)
-    here = versions()
+    here = provenance.versions()
     return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or embodiment,
             "reward_mode": spec.reward_mode or reward_mode,
             "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
@@ -162,7 +119,7 @@ def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, A
             "task_file": {"path": str(tasks.resolve(spec.task).resolve()), "sha256": ident["task_file"]["sha256"],
                           "content": content},
             "variant": {"label": spec.label, "method": spec.method, "sweep": sweep},
-            "batch": None if batch is None else {"seeds": [int(k) for k in batch]}, "versions": versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
+            "batch": None if batch is None else {"seeds": [int(k) for k in batch]}, "versions": provenance.versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -289,37 +246,6 @@ def describe_changes(states: Iterable[RunState], *, limit: int = 20) -> str:
     lines.append("Nothing was run. Use a new --out folder, give the new settings a variant label of their own, "
                  "or pass --redo-changed to rerun those runs (the old ones are moved to _replaced/, not deleted).")
     return "\n".join(lines)
-
-
-def code_changes(states: Iterable[RunState]) -> str | None:
-    """A note on the complete runs to be reused that another state of safectrl's code made (another
-    git commit, or a checkout with uncommitted changes), grouped by commit; None if there are none
-    or this checkout is not a git one. Their numbers are that code's: the note says so, and how to
-    redo them."""
-    here = versions()
-    if here["git_commit"] is None:
-        return None
-    by_commit: dict[str, int] = {}
-    for state in states:
-        if state.status != "complete":
-            continue
-        try:
-            rec = read_config(state.spec.store.path).get("versions") or {}
-        except ConfigError:
-            continue
-        commit = rec.get("git_commit")
-        if commit == here["git_commit"] and not rec.get("git_dirty"):
-            continue
-        key = "unknown" if commit is None else commit[:10] + (" (with uncommitted changes)" if rec.get("git_dirty") else "")
-        by_commit[key] = by_commit.get(key, 0) + 1
-    if not by_commit:
-        return None
-    n = sum(by_commit.values())
-    groups = ", ".join(f"{c}: {k}" for c, k in sorted(by_commit.items(), key=lambda kv: -kv[1]))
-    return (f"note: {n} complete run(s) are reused that other code made (commit {groups}; this checkout: "
-            f"{here['git_commit'][:10]}{' with uncommitted changes' if here['git_dirty'] else ''}). Their settings, "
-            "task and libraries match; their numbers are as that code made them. To redo them, delete their "
-            "folders (or use a new --out).")
 
 
 def _short(v: Any) -> str:
