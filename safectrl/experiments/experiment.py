@@ -23,12 +23,21 @@ settings, variants and sweeps; :func:`load_experiment` validates it as strictly 
     method = "ser"
     pull_weight = [0.0, 0.5, 1.0]     # a sweep: one variant per value
 
+    [methods.rrl.budget]              # this label's own budget values (the rest: [budget]'s)
+    train_steps = 20_000
+
 A setting given as a list is a **sweep**: each value becomes a variant labelled
 ``<label>_<setting><value>`` (``ser_xi0.05``, ``ser_pull_pull_weight0.5``; a list value's entries
 are joined with ``x``: ``un_hidden_sizes64x64``), where ``<label>`` is the method's name or the
 variant's label. A table sweeps one setting. A setting whose value is itself a list
 (``tuple[int, ...]``) is swept by a list of lists; the budget is shared by every run and cannot
 be swept. A variant starts from its method's defaults (not from ``[methods.<name>]``).
+
+A ``budget`` table inside a method's or a variant's table (``[methods.ser.budget]``,
+``[variants.ser_xi005.budget]``) gives that label's runs their own values of some budget fields,
+the others coming from ``[budget]`` (after ``--set budget.KEY=...``; a label's own value wins).
+A learner slower to converge gets more steps, a cheap one fewer, in one comparison: each run
+records the budget it ran with, and a changed one makes its run "changed" as any setting does.
 
 The ``quick`` and ``paper`` profiles are experiment files shipped in the package
 (``safectrl/experiments/profiles/``); ``load_experiment("quick")`` loads one by name.
@@ -99,6 +108,13 @@ class Experiment:
     reward_mode: str | None = None
     source: str = "<dict>"
     description: str = ""
+    budgets: Mapping[str, Budget] = field(default_factory=dict)
+    """The labels with a budget of their own (``[methods.<name>.budget]``,
+    ``[variants.<label>.budget]``); every other label runs at :attr:`budget`."""
+
+    def budget_of(self, label: str) -> Budget:
+        """The budget the runs of ``label`` are made with."""
+        return self.budgets.get(label, self.budget)
 
     @property
     def labels(self) -> list[str]:
@@ -111,7 +127,7 @@ class Experiment:
 
     def specs(self, root: str | Path = "runs") -> list[RunSpec]:
         """One :class:`~safectrl.experiments.spec.RunSpec` per task x run x seed, under ``root``."""
-        return [RunSpec(task, run.method, seed, self.budget, embodiment=self.embodiment, reward_mode=self.reward_mode,
+        return [RunSpec(task, run.method, seed, self.budget_of(run.label), embodiment=self.embodiment, reward_mode=self.reward_mode,
                         root=str(root), label=run.label, settings=run.settings, sweep=_spec_sweep(run.sweep))
                 for task in self.tasks for run in self.runs for seed in self.seeds]
 
@@ -266,7 +282,24 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
                               f"be swept; sweep a method's setting, or run a second experiment with another --out")
     budget = check_settings(Budget, budget_raw, source=source, section="budget")
 
-    methods_now = _tables_of(raw, "methods", source)
+    own_budgets: dict[str, Budget] = {}  # section -> the budget of its runs, where it has its own
+
+    def own_budget(section: str, table: Mapping[str, Any]) -> dict[str, Any]:
+        """``table`` without its ``budget`` table, which is checked and kept in ``own_budgets``."""
+        if "budget" not in table:
+            return dict(table)
+        own = _table(table["budget"], f"{section}.budget", source)
+        for key, value in own.items():
+            if key in budget_types and isinstance(value, list) and not is_sequence_type(budget_types[key][0]):
+                raise ConfigError(f"{source}: key '{section}.budget.{key}': a budget cannot be swept; give one value, "
+                                  f"or one [variants.<label>.budget] table per value")
+        check_settings(Budget, own, source=source, section=f"{section}.budget")  # names a bad key as given
+        own_budgets[section] = check_settings(Budget, {**budget_raw, **own}, source=source,
+                                              section=f"{section}.budget")
+        return {k: v for k, v in table.items() if k != "budget"}
+
+    methods_now = {name: own_budget(f"methods.{name}", table)
+                   for name, table in _tables_of(raw, "methods", source).items()}
     if exp.methods == "all":
         names = list(configs)
     elif exp.methods is not None:
@@ -290,7 +323,7 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     variants_now = _tables_of(raw, "variants", source)
     for label, table in variants_now.items():
         section = f"variants.{label}"
-        rest = {k: v for k, v in table.items() if k != "method"}
+        rest = {k: v for k, v in own_budget(section, table).items() if k != "method"}
         _add_runs(runs, made_by, expand(label, table["method"], configs[table["method"]], rest, source=source,
                                         section=section, origin=origin), section, source)
 
@@ -306,8 +339,9 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     if not runs:
         raise ConfigError(f"{source}: the experiment runs nothing: list methods in experiment.methods, or give "
                           f"[methods.<name>] or [variants.<label>] tables")
+    budgets = {r.label: own_budgets[made_by[r.label]] for r in runs if made_by[r.label] in own_budgets}
     return Experiment(exp.name or default_name, tasks, seeds, budget, tuple(runs), exp.embodiment, exp.reward_mode,
-                      source, exp.description)
+                      source, exp.description, budgets)
 
 
 # ---------------------------------------------------------------------------------------------
