@@ -19,10 +19,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from safectrl import tasks
+from safectrl import defaults, tasks
+from safectrl.control.mpc import MPCConfig
 from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
-from safectrl.experiments.catalogue import METHODS, estimate_seconds, load_controller, load_controllers
+from safectrl.experiments.catalogue import (
+    METHODS, check_recorded, estimate_seconds, load_controller, load_controllers, recorded_settings,
+)
 from safectrl.experiments.episodes import StallTracker
 from safectrl.experiments.methods import (
     MPCCriticSettings, MPCSettings, RRLSettings, SafetyLayerSettings, SERSettings,
@@ -32,6 +35,7 @@ from safectrl.experiments.runner import (
 )
 from safectrl.experiments.settings import check_settings, settings_dict
 from safectrl.experiments.spec import LEGACY_SETTINGS
+from safectrl.rl.ser import SERConfig
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
               perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
@@ -232,6 +236,44 @@ def test_a_config_recorded_before_settings_counts_as_changed_and_rebuilds_as_it_
     assert rebuilt.resolved_settings == MPCSettings(horizon=20, **LEGACY_SETTINGS["mpc"])
     legacy_critic = dict(LEGACY_SETTINGS["mpc_critic"])
     assert legacy_critic["xi"] == 0.25  # mpc_critic ran at the critic's own xi then
+
+
+@pytest.mark.parametrize(("budget", "horizon"), [({"mpc_horizon": 7}, 7), ({}, 20)])
+def test_an_old_config_is_rebuilt_from_its_catalogue_entrys_legacy_settings(tmp_path: Path, budget: dict,
+                                                                            horizon: int) -> None:
+    """mpc_critic's old horizon was a budget field: the entry's ``legacy`` maps it (its default
+    20 when the budget lacks it), and the rebuilt spec is the one its folder records, while a
+    spec with today's defaults is refused by the loader, naming the keys."""
+    folder = tmp_path / "circumnavigation" / "mpc_critic" / "seed=0"
+    folder.mkdir(parents=True)
+    old_budget = {k: v for k, v in dataclasses.asdict(TINY).items() if k != "guide_horizon"}
+    (folder / "config.json").write_text(json.dumps({"task": "circumnavigation", "method": "mpc_critic", "seed": 0,
+                                                    "budget": {**old_budget, **budget}}))
+    rebuilt = spec_from_run(folder)
+    assert rebuilt.settings == MPCCriticSettings(xi=0.25, horizon=horizon, solver="fatrop")
+    assert rebuilt.budget == TINY and METHODS["mpc_critic"].legacy(budget)["horizon"] == horizon
+    assert recorded_settings(rebuilt) == settings_dict(rebuilt.resolved_settings)
+    check_recorded(rebuilt)
+    with pytest.raises(ConfigError) as refused:
+        check_recorded(dataclasses.replace(rebuilt, settings=MPCCriticSettings(horizon=horizon)))
+    message = str(refused.value)
+    assert "circumnavigation/mpc_critic/seed=0" in message and "xi: recorded 0.25" in message
+    assert "horizon" not in message and "spec_from_run" in message
+
+
+def test_spec_from_run_and_the_report_name_no_method() -> None:
+    """What a method is lives in the catalogue: reading a run back and the report's tables take it
+    from the entries (``legacy``, ``unfiltered``), not from method names written in the code."""
+    root = Path(__file__).resolve().parents[1] / "safectrl"
+    for module in ("experiments/spec.py", "report/document.py"):
+        tree = ast.parse((root / module).read_text())
+        names = [(n.lineno, n.value) for n in ast.walk(tree) if isinstance(n, ast.Constant) and n.value in METHODS]
+        assert not names, f"{module} names methods: {names}"
+
+
+def test_xi_has_one_default() -> None:
+    """SER's filter, mpc_critic's constraint and the algorithms' configs share one threshold."""
+    assert SERSettings().xi == MPCCriticSettings().xi == SERConfig().xi == MPCConfig().xi == defaults.FILTER_XI
 
 
 def test_every_setting_is_documented_and_its_defaults_pass_its_own_ranges() -> None:

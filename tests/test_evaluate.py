@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from safectrl.cli.main import main
+from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
 from safectrl.experiments import results
 from safectrl.experiments.catalogue import load_controller
@@ -47,10 +48,31 @@ def test_a_variant_is_rebuilt_with_its_recorded_settings_not_the_defaults(tmp_pa
     assert (rebuilt.label, rebuilt.method, rebuilt.settings) == ("cbf_wide", "cbf", CBFSettings(margin=0.6))
     again = pd.DataFrame(rollout(load_controller(rebuilt), make_env(rebuilt), TINY.eval_episodes, 0, TINY.eval_horizon))
     assert again["return"].tolist() == eval_returns(tmp_path, "cbf_wide")
-    default = dataclasses.replace(rebuilt, settings=CBFSettings())
-    other = pd.DataFrame(rollout(load_controller(default), make_env(default), TINY.eval_episodes, 0, TINY.eval_horizon))
+    default = RunSpec("circumnavigation", "cbf", 0, TINY, root=str(tmp_path))  # the defaults, a run of their own
+    assert run_one(default)["status"] == "done"
+    other = pd.DataFrame(rollout(load_controller(spec_from_run(default.store.path)), make_env(default),
+                                 TINY.eval_episodes, 0, TINY.eval_horizon))
     assert again["interventions"].min() > 0 and other["interventions"].sum() < again["interventions"].sum()
     assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6, "tangent_bias": 0.0}
+
+
+def test_a_spec_with_other_settings_than_its_run_is_refused(tmp_path: Path) -> None:
+    """load_controller never rebuilds a run with settings it did not run with (today's defaults,
+    or any other): a ConfigError names the run, each differing key and the fix."""
+    spec = RunSpec("circumnavigation", "cbf", 0, TINY, root=str(tmp_path), label="cbf_wide",
+                   settings=CBFSettings(margin=0.6))
+    assert run_one(spec)["status"] == "done"
+    for settings, keys in ((CBFSettings(), ["margin: recorded 0.6, this spec 0.02"]),
+                           (CBFSettings(alpha=0.5, margin=0.6), ["alpha: recorded 0.2, this spec 0.5"])):
+        with pytest.raises(ConfigError) as refused:
+            load_controller(dataclasses.replace(spec, settings=settings))
+        message = str(refused.value)
+        for word in [spec.name, "spec_from_run", str(spec.store.path), *keys]:
+            assert word in message, (word, message)
+        assert "tangent_bias" not in message  # only the keys that differ
+    with pytest.raises(ConfigError, match="seed=1.*is not a run"):
+        load_controller(dataclasses.replace(spec, seed=1))
+    assert load_controller(spec) is not None and load_controller(spec_from_run(spec.store.path)) is not None
 
 
 def test_a_moved_comparison_folder_still_rebuilds(tmp_path: Path) -> None:

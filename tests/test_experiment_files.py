@@ -15,7 +15,7 @@ import pytest
 from safectrl.errors import ConfigError
 from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, experiment_from_dict, load_experiment
 from safectrl.experiments.settings import (
-    apply_override, check_settings, parse_override, parse_value, sweep_label, value_text,
+    apply_override, check_settings, expand, parse_override, parse_value, sweep_label, value_text,
 )
 from safectrl.experiments.spec import Budget
 
@@ -209,6 +209,30 @@ verbose = [true, false]
     assert runs["wide_hidden_sizes256x256"].sweep == {"setting": "hidden_sizes", "value": [256, 256]}
     assert {r.method for r in exp.runs} == {"ser"}
     assert sweep_label("ser", "xi", 0.05) == "ser_xi0.05" and value_text("a b/c") == "a-b-c"
+
+
+@dataclass(frozen=True)
+class PinnedSettings:
+    """A stand-in for a config class with a setting that cannot be swept."""
+
+    xi: float = field(default=0.1, metadata={"range": (0.0, 1.0)})
+    """Threshold (0..1): sweepable."""
+    seed_offset: int = field(default=0, metadata={"range": (0, None), "sweep": False})
+    """Fixed per run (``sweep: False``)."""
+
+
+def test_a_setting_marked_not_sweepable_refuses_a_list() -> None:
+    with pytest.raises(ConfigError) as refused:
+        expand("pin", "ser", PinnedSettings, {"seed_offset": [0, 1]}, source="exp.toml", section="methods.pin",
+               origin={("methods.pin", "seed_offset"): "cli --set"})
+    message = str(refused.value)
+    for word in ("cli --set", "'methods.pin.seed_offset'", "cannot be swept", "give one value"):
+        assert word in message, (word, message)
+    assert expand("pin", "ser", PinnedSettings, {"seed_offset": 2}, source="exp.toml",
+                  section="methods.pin")[0].settings == PinnedSettings(seed_offset=2)  # one value is fine
+    runs = expand("pin", "ser", PinnedSettings, {"xi": [0.05, 0.2], "seed_offset": 3}, source="exp.toml",
+                  section="methods.pin")  # the other setting of the class still sweeps
+    assert [r.label for r in runs] == ["pin_xi0.05", "pin_xi0.2"] and {r.settings.seed_offset for r in runs} == {3}
 
 
 def test_a_plain_list_for_a_list_setting_is_its_value(tmp_path: Path) -> None:

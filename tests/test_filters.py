@@ -10,6 +10,7 @@ from filter_fixtures import drive_at_the_target, fixture_problems
 
 from safectrl import tasks
 from safectrl.control.filters import (
+    INTERVENTION_TOL,
     CasadiRisk,
     CBFFilter,
     FilterResult,
@@ -205,6 +206,36 @@ def test_a_failed_solve_keeps_the_nominal_only_when_it_meets_the_constraints() -
     unsafe = linear_problem(np.array([0.8, 0.1]), np.array([1.0, 0.0]), 0.5, False, -np.ones(2), np.ones(2))
     action, fallback = fallback_action(failed, unsafe, unsafe.nominal, "brake", "test")
     assert fallback == "brake" and np.array_equal(action, [0.0, 0.0])
+
+
+def test_intervened_is_read_from_the_outcome_not_from_which_array_is_returned() -> None:
+    """A fallback that keeps the nominal is no intervention, though the solve failed; over many
+    states of every filter, ``intervened`` is exactly "the executed action differs from the
+    nominal", and the counters agree."""
+    cs = tasks.load("circumnavigation").constraint_set()
+    ser = SERProjection(oracle_risk(cs), xi=-0.05, dim=2, solver="closed_form", tangent_bias=0.2)
+    # risky but already tangent: the biased action's projection leaves the box (no closed form,
+    # no QP allowed), and the nominal meets the constraint itself, so it is kept
+    kept = ser.filter(np.array([-0.32, 0.0]), np.array([0.0, 1.0]))
+    assert kept.solution.status is QPStatus.NOT_APPLICABLE and (kept.status, kept.fallback) == ("fallback", "nominal")
+    assert not kept.intervened and np.array_equal(kept.action, [0.0, 1.0])
+    assert (ser.interventions, ser.fallbacks) == (0, 1)
+    rng = np.random.default_rng(5)
+    for f in (SERProjection(oracle_risk(cs), xi=-0.1, dim=2),
+              SERProjection(oracle_risk(cs), xi=-0.1, dim=2, solver="closed_form", tangent_bias=0.2),
+              SERProjection(oracle_risk(cs), xi=-0.1, dim=2, mode="halfspace"),
+              CBFFilter(barrier_function(cs), dim=2, margin=0.02)):
+        flags, outcomes = [], set()
+        for _ in range(500):
+            p, a = rng.uniform(-0.45, 0.45, 2), rng.uniform(-1.2, 1.2, 2)
+            r = f.filter(p, a)
+            nominal = np.clip(a, -1.0, 1.0)
+            assert r.intervened == bool(np.abs(r.action - nominal).max() > INTERVENTION_TOL), (type(f).__name__, p, a)
+            if not r.intervened:
+                np.testing.assert_array_equal(r.action, nominal)
+            flags.append(r.intervened)
+            outcomes.add((r.status, r.intervened))
+        assert f.interventions == sum(flags) and ("solved", True) in outcomes and ("pass", False) in outcomes
 
 
 def test_non_finite_gradient_never_passes_the_action() -> None:

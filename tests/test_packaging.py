@@ -1,4 +1,4 @@
-"""The wheel carries models/ and tasks/ and works installed outside the checkout."""
+"""The wheel carries models/, tasks/ and the experiment profiles, and works installed outside the checkout."""
 
 from __future__ import annotations
 
@@ -27,6 +27,8 @@ def test_wheel_contains_models_and_tasks(wheel: Path) -> None:
     for task in ("circumnavigation", "navigation", "debridement"):
         assert f"safectrl/_data/tasks/{task}.toml" in names
     assert "safectrl/_data/models/psm/psm.urdf" in names
+    for profile in ("quick", "paper"):  # --profile reads them from the package
+        assert f"safectrl/experiments/profiles/{profile}.toml" in names
     assert any(n.endswith("entry_points.txt") for n in names)
 
 

@@ -16,6 +16,7 @@ from scipy.stats import ranksums
 from safectrl import critic as _critic
 from safectrl import report
 from safectrl.control.filters import SERProjection, oracle_risk
+from safectrl.defaults import FILTER_XI
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.experiments import results
@@ -26,6 +27,7 @@ TASKS = ("circumnavigation", "navigation")
 METHODS = ("ser", "un", "rp", "cbf")
 SEEDS = (0, 1, 2)
 SWEEP = {"ser_xi0.05": 0.05, "ser_xi0.2": 0.2}  # variants of SER on circumnavigation, one swept setting
+SER_XI = 0.15  # the xi the "ser" runs record: not the default (defaults.FILTER_XI), so Fig. 3 tells them apart
 CAP = 150  # steps per episode
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -127,7 +129,7 @@ def build_folder(root: Path, methods=METHODS, seeds=SEEDS, tasks=TASKS, perturbe
                     recs += run_episodes(env, alone, "eval_unfiltered", evals, np.random.default_rng(1))
                 recs += run_episodes(env, policy, "perturbed", perturbed, rng, noise=0.02)
                 write_run(root / "runs", task, label, base, seed, recs, old=label == "rp",
-                          sweep=("xi", SWEEP[label]) if label in SWEEP else None, xi=SWEEP.get(label, 0.1))
+                          sweep=("xi", SWEEP[label]) if label in SWEEP else None, xi=SWEEP.get(label, SER_XI))
         env.close()
     return root
 
@@ -323,7 +325,7 @@ def test_variants_settings_sweeps_and_both_evaluations(written: report.ReportPat
     assert settings.loc[("ser_xi0.2", "xi"), "value"] == "0.2"
     assert settings.loc[("ser", "sac.hidden"), "value"] == "(8, 8)"
     assert settings.loc[("rp", "-"), "value"] == "not recorded"
-    assert "| SER | ser | 6 | sac.hidden = (8, 8); xi = 0.1 |" in md
+    assert "| SER | ser | 6 | sac.hidden = (8, 8); xi = 0.15 |" in md
     sweep = pd.read_csv(written.tables["sweep"])
     assert sweep["value"].tolist() == [0.05, 0.2] and set(sweep["setting"]) == {"xi"} and (sweep["seeds"] == 3).all()
     dep = pd.read_csv(written.tables["deployment"]).set_index(["task", "method"])
@@ -341,8 +343,9 @@ def test_variants_settings_sweeps_and_both_evaluations(written: report.ReportPat
 
 def test_fig3_is_drawn_at_the_xi_the_ser_run_used(written: report.ReportPaths) -> None:
     md = written.markdown.read_text()
-    assert ("circumnavigation: drawn from _shared/circumnavigation/seed=0/critic-abc/critic.pt at G = 0.1, the xi of "
-            "the SER run's filter") in md
+    assert SER_XI != FILTER_XI
+    assert (f"circumnavigation: drawn from _shared/circumnavigation/seed=0/critic-abc/critic.pt at G = {SER_XI:g}, "
+            "the xi of the SER run's filter") in md
 
 
 def test_corrupt_and_failed_runs_are_left_out_and_listed(tmp_path: Path, folder: Path) -> None:
@@ -371,6 +374,15 @@ def test_corrupt_and_failed_runs_are_left_out_and_listed(tmp_path: Path, folder:
     assert "There are no evaluation" in md
     assert "no comparison with SER is possible" in md and "impossible: no SER runs" in md
     assert "Results: ../runs (relative to this report)" in md and str(tmp_path) not in md
+
+
+def test_only_methods_with_a_policy_alone_are_missed_in_the_deployment_table(tmp_path: Path) -> None:
+    """Which runs should also have evaluated their policy alone comes from the catalogue
+    (entries with ``unfiltered``): SER is named as not recording it, UN (a learner with nothing
+    to switch off) is not."""
+    build_folder(tmp_path, methods=("ser", "un"), seeds=(0,), tasks=("navigation",), perturbed=0, variants=False)
+    md = report.write_report(tmp_path, reps=50).markdown.read_text()
+    assert "Not recorded (older runs): SER on navigation." in md
 
 
 def test_a_folder_without_runs_is_an_error(tmp_path: Path) -> None:

@@ -9,9 +9,11 @@ per episode after 12k steps, 11 at convergence), so a limit of 3 is binding.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import inspect
 import io
 import math
-import pickle
+import pkgutil
 from types import SimpleNamespace
 
 import gymnasium
@@ -19,9 +21,10 @@ import numpy as np
 import pytest
 import torch
 
+import safectrl.rl
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.rl import ALGORITHMS, EPISODE_FIELDS, cpo, ppo, ppo_lag, sac
 from safectrl.rl.buffers import ReplayBuffer, RolloutBuffer, compute_gae
 from safectrl.rl.common import evaluate, load_checkpoint, save_checkpoint, seed_everything
@@ -237,8 +240,8 @@ def test_checkpoint_roundtrip_is_weights_only(tmp_path) -> None:
     buf = io.BytesIO()
     torch.save({"format": "x", "payload": _Evil()}, buf)
     evil.write_bytes(buf.getvalue())
-    with pytest.raises(pickle.UnpicklingError):
-        load_checkpoint(evil)
+    with pytest.raises(ModelError, match="evil.pt cannot be read .*weights_only=True refuses"):
+        load_checkpoint(evil)  # never unpickled: a ModelError naming the file
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt", "evil.pt"]  # no temp files left
 
 
@@ -302,6 +305,26 @@ def test_configs_are_validated() -> None:
         cpo.CPOConfig(backtrack_coef=1.0)
     assert sac.RPConfig().cost_penalty == 50.0 and sac.SACConfig().cost_penalty == 0.0
     assert set(ALGORITHMS) == {"sac", "rp", "ppo", "ppo_lag", "cpo"}
+
+
+def test_the_packages_docstring_says_what_every_train_returns() -> None:
+    """The promise of ``safectrl.rl``'s docstring: one row per module with a ``train``, naming the
+    type it is annotated to return; those of ALGORITHMS return a TrainResult."""
+    doc = safectrl.rl.__doc__
+    seen = []
+    for info in pkgutil.iter_modules(safectrl.rl.__path__):
+        module = importlib.import_module(f"safectrl.rl.{info.name}")
+        train = getattr(module, "train", None)
+        if not inspect.isfunction(train) or train.__module__ != module.__name__:
+            continue
+        returns = str(inspect.signature(train).return_annotation)
+        rows = [line for line in doc.splitlines() if f":mod:`.{info.name}`" in line]
+        assert rows, f"safectrl.rl's docstring has no row for {info.name}"
+        assert all(f"``{returns}``" in row for row in rows), (info.name, returns, rows)
+        seen.append(info.name)
+    assert {"sac", "ppo", "ppo_lag", "cpo", "ser", "recovery"} <= set(seen)
+    for name, (train, _) in ALGORITHMS.items():
+        assert str(inspect.signature(train).return_annotation) == "TrainResult", name
 
 
 # ---------------------------------------------------------------------------------------------

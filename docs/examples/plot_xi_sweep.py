@@ -62,8 +62,9 @@ for r in run_grid(exp.specs(root / "runs"), workers=1, progress=False):
 
 # %%
 # Successes, violations and the projection's interventions against xi: SER's training episodes
-# (the guiding policy's actions, reshaped) and the evaluation episodes of the final controller
-# (the safe policy with the projection on). Each label's xi comes from its sweep record.
+# (the safe policy's actions, reshaped: SER's default ``behaviour = "policy"``; the safe policy
+# starts as the guiding policy's copy) and the evaluation episodes of the final controller (the
+# safe policy with the projection on). Each label's xi comes from its sweep record.
 df = results.load(root / "runs", pretrain=False)
 xi_of = {run.label: run.sweep["value"] for run in exp.runs}
 df = df[df.method.isin(list(xi_of))].assign(xi=lambda d: d.method.map(xi_of))

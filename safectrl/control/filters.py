@@ -291,8 +291,9 @@ class QPFilter:
             return FilterResult(nominal, False, value, "pass", time.perf_counter() - t0)
         solution = solve(problem, self.solvers)
         action, fallback = fallback_action(solution, problem, nominal, self.fallback, type(self).__name__)
-        changed = action is not nominal and any(abs(a - b) > INTERVENTION_TOL
-                                                for a, b in zip(action.tolist(), nominal.tolist()))
+        # intervened: the outcome's action differs from the nominal (a solution equal to the
+        # nominal, or a fallback that keeps it, is no intervention; a brake of a nonzero one is)
+        changed = any(abs(a - b) > INTERVENTION_TOL for a, b in zip(action.tolist(), nominal.tolist()))
         if not changed:
             action = nominal
         status = "fallback" if fallback is not None else ("solved" if changed else "pass")

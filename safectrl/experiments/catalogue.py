@@ -1,7 +1,8 @@
 """The method catalogue: one explicit dict literal from a method's name to everything the
 toolkit knows about it: its settings class, its runner, how its final controller is rebuilt
-from a run folder, the shared stages it stands on, whether it learns, and its cost model for the
-estimate printed before a grid. Nothing else dispatches on a method's name.
+from a run folder, the settings its runs used before runs recorded them (:class:`Legacy`), the
+shared stages it stands on, whether it learns, and its cost model for the estimate printed before
+a grid. Nothing else dispatches on a method's name.
 
 Each runner takes a :class:`~safectrl.experiments.spec.RunSpec` (its ``settings`` an instance of
 the entry's ``config``) and returns a :class:`~safectrl.experiments.episodes.MethodOutput`; each
@@ -18,13 +19,14 @@ Methods without one are scheduled one seed per job (grouping them would only ser
 from __future__ import annotations
 
 import difflib
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from safectrl.errors import ConfigError
 from safectrl.experiments.episodes import Controller, Controllers, MethodOutput
 from safectrl.experiments.methods import controllers, on_policy, rrl, sac_methods, ser
+from safectrl.experiments.settings import check_settings, settings_dict
 from safectrl.experiments.stages import (  # noqa: F401  (re-exported: the shared stages' names of old)
     critic_payload, guide_payload, guiding_policy, shared_critic,
 )
@@ -48,6 +50,27 @@ class CostModel:
 
 
 @dataclass(frozen=True)
+class Legacy:
+    """How a run recorded before settings were (a ``config.json`` without ``settings``) is rebuilt
+    as it ran, never with today's defaults: the module constants of that code, written out, and
+    the settings that were budget fields then. Budget-dependent values (``learning_starts``,
+    ``n_steps``, ...) were derived from the budget as they still are (left to ``resolved``).
+    Its mappings are left out of its hash, so that a :class:`Method` stays hashable."""
+
+    settings: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    """The raw settings (as a ``config.json`` would record them) that run used."""
+    from_budget: Mapping[str, tuple[str, Any]] = field(default_factory=dict, hash=False)
+    """Setting -> (the old budget key it was, its value when that budget lacks the key)."""
+
+    def __call__(self, budget: Mapping[str, Any]) -> dict[str, Any]:
+        """The raw settings of an old run whose recorded (raw) budget is ``budget``."""
+        raw = dict(self.settings)
+        for name, (key, default) in self.from_budget.items():
+            raw[name] = budget.get(key, default)
+        return raw
+
+
+@dataclass(frozen=True)
 class Method:
     """One entry of the catalogue."""
 
@@ -66,6 +89,9 @@ class Method:
     over a fixed guide, its training curve flat by construction)."""
     cost: CostModel
     """Its time per run, for the estimate."""
+    legacy: Legacy
+    """The settings its runs used before runs recorded them (read by
+    :func:`~safectrl.experiments.spec.spec_from_run` and :func:`check_recorded` for such a run)."""
     unfiltered: bool = False
     """Whether its runs also evaluate the learned policy alone (``eval_unfiltered``)."""
     run_batched: Callable[[list[Any]], list[MethodOutput]] | None = None
@@ -77,32 +103,46 @@ class Method:
 OFF_POLICY = 1.2
 ON_POLICY = 0.1
 
+_SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
+"""The SAC constants of the code before settings were recorded (the SAC-based methods' :class:`Legacy`)."""
+
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
                  sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
-                 run_batched=sac_methods.run_un_batched),
+                 legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
                  sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
-                 run_batched=sac_methods.run_rp_batched),
+                 legacy=Legacy({**_SAC, "cost_penalty": 50.0}), run_batched=sac_methods.run_rp_batched),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
-                      CostModel(0.7, ON_POLICY)),
+                      CostModel(0.7, ON_POLICY),
+                      legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
     "cpo": Method("cpo", "Constrained Policy Optimization (CPO)", on_policy.CPOSettings, on_policy.run_cpo,
-                  on_policy.load_gaussian_policy, (), True, CostModel(0.7, ON_POLICY)),
+                  on_policy.load_gaussian_policy, (), True, CostModel(0.7, ON_POLICY),
+                  legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
-                  rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(4.0, OFF_POLICY), unfiltered=True),
+                  rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(4.0, OFF_POLICY), unfiltered=True,
+                  legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
+                                 "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
-                  ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(3.0, OFF_POLICY), unfiltered=True),
+                  ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(3.0, OFF_POLICY), unfiltered=True,
+                  legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
+                                 "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,
-                  controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.0)),
+                  controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.0),
+                  legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
     "mpc_critic": Method("mpc_critic", "nonlinear MPC with the learned critic as its constraint",
                          controllers.MPCCriticSettings, controllers.run_mpc_critic, controllers.load_mpc_critic,
-                         ("guide", "critic"), False, CostModel(6.0)),
+                         ("guide", "critic"), False, CostModel(6.0),
+                         # it ran at the critic's own xi then, its horizon the budget's mpc_horizon
+                         legacy=Legacy({"xi": 0.25, "solver": "fatrop"}, {"horizon": ("mpc_horizon", 20)})),
     "safety_layer": Method("safety_layer", "Dalal et al.'s safety layer over the guiding policy",
                            controllers.SafetyLayerSettings, controllers.run_safety_layer, controllers.load_safety_layer,
-                           ("guide", "critic"), False, CostModel(0.3)),
+                           ("guide", "critic"), False, CostModel(0.3),
+                           legacy=Legacy({"margin": 0.05, "updates": 5000})),
     "cbf": Method("cbf", "discrete-time CBF filter (analytic barrier) over the guiding policy", controllers.CBFSettings,
-                  controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.2)),
+                  controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.2),
+                  legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
 }
 """Every method a comparison can run, by name."""
 
@@ -130,9 +170,54 @@ def describe() -> str:
 # Rebuilding a finished run's controllers (safectrl evaluate)
 
 
+def recorded_settings(spec: Any) -> dict[str, Any]:
+    """The settings ``spec``'s run folder records, resolved as the runner records them
+    (``config.json`` ``settings``; a run recorded before settings were: its method's
+    :class:`Legacy` settings). A folder without a readable ``config.json`` is a ConfigError."""
+    path = spec.store.path / "config.json"
+    try:
+        cfg = spec.store.config()
+    except FileNotFoundError:
+        raise ConfigError(f"{path} does not exist: {spec.name} is not a run in {spec.root}; run it first "
+                          "(safectrl compare or safectrl train)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"{path} cannot be read ({type(exc).__name__}: {exc}); the run is corrupt: rerun it "
+                          "(safectrl compare redoes it)") from None
+    if not isinstance(cfg, dict):
+        raise ConfigError(f"{path} is not a run's config; rerun the run")
+    if "settings" in cfg:
+        return cfg["settings"] if isinstance(cfg["settings"], dict) else {}
+    entry = method(spec.method)
+    old = check_settings(entry.config, entry.legacy(cfg.get("budget") or {}),
+                         source=f"{path} (recorded before settings were)", section="settings")
+    return settings_dict(old.resolved(spec))
+
+
+def _plain(v: Any) -> Any:
+    return [_plain(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
+def check_recorded(spec: Any) -> None:
+    """Refuse to rebuild a run with other settings than its folder records: a ConfigError naming
+    the run, each key that differs (recorded and requested value) and the fix, a spec rebuilt
+    from the folder (:func:`~safectrl.experiments.spec.spec_from_run`)."""
+    recorded, requested = recorded_settings(spec), settings_dict(spec.resolved_settings)
+    absent = "(absent)"
+    diff = [(k, recorded.get(k, absent), requested.get(k, absent)) for k in sorted(set(recorded) | set(requested))
+            if _plain(recorded.get(k, absent)) != _plain(requested.get(k, absent))]
+    if diff:
+        keys = "; ".join(f"{k}: recorded {old!r}, this spec {new!r}" for k, old, new in diff)
+        raise ConfigError(f"run {spec.name} in {spec.root} was made with other settings than this spec's ({keys}); "
+                          f"its controller is rebuilt only as it ran: take the spec from its folder, "
+                          f"spec_from_run({str(spec.store.path)!r}) (safectrl evaluate does)")
+
+
 def load_controllers(spec: Any) -> Controllers:
     """A finished run's controllers (as deployed, and the policy alone where the method has
-    one), rebuilt from its checkpoint, the shared stages and its recorded settings."""
+    one), rebuilt from its checkpoint, the shared stages and its recorded settings. ``spec``'s
+    settings must be those the folder records (:func:`check_recorded`: a ConfigError otherwise;
+    :func:`~safectrl.experiments.spec.spec_from_run` gives them)."""
+    check_recorded(spec)
     return method(spec.method).load(spec)
 
 
@@ -251,5 +336,6 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
 
 
-__all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Method", "batch_time", "check_job", "describe", "estimate_seconds",
-           "group_jobs", "job_key", "load_controller", "load_controllers", "method"]
+__all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
+           "describe", "estimate_seconds", "group_jobs", "job_key", "load_controller", "load_controllers", "method",
+           "recorded_settings"]

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.catalogue import method
+from safectrl.experiments.catalogue import METHODS, method
 from safectrl.experiments.episodes import (  # noqa: F401  (re-exported)
     PERTURBATION, STALL_DISTANCE, STALL_FRACTION, Controllers, EpisodeMetrics, MethodOutput, load_state, make_env,
     normalise_records, rollout, save_modules, with_min_distance,
@@ -149,28 +149,16 @@ class RunSpec:
 # A finished run's spec, read back
 
 LEGACY_BUDGET_KEYS = ("mpc_horizon",)
-"""Budget keys of runs recorded before method settings were (``mpc_horizon``: now
-``mpc_critic``'s ``horizon`` setting)."""
+"""Budget keys of runs recorded before method settings were (``mpc_horizon``: now a setting; the
+catalogue entry's :class:`~safectrl.experiments.catalogue.Legacy` says of which method)."""
 
-_SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
-LEGACY_SETTINGS: dict[str, dict[str, Any]] = {
-    "un": _SAC, "rp": {**_SAC, "cost_penalty": 50.0},
-    "ppo_lag": {"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4},
-    "cpo": {"cost_limit": 0.1, "target_kl": 0.01},
-    "rrl": {**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed", "online_every": 4,
-            "violation_fraction": 0.1},
-    "ser": {**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch", "pull_weight": 0.0,
-            "eval_episodes": 2},
-    "mpc": {"margin": 0.02, "solver": "fatrop"},
-    "mpc_critic": {"xi": 0.25, "solver": "fatrop"},
-    "cbf": {"alpha": 0.2, "margin": 0.02},
-    "safety_layer": {"margin": 0.05, "updates": 5000},
-}
-"""The settings of a run recorded before settings were (a ``config.json`` without ``settings``):
-the module constants of that code, written out so that such a run is rebuilt as it ran, never
-with today's defaults. Budget-dependent values (``learning_starts``, ``n_steps``, ...) were
-derived from the budget as they still are; ``mpc_critic``'s horizon was the budget's
-``mpc_horizon``."""
+LEGACY_SETTINGS: dict[str, dict[str, Any]] = {name: dict(m.legacy.settings) for name, m in METHODS.items()}
+"""The settings of a run recorded before settings were (a ``config.json`` without ``settings``),
+by method: the module constants of that code, written out so that such a run is rebuilt as it
+ran, never with today's defaults. A view of the catalogue entries' ``legacy``
+(:class:`~safectrl.experiments.catalogue.Legacy`), which also maps the settings that were budget
+fields then (``mpc_critic``'s horizon was the budget's ``mpc_horizon``). Budget-dependent values
+(``learning_starts``, ``n_steps``, ...) were derived from the budget as they still are."""
 
 
 def read_config(folder: str | Path) -> dict[str, Any]:
@@ -197,17 +185,14 @@ def spec_from_run(folder: str | Path) -> RunSpec:
     cfg = read_config(folder)
     source = str(folder / "config.json")
     raw_budget = dict(cfg["budget"])
-    legacy = {k: raw_budget.pop(k) for k in LEGACY_BUDGET_KEYS if k in raw_budget}
-    budget = check_settings(Budget, raw_budget, source=source, section="budget")
+    budget = check_settings(Budget, {k: v for k, v in raw_budget.items() if k not in LEGACY_BUDGET_KEYS},
+                            source=source, section="budget")
     entry = method(cfg["method"])
     if "settings" in cfg:
         settings = check_settings(entry.config, cfg["settings"], source=source, section="settings")
     else:
-        raw = dict(LEGACY_SETTINGS.get(entry.name, {}))
-        if entry.name == "mpc_critic":
-            raw["horizon"] = legacy.get("mpc_horizon", 20)
-        settings = check_settings(entry.config, raw, source=f"{source} (recorded before settings were)",
-                                  section="settings")
+        settings = check_settings(entry.config, entry.legacy(raw_budget),
+                                  source=f"{source} (recorded before settings were)", section="settings")
     sweep = (cfg.get("variant") or {}).get("sweep")
     return RunSpec(cfg["task"], entry.name, int(cfg["seed"]), budget, embodiment=cfg.get("embodiment"),
                    reward_mode=cfg.get("reward_mode"), root=str(folder.resolve().parents[2]),

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError
+from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path, atomic_write_text
 from safectrl.report import claims as _claims
 from safectrl.report import figures as figs
@@ -230,7 +231,7 @@ def _tables(w: _Writer) -> None:
 
     d.h(2, "Deployed, and the policy alone")
     dep = deployment_table(df)
-    learners = summary[summary["base_method"].isin(["ser", "rrl"])][["task", "method"]]
+    learners = summary[summary["base_method"].isin([n for n, m in METHODS.items() if m.unfiltered])][["task", "method"]]
     missing = [f"{label(m)} on {t}" for t, m in learners.itertuples(index=False)
                if not ((dep["task"] == t) & (dep["method"] == m)).any()]
     if not dep.empty:

@@ -1,19 +1,31 @@
-"""Reinforcement learning: one file per algorithm, each a ``train(env_fn, cfg) -> TrainResult``.
+"""Reinforcement learning: one file per algorithm, each with a ``train(env_fn, cfg, ...)``.
+
+The algorithms of :data:`ALGORITHMS` are ``train(env_fn, cfg) -> TrainResult``:
 
     >>> from safectrl.rl import ALGORITHMS
     >>> train, Config = ALGORITHMS["ppo_lag"]
     >>> result = train(lambda: SafeCtrlEnv("circumnavigation"), Config(cost_limit=5.0, total_steps=200_000))
     >>> result.records[-1]["cost"], result.policy.act(obs)
 
-=========  ===============================================  ==================================
-name       what                                             module / config
-=========  ===============================================  ==================================
-sac        soft actor-critic (UN, the guiding policy, SER)  :mod:`.sac` / ``SACConfig``
-rp         SAC on reward minus a penalty per unit of cost   :mod:`.sac` / ``RPConfig``
-ppo        PPO, clipped, GAE, value head                    :mod:`.ppo` / ``PPOConfig``
-ppo_lag    PPO with a Lagrange multiplier on episode cost   :mod:`.ppo_lag` / ``PPOLagConfig``
-cpo        Constrained Policy Optimization                  :mod:`.cpo` / ``CPOConfig``
-=========  ===============================================  ==================================
+SER and Recovery RL stand on more than an environment (a guiding policy and a risk function; a
+safety critic's offline data) and return more than one policy, so they are not in
+:data:`ALGORITHMS`: ``ser.train(env_fn, cfg, guide=..., risk=...) -> SERResult`` and
+``recovery.train(env_fn, cfg, offline=None) -> RecoveryResult``. Each result keeps the task
+policy's :class:`TrainResult` as ``.train`` (with ``.policy`` and ``.records`` passed through).
+
+=========  ===============================================  ==================================  =================
+name       what                                             module / config                     returns
+=========  ===============================================  ==================================  =================
+sac        soft actor-critic (UN, the guiding policy, SER)  :mod:`.sac` / ``SACConfig``         ``TrainResult``
+rp         SAC on reward minus a penalty per unit of cost   :mod:`.sac` / ``RPConfig``          ``TrainResult``
+ppo        PPO, clipped, GAE, value head                    :mod:`.ppo` / ``PPOConfig``         ``TrainResult``
+ppo_lag    PPO with a Lagrange multiplier on episode cost   :mod:`.ppo_lag` / ``PPOLagConfig``  ``TrainResult``
+cpo        Constrained Policy Optimization                  :mod:`.cpo` / ``CPOConfig``         ``TrainResult``
+ser        SER: safe SAC on reshaped experience (not in     :mod:`.ser` / ``SERConfig``         ``SERResult``
+           ALGORITHMS: needs ``guide=``, ``risk=``)
+recovery   Recovery RL: Q_risk, a recovery switch, SAC      :mod:`.recovery` /                  ``RecoveryResult``
+           (not in ALGORITHMS)                              ``RecoveryConfig``
+=========  ===============================================  ==================================  =================
 
 Shared pieces: :mod:`.buffers` (replay and rollout buffers with a cost channel, GAE) and
 :mod:`.common` (seeding, threads, episode records, checkpoints).
