@@ -1,7 +1,8 @@
 """SIGINT (Ctrl-C: to the whole process group, as a terminal sends it) and SIGTERM (``kill``: to
 the compare process alone) stop a real ``safectrl compare`` mid-run cleanly: exit code 130, one
 line that says what finished and how to resume, no traceback, no process of it left, the runs in
-flight marked interrupted (and ``status`` says so), no half-written file; and the rerun completes."""
+flight marked interrupted (and ``status`` says so), no run started after the signal, no
+half-written file; and the rerun completes."""
 
 from __future__ import annotations
 
@@ -34,6 +35,13 @@ def in_flight(out: Path) -> list[dict]:
     return owners
 
 
+def started(out: Path) -> set[str]:
+    """The runs begun by now (complete or in flight): those with a DONE, a config, a pid file or a
+    progress file."""
+    return {folder.relative_to(out).as_posix() for folder in out.glob("*/*/seed=*")
+            if any((folder / f).exists() for f in ("DONE", "config.json", ".owner.json", "progress.json"))}
+
+
 @pytest.mark.parametrize("sig, workers", [(signal.SIGINT, "2"), (signal.SIGTERM, "2"), (signal.SIGTERM, "1")],
                          ids=["SIGINT-pool", "SIGTERM-pool", "SIGTERM-in-process"])
 def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, sig: signal.Signals,
@@ -45,14 +53,20 @@ def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, 
     deadline = time.time() + 240
     while not in_flight(out) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
+    busy = time.time() + 30  # then every worker busy (so no job is sent out but not yet begun), if they overlap
+    while len(in_flight(out)) < int(workers) and proc.poll() is None and time.time() < busy:
+        time.sleep(0.02)
     time.sleep(0.3)  # inside a run: claimed, setting up or running its episodes
     holders = [o["pid"] for o in in_flight(out)]
     assert proc.poll() is None and holders, "a run is in flight"
-    workers = [p for p in process_group(proc.pid) if p != proc.pid]
+    pids = [p for p in process_group(proc.pid) if p != proc.pid]
+    begun = started(out)
     if sig == signal.SIGINT:
         os.killpg(proc.pid, sig)  # Ctrl-C in a terminal: every process of the group gets it
     else:
         os.kill(proc.pid, sig)  # kill PID: the compare process alone
+    begun |= started(out)  # (a run that began in the instant between the two looks)
+    queued = {f"circumnavigation/mpc/seed={k}" for k in range(3)} - begun
     stdout, stderr = proc.communicate(timeout=60)
 
     assert proc.returncode == 130, (stdout, stderr)
@@ -60,8 +74,11 @@ def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, 
     last = stderr.strip().splitlines()[-1]
     assert f"stopped by {sig.name}" in last and "rerun the same command to resume" in last, stderr
     assert "of 3 runs complete" in last and "interrupted (circumnavigation/mpc/seed=" in last, last
-    assert wait_until_gone(pids=workers + holders, pgid=proc.pid) == [], "no worker (nor its children) survives"
+    assert wait_until_gone(pids=pids + holders, pgid=proc.pid) == [], "no worker (nor its children) survives"
 
+    ended = {s.path.relative_to(out).as_posix() for s in results.scan(out) if s.state in ("complete", "interrupted")}
+    assert ended <= begun, f"runs started after the signal: {sorted(ended - begun)} (begun before it: {sorted(begun)})"
+    assert all(not (out / name / "config.json").exists() for name in queued), f"a queued run of {queued} started"
     states = {s.path.name: s for s in results.scan(out)}
     stopped = [s for s in states.values() if s.state == "interrupted"]
     assert stopped and all(f"stopped by {sig.name} to the grid" in s.reason for s in stopped), states

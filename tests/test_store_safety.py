@@ -137,3 +137,21 @@ def test_two_compares_on_one_folder_run_every_run_exactly_once(tmp_path: Path) -
         assert line.startswith("circumnavigation/mpc/seed=") and "waited for at the end" in line
     for p in procs:
         assert wait_until_gone(pgid=p.pid) == [], "no process of either compare survives"
+
+
+def test_a_reused_old_format_run_is_said_unverified(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A complete run with a DONE of the old kind (no checksums) that reads back is reused, and
+    compare says so in one line with how to seal it; a sealed run is not named there."""
+    out = tmp_path / "runs"
+    argv = ["compare", *TINY, "--seeds", "2", "--out", str(out), "--workers", "1", "--quiet"]
+    assert main(argv) == 0
+    (out / "circumnavigation" / "mpc" / "seed=0" / "DONE").write_text('{"seconds": 1.0}')  # as older versions wrote
+    capsys.readouterr()
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert "0 ran, 2 skipped" in captured.out, captured.out
+    said = [line for line in captured.err.splitlines() if "reused unverified" in line]
+    assert len(said) == 1, captured.err
+    assert said[0].startswith("1 complete run(s) reused unverified (an old DONE without checksums")
+    assert "circumnavigation/mpc/seed=0" in said[0] and "seed=1" not in said[0]
+    assert f"'python -m safectrl.experiments.results seal {out}'" in said[0]

@@ -25,14 +25,16 @@ STALE_SECONDS = 300.0
 def status_lines(folder: Any, now: float | None = None) -> list[str]:
     """One line per run of a comparison folder, verified (:func:`safectrl.experiments.results.scan`):
     complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
-    not verify: the reason, and that compare redoes it), failed, running (held by a live process:
-    its stage, steps, elapsed and ETA from its progress file) or interrupted (the signal that
-    stopped it, or its last progress); then the counts."""
+    not verify: the reason, and that compare redoes it if it is part of the grid), failed, running
+    (held by a live process: its stage, steps, elapsed and ETA from its progress file) or
+    interrupted (the signal that stopped it, or its last progress); then one line per shared
+    stage (:func:`safectrl.experiments.stages.scan_stages`), and the counts."""
     from pathlib import Path
 
     from safectrl import progress
     from safectrl.experiments.locking import describe_owner
     from safectrl.experiments.results import scan
+    from safectrl.experiments.stages import scan_stages
 
     now = time.time() if now is None else now
     root = Path(folder)
@@ -49,7 +51,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
         elif kind == "unverified":
             text = f"(loaded; {run.reason.replace('FOLDER', str(root))})"
         elif kind == "corrupt":
-            text = f"({run.reason}; compare redoes it)"
+            text = f"({run.reason}; compare redoes it if it is part of the grid)"
         elif kind == "failed":
             text = f"(traceback in {run.path / 'error.txt'})"
         elif kind == "running":
@@ -60,9 +62,22 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
             text = f"({run.reason}; {last}rerun compare to redo it)"
         counts[kind] = counts.get(kind, 0) + 1
         lines.append(f"{name:45s} {kind:11s} {text}".rstrip())
+    stage_counts: dict[str, int] = {}
+    for stage in scan_stages(root):
+        kind = stage.state
+        text = {"complete": "",
+                "unverified": f"({stage.reason})",
+                "corrupt": f"({stage.reason}; the next compare that needs it recomputes it)",
+                "running": f"({describe_owner(stage.holder)})",
+                }.get(kind, f"({stage.reason}; the next compare that needs it resumes or recomputes it)")
+        stage_counts[kind] = stage_counts.get(kind, 0) + 1
+        lines.append(f"{stage.path.relative_to(root).as_posix():45s} {kind:11s} {text}".rstrip())
     if not lines:
         lines.append(f"no runs in {root} yet")
-    lines.append(", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "0 runs")
+    total = ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "0 runs"
+    if stage_counts:
+        total += "; shared stages: " + ", ".join(f"{v} {k}" for k, v in sorted(stage_counts.items()))
+    lines.append(total)
     return lines
 
 

@@ -410,6 +410,7 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
         run_bars = progress and hasattr(out, "isatty") and out.isatty()
     counts: dict[str, int] = {}
     results: dict[int, dict[str, Any]] = {}
+    unverified: list[str] = []
     t0 = time.perf_counter()
 
     with stop_on_signals():
@@ -428,6 +429,8 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
                 say(f"{name}: was corrupt ({result['redone']}): redone")
             if result.get("took_over"):
                 say(f"{name}: took over the lock left by {describe_owner(result['took_over'])} (no longer running)")
+            if result.get("unverified"):
+                unverified.append(name)
             counts[result["status"]] = counts.get(result["status"], 0) + 1
             per_run.finish(name)
             bar.set_postfix_str(f"last {name} {result['status']}; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
@@ -472,6 +475,11 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
         finally:
             per_run.close()
             bar.close()
+        if unverified:
+            roots = sorted({str(s.root) for s in specs})
+            say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
+                f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
+                + " and ".join(f"'python -m safectrl.experiments.results seal {r}'" for r in roots))
     final = [results[i] for i in range(len(specs))]
     for r in final:
         r.setdefault("grid_seconds", time.perf_counter() - t0)

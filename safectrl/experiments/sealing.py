@@ -15,6 +15,9 @@ Every file of the run is listed: all files below its folder except the control f
 CSVs) are not part of the run and are not checked. A ``DONE`` without ``format`` is of the old
 kind (a bare summary, before runs were sealed): such a run is *unverified* when it reads back, and
 :func:`safectrl.experiments.results.seal_legacy` seals it.
+
+The shared pretraining stages (:mod:`safectrl.experiments.stages`) are sealed the same way, each
+naming its own required files; an old-format stage ``DONE`` is judged by :func:`check_legacy_stage`.
 """
 
 from __future__ import annotations
@@ -103,6 +106,28 @@ def _stat_key(folder: Path, names: Iterable[str]) -> tuple:
     return tuple(key)
 
 
+def _zip_problem(path: Path, rel: str) -> str | None:
+    """Why ``path`` (a torch checkpoint or an ``.npz``: both zip archives) is not readable, or None."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (OSError, zipfile.BadZipFile) as exc:
+        return f"{rel} is not a readable archive ({exc})"
+    return None if bad is None else f"{rel} fails its CRC check at {bad}"
+
+
+def _parquet_problem(path: Path, rel: str) -> str | None:
+    """Why the episode table ``path`` does not read back with its key columns, or None."""
+    try:
+        frame = pd.read_parquet(path)
+    except FileNotFoundError:
+        return f"{rel} is missing (and DONE has no checksums)"
+    except Exception as exc:  # pyarrow raises several kinds for a truncated or damaged file
+        return f"{rel} cannot be read ({type(exc).__name__}: {exc})"
+    missing = [c for c in KEY_COLUMNS if c not in frame.columns]
+    return f"{rel} lacks the columns {missing}" if missing else None
+
+
 def _check_legacy(folder: Path, name: str) -> Verdict:
     """An old-format DONE: accepted as unverified when the run reads back."""
     fix = "seal it with 'python -m safectrl.experiments.results seal FOLDER'"
@@ -116,29 +141,41 @@ def _check_legacy(folder: Path, name: str) -> Verdict:
     if not isinstance(cfg, dict) or str(cfg.get("seed")) != seed or folder.parent.name not in (
             cfg.get("label"), cfg.get("method")):
         return Verdict("corrupt", f"config.json does not describe run {name} (method/label and seed differ)")
-    try:
-        frame = pd.read_parquet(folder / "episodes.parquet")
-    except FileNotFoundError:
-        return Verdict("corrupt", "episodes.parquet is missing (and DONE has no checksums)")
-    except Exception as exc:  # pyarrow raises several kinds for a truncated or damaged file
-        return Verdict("corrupt", f"episodes.parquet cannot be read ({type(exc).__name__}: {exc})")
-    missing = [c for c in KEY_COLUMNS if c not in frame.columns]
-    if missing:
-        return Verdict("corrupt", f"episodes.parquet lacks the columns {missing}")
+    problem = _parquet_problem(folder / "episodes.parquet", "episodes.parquet")
+    if problem:
+        return Verdict("corrupt", problem)
     for pt in sorted((folder / "checkpoint").glob("*.pt")):
-        try:
-            with zipfile.ZipFile(pt) as archive:
-                bad = archive.testzip()
-        except (OSError, zipfile.BadZipFile) as exc:
-            return Verdict("corrupt", f"checkpoint/{pt.name} is not a readable checkpoint ({exc})")
-        if bad is not None:
-            return Verdict("corrupt", f"checkpoint/{pt.name} fails its CRC check at {bad}")
+        problem = _zip_problem(pt, f"checkpoint/{pt.name}")
+        if problem:
+            return Verdict("corrupt", problem)
     return Verdict("unverified", f"an old DONE without checksums (the run reads back): {fix}")
 
 
-def verify_folder(folder: Path, name: str, *, required: tuple[str, ...] = REQUIRED_FILES) -> Verdict:
+def check_legacy_stage(folder: Path, required: tuple[str, ...]) -> Verdict:
+    """A shared stage's old-format DONE (a bare summary, before stages were sealed): ``corrupt``
+    when a file it has does not read back (a table that does not load, an archive that fails its
+    CRCs), else ``unverified``; the reason says whether every file of ``required`` is there (only
+    then can the stage be reused, and it is sealed when it is)."""
+    for rel in required:
+        path = folder / rel
+        if not path.is_file():
+            continue
+        problem = (_parquet_problem(path, rel) if rel.endswith(".parquet")
+                   else _zip_problem(path, rel) if rel.endswith((".pt", ".npz")) else None)
+        if problem:
+            return Verdict("corrupt", f"an old DONE without checksums, and {problem}")
+    absent = [rel for rel in required if not (folder / rel).is_file()]
+    if absent:
+        return Verdict("unverified", f"an old DONE without checksums, without {', '.join(absent)} "
+                                     "(only part of the stage was kept): recomputed when a run needs it")
+    return Verdict("unverified", "an old DONE without checksums (its files read back): sealed when a run next uses it")
+
+
+def verify_folder(folder: Path, name: str, *, required: tuple[str, ...] = REQUIRED_FILES,
+                  legacy: Callable[[Path, str], Verdict] | None = None) -> Verdict:
     """Check the ``DONE`` of run ``name`` in ``folder`` against the files it lists (which must
-    include ``required``; a shared stage passes its own)."""
+    include ``required``; a shared stage passes its own). An old-format ``DONE`` is judged by
+    ``legacy(folder, name)`` (default: a run's check, :func:`_check_legacy`)."""
     done = folder / "DONE"
     try:
         record = json.loads(done.read_text(encoding="utf-8"))
@@ -154,7 +191,8 @@ def verify_folder(folder: Path, name: str, *, required: tuple[str, ...] = REQUIR
     cached = _verified.get(folder)
     if cached is not None and cached[0] == key:
         return cached[1]
-    verdict = _check_sealed(folder, name, record, required) if "format" in record else _check_legacy(folder, name)
+    verdict = (_check_sealed(folder, name, record, required) if "format" in record
+               else (legacy or _check_legacy)(folder, name))
     _verified[folder] = (key, verdict)
     return verdict
 

@@ -5,25 +5,41 @@ Each stage is computed once per task, seed and everything it depends on (its cac
 :func:`guide_payload` and :func:`critic_payload`, the task file's content hash among them), under
 ``<root>/_shared/<task>/seed=<k>/<stage>-<key>/``, behind a lock, and reused by every method
 that needs it (the catalogue entry's ``stages``).
+
+A stage is sealed as a run is (:func:`~safectrl.experiments.sealing.write_seal`: ``DONE``, written
+last, lists the size and sha256 of its files, :data:`STAGE_FILES` among them) and verified under its
+lock each time a run enters it (:func:`verify_stage`). A sealed stage is reused; one with an
+old-format ``DONE`` (a bare summary) is reused and sealed when its files are all there and load;
+a guiding policy left without ``DONE`` resumes from its checkpoint when that loads. Anything else
+(a corrupt stage, one only partly kept, a checkpoint that does not load) is moved to
+``<root>/_replaced/_shared/...`` and recomputed, said in one line on stderr.
+:func:`scan_stages` gives every stage's state (``safectrl status`` lists them).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import hashlib
 import json
+import os
+import shutil
+import sys
 import time
+import zipfile
 from contextlib import contextmanager
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
 from safectrl import progress
+from safectrl.errors import ConfigError, ModelError
+from safectrl.experiments import locking
 from safectrl.experiments.episodes import make_env, normalise_records
-from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
-from safectrl.io import atomic_path, atomic_write_text
+from safectrl.experiments.results import EPISODE_COLUMNS, RunStatus, episodes_frame, task_label
+from safectrl.experiments.sealing import Verdict, check_legacy_stage, forget, verify_folder, write_seal
+from safectrl.io import atomic_path
 
 
 def task_sha256(task: str) -> str:
@@ -39,17 +55,150 @@ def _key(payload: dict[str, Any]) -> str:
 
 @contextmanager
 def _locked(folder: Path) -> Iterator[None]:
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    """Hold the stage's lock (:mod:`~safectrl.experiments.locking`: waits for another process
+    computing it; its pid file tells ``status`` who)."""
+    if locking.held_here(folder):
+        yield
+        return
+    with locking.acquire(folder, wait=True):
+        yield
 
 
 def shared_dir(spec: Any, stage: str, payload: dict[str, Any]) -> Path:
     return Path(spec.root) / "_shared" / task_label(spec.task) / f"seed={spec.seed}" / f"{stage}-{_key(payload)}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Sealing, verifying and setting aside a stage's folder
+
+
+STAGE_FILES: dict[str, tuple[str, ...]] = {"guide": ("checkpoint.pt", "episodes.parquet"),
+                                           "critic": ("critic.pt", "transitions.npz")}
+"""The files each stage's ``DONE`` must list: what a run that reuses the stage reads."""
+
+
+def stage_name(folder: Path) -> str:
+    """A stage folder's name below its comparison root, ``_shared/<task>/seed=<k>/<stage>-<key>``:
+    what its ``DONE`` seals (the same wherever the root is moved)."""
+    return "/".join(Path(folder).parts[-4:])
+
+
+def _required(folder: Path) -> tuple[str, ...] | None:
+    """The files a stage folder's ``DONE`` must list (by its name, ``<stage>-<key>``)."""
+    return STAGE_FILES.get(Path(folder).name.split("-", 1)[0])
+
+
+def verify_stage(folder: Path) -> Verdict:
+    """Whether the stage's ``DONE`` verifies (``sealed``), is of the old format (``unverified``,
+    :func:`~safectrl.experiments.sealing.check_legacy_stage`), is ``absent`` or ``corrupt``."""
+    folder = Path(folder)
+    required = _required(folder)
+    if required is None:
+        return Verdict("corrupt", f"{folder.name} is not a stage folder (<stage>-<key>, a stage of {STAGES})")
+    return verify_folder(folder, stage_name(folder), required=required,
+                         legacy=lambda f, _name: check_legacy_stage(f, required))
+
+
+def _content(folder: Path) -> list[Path]:
+    """Everything in a stage folder but its lock and pid file."""
+    return [e for e in folder.iterdir() if e.name not in (locking.LOCK_FILE, locking.OWNER_FILE)]
+
+
+def _say(text: str) -> None:
+    print(f"safectrl: {text}", file=sys.stderr, flush=True)
+
+
+def _set_aside(folder: Path, why: str) -> Path:
+    """Under the stage's lock: move its files (not the lock) to
+    ``<root>/_replaced/_shared/<task>/seed=<k>/<stage>-<key>-<UTC time>/``, nothing deleted."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    target = folder.parents[3] / "_replaced" / Path(stage_name(folder)).parent / f"{folder.name}-{stamp}"
+    target.mkdir(parents=True)
+    for entry in _content(folder):
+        os.replace(entry, target / entry.name)
+    forget(folder)
+    _say(f"shared stage {stage_name(folder)}: {why}: set aside to {target}; recomputing it")
+    return target
+
+
+def _prepare(folder: Path, resumable: Any = None) -> Verdict | None:
+    """Under the stage's lock: the verdict of a stage to reuse (sealed, or an old-format ``DONE``
+    whose files are all there and read back), else None with the folder ready to compute into:
+    empty (what was there set aside), or holding a checkpoint to resume when ``resumable()`` says
+    it loads (no ``DONE``: the computation was stopped)."""
+    for link in folder.glob(".*.reuse-*"):  # left by a process killed while it reused the stage
+        link.unlink(missing_ok=True)
+    forget(folder)
+    verdict = verify_stage(folder)
+    if verdict.state == "sealed" or (verdict.state == "unverified"
+                                     and all((folder / f).is_file() for f in _required(folder) or ())):
+        return verdict
+    if verdict.state == "absent":
+        if not _content(folder):
+            return None
+        if resumable is not None and resumable():
+            _say(f"shared stage {stage_name(folder)}: no DONE (stopped while computed): resuming from its checkpoint")
+            return None
+        _set_aside(folder, "no DONE (stopped while computed)")
+    else:
+        _set_aside(folder, f"{verdict.state} ({verdict.reason})")
+    return None
+
+
+def _seal(folder: Path, summary: dict[str, Any], verdict: Verdict | None = None) -> None:
+    """Seal the stage (``verdict``: of an old-format stage just loaded, whose summary is kept)."""
+    name = stage_name(folder)
+    if verdict is None:
+        write_seal(folder, name, summary, required=_required(folder) or ())
+        return
+    if verdict.state == "sealed":
+        return
+    try:
+        old = json.loads((folder / "DONE").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        old = {}
+    write_seal(folder, name, old if isinstance(old, dict) else {}, required=_required(folder) or (),
+               sealed_from="an old-format DONE, after loading the stage")
+    _say(f"shared stage {name}: an old DONE without checksums, its files load: reused and sealed now")
+
+
+@contextmanager
+def _reading_link(path: Path) -> Iterator[Path]:
+    """A hidden hard link to ``path`` (a copy where links are impossible): SAC, "resuming" a finished
+    run from it, rewrites the checkpoint by an atomic rename onto the link's name, never the
+    sealed file."""
+    link = path.with_name(f".{path.stem}.reuse-{os.getpid()}{path.suffix}")
+    link.unlink(missing_ok=True)
+    try:
+        os.link(path, link)
+    except OSError:
+        shutil.copy2(path, link)
+    try:
+        yield link
+    finally:
+        link.unlink(missing_ok=True)
+
+
+def scan_stages(root: str | Path) -> list[RunStatus]:
+    """Every shared stage folder below ``root`` with its state: ``complete`` (sealed), ``unverified``
+    (an old-format DONE), ``corrupt`` (the reason), ``running`` (held by a live process, in
+    ``holder``) or ``interrupted`` (files but no DONE)."""
+    out = []
+    for folder in sorted(p for p in Path(root).glob("_shared/*/seed=*/*") if p.is_dir()):
+        if not any(not e.name.startswith(".") for e in folder.iterdir()):
+            continue  # only a lock
+        verdict = verify_stage(folder)
+        owner = None if verdict.ok else locking.holder(folder)
+        if verdict.ok:
+            state = "complete" if verdict.state == "sealed" else "unverified"
+            out.append(RunStatus(folder, True, False, state, verdict.reason))
+        elif owner is not None:
+            out.append(RunStatus(folder, False, False, "running", f"held by {locking.describe_owner(owner)}", owner))
+        elif verdict.state == "corrupt":
+            out.append(RunStatus(folder, False, False, "corrupt", verdict.reason))
+        else:
+            out.append(RunStatus(folder, False, False, "interrupted", "no DONE: stopped while it was computed"))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -91,23 +240,41 @@ def guiding_run(spec: Any) -> Any:
     The stage's own episodes (phase ``pretrain``, method ``guide``) and its wall time are written
     to its shared folder, whichever run computed it; every run that uses it gets the same networks."""
     from safectrl.rl import sac
+    from safectrl.rl.common import load_checkpoint
 
     cfg = guide_config(spec)
     folder = shared_dir(spec, "guide", guide_payload(spec, cfg))
-    with _locked(folder):
-        done = (folder / "DONE").is_file()
-        cfg = dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt"))
+    checkpoint = folder / "checkpoint.pt"
+
+    def train(path: Path) -> Any:
         with progress.stage("guide"):
-            result = sac.train(lambda: make_env(spec, randomize_target=True, training=True,
-                                                horizon=guide_cap(spec)), cfg)
-        if not done:
-            rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS}
-                    for r in normalise_records(result.records, "pretrain")]
-            frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
-            with atomic_path(folder / "episodes.parquet") as tmp:
-                frame.to_parquet(tmp, index=False)
-            atomic_write_text(folder / "DONE", json.dumps({"episodes": len(result.records),
-                                                           "seconds": result.wall_time}))
+            return sac.train(lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec)),
+                             dataclasses.replace(cfg, checkpoint_path=str(path)))
+
+    def resumable() -> bool:
+        try:
+            load_checkpoint(checkpoint, "sac", cfg)
+        except (ModelError, ConfigError):
+            return False
+        return True
+
+    with _locked(folder):
+        verdict = _prepare(folder, resumable if checkpoint.is_file() else None)
+        if verdict is not None:
+            try:
+                with _reading_link(checkpoint) as link:  # a finished run: loads, trains nothing
+                    result = train(link)
+            except (ModelError, ConfigError) as exc:
+                _set_aside(folder, f"its checkpoint does not load ({exc})")
+            else:
+                _seal(folder, {}, verdict)
+                return result
+        result = train(checkpoint)
+        rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS} for r in normalise_records(result.records, "pretrain")]
+        frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
+        with atomic_path(folder / "episodes.parquet") as tmp:
+            frame.to_parquet(tmp, index=False)
+        _seal(folder, {"episodes": len(result.records), "seconds": result.wall_time})
     return result
 
 
@@ -150,6 +317,18 @@ def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
             "guide": guide_payload(spec), "config": json.loads(cfg.to_json())}
 
 
+TRANSITION_KEYS = ("p", "a", "p_next", "c", "done")
+"""The arrays of the critic stage's ``transitions.npz``."""
+
+
+def _load_transitions(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as npz:
+        missing = [k for k in TRANSITION_KEYS if k not in npz.files]
+        if missing:
+            raise ValueError(f"{path.name} lacks the arrays {missing}")
+        return {k: npz[k] for k in TRANSITION_KEYS}
+
+
 def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
     """The constraint critic learned from the guiding policy's transitions (cached), and those
     transitions (the safety layer's and Recovery RL's logged data)."""
@@ -161,24 +340,29 @@ def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
     with _locked(folder):
         path = folder / "critic.pt"
         data_path = folder / "transitions.npz"
-        if path.is_file() and data_path.is_file():
-            critic = load_critic(path)
-            data = dict(np.load(data_path))
-        else:
-            t0 = time.perf_counter()
-            transitions = guide_transitions(spec, policy)
-            critic, _ = train_critic(transitions, spec.task, cfg)
-            save_critic(critic, path)
-            data = {k: getattr(transitions, k) for k in ("p", "a", "p_next", "c", "done")}
-            with atomic_path(data_path) as tmp, open(tmp, "wb") as fh:
-                np.savez(fh, **data)
-            atomic_write_text(folder / "DONE", json.dumps({"seconds": time.perf_counter() - t0,
-                                                           "transitions": len(transitions)}))
+        verdict = _prepare(folder)
+        if verdict is not None:
+            try:
+                critic, data = load_critic(path), _load_transitions(data_path)
+            except (ModelError, OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                _set_aside(folder, f"it does not load ({type(exc).__name__}: {exc})")
+            else:
+                _seal(folder, {}, verdict)
+                return critic, data
+        t0 = time.perf_counter()
+        transitions = guide_transitions(spec, policy)
+        critic, _ = train_critic(transitions, spec.task, cfg)
+        save_critic(critic, path)
+        data = {k: getattr(transitions, k) for k in TRANSITION_KEYS}
+        with atomic_path(data_path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **data)
+        _seal(folder, {"seconds": time.perf_counter() - t0, "transitions": len(transitions)})
     return critic, data
 
 
 STAGES = ("guide", "critic")
 """The shared stages a catalogue entry may need."""
 
-__all__ = ["STAGES", "critic_config", "critic_payload", "guide_cap", "guide_config", "guide_payload",
-           "guide_transitions", "guiding_policy", "guiding_run", "shared_critic", "shared_dir", "task_sha256"]
+__all__ = ["STAGES", "STAGE_FILES", "critic_config", "critic_payload", "guide_cap", "guide_config", "guide_payload",
+           "guide_transitions", "guiding_policy", "guiding_run", "scan_stages", "shared_critic", "shared_dir",
+           "stage_name", "task_sha256", "verify_stage"]

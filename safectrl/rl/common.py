@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
 
 EnvFn = Callable[[], gymnasium.Env]
@@ -253,9 +253,20 @@ def load_checkpoint(path: str | os.PathLike[str], algo: str | None = None,
 
     Returns ``(config_dict, state)``. With ``algo``/``cfg`` given, checks that the file belongs
     to that algorithm and that its config equals ``cfg`` except for :data:`RESUMABLE_CHANGES`;
-    raises :class:`ConfigError` naming the differing fields otherwise.
+    raises :class:`ConfigError` naming the differing fields otherwise. A file that is missing or
+    cannot be read (truncated, empty, not torch's, refused by ``weights_only``) is a
+    :class:`~safectrl.errors.ModelError` naming it.
     """
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ModelError(f"checkpoint {path} does not exist") from None
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds on a damaged or foreign file
+        lines = str(exc).strip().splitlines()
+        why = f"{type(exc).__name__}: {lines[0][:160]}" if lines else type(exc).__name__
+        if "weights_only" in str(exc).lower() or "Unsupported global" in str(exc):
+            why = f"{type(exc).__name__}: it holds objects other than tensors, which weights_only=True refuses to load"
+        raise ModelError(f"checkpoint {path} cannot be read ({why}); delete it to start the run afresh") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path}: not a safectrl RL checkpoint (format {CHECKPOINT_FORMAT!r})")
     if algo is not None and payload["algo"] != algo:

@@ -1,0 +1,140 @@
+"""The shared pretraining stages are sealed and verified as runs are: a damaged stage is named by
+``status``, set aside and recomputed (never a run that fails forever); a stage left by an older
+version is reused and sealed when its files load; a guide stopped mid-way resumes from its
+checkpoint; and a damaged RL checkpoint is a ModelError naming the file."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from safectrl.cli.main import main
+from safectrl.cli.runs import status_lines
+from safectrl.errors import ModelError
+from safectrl.experiments import Budget, RunSpec, results, stages
+from safectrl.experiments.sealing import DONE_FORMAT
+from safectrl.rl import sac
+from safectrl.rl.common import load_checkpoint, save_checkpoint
+
+SMALL = ["--set", "budget.guide_steps=600", "--set", "budget.critic_steps=4000", "--set", "budget.critic_updates=200",
+         "--set", "budget.train_horizon=150", "--set", "budget.eval_horizon=120", "--set", "budget.eval_episodes=1",
+         "--set", "budget.perturbed_episodes=1", "--set", "budget.controller_episodes=1",
+         "--set", "safety_layer.updates=200"]
+"""The quick profile cut down: a 600-step guide, a 4,000-step critic, one episode per phase."""
+TINY = Budget(train_steps=600, guide_steps=600, critic_steps=4000, critic_updates=200, eval_episodes=1,
+              perturbed_episodes=1, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def stage_folder(root: Path, stage: str) -> Path:
+    (folder,) = root.glob(f"_shared/circumnavigation/seed=0/{stage}-*")
+    return folder
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def test_a_damaged_shared_critic_is_named_by_status_then_recomputed_by_compare(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    argv = ["compare", "--profile", "quick", "--methods", "safety_layer", "--tasks", "circumnavigation",
+            "--seeds", "1", *SMALL, "--out", str(out), "--workers", "1", "--quiet"]
+    assert main(argv) == 0
+    guide, critic = stage_folder(out, "guide"), stage_folder(out, "critic")
+    for folder, files in ((guide, {"checkpoint.pt", "episodes.parquet"}), (critic, {"critic.pt", "transitions.npz"})):
+        done = json.loads((folder / "DONE").read_text())
+        assert done["format"] == DONE_FORMAT and set(done["files"]) == files, done
+        assert done["run"] == stages.stage_name(folder) and stages.verify_stage(folder).state == "sealed"
+    guide_files = {p.name: (sha(p), p.stat().st_mtime_ns) for p in guide.iterdir() if not p.name.startswith(".")}
+
+    run = out / "circumnavigation" / "safety_layer" / "seed=0"
+    _truncate(critic / "critic.pt")  # a damaged copy of the shared critic ...
+    (run / "DONE").unlink()  # ... and a run that needs it (stopped, or failed against it)
+    lines = {line.split()[0]: line for line in status_lines(out)[:-1]}
+    name = stages.stage_name(critic)
+    assert " corrupt " in lines[name] and "critic.pt is" in lines[name] and "recomputes it" in lines[name], lines
+    assert lines[stages.stage_name(guide)].split()[1] == "complete"
+    assert status_lines(out)[-1].endswith("shared stages: 1 complete, 1 corrupt")
+
+    capsys.readouterr()
+    assert main(argv) == 0, "the stage is recomputed, so the run completes (before: it failed at every rerun)"
+    err = capsys.readouterr().err
+    said = [line for line in err.splitlines() if f"shared stage {name}: corrupt (critic.pt is" in line]
+    assert len(said) == 1 and "set aside to" in said[0] and "recomputing it" in said[0], err
+    assert results.RunStore(out, "circumnavigation", "safety_layer", 0).verify().state == "sealed"
+    assert stages.verify_stage(critic).state == "sealed"
+    (aside,) = (out / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{critic.name}-*")
+    assert (aside / "critic.pt").stat().st_size < (critic / "critic.pt").stat().st_size, "the damaged file kept"
+    assert {p.name: (sha(p), p.stat().st_mtime_ns) for p in guide.iterdir() if not p.name.startswith(".")} == \
+        guide_files, "the sound guide stage was reused untouched (its seal still holds)"
+    assert [s.state for s in stages.scan_stages(out)] == ["complete", "complete"]
+
+
+def test_stages_left_by_older_versions_or_stopped_midway(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = RunSpec("circumnavigation", "safety_layer", 0, TINY, root=str(tmp_path))
+    stages.shared_critic(spec)
+    guide, critic = stage_folder(tmp_path, "guide"), stage_folder(tmp_path, "critic")
+    sealed = {f: sha(f / "DONE") for f in (guide, critic)}
+    checkpoint = sha(guide / "checkpoint.pt")
+
+    stages.shared_critic(spec)  # reused: nothing rewritten, not even the guide's checkpoint
+    assert {f: sha(f / "DONE") for f in (guide, critic)} == sealed and sha(guide / "checkpoint.pt") == checkpoint
+    assert not list(guide.glob(".*.reuse-*")), "the reading link is gone"
+
+    for folder in (guide, critic):  # DONE as older versions wrote it: a bare summary
+        (folder / "DONE").write_text('{"seconds": 3.0}')
+    assert [s.state for s in stages.scan_stages(tmp_path)] == ["unverified", "unverified"]
+    capsys.readouterr()
+    stages.shared_critic(spec)
+    err = capsys.readouterr().err
+    assert err.count("an old DONE without checksums, its files load: reused and sealed now") == 2, err
+    for folder in (guide, critic):
+        done = json.loads((folder / "DONE").read_text())
+        assert done["format"] == DONE_FORMAT and done["summary"] == {"seconds": 3.0}
+    assert sha(guide / "checkpoint.pt") == checkpoint
+
+    (critic / "DONE").write_text('{"seconds": 3.0}')  # an old stage only partly kept (as committed results are)
+    (critic / "transitions.npz").unlink()
+    capsys.readouterr()
+    _, data = stages.shared_critic(spec)
+    err = capsys.readouterr().err
+    assert "without transitions.npz" in err and "set aside to" in err, err
+    assert stages.verify_stage(critic).state == "sealed" and set(data) == set(stages.TRANSITION_KEYS)
+
+    (guide / "DONE").unlink()  # stopped after its checkpoint, before its DONE: resumed, then sealed
+    capsys.readouterr()
+    stages.guiding_run(spec)
+    assert "no DONE (stopped while computed): resuming from its checkpoint" in capsys.readouterr().err
+    assert stages.verify_stage(guide).state == "sealed"
+
+    (guide / "DONE").unlink()  # stopped, and its checkpoint garbage: set aside, computed afresh
+    (guide / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    capsys.readouterr()
+    result = stages.guiding_run(spec)
+    err = capsys.readouterr().err
+    assert "no DONE (stopped while computed): set aside to" in err, err
+    assert stages.verify_stage(guide).state == "sealed" and result.total_steps == TINY.guide_steps
+    (aside,) = (tmp_path / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{guide.name}-*")
+    assert (aside / "checkpoint.pt").read_bytes() == b"not a checkpoint"
+
+
+def test_a_damaged_rl_checkpoint_is_a_model_error_naming_the_file(tmp_path: Path) -> None:
+    cfg = sac.SACConfig(total_steps=10)
+    path = save_checkpoint(tmp_path / "c.pt", "sac", cfg, {"w": torch.arange(3.0), "n": 4})
+    assert load_checkpoint(path, "sac", cfg)[1]["n"] == 4
+    damaged = {"truncated": path.read_bytes()[: path.stat().st_size // 2], "empty": b"", "garbage": b"\x00junk" * 50}
+    for kind, data in damaged.items():
+        bad = tmp_path / f"{kind}.pt"
+        bad.write_bytes(data)
+        with pytest.raises(ModelError, match=f"checkpoint {bad} cannot be read"):
+            load_checkpoint(bad, "sac", cfg)
+    with pytest.raises(ModelError, match="does not exist"):
+        load_checkpoint(tmp_path / "nowhere.pt")
