@@ -17,10 +17,10 @@ def _raw(**ser_budget):
 
 
 def test_a_label_runs_with_its_own_budget_values_and_the_rest_from_the_shared_one(tmp_path):
-    exp = experiment_from_dict(_raw(train_steps=300), overrides=["budget.hidden=32"])
+    exp = experiment_from_dict(_raw(train_steps=300), overrides=["budget.hidden=16"])
     by = {(s.label, s.seed): s for s in exp.specs(tmp_path)}
-    assert by[("un", 0)].budget.train_steps == 1000 and by[("un", 1)].budget.hidden == 32
-    assert by[("ser", 0)].budget.train_steps == 300 and by[("ser", 0)].budget.hidden == 32, "--set still reaches it"
+    assert by[("un", 0)].budget.train_steps == 1000 and by[("un", 1)].budget.hidden == 16
+    assert by[("ser", 0)].budget.train_steps == 300 and by[("ser", 0)].budget.hidden == 16
     assert by[("ser", 0)].settings.pull_weight == 1.0, "its settings are still read"
     assert by[("ser_long_guide", 1)].budget.guide_steps == 777 and by[("ser_long_guide", 1)].budget.train_steps == 1000
     assert exp.budget.train_steps == 1000 and exp.budget_of("un") == exp.budget
@@ -28,6 +28,14 @@ def test_a_label_runs_with_its_own_budget_values_and_the_rest_from_the_shared_on
     assert run_config(by[("ser", 0)])["budget"]["train_steps"] == 300
     assert identity(by[("ser", 0)])["budget"]["train_steps"] == 300
     assert identity(by[("un", 0)])["budget"]["train_steps"] == 1000
+
+
+def test_the_command_line_changes_every_labels_budget(tmp_path):
+    exp = experiment_from_dict(_raw(train_steps=300, hidden=8), overrides=["budget.train_steps=50"])
+    by = {s.label: s.budget for s in exp.specs(tmp_path)}
+    assert by["un"].train_steps == by["ser"].train_steps == by["ser_long_guide"].train_steps == 50
+    assert by["ser"].hidden == 8 and by["un"].hidden == 16, "what the command line does not name stays the label's"
+    assert by["ser_long_guide"].guide_steps == 777
 
 
 def test_a_label_without_its_own_budget_has_the_shared_one(tmp_path):

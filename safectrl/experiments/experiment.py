@@ -35,11 +35,12 @@ be swept. A variant starts from its method's defaults (not from ``[methods.<name
 
 A ``budget`` table inside a method's or a variant's table (``[methods.ser.budget]``,
 ``[variants.ser_xi005.budget]``) gives that label's runs their own values of some budget fields,
-the others coming from ``[budget]`` (after ``--set budget.KEY=...``; a label's own value wins).
+the others coming from ``[budget]``. A change from the command line (``--set budget.KEY=...``,
+``--train-steps``) applies to every label, its own budget too.
 A learner slower to converge gets more steps, a cheap one fewer, in one comparison: each run
 records the budget it ran with, and a changed one makes its run "changed" as any setting does.
 
-The ``quick`` and ``paper`` profiles are experiment files shipped in the package
+The ``quick``, ``demo`` and ``paper`` profiles are experiment files shipped in the package
 (``safectrl/experiments/profiles/``); ``load_experiment("quick")`` loads one by name.
 """
 
@@ -61,7 +62,7 @@ from safectrl.experiments.settings import (
 from safectrl.experiments.spec import Budget, RunSpec
 
 PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
-"""The experiment files shipped in the package (``quick.toml``, ``paper.toml``)."""
+"""The experiment files shipped in the package (``quick.toml``, ``demo.toml``, ``paper.toml``)."""
 
 SECTIONS = ("experiment", "budget", "methods", "variants")
 """The top-level tables of an experiment file."""
@@ -283,6 +284,7 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     budget = check_settings(Budget, budget_raw, source=source, section="budget")
 
     own_budgets: dict[str, Budget] = {}  # section -> the budget of its runs, where it has its own
+    forced = {ov.key for ov in given if ov.target == "budget"}
 
     def own_budget(section: str, table: Mapping[str, Any]) -> dict[str, Any]:
         """``table`` without its ``budget`` table, which is checked and kept in ``own_budgets``."""
@@ -294,7 +296,8 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
                 raise ConfigError(f"{source}: key '{section}.budget.{key}': a budget cannot be swept; give one value, "
                                   f"or one [variants.<label>.budget] table per value")
         check_settings(Budget, own, source=source, section=f"{section}.budget")  # names a bad key as given
-        own_budgets[section] = check_settings(Budget, {**budget_raw, **own}, source=source,
+        overridden = {k: budget_raw[k] for k in forced if k in budget_raw}  # the command line's, for every label
+        own_budgets[section] = check_settings(Budget, {**budget_raw, **own, **overridden}, source=source,
                                               section=f"{section}.budget")
         return {k: v for k, v in table.items() if k != "budget"}
 
@@ -477,8 +480,9 @@ def _profile(name: str) -> tuple[Budget, int]:
 
 PROFILES: dict[str, Budget] = {name: _profile(name)[0] for name in profile_names()}
 """Each shipped profile's budget: ``quick`` (every method, task and 3 seeds in minutes: it shows the
-pipeline, not converged policies) and ``paper`` (the paper's scale, 10 seeds; hours per task on 2
-cores). The files are ``safectrl/experiments/profiles/<name>.toml``."""
+pipeline, not converged policies), ``demo`` (circumnavigation, every method and 3 seeds at budgets where the
+learners learn; its guided learners' own budget is in the file, not here) and ``paper`` (the
+paper's scale, 10 seeds; hours per task on 2 cores). The files are ``safectrl/experiments/profiles/<name>.toml``."""
 
 PROFILE_SEEDS: dict[str, int] = {name: _profile(name)[1] for name in profile_names()}
 """Each shipped profile's number of seeds."""
