@@ -231,3 +231,28 @@ def test_a_job_in_flight_shows_each_seed_and_a_stop_marks_each_interrupted(tmp_p
     assert [s.state for s in results.scan(out)] == ["interrupted", "interrupted"]
     assert not list(out.rglob("progress.json")) and not list(out.rglob("*.tmp"))
     assert not list(out.glob("*/*/seed=*/.owner.json")), "every seed's lock released"
+
+
+def test_jobs_start_with_one_per_shared_stage_then_longest_first(tmp_path: Path) -> None:
+    from safectrl.experiments.catalogue import order_jobs, stage_key
+
+    long = Budget(train_steps=30_000, eval_episodes=2, perturbed_episodes=2, eval_horizon=60, hidden=16,
+                  train_horizon=60, controller_episodes=1)
+    specs = (job(tmp_path, "mpc", (0, 1)) + job(tmp_path) + job(tmp_path, "ser", (0, 1))
+             + job(tmp_path, "cbf", (0, 1)) + [RunSpec("circumnavigation", "ppo_lag", 0, long, embodiment="point",
+                                                          root=str(tmp_path))])
+    complete = [False] * len(specs)
+    jobs = group_jobs(specs, complete=complete)
+    order = [[(specs[k].method, specs[k].seed) for k in j] for j in order_jobs(jobs, specs, complete)]
+    # SER's seeds 0 and 1 compute their guides side by side first (CBF shares them: not a leader)
+    assert order[:2] == [[("ser", 0)], [("ser", 1)]], order
+    assert stage_key(specs[7]) == stage_key(specs[9]), "ser and cbf of seed 0 share one guide"
+    rest = order[2:]
+    assert rest[0] == [("ppo_lag", 0)], "the longest job (100x the steps) next"
+    assert sorted(map(tuple, order)) == sorted(tuple((specs[k].method, specs[k].seed) for k in j) for j in jobs), \
+        "every job once"
+    # a job of complete runs (only checked) goes last, and a complete leader is no leader
+    complete = [s.method == "ser" and s.seed == 0 for s in specs]
+    jobs = group_jobs(specs, complete=complete)
+    order = [[(specs[k].method, specs[k].seed) for k in j] for j in order_jobs(jobs, specs, complete)]
+    assert order[0] == [("ser", 1)] and order[-1] == [("ser", 0)], order

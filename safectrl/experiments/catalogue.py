@@ -316,26 +316,59 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     than its longest job."""
     todo = [s for s in specs if not s.store.complete]
     jobs = group_jobs(todo, batch=batch, workers=workers)
-    times, shared = [], set()
-    for job in jobs:
-        seconds = 0.0
-        for k in job:
-            s = todo[k]
-            m, b = method(s.method), s.budget
-            train = m.cost.seconds(b.train_steps, b.hidden)
-            seconds += train * batch_time(len(job)) / len(job) + RUN_OVERHEAD_SECONDS
-            evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
-            seconds += EVAL_SECONDS_PER_STEP * evals
-            if m.stages:
-                shared.add((s.task, s.seed, s.budget))
-        times.append(seconds)
+    times = [job_seconds([todo[k] for k in job]) for job in jobs]
     total = sum(times)
-    for _, _, b in shared:
+    for b in {stage_key(s): s.budget for s in todo if method(s.method).stages}.values():
         total += SHARED_SECONDS_PER_1K * max(0.5, (b.hidden / 64) ** OFF_POLICY) * b.guide_steps / 1000
         total += SHARED_OVERHEAD_SECONDS
     return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
 
 
+def job_seconds(specs: Sequence[Any]) -> float:
+    """The estimated seconds of one job's own work (its training and evaluations; the shared
+    stages it may compute are counted apart)."""
+    seconds = 0.0
+    for s in specs:
+        m, b = method(s.method), s.budget
+        seconds += m.cost.seconds(b.train_steps, b.hidden) * batch_time(len(specs)) / len(specs) + RUN_OVERHEAD_SECONDS
+        evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
+        seconds += EVAL_SECONDS_PER_STEP * evals
+    return seconds
+
+
+def stage_key(spec: Any) -> tuple[Any, ...]:
+    """What the shared stages of a run depend on besides the method: its task, seed, embodiment
+    and the budget fields of the guide and the critic (runs with equal keys share them)."""
+    b = spec.budget
+    return (str(spec.root), spec.task, int(spec.seed), spec.embodiment, b.guide_steps, b.guide_horizon,
+            b.train_horizon if b.guide_horizon is None else None, b.hidden, b.critic_steps, b.critic_updates)
+
+
+def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
+               complete: Sequence[bool] | None = None) -> list[list[int]]:
+    """The order in which to start ``jobs`` (lists of indices into ``specs``): first, for each
+    distinct :func:`stage_key` whose stages some job needs, the first such job (it computes the
+    guide and critic the others wait for, so the seeds' stages are computed side by side from the
+    start), then the rest longest first (:func:`job_seconds`), jobs with only complete runs last.
+    The order changes no number: a run's result depends on its spec alone, and a shared stage is
+    the same whichever run computes it. ``complete``: each spec's completeness, if known (else read
+    from its store)."""
+    jobs = [list(j) for j in jobs]
+    done = list(complete) if complete is not None else [s.store.complete for s in specs]
+    leaders, seen = [], set()
+    for n, job in enumerate(jobs):
+        first = specs[job[0]]
+        if method(first.method).stages and not done[job[0]] and stage_key(first) not in seen:
+            seen.add(stage_key(first))
+            leaders.append(n)
+    rest = [n for n in range(len(jobs)) if n not in set(leaders)]
+
+    def later(n: int) -> tuple[bool, float]:
+        return all(done[k] for k in jobs[n]), -job_seconds([specs[k] for k in jobs[n]])
+
+    return [jobs[n] for n in leaders] + [jobs[n] for n in sorted(rest, key=later)]
+
+
 __all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
-           "describe", "estimate_seconds", "group_jobs", "job_key", "load_controller", "load_controllers", "method",
-           "recorded_settings"]
+           "describe", "estimate_seconds", "group_jobs", "job_key", "job_seconds", "load_controller", "load_controllers",
+           "method", "order_jobs", "recorded_settings", "stage_key"]

@@ -37,7 +37,7 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any
 
 from safectrl.errors import ConfigError, Interrupted
-from safectrl.experiments.catalogue import group_jobs
+from safectrl.experiments.catalogue import group_jobs, order_jobs
 from safectrl.experiments.locking import describe_owner
 from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
 from safectrl.experiments.results import run_name
@@ -270,7 +270,8 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
     ``in_flight`` set (the runs of the jobs in flight)."""
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
-    jobs = group_jobs(specs, batch=batch_seeds, workers=workers, complete=[s.store.complete for s in specs])
+    complete = [s.store.complete for s in specs]
+    jobs = order_jobs(group_jobs(specs, batch=batch_seeds, workers=workers, complete=complete), specs, complete)
     results: dict[int, dict[str, Any]] = {}
 
     def record(j: int, got: list[dict[str, Any]]) -> None:
@@ -328,7 +329,8 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
         ray.init(log_to_driver=False, configure_logging=False, runtime_env={"env_vars": {
             "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}}, **kwargs)
         started = True
-    jobs = group_jobs(specs, batch=batch_seeds, workers=workers, complete=[s.store.complete for s in specs])
+    complete = [s.store.complete for s in specs]
+    jobs = order_jobs(group_jobs(specs, batch=batch_seeds, workers=workers, complete=complete), specs, complete)
     pending: list[Any] = []
     refs: dict[Any, int] = {}
     try:
