@@ -325,6 +325,14 @@ def test_the_estimate_counts_incomplete_runs_by_each_methods_cost(tmp_path: Path
     assert estimate_seconds([un, ppo], 2) < estimate_seconds([un, ppo], 1)
 
 
+def test_a_controllers_estimate_counts_its_episodes_not_the_learners_steps(tmp_path: Path) -> None:
+    mpc = RunSpec("circumnavigation", "mpc", 0, TINY, root=str(tmp_path))
+    longer_learners = dataclasses.replace(mpc, budget=dataclasses.replace(TINY, train_steps=100 * TINY.train_steps))
+    more_episodes = dataclasses.replace(mpc, budget=dataclasses.replace(TINY, controller_episodes=50))
+    assert estimate_seconds([longer_learners], 1) == estimate_seconds([mpc], 1)
+    assert estimate_seconds([more_episodes], 1) > estimate_seconds([mpc], 1)
+
+
 # ---------------------------------------------------------------------------------------------
 # Stalls
 

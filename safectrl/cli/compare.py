@@ -175,7 +175,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     counts = Counter(r["status"] for r in results)
     parts = [f"{counts.pop('done', 0)} ran", f"{counts.pop('skipped', 0)} skipped (complete)", f"{counts.pop('failed', 0)} failed"]
     parts += [f"{n} {STATUS_WORDS.get(k, k)}" for k, n in counts.items()]
-    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min: {', '.join(parts)}")
+    print(f"done in {(time.perf_counter() - t0) / 60:.1f} min (estimated {eta / 60:.1f}): {', '.join(parts)}")
     for r in failed:
         print(f"  FAILED {run_name(r['task'], r['method'], r['seed'])}: {r.get('error', '')} "
               f"(traceback in {run_dir(args.out, r['task'], r['method'], r['seed']) / 'error.txt'})")
@@ -208,13 +208,15 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
                    help="an experiment file (TOML: tasks, seeds, budget, methods, variants, sweeps; "
                         "see docs/experiments.rst); default: --profile quick")
     p.add_argument("--profile", choices=profile_names(), default=None,
-                   help="a shipped experiment: quick (short budgets, 3 seeds) or paper (the paper's budgets, "
-                        "10 seeds); the default when no file is given is quick")
+                   help="a shipped experiment: quick (every task and method at short budgets, 3 seeds: the "
+                        "pipeline in minutes), demo (circumnavigation, every method at budgets where the "
+                        "learners learn, 3 seeds: make demo) or paper (the paper's scale, 10 seeds); the "
+                        "default when no file is given is quick")
     p.add_argument("--set", action="append", default=[], metavar="TARGET.KEY=VALUE",
                    help="change one value, validated as in a file (repeatable): METHOD.KEY, LABEL.KEY (a variant), "
                         "budget.KEY or experiment.KEY; VALUE is a TOML value: 0.05, true, guide, [64, 64]; "
                         "a list sweeps a method's setting")
-    p.add_argument("--train-steps", type=int, default=None, help="override the budget's training steps per run")
+    p.add_argument("--train-steps", type=int, default=None, help="override every run's training steps (also of a label with a budget of its own)")
     p.add_argument("--guide-steps", type=int, default=None, help="override the guiding policy's SAC steps")
     p.add_argument("--critic-steps", type=int, default=None, help="override the critic's exploration steps")
     p.add_argument("--embodiment", default=None, help="point, psm, ur5 or panda (default: each task's own)")

@@ -35,11 +35,13 @@ from safectrl.experiments.stages import (  # noqa: F401  (re-exported: the share
 @dataclass(frozen=True)
 class CostModel:
     """A method's time per run on one core of this machine, for the estimate only:
-    ``seconds_per_1k * max(0.5, (hidden / 64) ** width_exponent)`` per 1,000 training steps
+    ``seconds_per_1k * max(0.5, (hidden / 64) ** width_exponent)`` per 1,000 training steps of a
+    learner, or per 1,000 control steps of a controller (all its episodes counted at their cap,
+    ``eval_horizon``: an upper bound, since a controller that reaches the target stops early)
     (calibrated on short runs at 64-wide networks and on the paper profile's first runs)."""
 
     seconds_per_1k: float
-    """Seconds per 1,000 training steps at 64-wide networks."""
+    """Seconds per 1,000 training steps (a controller: control steps) at 64-wide networks."""
     width_exponent: float = 0.0
     """How the time grows with the network width: SAC-based methods update every step, measured
     13.5 s per 1,000 steps at 256 (UN, paper profile) against 2.5 at 64, about ``(hidden/64)^1.2``;
@@ -330,9 +332,14 @@ def job_seconds(specs: Sequence[Any]) -> float:
     seconds = 0.0
     for s in specs:
         m, b = method(s.method), s.budget
-        seconds += m.cost.seconds(b.train_steps, b.hidden) * batch_time(len(specs)) / len(specs) + RUN_OVERHEAD_SECONDS
-        evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
-        seconds += EVAL_SECONDS_PER_STEP * evals
+        if m.learns:
+            seconds += m.cost.seconds(b.train_steps, b.hidden) * batch_time(len(specs)) / len(specs)
+            evals = (b.eval_episodes + b.perturbed_episodes) * b.eval_horizon * (2 if m.unfiltered else 1)
+            seconds += EVAL_SECONDS_PER_STEP * evals
+        else:  # its cost is per control step, over all its episodes (each at most eval_horizon steps)
+            steps = (b.controller_episodes + b.eval_episodes + b.perturbed_episodes) * b.eval_horizon
+            seconds += m.cost.seconds(steps, b.hidden)
+        seconds += RUN_OVERHEAD_SECONDS
     return seconds
 
 
