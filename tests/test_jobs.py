@@ -6,6 +6,7 @@ had in the batch of three; every seed is rebuilt from its folder and repeats its
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -233,26 +234,31 @@ def test_a_job_in_flight_shows_each_seed_and_a_stop_marks_each_interrupted(tmp_p
     assert not list(out.glob("*/*/seed=*/.owner.json")), "every seed's lock released"
 
 
-def test_jobs_start_with_one_per_shared_stage_then_longest_first(tmp_path: Path) -> None:
-    from safectrl.experiments.catalogue import order_jobs, stage_key
+def test_jobs_start_with_the_shared_stages_then_longest_first(tmp_path: Path) -> None:
+    from safectrl.experiments.catalogue import order_jobs, stage_group, stage_key
 
-    long = Budget(train_steps=30_000, eval_episodes=2, perturbed_episodes=2, eval_horizon=60, hidden=16,
-                  train_horizon=60, controller_episodes=1)
+    long = dataclasses.replace(TINY, train_steps=30_000)
     specs = (job(tmp_path, "mpc", (0, 1)) + job(tmp_path) + job(tmp_path, "ser", (0, 1))
              + job(tmp_path, "cbf", (0, 1)) + [RunSpec("circumnavigation", "ppo_lag", 0, long, embodiment="point",
                                                           root=str(tmp_path))])
-    complete = [False] * len(specs)
-    jobs = group_jobs(specs, complete=complete)
-    order = [[(specs[k].method, specs[k].seed) for k in j] for j in order_jobs(jobs, specs, complete)]
-    # SER's seeds 0 and 1 compute their guides side by side first (CBF shares them: not a leader)
-    assert order[:2] == [[("ser", 0)], [("ser", 1)]], order
-    assert stage_key(specs[7]) == stage_key(specs[9]), "ser and cbf of seed 0 share one guide"
-    rest = order[2:]
-    assert rest[0] == [("ppo_lag", 0)], "the longest job (100x the steps) next"
-    assert sorted(map(tuple, order)) == sorted(tuple((specs[k].method, specs[k].seed) for k in j) for j in jobs), \
-        "every job once"
+
+    def order(specs: list[RunSpec], complete: list[bool]) -> list[list[tuple[str, int]]]:
+        jobs = group_jobs(specs, complete=complete)
+        out = [[(specs[k].method, specs[k].seed) for k in j] for j in order_jobs(jobs, specs, complete)]
+        assert sorted(map(tuple, out)) == sorted(tuple((specs[k].method, specs[k].seed) for k in j) for j in jobs)
+        return out
+
+    # guides trained together (the default): SER seed 0 trains both seeds' guides first; then the
+    # jobs that need no stage, longest (PPO-Lag at 100x the steps) first; then the rest
+    assert stage_group(specs[7]) == stage_group(specs[8]) and stage_key(specs[7]) != stage_key(specs[8])
+    got = order(specs, [False] * len(specs))
+    assert got[0] == [("ser", 0)] and got[1] == [("ppo_lag", 0)], got
+    assert {m for j in got[-3:] for m, _ in j} == {"ser", "cbf"}, "the stage users after the rest"
+    # one guide per seed: each seed's first stage user leads, side by side
+    alone = [dataclasses.replace(s, budget=dataclasses.replace(s.budget, guide_batched=False)) for s in specs]
+    assert stage_key(alone[7]) == stage_key(alone[9]), "ser and cbf of seed 0 share one guide"
+    got = order(alone, [False] * len(alone))
+    assert got[:3] == [[("ser", 0)], [("ser", 1)], [("ppo_lag", 0)]], got
     # a job of complete runs (only checked) goes last, and a complete leader is no leader
-    complete = [s.method == "ser" and s.seed == 0 for s in specs]
-    jobs = group_jobs(specs, complete=complete)
-    order = [[(specs[k].method, specs[k].seed) for k in j] for j in order_jobs(jobs, specs, complete)]
-    assert order[0] == [("ser", 1)] and order[-1] == [("ser", 0)], order
+    got = order(alone, [s.method == "ser" and s.seed == 0 for s in alone])
+    assert got[0] == [("ser", 1)] and got[-1] == [("ser", 0)], got

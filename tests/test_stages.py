@@ -138,3 +138,39 @@ def test_a_damaged_rl_checkpoint_is_a_model_error_naming_the_file(tmp_path: Path
             load_checkpoint(bad, "sac", cfg)
     with pytest.raises(ModelError, match="does not exist"):
         load_checkpoint(tmp_path / "nowhere.pt")
+
+
+def test_guides_trained_together_are_each_the_guide_trained_alone(tmp_path: Path) -> None:
+    import dataclasses
+
+    from safectrl.experiments import spec_from_run
+
+    budget = dataclasses.replace(TINY, hidden=16)
+    grid = RunSpec("circumnavigation", "cbf", 0, budget, embodiment="point", root=str(tmp_path / "grid"),
+                   stage_seeds=(0, 1, 2))
+    stages.guiding_run(grid)  # seed 0's run trains the three seeds' guides in one batch
+    dones = sorted((tmp_path / "grid").glob("_shared/circumnavigation/seed=*/guide-*/DONE"))
+    assert len(dones) == 3
+    for done in dones:
+        assert json.loads(done.read_text())["summary"]["batch_seeds"] == [0, 1, 2]
+        assert stages.verify_stage(done.parent).state == "sealed"
+    together = stages.guiding_run(dataclasses.replace(grid, seed=2))  # read back, nothing trained
+    alone = stages.guiding_run(RunSpec("circumnavigation", "cbf", 2, budget, embodiment="point",
+                                       root=str(tmp_path / "alone")))
+    for name in ("actor", "qf", "qf_target"):
+        a, b = together.modules[name].state_dict(), alone.modules[name].state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+    assert [r["return"] for r in together.records] == [r["return"] for r in alone.records]
+    assert together.records[-1]["alpha"] == alone.records[-1]["alpha"]
+    # the one-seed learner's guide is another guide (its own key), and a run recorded before the
+    # field existed is rebuilt with it
+    single = dataclasses.replace(budget, guide_batched=False)
+    one = RunSpec("circumnavigation", "cbf", 2, single, embodiment="point", root=str(tmp_path / "alone"))
+    assert stages.shared_dir(one, "guide", stages.guide_payload(one)) != \
+        stages.shared_dir(grid, "guide", stages.guide_payload(grid))
+    folder = tmp_path / "old" / "circumnavigation" / "cbf" / "seed=0"
+    folder.mkdir(parents=True)
+    config = {"task": "circumnavigation", "method": "cbf", "seed": 0, "budget": {
+        k: v for k, v in dataclasses.asdict(budget).items() if k != "guide_batched"}}
+    (folder / "config.json").write_text(json.dumps(config))
+    assert spec_from_run(folder).budget.guide_batched is False

@@ -320,9 +320,14 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     jobs = group_jobs(todo, batch=batch, workers=workers)
     times = [job_seconds([todo[k] for k in job]) for job in jobs]
     total = sum(times)
-    for b in {stage_key(s): s.budget for s in todo if method(s.method).stages}.values():
-        total += SHARED_SECONDS_PER_1K * max(0.5, (b.hidden / 64) ** OFF_POLICY) * b.guide_steps / 1000
-        total += SHARED_OVERHEAD_SECONDS
+    groups: dict[tuple[Any, ...], tuple[Any, set[int]]] = {}  # the guides trained together, and their seeds
+    for s in todo:
+        if method(s.method).stages:
+            groups.setdefault(stage_group(s), (s.budget, set()))[1].add(int(s.seed))
+    for b, seeds in groups.values():
+        guide = SHARED_SECONDS_PER_1K * max(0.5, (b.hidden / 64) ** OFF_POLICY) * b.guide_steps / 1000
+        total += guide * (batch_time(len(seeds)) if b.guide_batched else len(seeds))
+        total += SHARED_OVERHEAD_SECONDS * len(seeds)
     return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
 
 
@@ -347,16 +352,24 @@ def stage_key(spec: Any) -> tuple[Any, ...]:
     """What the shared stages of a run depend on besides the method: its task, seed, embodiment
     and the budget fields of the guide and the critic (runs with equal keys share them)."""
     b = spec.budget
-    return (str(spec.root), spec.task, int(spec.seed), spec.embodiment, b.guide_steps, b.guide_horizon,
+    return (str(spec.root), spec.task, int(spec.seed), spec.embodiment, b.guide_batched, b.guide_steps, b.guide_horizon,
             b.train_horizon if b.guide_horizon is None else None, b.hidden, b.critic_steps, b.critic_updates)
+
+
+def stage_group(spec: Any) -> tuple[Any, ...]:
+    """The runs whose guides one job trains: a :func:`stage_key` without the seed when the budget
+    trains the seeds' guides together (``guide_batched``), else one seed's key."""
+    key = stage_key(spec)
+    return (*key[:2], None, *key[3:]) if spec.budget.guide_batched else key
 
 
 def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
                complete: Sequence[bool] | None = None) -> list[list[int]]:
     """The order in which to start ``jobs`` (lists of indices into ``specs``): first, for each
-    distinct :func:`stage_key` whose stages some job needs, the first such job (it computes the
-    guide and critic the others wait for, so the seeds' stages are computed side by side from the
-    start), then the rest longest first (:func:`job_seconds`), jobs with only complete runs last.
+    distinct :func:`stage_group` whose stages some job needs, the first such job (it computes the
+    guides the others wait for: the seeds' guides side by side, or one batch of them), then the
+    jobs that need no shared stage, then those that do, each longest first (:func:`job_seconds`),
+    jobs with only complete runs last.
     The order changes no number: a run's result depends on its spec alone, and a shared stage is
     the same whichever run computes it. ``complete``: each spec's completeness, if known (else read
     from its store)."""
@@ -365,17 +378,18 @@ def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
     leaders, seen = [], set()
     for n, job in enumerate(jobs):
         first = specs[job[0]]
-        if method(first.method).stages and not done[job[0]] and stage_key(first) not in seen:
-            seen.add(stage_key(first))
+        if method(first.method).stages and not done[job[0]] and stage_group(first) not in seen:
+            seen.add(stage_group(first))
             leaders.append(n)
     rest = [n for n in range(len(jobs)) if n not in set(leaders)]
 
-    def later(n: int) -> tuple[bool, float]:
-        return all(done[k] for k in jobs[n]), -job_seconds([specs[k] for k in jobs[n]])
+    def later(n: int) -> tuple[bool, bool, float]:
+        return (all(done[k] for k in jobs[n]), bool(method(specs[jobs[n][0]].method).stages),
+                -job_seconds([specs[k] for k in jobs[n]]))
 
     return [jobs[n] for n in leaders] + [jobs[n] for n in sorted(rest, key=later)]
 
 
 __all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
            "describe", "estimate_seconds", "group_jobs", "job_key", "job_seconds", "load_controller", "load_controllers",
-           "method", "order_jobs", "recorded_settings", "stage_key"]
+           "method", "order_jobs", "recorded_settings", "stage_group", "stage_key"]

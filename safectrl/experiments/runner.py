@@ -62,7 +62,7 @@ def _budget_keys(entry: Method, budget: Any) -> list[str]:
     else:
         keys.add("controller_episodes")
     if "guide" in entry.stages:
-        keys |= {"guide_steps", "guide_horizon", "hidden"}
+        keys |= {"guide_steps", "guide_horizon", "hidden", "guide_batched"}
         if budget.guide_horizon is None:
             keys.add("train_horizon")  # the guide's episode cap falls back to it
     if "critic" in entry.stages:

@@ -68,6 +68,12 @@ class Budget:
     256-wide): trained on the task's 3000-step episodes (65 of them) the guide reached the fixed
     target in 0 of 20 episodes; on 600-step episodes, in 20 of 20 (0 violations)."""
 
+    guide_batched: bool = True
+    """Train the guiding policies of a grid's seeds together (:func:`~safectrl.rl.batched_sac.train_batched`,
+    one process, about 2x faster for 3 seeds): the same learner as one seed's SAC, not the same
+    numbers, so it is part of the guide's identity. A seed's guide does not depend on which seeds
+    share its batch. Runs recorded before this field existed used ``false``."""
+
     def __post_init__(self) -> None:
         check_fields(self)
 
@@ -105,6 +111,11 @@ class RunSpec:
     sweep: Any = None
     """When the run is one value of a swept setting: ``{"setting": name, "value": v}`` (or the
     pair ``(name, v)``; kept as the pair). Recorded, not part of the run's identity."""
+    stage_seeds: tuple[int, ...] = ()
+    """The seeds of the grid this run belongs to (set by
+    :meth:`~safectrl.experiments.experiment.Experiment.specs`): a run that computes its guide
+    with ``budget.guide_batched`` trains the missing guides of these seeds with it. Not part of
+    the run's identity (a seed's guide does not depend on its batch-mates); empty: its own only."""
 
     def __post_init__(self) -> None:
         entry = method(self.method)
@@ -185,6 +196,7 @@ def spec_from_run(folder: str | Path) -> RunSpec:
     cfg = read_config(folder)
     source = str(folder / "config.json")
     raw_budget = dict(cfg["budget"])
+    raw_budget.setdefault("guide_batched", False)  # recorded before the field: its guide was sac.train's
     budget = check_settings(Budget, {k: v for k, v in raw_budget.items() if k not in LEGACY_BUDGET_KEYS},
                             source=source, section="budget")
     entry = method(cfg["method"])

@@ -21,17 +21,19 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
 import time
 import zipfile
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import torch
 
 from safectrl import progress
 from safectrl.errors import ConfigError, ModelError
@@ -230,7 +232,74 @@ def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
     cap = guide_cap(spec)
     if cap is not None:
         payload["train_horizon"] = cap
+    if spec.budget.guide_batched:  # train_batched: the same learner, other numbers than sac.train's
+        payload["trainer"] = "batched"
     return payload
+
+
+def _guide_env_fn(spec: Any) -> Any:
+    return lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec))
+
+
+def _write_batched_guide(folder: Path, spec: Any, cfg: Any, result: Any, seeds: list[int]) -> None:
+    """Under the stage's lock: a guide trained in a seed batch, written as a finished one-seed SAC
+    run's checkpoint (actor, critics, entropy coefficient, replay buffer, episodes; fresh
+    optimiser states: a finished guide is only read back), its episodes, and the seal."""
+    from safectrl.rl.common import action_bounds, flat_obs_dim, rng_states, save_checkpoint
+    from safectrl.rl.sac import SACLearner
+
+    env = _guide_env_fn(spec)()
+    low, high = action_bounds(env.action_space)
+    learner = SACLearner(flat_obs_dim(env.observation_space), len(low), low, high, cfg)
+    env.close()
+    learner.actor.load_state_dict(result.modules["actor"].state_dict())
+    learner.qf.load_state_dict(result.modules["qf"].state_dict())
+    learner.qf_target.load_state_dict(result.modules["qf_target"].state_dict())
+    if result.records and "alpha" in result.records[-1]:
+        with torch.no_grad():
+            learner.log_alpha.fill_(math.log(result.records[-1]["alpha"]))
+    save_checkpoint(folder / "checkpoint.pt", "sac", dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt")), {
+        "learner": learner.state_dict(), "buffer": result.replay_buffer.state_dict(), "step": result.total_steps,
+        "episode": len(result.records), "records": result.records, "updates": result.updates,
+        "rng": rng_states(np.random.default_rng(np.random.SeedSequence([spec.seed, 0x5AFE]))),
+        "wall_time": result.wall_time})
+    _write_guide_episodes(folder, spec, result)
+    _seal(folder, {"episodes": len(result.records), "seconds": result.wall_time, "batch_seeds": seeds})
+
+
+def _write_guide_episodes(folder: Path, spec: Any, result: Any) -> None:
+    rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS} for r in normalise_records(result.records, "pretrain")]
+    frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
+    with atomic_path(folder / "episodes.parquet") as tmp:
+        frame.to_parquet(tmp, index=False)
+
+
+def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
+    """Under ``spec``'s stage lock, its guide missing: train it together with the guides of the
+    other seeds of its grid (``spec.stage_seeds``) that are missing too and that no other process
+    holds (taken without waiting), one :func:`~safectrl.rl.batched_sac.train_batched` batch, and
+    write each. A seed's guide does not depend on its batch-mates, so who computes which changes
+    no number."""
+    from safectrl.rl.batched_sac import train_batched
+
+    members = [(spec, folder)]
+    with ExitStack() as held:
+        for seed in spec.stage_seeds:
+            if int(seed) == int(spec.seed):
+                continue
+            other = dataclasses.replace(spec, seed=int(seed))
+            other_folder = shared_dir(other, "guide", guide_payload(other))
+            claim = locking.acquire(other_folder, wait=False)
+            if claim is None:
+                continue  # another process computes (or reads) it
+            held.enter_context(claim)
+            if _prepare(other_folder) is None and not _content(other_folder):
+                members.append((other, other_folder))
+        seeds = [int(m.seed) for m, _ in members]
+        with progress.stage("guide" if len(seeds) == 1 else f"guide x{len(seeds)}"):
+            results = train_batched([_guide_env_fn(m) for m, _ in members], cfg, seeds)
+        for (member, member_folder), result in zip(members, results):
+            _write_batched_guide(member_folder, member, dataclasses.replace(cfg, seed=int(member.seed)), result, seeds)
 
 
 def guiding_run(spec: Any) -> Any:
@@ -260,6 +329,9 @@ def guiding_run(spec: Any) -> Any:
 
     with _locked(folder):
         verdict = _prepare(folder, resumable if checkpoint.is_file() else None)
+        if verdict is None and spec.budget.guide_batched and not checkpoint.is_file():
+            _train_guides_together(spec, cfg, folder)
+            verdict = verify_stage(folder)
         if verdict is not None:
             try:
                 with _reading_link(checkpoint) as link:  # a finished run: loads, trains nothing
@@ -270,10 +342,7 @@ def guiding_run(spec: Any) -> Any:
                 _seal(folder, {}, verdict)
                 return result
         result = train(checkpoint)
-        rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS} for r in normalise_records(result.records, "pretrain")]
-        frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
-        with atomic_path(folder / "episodes.parquet") as tmp:
-            frame.to_parquet(tmp, index=False)
+        _write_guide_episodes(folder, spec, result)
         _seal(folder, {"episodes": len(result.records), "seconds": result.wall_time})
     return result
 

@@ -38,7 +38,7 @@ from safectrl.rl.common import (
     ActionFilter, EnvFn, EpisodeTracker, TrainResult, action_bounds, apply_filter, episode_seed, flat_obs_dim,
     load_checkpoint, progress_bar, restore_rng_states, rng_states, save_checkpoint, set_torch_threads,
 )
-from safectrl.rl.sac import LOG_STD_MAX, LOG_STD_MIN, SACConfig, SACLearner, SquashedGaussianActor, polyak_update
+from safectrl.rl.sac import LOG_STD_MAX, LOG_STD_MIN, SACConfig, SACLearner, SquashedGaussianActor, TwinQ, polyak_update
 
 BatchCallback = Callable[[int, dict[str, Any]], Any]
 """``callback(seed_index, record)`` after each finished episode of any seed."""
@@ -124,6 +124,16 @@ class StackedTwinQ(nn.Module):
         self.layers = nn.ModuleList(
             StackedLinear(torch.cat([m.weight.detach() for m in ms]), torch.cat([m.bias.detach() for m in ms]))
             for ms in per_layer)
+
+    def member(self, i: int) -> TwinQ:
+        """Seed ``i``'s twin critics as a plain :class:`~safectrl.rl.sac.TwinQ` (a copy of its weights)."""
+        sizes = [self.layers[0].weight.shape[1]] + [layer.weight.shape[2] for layer in self.layers]
+        twin = TwinQ(sizes[0], 0, tuple(sizes[1:-1]))  # obs_dim + act_dim in, as the stacked layers
+        with torch.no_grad():
+            for dst, src in zip(twin.layers, self.layers):
+                dst.weight.copy_(src.weight[2 * i:2 * i + 2])
+                dst.bias.copy_(src.bias[2 * i:2 * i + 2])
+        return twin
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         x = torch.cat((obs, act), dim=-1)  # (S, B, d)
@@ -336,7 +346,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
         actor = learner.actor.member(i)
         out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step,
                                updates=[{**u, "alpha": u["alpha"][i]} for u in updates], replay_buffer=buffers[i],
-                               modules={"actor": actor}))
+                               modules={"actor": actor, "qf": learner.qf.member(i),
+                                        "qf_target": learner.qf_target.member(i)}))
     return out
 
 
