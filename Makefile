@@ -17,9 +17,9 @@ $(STAMP): constraints.txt pyproject.toml
 
 venv: $(STAMP)
 
-## make demo: the main job: every method on every task (quick profile, 3 seeds), then its report
+## make demo: the main job: every method on circumnavigation (demo profile, 3 seeds, learners that learn), then its report
 demo: $(STAMP)
-	$(BIN)/safectrl compare --profile quick --out demo_runs
+	$(BIN)/safectrl compare --profile demo --out demo_runs
 	$(BIN)/safectrl report demo_runs
 	@echo "demo report: $(CURDIR)/demo_runs/report.html (and report.md)"
 

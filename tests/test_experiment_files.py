@@ -345,7 +345,7 @@ OLD_PROFILES = {  # safectrl/experiments.py before the profiles became files (gi
 
 
 def assert_same_as_old(old: dict[str, dict[str, object]]) -> None:
-    assert set(old) == set(PROFILES) == set(PROFILE_SEEDS)
+    assert set(old) == set(PROFILES) - {"demo"} == set(PROFILE_SEEDS) - {"demo"}, "demo came after the inline ones"
     for name, values in old.items():
         values = dict(values)
         horizon = values.pop("mpc_horizon", 20)
@@ -357,7 +357,7 @@ def test_profiles_are_files_with_the_old_budgets() -> None:
     from safectrl import experiments
 
     assert_same_as_old(OLD_PROFILES)
-    assert PROFILE_SEEDS == {"quick": 3, "paper": 10}
+    assert PROFILE_SEEDS == {"demo": 3, "quick": 3, "paper": 10}
     assert experiments.PROFILES is PROFILES, "the public import is the files' budgets"
 
 
@@ -397,6 +397,18 @@ def test_profiles_load_as_experiments() -> None:
     paper = load_experiment("paper", overrides=["budget.train_steps=10"], select=["ser", "un"])
     assert paper.budget.train_steps == 10 and paper.budget.hidden == 256 and len(paper.seeds) == 10
     assert paper.labels == ["ser", "un"]
+
+
+def test_the_demo_profile_gives_the_guided_learners_their_own_budget() -> None:
+    from safectrl.experiments.catalogue import METHODS
+
+    demo = load_experiment("demo")
+    assert demo.tasks == ("circumnavigation",) and demo.seeds == (0, 1, 2) and demo.labels == list(METHODS)
+    by = {s.label: s.budget for s in demo.specs("/tmp/unused") if s.seed == 0}
+    assert by["un"].train_steps == by["ppo_lag"].train_steps == 60_000 and by["un"].train_horizon is None
+    assert by["ser"].train_steps == by["rrl"].train_steps == 20_000 and by["ser"].train_horizon == 600
+    assert len({(b.guide_steps, b.guide_horizon, b.critic_steps, b.hidden) for b in by.values()}) == 1, \
+        "one guide and one critic per seed, shared by every method that uses them"
 
 
 def test_experiment_from_dict_without_a_file() -> None:

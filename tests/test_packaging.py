@@ -27,7 +27,7 @@ def test_wheel_contains_models_and_tasks(wheel: Path) -> None:
     for task in ("circumnavigation", "navigation", "debridement"):
         assert f"safectrl/_data/tasks/{task}.toml" in names
     assert "safectrl/_data/models/psm/psm.urdf" in names
-    for profile in ("quick", "paper"):  # --profile reads them from the package
+    for profile in ("demo", "quick", "paper"):  # --profile reads them from the package
         assert f"safectrl/experiments/profiles/{profile}.toml" in names
     assert any(n.endswith("entry_points.txt") for n in names)
 
