@@ -365,3 +365,12 @@ def test_a_controller_parked_at_the_tumour_stalls_and_others_do_not() -> None:
         tracker.step(d)
     assert tracker.stalled(capped=True, success=False, violation=False)
     assert not tracker.stalled(capped=False, success=False, violation=False)
+
+
+def test_the_reports_names_and_order_come_from_the_catalogue() -> None:
+    from safectrl.report import figures
+
+    assert all(m.label for m in METHODS.values()), "every method has its name for the report"
+    assert {n: figures.label(n) for n in METHODS} == {n: m.label for n, m in METHODS.items()}
+    assert figures.METHOD_ORDER[0] == figures.BASELINE and set(figures.METHOD_ORDER) == set(METHODS)
+    assert figures.label("ser_xi0.05") == "ser_xi0.05", "a variant keeps its own label"

@@ -100,6 +100,8 @@ class Method:
     """``run_batched(specs) -> [MethodOutput]``: trains several seeds of one (task, label) together
     (the specs differ only in seed), one output per spec in order, each as ``run`` would give it
     for that seed (its own environment, episodes, networks); ``None``: seeds run one by one."""
+    label: str = ""
+    """Its name in the report's tables and figures (the paper's: ``PPO-Lag``); empty: its key."""
 
 
 OFF_POLICY = 1.2
@@ -111,40 +113,40 @@ _SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
                  sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
-                 legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
+                 label="UN", legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
                  sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
-                 legacy=Legacy({**_SAC, "cost_penalty": 50.0}), run_batched=sac_methods.run_rp_batched),
+                 label="RP", legacy=Legacy({**_SAC, "cost_penalty": 50.0}), run_batched=sac_methods.run_rp_batched),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
                       CostModel(0.7, ON_POLICY),
-                      legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
+                      label="PPO-Lag", legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
     "cpo": Method("cpo", "Constrained Policy Optimization (CPO)", on_policy.CPOSettings, on_policy.run_cpo,
                   on_policy.load_gaussian_policy, (), True, CostModel(0.7, ON_POLICY),
-                  legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
+                  label="CPO", legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
                   rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(4.0, OFF_POLICY), unfiltered=True,
-                  legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
+                  label="RRL", legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
                                  "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
                   ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(3.0, OFF_POLICY), unfiltered=True,
-                  legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
+                  label="SER", legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
                                  "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,
                   controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.0),
-                  legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
+                  label="MPC", legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
     "mpc_critic": Method("mpc_critic", "nonlinear MPC with the learned critic as its constraint",
                          controllers.MPCCriticSettings, controllers.run_mpc_critic, controllers.load_mpc_critic,
                          ("guide", "critic"), False, CostModel(6.0),
                          # it ran at the critic's own xi then, its horizon the budget's mpc_horizon
-                         legacy=Legacy({"xi": 0.25, "solver": "fatrop"}, {"horizon": ("mpc_horizon", 20)})),
+                         label="MPC (critic)", legacy=Legacy({"xi": 0.25, "solver": "fatrop"}, {"horizon": ("mpc_horizon", 20)})),
     "safety_layer": Method("safety_layer", "Dalal et al.'s safety layer over the guiding policy",
                            controllers.SafetyLayerSettings, controllers.run_safety_layer, controllers.load_safety_layer,
                            ("guide", "critic"), False, CostModel(0.3),
-                           legacy=Legacy({"margin": 0.05, "updates": 5000})),
+                           label="Safety layer", legacy=Legacy({"margin": 0.05, "updates": 5000})),
     "cbf": Method("cbf", "discrete-time CBF filter (analytic barrier) over the guiding policy", controllers.CBFSettings,
                   controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.2),
-                  legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
+                  label="CBF", legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
 }
 """Every method a comparison can run, by name."""
 

@@ -15,11 +15,16 @@ import numpy as np
 import pandas as pd
 
 from safectrl.defaults import FILTER_XI
+from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path
 
-METHOD_ORDER = ("ser", "un", "rp", "ppo_lag", "cpo", "rrl", "mpc", "mpc_critic", "safety_layer", "cbf")
-METHOD_LABELS = {"ser": "SER", "un": "UN", "rp": "RP", "ppo_lag": "PPO-Lag", "cpo": "CPO", "rrl": "RRL",
-                 "mpc": "MPC", "mpc_critic": "MPC (critic)", "safety_layer": "Safety layer", "cbf": "CBF"}
+BASELINE = "ser"
+"""The method the report compares against every other (the paper's subject; its Table I is SER's)."""
+
+METHOD_ORDER = (BASELINE, *(name for name in METHODS if name != BASELINE))
+"""The report's order of methods: the method compared against the others first, then the catalogue's."""
+METHOD_LABELS = {name: m.label or name for name, m in METHODS.items()}
+"""Each catalogue method's name in tables and figures (its entry's ``label``)."""
 TASK_ORDER = ("circumnavigation", "navigation", "debridement")
 _COLOURS = ("tab:red", "tab:blue", "tab:olive", "tab:purple", "tab:orange", "tab:green", "tab:gray", "tab:brown",
             "tab:pink", "tab:cyan")

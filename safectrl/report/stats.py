@@ -26,7 +26,7 @@ from safectrl.report.figures import label
 
 ALL_TASKS = "all tasks"
 """The ``task`` of a row aggregated over every task (always sorted last)."""
-BASELINE = "ser"
+BASELINE = figs.BASELINE
 PAPER_BASELINES = ("un", "rp", "ppo_lag", "cpo")
 """The methods the paper finds SER to have fewer violations than (its qualitative result)."""
 METRICS = {
