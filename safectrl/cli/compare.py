@@ -216,7 +216,8 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
                    help="change one value, validated as in a file (repeatable): METHOD.KEY, LABEL.KEY (a variant), "
                         "budget.KEY or experiment.KEY; VALUE is a TOML value: 0.05, true, guide, [64, 64]; "
                         "a list sweeps a method's setting")
-    p.add_argument("--train-steps", type=int, default=None, help="override every run's training steps (also of a label with a budget of its own)")
+    p.add_argument("--train-steps", type=int, default=None,
+                   help="override every run's training steps (also of a label with a budget of its own)")
     p.add_argument("--guide-steps", type=int, default=None, help="override the guiding policy's SAC steps")
     p.add_argument("--critic-steps", type=int, default=None, help="override the critic's exploration steps")
     p.add_argument("--embodiment", default=None, help="point, psm, ur5 or panda (default: each task's own)")

@@ -128,7 +128,8 @@ class Experiment:
 
     def specs(self, root: str | Path = "runs") -> list[RunSpec]:
         """One :class:`~safectrl.experiments.spec.RunSpec` per task x run x seed, under ``root``."""
-        return [RunSpec(task, run.method, seed, self.budget_of(run.label), embodiment=self.embodiment, reward_mode=self.reward_mode,
+        return [RunSpec(task, run.method, seed, self.budget_of(run.label), embodiment=self.embodiment,
+                        reward_mode=self.reward_mode,
                         root=str(root), label=run.label, settings=run.settings, sweep=_spec_sweep(run.sweep),
                         stage_seeds=self.seeds)
                 for task in self.tasks for run in self.runs for seed in self.seeds]

@@ -258,7 +258,8 @@ def _write_batched_guide(folder: Path, spec: Any, cfg: Any, result: Any, seeds: 
     if result.records and "alpha" in result.records[-1]:
         with torch.no_grad():
             learner.log_alpha.fill_(math.log(result.records[-1]["alpha"]))
-    save_checkpoint(folder / "checkpoint.pt", "sac", dataclasses.replace(cfg, checkpoint_path=str(folder / "checkpoint.pt")), {
+    path = folder / "checkpoint.pt"
+    save_checkpoint(path, "sac", dataclasses.replace(cfg, checkpoint_path=str(path)), {
         "learner": learner.state_dict(), "buffer": result.replay_buffer.state_dict(), "step": result.total_steps,
         "episode": len(result.records), "records": result.records, "updates": result.updates,
         "rng": rng_states(np.random.default_rng(np.random.SeedSequence([spec.seed, 0x5AFE]))),
