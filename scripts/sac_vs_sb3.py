@@ -173,8 +173,81 @@ def run_safectrl_sb3minibatch(env_fn, seed: int, steps: int, hp: dict[str, Any])
         sac.seed_everything = original_seed
 
 
+def decoupled_seed(seed: int) -> int:
+    """A 32-bit seed derived from ``seed`` for a Mersenne Twister that must not repeat torch's."""
+    return int(np.random.SeedSequence([seed, 0xDEC0]).generate_state(1)[0])
+
+
+class DecoupledMinibatches(SB3LikeMinibatches):
+    """As :class:`SB3LikeMinibatches` (numpy ``randint``, Mersenne Twister), but from a generator
+    seeded apart from torch's: ``np.random.seed(s)`` and ``torch.manual_seed(s)`` start the same
+    MT19937 stream, so sb3's minibatch indices and its policy noise are draws of one sequence."""
+
+    def __init__(self, rng: np.random.Generator, seed: int) -> None:
+        super().__init__(rng)
+        self.mt = np.random.RandomState(decoupled_seed(seed))
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        return self.mt.randint(low, high, size=size)
+
+
+def run_safectrl_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """As ``safectrl_sb3minibatch``, with the indices' Mersenne Twister seeded apart from torch's."""
+    from safectrl.rl import sac
+
+    original_seed = sac.seed_everything
+    sac.seed_everything = lambda seed, env=None: DecoupledMinibatches(original_seed(seed, env), seed)
+    try:
+        return run_safectrl(env_fn, seed, steps, hp)
+    finally:
+        sac.seed_everything = original_seed
+
+
+class OtherGenerator(SB3LikeMinibatches):
+    """Our warm-up actions (the run's Generator); the minibatch indices from a second PCG64
+    ``Generator`` of another seed derivation: our kind of stream, not our stream."""
+
+    def __init__(self, rng: np.random.Generator, seed: int) -> None:
+        super().__init__(rng)
+        self.other = np.random.default_rng(np.random.SeedSequence([seed, 0xBEEF]))
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        return self.other.integers(low, high, size=size)
+
+
+def run_safectrl_othergen(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """Ours with the minibatch indices from another PCG64 Generator than the warm-up's."""
+    from safectrl.rl import sac
+
+    original_seed = sac.seed_everything
+    sac.seed_everything = lambda seed, env=None: OtherGenerator(original_seed(seed, env), seed)
+    try:
+        return run_safectrl(env_fn, seed, steps, hp)
+    finally:
+        sac.seed_everything = original_seed
+
+
+def run_sb3_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """stable-baselines3's SAC with numpy's global RNG (its minibatch indices) reseeded apart from
+    torch's after the model is built; everything else as ``sb3``."""
+    from stable_baselines3 import SAC
+
+    original_init = SAC.__init__
+
+    def init(self, *args: Any, **kwargs: Any) -> None:
+        original_init(self, *args, **kwargs)
+        np.random.seed(decoupled_seed(seed))
+
+    SAC.__init__ = init
+    try:
+        return run_sb3(env_fn, seed, steps, hp)
+    finally:
+        SAC.__init__ = original_init
+
+
 RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams,
-           "safectrl_sb3minibatch": run_safectrl_sb3minibatch}
+           "safectrl_sb3minibatch": run_safectrl_sb3minibatch, "safectrl_decoupled": run_safectrl_decoupled,
+           "sb3_decoupled": run_sb3_decoupled, "safectrl_othergen": run_safectrl_othergen}
 
 
 def summarise_run(records: list[dict[str, Any]]) -> dict[str, Any]:
