@@ -161,16 +161,22 @@ class SB3LikeMinibatches:
         return idx
 
 
-def run_safectrl_sb3minibatch(env_fn, seed: int, steps: int, hp: dict[str, Any]):
-    """Our loop and learner, our warm-up and reset seeds; only the minibatch indices as sb3's."""
+def run_with_streams(streams, env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """Our loop and learner, our warm-up and reset seeds, with the run's Generator wrapped by
+    ``streams(rng, seed)`` (an object with ``uniform`` and ``integers``): the minibatch variants."""
     from safectrl.rl import sac
 
     original_seed = sac.seed_everything
-    sac.seed_everything = lambda seed, env=None: SB3LikeMinibatches(original_seed(seed, env))
+    sac.seed_everything = lambda s, env=None: streams(original_seed(s, env), s)
     try:
         return run_safectrl(env_fn, seed, steps, hp)
     finally:
         sac.seed_everything = original_seed
+
+
+def run_safectrl_sb3minibatch(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """Only the minibatch indices as sb3's (numpy's global randint)."""
+    return run_with_streams(lambda rng, s: SB3LikeMinibatches(rng), env_fn, seed, steps, hp)
 
 
 def decoupled_seed(seed: int) -> int:
@@ -193,14 +199,7 @@ class DecoupledMinibatches(SB3LikeMinibatches):
 
 def run_safectrl_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """As ``safectrl_sb3minibatch``, with the indices' Mersenne Twister seeded apart from torch's."""
-    from safectrl.rl import sac
-
-    original_seed = sac.seed_everything
-    sac.seed_everything = lambda seed, env=None: DecoupledMinibatches(original_seed(seed, env), seed)
-    try:
-        return run_safectrl(env_fn, seed, steps, hp)
-    finally:
-        sac.seed_everything = original_seed
+    return run_with_streams(DecoupledMinibatches, env_fn, seed, steps, hp)
 
 
 class OtherGenerator(SB3LikeMinibatches):
@@ -217,14 +216,7 @@ class OtherGenerator(SB3LikeMinibatches):
 
 def run_safectrl_othergen(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """Ours with the minibatch indices from another PCG64 Generator than the warm-up's."""
-    from safectrl.rl import sac
-
-    original_seed = sac.seed_everything
-    sac.seed_everything = lambda seed, env=None: OtherGenerator(original_seed(seed, env), seed)
-    try:
-        return run_safectrl(env_fn, seed, steps, hp)
-    finally:
-        sac.seed_everything = original_seed
+    return run_with_streams(OtherGenerator, env_fn, seed, steps, hp)
 
 
 def run_sb3_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
