@@ -18,7 +18,9 @@ Methods without one are scheduled one seed per job (grouping them would only ser
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -28,7 +30,7 @@ from safectrl.experiments.episodes import Controller, Controllers, MethodOutput
 from safectrl.experiments.methods import controllers, on_policy, rrl, sac_methods, ser
 from safectrl.experiments.settings import check_settings, settings_dict
 from safectrl.experiments.stages import (  # noqa: F401  (re-exported: the shared stages' names of old)
-    critic_payload, guide_payload, guiding_policy, shared_critic,
+    critic_config, critic_payload, guide_payload, guiding_policy, shared_critic,
 )
 
 
@@ -353,18 +355,20 @@ def job_seconds(specs: Sequence[Any]) -> float:
 
 
 def stage_key(spec: Any) -> tuple[Any, ...]:
-    """What the shared stages of a run depend on besides the method: its task, seed, embodiment
-    and the budget fields of the guide and the critic (runs with equal keys share them)."""
-    b = spec.budget
-    return (str(spec.root), spec.task, int(spec.seed), spec.embodiment, b.guide_batched, b.guide_steps, b.guide_horizon,
-            b.train_horizon if b.guide_horizon is None else None, b.hidden, b.critic_steps, b.critic_updates)
+    """What the shared stages of a run depend on besides the method: its root, task and seed and
+    the critic's cache key (:func:`~safectrl.experiments.stages.critic_payload`, which holds the
+    guide's), so runs with equal keys share their guide and critic."""
+    payload = critic_payload(spec, critic_config(spec))
+    return (str(spec.root), spec.task, int(spec.seed), json.dumps(payload, sort_keys=True))
 
 
 def stage_group(spec: Any) -> tuple[Any, ...]:
     """The runs whose guides one job trains: a :func:`stage_key` without the seed when the budget
     trains the seeds' guides together (``guide_batched``), else one seed's key."""
-    key = stage_key(spec)
-    return (*key[:2], None, *key[3:]) if spec.budget.guide_batched else key
+    if not spec.budget.guide_batched:
+        return stage_key(spec)
+    root, task, _, payload = stage_key(dataclasses.replace(spec, seed=0))  # the payload holds the seed too
+    return root, task, None, payload
 
 
 def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],

@@ -318,8 +318,7 @@ def guiding_run(spec: Any) -> Any:
 
     def train(path: Path) -> Any:
         with progress.stage("guide"):
-            return sac.train(lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec)),
-                             dataclasses.replace(cfg, checkpoint_path=str(path)))
+            return sac.train(_guide_env_fn(spec), dataclasses.replace(cfg, checkpoint_path=str(path)))
 
     def resumable() -> bool:
         try:
