@@ -88,6 +88,45 @@ def test_same_seeds_same_numbers_and_warm_up_as_one_seed_runs() -> None:
     assert a[0].records[0]["return"] != a[1].records[0]["return"]
 
 
+def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
+    """64 wide (the grid's width): seed 4 alone, beside seed 3, and third of three, bit for bit.
+    With fused Adam this failed (its vector loop and scalar tail round differently, and which of
+    a seed's elements fall in the tail depends on the number of seeds stacked)."""
+    cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=64)
+    runs = [train_batched([_pendulum] * len(seeds), cfg, seeds=seeds)[-1] for seeds in ([4], [3, 4], [2, 3, 4])]
+    for other in runs[1:]:
+        assert [r["return"] for r in other.records] == [r["return"] for r in runs[0].records]
+        for p, q in zip(other.policy.parameters(), runs[0].policy.parameters()):
+            assert torch.equal(p, q)
+        for p, q in zip(other.modules["qf"].parameters(), runs[0].modules["qf"].parameters()):
+            assert torch.equal(p, q)
+
+
+def test_the_optimiser_moves_each_seed_as_alone_whatever_its_place_in_the_stack() -> None:
+    """The op-level check behind the test above: Adam on stacked tensors with few elements per
+    seed (a head's 4 biases, a critic's 1), seed j alone and at place j of 2, 3, 5 and 10."""
+    learner = BatchedSACLearner(3, 1, np.array([-2.0]), np.array([2.0]), SACConfig(hidden_sizes=(8, 8)), seeds=[0])
+    make = lambda p: type(learner.actor_opt)([p], **{k: v for k, v in learner.actor_opt.defaults.items()})  # noqa: E731
+    gen = torch.Generator().manual_seed(0)
+    for per in (1, 3, 4, 5, 12):
+        start = torch.randn(10, per, generator=gen)
+        grads = [torch.randn(10, per, generator=gen) * 10 ** torch.randn(10, per, generator=gen) for _ in range(100)]
+
+        def run(rows: slice) -> torch.Tensor:
+            p = torch.nn.Parameter(start[rows].clone())
+            opt = make(p)
+            for g in grads:
+                p.grad = g[rows].clone()
+                opt.step()
+            return p.detach()
+
+        alone = [run(slice(j, j + 1))[0] for j in range(10)]
+        for S in (2, 3, 5, 10):
+            stacked = run(slice(0, S))
+            for j in range(S):
+                assert torch.equal(stacked[j], alone[j]), (per, S, j)
+
+
 def test_bad_seed_lists_are_refused() -> None:
     from safectrl.errors import ConfigError
 

@@ -16,7 +16,10 @@ the loss is the *sum* of the per-seed losses, so each seed's gradient is its own
 A seed's numbers are not bit-identical to its one-seed run (batched and unbatched matrix products
 round differently, and the policy noise comes from another stream), but they are statistically
 the same learner: ``tests/test_batched_sac.py`` checks the final returns on Pendulum-v1 against
-the one-seed runs' spread. The same seed list gives the same numbers run to run.
+the one-seed runs' spread. A seed's numbers do not depend on the other seeds of its batch (alone,
+second of two or third of three: bit for bit, tested; this is why the optimiser is foreach Adam,
+not fused), so the same seed gives the same numbers whichever job composition, worker count or
+executor trains it.
 """
 
 from __future__ import annotations
@@ -76,7 +79,7 @@ class StackedActor(nn.Module):
         self.head = StackedLinear(head_w, head_b)  # mu and log_std in one product
         self.register_buffer("action_scale", actors[0].action_scale.clone())
         self.register_buffer("action_bias", actors[0].action_bias.clone())
-        self._template = actors[0]
+        self.obs_dim = actors[0].trunk[0].in_features  # not the actor itself: its weights are not the stack's
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = obs
@@ -96,8 +99,7 @@ class StackedActor(nn.Module):
 
     def member(self, i: int) -> SquashedGaussianActor:
         """Seed ``i``'s actor as a plain :class:`SquashedGaussianActor` (a copy of its weights)."""
-        t = self._template
-        actor = SquashedGaussianActor(t.trunk[0].in_features, self.act_dim,
+        actor = SquashedGaussianActor(self.obs_dim, self.act_dim,
                                       tuple(layer.weight.shape[2] for layer in self.trunk),
                                       np.zeros(self.act_dim), np.ones(self.act_dim))
         with torch.no_grad():
@@ -149,18 +151,29 @@ class BatchedSACLearner:
     :class:`~safectrl.rl.sac.SACLearner`)."""
 
     def __init__(self, obs_dim: int, act_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
-                 seeds: Sequence[int]) -> None:
+                 seeds: Sequence[int], learners: Sequence[SACLearner] | None = None) -> None:
+        """``learners``: the seeds' one-seed learners to stack (their networks and entropy
+        coefficients, e.g. started from a guide); default: each built under
+        ``torch.manual_seed(seed)``, as a one-seed run builds it."""
         self.cfg, self.S = cfg, len(seeds)
-        singles = []
-        for s in seeds:  # each seed's initial weights exactly as its one-seed run draws them
-            torch.manual_seed(s)
-            singles.append(SACLearner(obs_dim, act_dim, low, high, cfg))
-        self.actor = StackedActor([m.actor for m in singles])
-        self.qf = StackedTwinQ([m.qf for m in singles])
-        self.qf_target = StackedTwinQ([m.qf for m in singles]).requires_grad_(False)
-        self.log_alpha = torch.full((self.S, 1), math.log(cfg.alpha_init), requires_grad=cfg.autotune_alpha)
+        if learners is None:
+            learners = []
+            for s in seeds:  # each seed's initial weights exactly as its one-seed run draws them
+                torch.manual_seed(s)
+                learners.append(SACLearner(obs_dim, act_dim, low, high, cfg))
+        if len(learners) != self.S:
+            raise ConfigError(f"BatchedSACLearner: {len(learners)} learners for {self.S} seeds")
+        self.actor = StackedActor([m.actor for m in learners])
+        self.qf = StackedTwinQ([m.qf for m in learners])
+        self.qf_target = StackedTwinQ([m.qf_target for m in learners]).requires_grad_(False)
+        self.log_alpha = torch.stack([m.log_alpha.detach().reshape(1) for m in learners]).clone()
+        self.log_alpha.requires_grad_(cfg.autotune_alpha)
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
-        adam = dict(lr=cfg.learning_rate, fused=True)
+        # foreach, not fused: fused Adam's vector loop and its scalar tail round differently, and
+        # which of a seed's elements fall in the tail depends on how many seeds are stacked (a
+        # seed's small tensors, e.g. its 4 head biases, moved by 1e-9, then its run diverged);
+        # foreach Adam gives each seed the same numbers in any batch (tests/test_batched_sac.py)
+        adam = dict(lr=cfg.learning_rate, foreach=True)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
         self.q_opt = torch.optim.Adam(self.qf.parameters(), **adam)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], **adam)
@@ -178,8 +191,11 @@ class BatchedSACLearner:
     def alphas(self) -> np.ndarray:
         return self.log_alpha.detach().exp().numpy()[:, 0].astype(float)
 
-    def update(self, rows: torch.Tensor, dims: tuple[int, int]) -> None:
-        """One gradient step of every seed on ``rows`` (S, B, width): each seed's minibatch."""
+    def update(self, rows: torch.Tensor, dims: tuple[int, int],
+               actor_extra: Callable[[StackedActor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> None:
+        """One gradient step of every seed on ``rows`` (S, B, width): each seed's minibatch.
+        ``actor_extra(actor, obs, act) -> (S,)``: a per-seed term added to each seed's actor loss
+        (SER's pulling term), from the minibatch's observations and stored actions."""
         cfg = self.cfg
         o, a = dims
         obs, act = rows[..., :o], rows[..., o:o + a]
@@ -211,6 +227,10 @@ class BatchedSACLearner:
         for p in self._q_params:
             p.requires_grad_(True)
         actor_loss = (alpha * log_prob - q_pi).mean(1).sum()
+        if actor_extra is not None:
+            extra = actor_extra(self.actor, obs, act)
+            actor_loss = actor_loss + extra.sum()
+            self.last["extra"] = extra.detach()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -328,7 +348,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
                 learner.update(rows, (obs_dim, act_dim))
             if step % cfg.log_every == 0:
                 updates.append({"step": step, "alpha": learner.alphas().tolist(),
-                                **{k: float(v) for k, v in learner.last.items() if k != "log_prob"}})
+                                **{k: float(v) for k, v in learner.last.items() if k not in ("log_prob", "extra")}})
         if bar is not None and step % 500 == 0:
             bar.update(step - bar.n)
         if ended and next_checkpoint is not None and step >= next_checkpoint:

@@ -1,0 +1,202 @@
+"""SER for several seeds at once: :func:`safectrl.rl.ser.train`'s loop, one process, stacked networks.
+
+The loop is :mod:`safectrl.rl.ser`'s, step for step (its docstring describes the variants); what
+differs is that every seed's safe policy lives in one :class:`~safectrl.rl.batched_sac.BatchedSACLearner`
+(a leading seed axis, one Adam step for all seeds) and that the behaviour actions of all seeds are
+drawn in one batched forward pass. Each seed keeps everything of its own: its environment, its
+guide, its critic's projection, replay buffer and reshaped flags, entropy temperature, random
+streams and evaluations. The projection (a CasADi QP per risky step) and the environment step stay
+one seed at a time.
+
+    >>> results = train_batched([make_env] * 3, SERConfig(...), seeds=[0, 1, 2],
+    ...                         guides=[guide0, guide1, guide2], risks=[risk0, risk1, risk2])
+    >>> results[1].policy                     # seed 1's safe policy, a plain SquashedGaussianActor
+
+As for batched SAC, a seed's numbers are not bit-identical to its one-seed :func:`ser.train` (the
+matrix products round differently and the policy and guide noise come from per-seed generators)
+but they do not depend on which other seeds share the batch: ``tests/test_batched_ser.py`` checks
+both that and that the two learn the same on a small real task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from safectrl.errors import ConfigError
+from safectrl.rl.batched_sac import BatchCallback, BatchedSACLearner, StackedActor
+from safectrl.rl.buffers import ReplayBuffer
+from safectrl.rl.common import (
+    EnvFn, EpisodeTracker, TrainResult, action_bounds, apply_filter, episode_seed, flat_obs_dim, progress_bar,
+    set_torch_threads,
+)
+from safectrl.rl.sac import SACLearner, SquashedGaussianActor
+from safectrl.rl.ser import SERConfig, SERResult, evaluate_alone, guide_actor, make_filter, start_from_guide, twin_env_fn
+
+
+def _seed_stream(seed: int, tag: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(np.random.SeedSequence([seed, tag]).generate_state(1)[0]))
+
+
+@torch.no_grad()
+def _guide_sample(actor: Any, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    """The guide's sampled action (env units), its noise from ``generator`` (so that a seed's
+    guide draws do not depend on the other seeds of its batch); a guide that is not a
+    :class:`~safectrl.rl.sac.SquashedGaussianActor` acts by its own ``act(obs, deterministic=False)``."""
+    if not isinstance(actor, SquashedGaussianActor):
+        return np.asarray(actor.act(obs, deterministic=False), dtype=np.float64)
+    mu, log_std = actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))
+    a = torch.tanh(mu + log_std.exp() * torch.randn(mu.shape, generator=generator))
+    return (a[0] * actor.action_scale + actor.action_bias).numpy().astype(np.float64)
+
+
+def _pull_term(weight: float, flags: torch.Tensor):
+    """SER's pulling term per seed, ``weight * mean_b(1[reshaped] ||tanh(mu(s)) - a*||^2)``: the
+    loss :class:`safectrl.rl.ser.PulledActorOptimizer` adds, for the stacked actor."""
+
+    def term(actor: StackedActor, obs: torch.Tensor, executed: torch.Tensor) -> torch.Tensor:
+        mean_action = torch.tanh(actor(obs)[0])
+        return weight * (flags * (mean_action - executed).square().sum(-1)).mean(1)
+
+    return term
+
+
+def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int], *, guides: Sequence[Any],
+                  risks: Sequence[Any], eval_env_fns: Sequence[EnvFn] | None = None,
+                  callback: BatchCallback | None = None, progress: bool = False) -> list[SERResult]:
+    """Train SER's safe policy for every seed in ``seeds`` at once: seed ``seeds[i]`` on
+    ``env_fns[i]()``, guided by ``guides[i]`` and reshaped by the critic ``risks[i]`` (each as
+    :func:`safectrl.rl.ser.train` takes them), ``cfg.sac.total_steps`` steps each (``cfg.sac.seed``
+    is not used). Returns one :class:`~safectrl.rl.ser.SERResult` per seed, in order; each one's
+    ``wall_time`` is the whole batch's. ``callback(i, record)`` after each finished behaviour
+    episode of seed ``i`` (its return value is ignored: a batch does not stop one seed early)."""
+    seeds = [int(s) for s in seeds]
+    S = len(seeds)
+    if not seeds or len(set(seeds)) != S or not (len(env_fns) == len(guides) == len(risks) == S):
+        raise ConfigError(f"batched SER: need one environment, guide and risk per seed and distinct seeds; got "
+                          f"{len(env_fns)} environments, {len(guides)} guides, {len(risks)} risks for seeds {seeds}")
+    t0 = time.perf_counter()
+    sc = cfg.sac
+    set_torch_threads(sc.torch_threads)
+    envs = [fn() for fn in env_fns]
+    rngs = []
+    for s, env in zip(seeds, envs):  # as seed_everything does for a one-seed run
+        env.action_space.seed(s)
+        env.observation_space.seed(s)
+        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
+    low, high = action_bounds(envs[0].action_space)
+    obs_dim, act_dim = flat_obs_dim(envs[0].observation_space), len(low)
+    scale, bias = (high - low) / 2.0, (high + low) / 2.0
+    projections = [make_filter(env, risk, cfg) for env, risk in zip(envs, risks)]
+    pi_g = [guide_actor(g) for g in guides]
+    seed_cfgs = [dataclasses.replace(cfg, sac=dataclasses.replace(sc, seed=s)) for s in seeds]
+    eval_fns = list(eval_env_fns) if eval_env_fns is not None else [twin_env_fn(e, cfg.eval_horizon) for e in envs]
+
+    singles, copied = [], []
+    for s, guide in zip(seeds, guides):  # each seed's safe policy built as its one-seed run builds it
+        torch.manual_seed(s)
+        single = SACLearner(obs_dim, act_dim, low, high, sc)
+        copied.append(start_from_guide(single, guide) if cfg.init == "guide" else [])
+        singles.append(single)
+    learner = BatchedSACLearner(obs_dim, act_dim, low, high, sc, seeds, learners=singles)
+    del singles
+    guide_noise = [_seed_stream(s, 0x6D1E) for s in seeds]
+    buffers = [ReplayBuffer(min(sc.buffer_size, sc.total_steps), obs_dim, act_dim) for _ in seeds]
+    reshaped = [np.zeros(b.capacity, dtype=np.float32) for b in buffers]
+    records: list[list[dict[str, Any]]] = [[] for _ in seeds]
+    evaluations: list[list[dict[str, Any]]] = [[] for _ in seeds]
+    updates: list[dict[str, Any]] = []
+    trackers = [EpisodeTracker(t0) for _ in seeds]
+    guide_steps = [0] * S
+
+    def guide_acts(i: int, t: int) -> bool:
+        if cfg.behaviour == "guide":
+            return True
+        if cfg.behaviour == "policy":
+            return False
+        return bool(rngs[i].random() < 1.0 - t / cfg.schedule_steps)  # "schedule"
+
+    bar = progress_bar(progress, sc.total_steps, 0, f"ser x{S}")
+    obs = np.stack([env.reset(seed=episode_seed(s, 0))[0] for env, s in zip(envs, seeds)])
+    step = 0
+    while step < sc.total_steps:
+        # 1. The behaviour actions: the guide's, or the safe policy's own (random while warming up).
+        who = [guide_acts(i, step) for i in range(S)]
+        policy_a = None  # drawn for every seed whenever the policy may act: a seed's noise stream
+        # then advances by the step alone, not by what the other seeds of its batch do
+        if cfg.behaviour != "guide" and not (cfg.init == "scratch" and step < sc.learning_starts):
+            with torch.no_grad():
+                policy_a = learner.actor.sample(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1),
+                                                learner.noise(1))[0][:, 0].numpy().astype(np.float64)
+        for i in range(S):
+            if who[i]:
+                action = _guide_sample(pi_g[i], obs[i], guide_noise[i])
+                guide_steps[i] += 1
+            elif policy_a is None:
+                action = bias + scale * rngs[i].uniform(-1.0, 1.0, act_dim)
+            else:
+                action = bias + scale * policy_a[i]
+            # 2. Reshape where the seed's critic says it is risky, execute, store the executed action.
+            action, intervened = apply_filter(projections[i].filter, obs[i], np.clip(action, low, high), low, high)
+            next_obs, reward, terminated, truncated, info = envs[i].step(action)
+            cost = trackers[i].step(reward, info, intervened)
+            reshaped[i][buffers[i].pos] = float(intervened)
+            buffers[i].add(obs[i], (action - bias) / scale, float(reward) - sc.cost_penalty * cost, cost, next_obs,
+                           terminated, truncated)
+            obs[i] = next_obs
+            if terminated or truncated:
+                record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], guide_steps=guide_steps[i])
+                records[i].append(record)
+                guide_steps[i] = 0
+                if callback is not None:
+                    callback(i, record)
+                obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
+        step += 1
+
+        # 3. Train every seed's safe policy on its own buffer (plus the pulling term on reshaped rows).
+        if step >= sc.learning_starts and step % sc.train_freq == 0:
+            for _ in range(sc.gradient_steps):
+                idx = [r.integers(0, len(b), size=sc.batch_size) for r, b in zip(rngs, buffers)]
+                rows = torch.from_numpy(np.stack([b._data[k] for b, k in zip(buffers, idx)]))
+                extra = None
+                if cfg.pull_weight > 0:
+                    flags = torch.from_numpy(np.stack([f[k] for f, k in zip(reshaped, idx)]))
+                    extra = _pull_term(cfg.pull_weight, flags)
+                learner.update(rows, (obs_dim, act_dim), actor_extra=extra)
+            if step % sc.log_every == 0:
+                entry = {"step": step, "alpha": learner.alphas().tolist(),
+                         **{k: float(v) for k, v in learner.last.items() if k not in ("log_prob", "extra")}}
+                if "extra" in learner.last:
+                    entry["pull_loss"] = learner.last["extra"].tolist()
+                updates.append(entry)
+
+        # 4. Each safe policy alone, without the filter, in its own environment.
+        if cfg.eval_episodes and (step % cfg.eval_every == 0 or step == sc.total_steps):
+            for i in range(S):
+                evaluations[i].append(evaluate_alone(learner.actor.member(i), eval_fns[i], seed_cfgs[i], step))
+        if bar is not None and step % 500 == 0:
+            bar.update(step - bar.n)
+    if bar is not None:
+        bar.update(step - bar.n)
+        bar.close()
+    for env in envs:
+        env.close()
+    wall = time.perf_counter() - t0
+    out = []
+    for i in range(S):
+        actor = learner.actor.member(i)
+        per_seed = [{**u, "alpha": u["alpha"][i], **({"pull_loss": u["pull_loss"][i]} if "pull_loss" in u else {})}
+                    for u in updates]
+        result = TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step, updates=per_seed,
+                             replay_buffer=buffers[i],
+                             modules={"actor": actor, "qf": learner.qf.member(i), "qf_target": learner.qf_target.member(i)})
+        out.append(SERResult(result, evaluations[i], copied[i]))
+    return out
+
+
+__all__ = ["train_batched"]
