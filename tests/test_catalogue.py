@@ -37,7 +37,7 @@ from safectrl.experiments.settings import check_settings, settings_dict
 from safectrl.experiments.spec import LEGACY_SETTINGS
 from safectrl.rl.ser import SERConfig
 
-TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
+TINY = Budget(train_steps=600, guide_steps=600, critic_steps=10_000, critic_updates=300, eval_episodes=2,
               perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
 FAST = {"mpc": MPCSettings(horizon=10), "mpc_critic": MPCCriticSettings(horizon=5),
         "safety_layer": SafetyLayerSettings(updates=200), "rrl": RRLSettings(pretrain_updates=200)}

@@ -238,7 +238,7 @@ def test_jobs_start_with_the_shared_stages_then_longest_first(tmp_path: Path) ->
     from safectrl.experiments.catalogue import order_jobs, stage_group, stage_key
 
     long = dataclasses.replace(TINY, train_steps=30_000)
-    specs = (job(tmp_path, "mpc", (0, 1)) + job(tmp_path) + job(tmp_path, "ser", (0, 1))
+    specs = (job(tmp_path, "mpc", (0, 1)) + job(tmp_path) + job(tmp_path, "mpc_critic", (0, 1))
              + job(tmp_path, "cbf", (0, 1)) + [RunSpec("circumnavigation", "ppo_lag", 0, long, embodiment="point",
                                                           root=str(tmp_path))])
 
@@ -248,17 +248,44 @@ def test_jobs_start_with_the_shared_stages_then_longest_first(tmp_path: Path) ->
         assert sorted(map(tuple, out)) == sorted(tuple((specs[k].method, specs[k].seed) for k in j) for j in jobs)
         return out
 
-    # guides trained together (the default): SER seed 0 trains both seeds' guides first; then the
+    # guides trained together (the default): MPC (critic) seed 0 trains both seeds' guides first; then the
     # jobs that need no stage, longest (PPO-Lag at 100x the steps) first; then the rest
     assert stage_group(specs[7]) == stage_group(specs[8]) and stage_key(specs[7]) != stage_key(specs[8])
     got = order(specs, [False] * len(specs))
-    assert got[0] == [("ser", 0)] and got[1] == [("ppo_lag", 0)], got
-    assert {m for j in got[-3:] for m, _ in j} == {"ser", "cbf"}, "the stage users after the rest"
+    assert got[0] == [("mpc_critic", 0)] and got[1] == [("ppo_lag", 0)], got
+    assert {m for j in got[-3:] for m, _ in j} == {"mpc_critic", "cbf"}, "the stage users after the rest"
     # one guide per seed: each seed's first stage user leads, side by side
     alone = [dataclasses.replace(s, budget=dataclasses.replace(s.budget, guide_batched=False)) for s in specs]
-    assert stage_key(alone[7]) == stage_key(alone[9]), "ser and cbf of seed 0 share one guide"
+    assert stage_key(alone[7]) == stage_key(alone[9]), "mpc_critic and cbf of seed 0 share one guide"
     got = order(alone, [False] * len(alone))
-    assert got[:3] == [[("ser", 0)], [("ser", 1)], [("ppo_lag", 0)]], got
+    assert got[:3] == [[("mpc_critic", 0)], [("mpc_critic", 1)], [("ppo_lag", 0)]], got
     # a job of complete runs (only checked) goes last, and a complete leader is no leader
-    got = order(alone, [s.method == "ser" and s.seed == 0 for s in alone])
-    assert got[0] == [("ser", 1)] and got[-1] == [("ser", 0)], got
+    got = order(alone, [s.method == "mpc_critic" and s.seed == 0 for s in alone])
+    assert got[0] == [("mpc_critic", 1)] and got[-1] == [("mpc_critic", 0)], got
+
+
+SER_TINY = dataclasses.replace(TINY, guide_steps=600, critic_steps=4000, critic_updates=100, eval_episodes=1,
+                               perturbed_episodes=1)
+
+
+@pytest.mark.parametrize("method", ["ser", "rrl"])
+def test_a_guided_job_trains_its_seeds_together_each_as_it_would_be_alone(tmp_path: Path, method: str) -> None:
+    """SER's and Recovery RL's batched runners: two seeds in one job, each with its own guide and
+    critic (trained first, the guides together), each folder complete with the deployed
+    controller and the policy alone; seed 1 retrained as a batch of one, in another grid (its
+    stages recomputed there), gives the table it had in the batch of two."""
+    specs = [RunSpec("circumnavigation", method, s, SER_TINY, embodiment="point", root=str(tmp_path / "pair"),
+                     stage_seeds=(0, 1)) for s in (0, 1)]
+    assert group_jobs(specs) == [[0, 1]]
+    out = run_job(specs)
+    assert [r["status"] for r in out] == ["done", "done"], out
+    assert [r["batch_seeds"] for r in out] == [[0, 1], [0, 1]]
+    for spec in specs:
+        assert spec.store.verify().state == "sealed"
+        df = spec.store.episodes()
+        assert {"train", "eval", "eval_unfiltered", "perturbed", "perturbed_unfiltered"} <= set(df.phase)
+        if method == "ser":
+            assert json.loads((spec.store.path / "DONE").read_text())["summary"]["safe_policy_alone"]
+    alone = [dataclasses.replace(specs[1], root=str(tmp_path / "alone"), stage_seeds=(0, 1))]
+    assert [r["batch_seeds"] for r in run_job(alone)] == [[1]]
+    pd.testing.assert_frame_equal(table(tmp_path / "alone", 1), table(tmp_path / "pair", 1))

@@ -246,3 +246,34 @@ def test_config_and_data_are_validated() -> None:
     safe = Transitions(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((5, 2)), np.zeros(5), np.zeros(5))
     with pytest.raises(ConfigError, match="violations"):
         recovery.pretrain_safety_critic(safe, SPEC, RecoveryConfig())
+
+
+def test_batched_recovery_is_each_seed_as_in_a_batch_of_one_and_shielded(offline: Transitions) -> None:
+    """Two seeds' task policies trained together: every seed's returns, interventions, Q_risk
+    losses and weights are those of its batch of one, bit for bit; each keeps its own Q_risk;
+    SAC stored the proposed actions and Q_risk the executed ones, differing exactly where the
+    switch intervened; no episode violates behind the switch."""
+    def env_fn() -> SafeCtrlEnv:
+        return SafeCtrlEnv(with_horizon(100), randomize_target=True)
+
+    data = Transitions(offline.p[:8000], offline.a[:8000], offline.p_next[:8000], offline.c[:8000],
+                       offline.done[:8000])
+    cfg = small_config(total_steps=400, pretrain_updates=100)
+    pair = recovery.train_batched([env_fn] * 2, cfg, [3, 5], offlines=[data, data])
+    alone = recovery.train_batched([env_fn], cfg, [5], offlines=[data])[0]
+    x, y = pair[1], alone
+    assert len(x.records) == 4 and [r["return"] for r in x.records] == [r["return"] for r in y.records]
+    assert [r["interventions"] for r in x.records] == [r["interventions"] for r in y.records]
+    assert np.array_equal(x.pretrain_losses, y.pretrain_losses) and np.array_equal(x.online_losses, y.online_losses)
+    assert len(x.pretrain_losses) == 100 and len(x.online_losses) == 400 // cfg.online_every
+    for name in ("actor", "safety_critic"):
+        for (k, v), (_, w) in zip(x.train.modules[name].state_dict().items(), y.train.modules[name].state_dict().items()):
+            assert torch.equal(v, w), f"{name}.{k}"
+    assert not torch.equal(pair[0].critic.net[0].weight, pair[1].critic.net[0].weight), "each seed its own Q_risk"
+    for run in pair:
+        assert total(run.records, "violation") == 0
+        sac_actions = run.train.replay_buffer.all().actions.numpy()
+        differ = (sac_actions != run.online.a.astype(np.float32)).any(1)
+        assert differ.sum() == total(run.records, "interventions") > 0
+    with pytest.raises(ConfigError, match="one offline data set per seed"):
+        recovery.train_batched([env_fn] * 2, cfg, [0, 1], offlines=[data])

@@ -10,8 +10,8 @@ loader takes the RunSpec of a finished run (:func:`~safectrl.experiments.spec.sp
 the recorded settings) and returns its :class:`~safectrl.experiments.episodes.Controllers`.
 
 **Jobs.** A job is all runs of one (task, label) that differ only in seed (:func:`job_key`). An
-entry with a batched runner (``run_batched(specs) -> [MethodOutput]``: UN and RP, on
-:func:`safectrl.rl.batched_sac.train_batched`) trains a job's seeds together in one process;
+entry with a batched runner (``run_batched(specs) -> [MethodOutput]``: UN, RP, SER and Recovery RL, on
+:func:`safectrl.rl.batched_sac.train_batched` and :func:`safectrl.rl.batched_ser.train_batched`) trains a job's seeds together in one process;
 :func:`group_jobs` makes the jobs an executor schedules, and :func:`estimate_seconds` counts them.
 Methods without one are scheduled one seed per job (grouping them would only serialise them).
 """
@@ -128,11 +128,11 @@ METHODS: dict[str, Method] = {
                   label="CPO", legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
                   rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(4.0, OFF_POLICY), unfiltered=True,
-                  label="RRL", legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
+                  label="RRL", run_batched=rrl.run_rrl_batched, legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
                                  "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
                   ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(3.0, OFF_POLICY), unfiltered=True,
-                  label="SER",
+                  label="SER", run_batched=ser.run_ser_batched,
                   legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
                                  "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,

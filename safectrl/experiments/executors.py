@@ -1,7 +1,7 @@
 """Executors: run a grid of :class:`~safectrl.experiments.RunSpec` on local processes or Ray.
 
 Both schedule **jobs** (:func:`~safectrl.experiments.catalogue.group_jobs`): with ``batch_seeds``
-(the default) the runs of one (task, label) of a method with a batched runner (UN, RP) that
+(the default) the runs of one (task, label) of a method with a batched runner (UN, RP, SER, RRL) that
 differ only in seed form one job, trained together in one process; every other run is a job of
 its own (without ``batch_seeds``, every run is, run by the one-seed learner). Both call the same
 function, :func:`safectrl.experiments.runner.run_job`, which claims each seed's run, seeds

@@ -354,7 +354,10 @@ def guiding_policy(spec: Any) -> Any:
 
 def guide_transitions(spec: Any, policy: Any) -> Any:
     """The guiding policy's exploration (random targets, a little action noise): the data the
-    critic and the safety layer learn from."""
+    critic and the safety layer learn from. A function of the run's seed alone: the policy's own
+    sampling noise comes from torch's global generator, so it is seeded here (inside a fork of it)
+    rather than taken in whatever state the process left it (which depended on whether this run
+    had just trained the guide, or which seeds' job it was in)."""
     from safectrl import tasks
     from safectrl.critic.model import explore
 
@@ -365,7 +368,9 @@ def guide_transitions(spec: Any, policy: Any) -> Any:
         return np.clip(a + rng.normal(0.0, 0.2, a.shape), -1.0, 1.0)
 
     embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
-    return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(spec.seed + 17)
+        return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -383,7 +388,8 @@ def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
     """What the shared critic depends on (its cache key): the exploration budget, the critic's
     config, and everything the guiding policy that explores depends on."""
     return {"stage": "critic", "embodiment": spec.embodiment, "steps": spec.budget.critic_steps,
-            "guide": guide_payload(spec), "config": json.loads(cfg.to_json())}
+            "guide": guide_payload(spec), "config": json.loads(cfg.to_json()),
+            "exploration": "seeded"}  # the guide's sampling noise seeded (guide_transitions); before: not
 
 
 TRANSITION_KEYS = ("p", "a", "p_next", "c", "done")

@@ -40,6 +40,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -413,5 +414,57 @@ def train(env_fn: EnvFn, cfg: RecoveryConfig, *, offline: Transitions | None = N
                           time.perf_counter() - t0)
 
 
+def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence[int], *,
+                  offlines: Sequence[Transitions], progress: bool = False) -> list[RecoveryResult]:
+    """:func:`train` for every seed in ``seeds`` at once: seed ``seeds[i]`` on ``env_fns[i]()``
+    with its own offline data ``offlines[i]``, its own ``Q_risk`` (pretrained and updated online
+    one seed at a time, as :func:`train` does) and its own switch; the task policies are one
+    :func:`safectrl.rl.batched_sac.train_batched` batch (``cfg.seed`` and ``cfg.sac.seed`` are not
+    used: each seed's are its own). Returns one :class:`RecoveryResult` per seed, in order; each
+    one's ``wall_time`` is the whole batch's. A seed's numbers do not depend on the other seeds of
+    its batch (as for batched SAC)."""
+    import dataclasses
+
+    from safectrl.rl.batched_sac import train_batched as sac_batched
+
+    t0 = time.perf_counter()
+    seeds = [int(s) for s in seeds]
+    if len(offlines) != len(seeds) or len(env_fns) != len(seeds):
+        raise ConfigError(f"batched Recovery RL: need one environment and one offline data set per seed; got "
+                          f"{len(env_fns)} environments and {len(offlines)} data sets for seeds {seeds}")
+    if cfg.sac.checkpoint_path:
+        raise ConfigError("RecoveryConfig.sac.checkpoint_path: Recovery RL runs cannot be resumed (SAC's checkpoint "
+                          "does not hold Q_risk); leave it None")
+    set_torch_threads(cfg.sac.torch_threads)
+    envs, learners, switches, filters = [], [], [], []
+    for fn, s, offline in zip(env_fns, seeds, offlines):
+        seed_cfg = dataclasses.replace(cfg, seed=s, sac=dataclasses.replace(cfg.sac, seed=s))
+        probe = fn()
+        low, high = action_bounds(probe.action_space)
+        if not (np.all(low == -1.0) and np.all(high == 1.0)):
+            raise ConfigError(f"Recovery RL needs the [-1, 1] action box of SafeCtrlEnv, got {low}, {high}")
+        learner = pretrain_safety_critic(offline, probe, seed_cfg, capacity=cfg.sac.total_steps)
+        probe.close()
+        switch = RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
+        proposed = cfg.task_action == "proposed"
+        envs.append(RecoveryEnv(fn(), learner, seed_cfg, switch if proposed else None))
+        filters.append(None if proposed else switch)
+        learners.append(learner)
+        switches.append(switch)
+    results = sac_batched([lambda e=e: e for e in envs], cfg.sac, seeds, action_filters=filters, progress=progress)
+    out = []
+    for env, learner, switch, offline, result in zip(envs, learners, switches, offlines, results):
+        if cfg.task_action == "proposed":
+            result.records = [{**r, "interventions": n} for r, n in zip(result.records, env.interventions)]
+        result.modules.update(safety_critic=learner.critic, safety_critic_target=learner.target)
+        learner.critic.eval()
+        n_pretrain = cfg.pretrain_updates
+        out.append(RecoveryResult(result, learner.critic, switch, np.array(learner.losses[:n_pretrain]),
+                                  np.array(learner.losses[n_pretrain:]), learner.transitions(len(offline)),
+                                  len(offline), time.perf_counter() - t0))
+    return out
+
+
 __all__ = ["RecoveryConfig", "RecoveryEnv", "RecoveryResult", "RecoverySwitch", "SafetyCritic", "SafetyCriticLearner",
-           "SwitchOutcome", "SwitchedPolicy", "candidate_actions", "pretrain_safety_critic", "recovery_filter", "train"]
+           "SwitchOutcome", "SwitchedPolicy", "candidate_actions", "pretrain_safety_critic", "recovery_filter", "train",
+           "train_batched"]

@@ -69,6 +69,28 @@ def run_rrl(spec: Any) -> MethodOutput:
                         modules={"actor": policy, "safety_critic": result.critic})
 
 
+def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
+    """Recovery RL for the seeds of one job: each seed's ``Q_risk`` from its own shared offline
+    data, the task policies trained together (:func:`safectrl.rl.recovery.train_batched`)."""
+    from safectrl.critic.model import Transitions
+    from safectrl.rl import recovery
+
+    offlines = []
+    for spec in specs:
+        _, data = shared_critic(spec)
+        offlines.append(Transitions(**{k: data[k] for k in ("p", "a", "p_next", "c", "done")}))
+    cfg = recovery_config(specs[0])
+    seeds = [int(spec.seed) for spec in specs]
+    metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
+    results = recovery.train_batched([lambda m=m: m for m in metrics], cfg, seeds, offlines=offlines)
+    summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].wall_time,
+               "train_seconds": results[0].wall_time / len(specs)}  # its share of the batch
+    return [MethodOutput(m.attach(r.records), switched_act(deterministic(r.policy), r.switch),
+                         act_unfiltered=policy_act(r.policy), summary=dict(summary),
+                         modules={"actor": r.policy, "safety_critic": r.critic})
+            for m, r in zip(metrics, results)]
+
+
 def load_rrl(spec: Any) -> Controllers:
     """The task policy and ``Q_risk`` of ``checkpoint/``, and the switch over them."""
     from safectrl import tasks
@@ -84,4 +106,4 @@ def load_rrl(spec: Any) -> Controllers:
     return Controllers(switched_act(deterministic(actor), switch), policy_act(actor))
 
 
-__all__ = ["RRLSettings", "load_rrl", "recovery_config", "run_rrl"]
+__all__ = ["RRLSettings", "load_rrl", "recovery_config", "run_rrl", "run_rrl_batched"]

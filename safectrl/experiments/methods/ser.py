@@ -97,6 +97,30 @@ def run_ser(spec: Any) -> MethodOutput:
                         summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations})
 
 
+def run_ser_batched(specs: list[Any]) -> list[MethodOutput]:
+    """SER for the seeds of one job, trained together (:func:`safectrl.rl.batched_ser.train_batched`):
+    each seed with its own guide, critic, environment and episodes, as :func:`run_ser` gives them."""
+    from safectrl.control.filters import CasadiRisk
+    from safectrl.critic.model import to_casadi
+    from safectrl.rl import batched_ser
+
+    critics = [shared_critic(spec)[0] for spec in specs]
+    guides = [guiding_run(spec) for spec in specs]
+    cfg = ser_config(specs[0])
+    seeds = [int(spec.seed) for spec in specs]
+    metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
+    with progress.stage("ser", total=specs[0].budget.train_steps):
+        results = batched_ser.train_batched(
+            [lambda m=m: m for m in metrics], cfg, seeds, guides=[g if cfg.init == "guide" else g.policy for g in guides],
+            risks=[CasadiRisk(to_casadi(c)) for c in critics])
+    summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].train.wall_time,
+               "train_seconds": results[0].train.wall_time / len(specs)}  # its share of the batch
+    return [MethodOutput(m.attach(r.records), filtered_act(deterministic(r.policy), _projection(spec, c)),
+                         act_unfiltered=policy_act(r.policy), modules={"actor": r.policy},
+                         summary={**summary, "safe_policy_alone": r.evaluations})
+            for spec, c, m, r in zip(specs, critics, metrics, results)]
+
+
 def load_ser(spec: Any) -> Controllers:
     """The safe policy of ``checkpoint/actor.pt`` with the projection at the recorded ``xi``, and alone."""
     critic, _ = shared_critic(spec)
@@ -104,4 +128,4 @@ def load_ser(spec: Any) -> Controllers:
     return Controllers(filtered_act(deterministic(actor), _projection(spec, critic)), policy_act(actor))
 
 
-__all__ = ["SERSettings", "load_ser", "run_ser", "ser_config"]
+__all__ = ["SERSettings", "load_ser", "run_ser", "run_ser_batched", "ser_config"]
