@@ -78,17 +78,25 @@ class EpisodeRecorder(gymnasium.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+TRACE_EVERY, TRACE_UNTIL = 250, 10_000
+"""The entropy coefficient is recorded every TRACE_EVERY steps up to TRACE_UNTIL (``alpha_trace``:
+[step, alpha, entropy]; sb3's entropy is not recorded): where a seed's outcome is decided."""
+
+
 def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
     from safectrl.rl import sac
 
     cfg = sac.SACConfig(seed=seed, total_steps=steps, buffer_size=steps, hidden_sizes=tuple(hp["hidden"]),
                         learning_rate=hp["lr"], batch_size=hp["batch_size"], learning_starts=hp["learning_starts"],
-                        gamma=hp["gamma"], tau=hp["tau"], train_freq=1, gradient_steps=1, alpha_init=hp["alpha_init"])
+                        gamma=hp["gamma"], tau=hp["tau"], train_freq=1, gradient_steps=1, alpha_init=hp["alpha_init"],
+                        log_every=TRACE_EVERY)
     t0 = time.perf_counter()
     result = sac.train(env_fn, cfg)
     wall = time.perf_counter() - t0
     recs = [{k: r[k] for k in ("step", "return", "cost", "length", "success", "violation")} for r in result.records]
-    extra = {"final_alpha": result.records[-1]["alpha"] if result.records else math.nan}
+    extra = {"final_alpha": result.records[-1]["alpha"] if result.records else math.nan,
+             "alpha_trace": [[int(u["step"]), float(u["alpha"]), float(u.get("entropy", math.nan))]
+                             for u in result.updates if u["step"] <= TRACE_UNTIL]}
     if result.updates:
         extra["final_entropy"] = result.updates[-1].get("entropy", math.nan)
     return recs, wall, extra
@@ -105,9 +113,20 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
                 batch_size=hp["batch_size"], tau=hp["tau"], gamma=hp["gamma"], train_freq=1, gradient_steps=1,
                 ent_coef=f"auto_{hp['alpha_init']}", policy_kwargs={"net_arch": list(hp["hidden"])}, seed=seed,
                 device="cpu", verbose=0)
-    model.learn(total_timesteps=steps)
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    trace: list[list[float]] = []
+
+    class AlphaTrace(BaseCallback):  # the entropy coefficient as ours logs it (after the step's update)
+        def _on_step(self) -> bool:
+            t = self.num_timesteps
+            if t % TRACE_EVERY == 0 and t <= TRACE_UNTIL and t >= hp["learning_starts"]:
+                trace.append([t, float(torch.exp(model.log_ent_coef.detach()).item()), math.nan])
+            return True
+
+    model.learn(total_timesteps=steps, callback=AlphaTrace())
     wall = time.perf_counter() - t0
-    extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item())}
+    extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item()), "alpha_trace": trace}
     return env.records, wall, extra
 
 

@@ -108,7 +108,7 @@ def test_the_optimiser_moves_each_seed_as_alone_whatever_its_place_in_the_stack(
     learner = BatchedSACLearner(3, 1, np.array([-2.0]), np.array([2.0]), SACConfig(hidden_sizes=(8, 8)), seeds=[0])
     make = lambda p: type(learner.actor_opt)([p], **{k: v for k, v in learner.actor_opt.defaults.items()})  # noqa: E731
     gen = torch.Generator().manual_seed(0)
-    for per in (1, 3, 4, 5, 12):
+    for per in (1, 3, 4, 5, 12, 64, 256):
         start = torch.randn(10, per, generator=gen)
         grads = [torch.randn(10, per, generator=gen) * 10 ** torch.randn(10, per, generator=gen) for _ in range(100)]
 

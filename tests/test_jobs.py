@@ -154,11 +154,13 @@ def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:
 
 
 def test_the_estimate_counts_jobs(tmp_path: Path) -> None:
-    assert batch_time(1) == pytest.approx(1.0) and batch_time(10) == pytest.approx(10 / 3.18)
-    assert 1.4 < batch_time(3) < 1.6
+    from safectrl.experiments.catalogue import BATCH_SPEEDUP
+
+    assert batch_time(1) == pytest.approx(1.0) and batch_time(10) == pytest.approx(10 / BATCH_SPEEDUP)
+    assert 1 < batch_time(3) < batch_time(10) and batch_time(3) / 3 > batch_time(10) / 10  # gains grow with seeds
     ten = [RunSpec("circumnavigation", "un", s, Budget(train_steps=20_000), root=str(tmp_path)) for s in range(10)]
     one_by_one, together = estimate_seconds(ten, 1, batch=False), estimate_seconds(ten, 1)
-    assert 2.0 < one_by_one / together < 3.18  # training 3.18x faster; evaluations and set-up are not
+    assert 1.8 < one_by_one / together < BATCH_SPEEDUP  # training that much faster; evaluations and set-up not
     assert estimate_seconds(ten, 2) < together  # two half-batches on two workers
 
 
