@@ -103,18 +103,22 @@ def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
 
 
 def test_the_optimiser_moves_each_seed_as_alone_whatever_its_place_in_the_stack() -> None:
-    """The op-level check behind the test above: Adam on stacked tensors with few elements per
-    seed (a head's 4 biases, a critic's 1), seed j alone and at place j of 2, 3, 5 and 10."""
-    learner = BatchedSACLearner(3, 1, np.array([-2.0]), np.array([2.0]), SACConfig(hidden_sizes=(8, 8)), seeds=[0])
-    make = lambda p: type(learner.actor_opt)([p], **{k: v for k, v in learner.actor_opt.defaults.items()})  # noqa: E731
+    """The op-level check behind the test above: StackedAdam on stacked tensors of few elements
+    per seed (foreach Adam) and of multiples of 64 (fused Adam), seed j alone and at place j of 2,
+    3, 5 and 10; and the stacked learners' tensors are all fused at 64 wide (biases padded)."""
+    learner = BatchedSACLearner(6, 2, -np.ones(2), np.ones(2), SACConfig(hidden_sizes=(64, 64)), seeds=[0, 1, 2])
+    for opt in (learner.actor_opt, learner.q_opt, learner.alpha_opt):
+        assert len(opt.optimizers) == 1 and opt.optimizers[0].defaults["fused"], "one fused Adam per network"
+    from safectrl.rl.batched_sac import StackedAdam
+
     gen = torch.Generator().manual_seed(0)
-    for per in (1, 3, 4, 5, 12, 64, 256):
+    for per in (1, 3, 4, 5, 12, 64, 256, 4160):  # foreach below a multiple of 64, fused at one
         start = torch.randn(10, per, generator=gen)
         grads = [torch.randn(10, per, generator=gen) * 10 ** torch.randn(10, per, generator=gen) for _ in range(100)]
 
         def run(rows: slice) -> torch.Tensor:
             p = torch.nn.Parameter(start[rows].clone())
-            opt = make(p)
+            opt = StackedAdam([p], rows.stop - rows.start, 3e-4)
             for g in grads:
                 p.grad = g[rows].clone()
                 opt.step()

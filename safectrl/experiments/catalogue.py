@@ -295,11 +295,13 @@ RUN_OVERHEAD_SECONDS = 2.0
 """Set-up of one run (imports, environment, writing its folder)."""
 EVAL_SECONDS_PER_STEP = 3e-4
 """One evaluation step (policy, filter, simulator)."""
-BATCH_SPEEDUP = 2.51
+BATCH_SPEEDUP = 2.92
 """How much faster 10 seeds of SAC train batched than one after another, measured on this machine
 by ``python -m safectrl.bench.rl --algos batched --seeds 0 1 2 3 4 5 6 7 8 9`` (10 seeds x 3,000
-steps, Pendulum-v1, 64 wide, batch 256, one thread, foreach Adam; 2026-12-16, sixth session: 98.0 s
-one after another, 39.0 s batched; with fused Adam, an earlier session: 3.18x under load)."""
+steps, Pendulum-v1, 64 wide, batch 256, one thread, :class:`~safectrl.rl.batched_sac.StackedAdam`;
+2026-12-16, sixth session, the other core busy: 102.6 s one after another, 35.1 s batched; with
+foreach Adam 2.51x and 2.40x, with plain fused Adam (not exact per seed) 3.18x in an earlier
+session under load)."""
 BATCH_SPEEDUP_SEEDS = 10
 """The number of seeds :data:`BATCH_SPEEDUP` was measured at."""
 
@@ -308,8 +310,8 @@ def batch_time(seeds: int) -> float:
     """The training time of a batched job of ``seeds`` seeds, in one-seed runs. Modelled as a part
     shared by the batch (the python loop, one kernel launch per layer) plus a part per seed (its
     environment steps, its share of the arithmetic): ``f + (1 - f) * seeds``, with ``f`` fitted so
-    that 10 seeds take ``10 / BATCH_SPEEDUP`` runs (f = 0.67): 1 run for 1 seed, 1.66 for 3 (a
-    1.8x gain), 4.0 for 10 (2.51x). Measured at 64 wide on Pendulum only; wider networks (more
+    that 10 seeds take ``10 / BATCH_SPEEDUP`` runs (f = 0.73): 1 run for 1 seed, 1.54 for 3 (a
+    1.9x gain), 3.4 for 10 (2.92x). Measured at 64 wide on Pendulum only; wider networks (more
     arithmetic per seed) and costlier environments gain less, and beyond 10 seeds it is an
     extrapolation."""
     s = BATCH_SPEEDUP_SEEDS

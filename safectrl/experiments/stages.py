@@ -233,7 +233,7 @@ def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
     if cap is not None:
         payload["train_horizon"] = cap
     if spec.budget.guide_batched:  # train_batched: the same learner, other numbers than sac.train's
-        payload["trainer"] = "batched-2"  # 2: foreach Adam, a seed's numbers the same in any batch
+        payload["trainer"] = "batched-3"  # 3: StackedAdam (a seed's numbers the same in any batch)
     return payload
 
 

@@ -17,8 +17,7 @@ A seed's numbers are not bit-identical to its one-seed run (batched and unbatche
 round differently, and the policy noise comes from another stream), but they are statistically
 the same learner: ``tests/test_batched_sac.py`` checks the final returns on Pendulum-v1 against
 the one-seed runs' spread. A seed's numbers do not depend on the other seeds of its batch (alone,
-second of two or third of three: bit for bit, tested; this is why the optimiser is foreach Adam,
-not fused), so the same seed gives the same numbers whichever job composition, worker count or
+second of two or third of three: bit for bit, tested; see :class:`StackedAdam`), so the same seed gives the same numbers whichever job composition, worker count or
 executor trains it.
 """
 
@@ -47,13 +46,32 @@ BatchCallback = Callable[[int, dict[str, Any]], Any]
 """``callback(seed_index, record)`` after each finished episode of any seed."""
 
 
+BLOCK = 64
+"""Per-seed blocks of this many elements (or a multiple) are stepped by fused Adam, exactly as the
+seed alone would be (see :class:`StackedAdam`); biases are stored padded to it."""
+
+
+def _padded(n: int) -> int:
+    return -(-n // BLOCK) * BLOCK
+
+
 class StackedLinear(nn.Module):
-    """``n`` independent linear layers as one batched matmul: (n, B, in) -> (n, B, out)."""
+    """``n`` independent linear layers as one batched matmul: (n, B, in) -> (n, B, out). The bias
+    is stored padded with zeros to a multiple of :data:`BLOCK` per layer (``bias`` is the view of
+    its first ``out`` entries), so that fused Adam steps it exactly (the padding's gradient is 0)."""
 
     def __init__(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
         super().__init__()
         self.weight = nn.Parameter(weight.clone())  # (n, in, out)
-        self.bias = nn.Parameter(bias.clone())  # (n, 1, out)
+        n, _, out = bias.shape
+        padded = torch.zeros(n, 1, _padded(out), dtype=bias.dtype)
+        padded[..., :out] = bias
+        self.bias_padded = nn.Parameter(padded)  # (n, 1, padded out)
+        self.out = out
+
+    @property
+    def bias(self) -> torch.Tensor:
+        return self.bias_padded[..., : self.out]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
@@ -146,6 +164,41 @@ class StackedTwinQ(nn.Module):
         return self.layers[-1](x).view(S, 2, B)
 
 
+class StackedAdam:
+    """Adam over parameters stacked along a leading seed axis; each seed's numbers are exactly
+    those it gets stacked alone, second of two or tenth of ten.
+
+    Fused Adam (the fastest: one call per step) runs a vector loop and a scalar tail that round
+    differently, and which of a seed's elements fall in the tail depends on how many seeds are
+    stacked: a seed's 4 head biases moved by 1e-9 with the batch, and then its run diverged. With
+    every seed's block a multiple of :data:`BLOCK` elements no tail is left and fused Adam is exact
+    (biases are padded for it); a tensor whose block is not (a weight at an odd width) is stepped
+    by foreach Adam, exact at any size but slower. ``tests/test_batched_sac.py`` checks both at
+    every place in stacks of 1 to 10."""
+
+    def __init__(self, params: Any, seeds: int, lr: float) -> None:
+        params = list(params)
+        fused = [p for p in params if (p.numel() // seeds) % BLOCK == 0]
+        rest = [p for p in params if (p.numel() // seeds) % BLOCK != 0]
+        self.optimizers = ([torch.optim.Adam(fused, lr=lr, fused=True)] if fused else []) + \
+                          ([torch.optim.Adam(rest, lr=lr, foreach=True)] if rest else [])
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=set_to_none)
+
+    def step(self) -> None:
+        for opt in self.optimizers:
+            opt.step()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizers": [opt.state_dict() for opt in self.optimizers]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for opt, st in zip(self.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(st)
+
+
 class BatchedSACLearner:
     """The seeds' networks, optimisers and one gradient step for all of them (the order of
     :class:`~safectrl.rl.sac.SACLearner`)."""
@@ -166,22 +219,23 @@ class BatchedSACLearner:
         self.actor = StackedActor([m.actor for m in learners])
         self.qf = StackedTwinQ([m.qf for m in learners])
         self.qf_target = StackedTwinQ([m.qf_target for m in learners]).requires_grad_(False)
-        self.log_alpha = torch.stack([m.log_alpha.detach().reshape(1) for m in learners]).clone()
-        self.log_alpha.requires_grad_(cfg.autotune_alpha)
+        self.log_alpha_padded = torch.zeros(self.S, BLOCK)  # padded for fused Adam, as the biases
+        self.log_alpha_padded[:, :1] = torch.stack([m.log_alpha.detach().reshape(1) for m in learners])
+        self.log_alpha_padded.requires_grad_(cfg.autotune_alpha)
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
-        # foreach, not fused: fused Adam's vector loop and its scalar tail round differently, and
-        # which of a seed's elements fall in the tail depends on how many seeds are stacked (a
-        # seed's small tensors, e.g. its 4 head biases, moved by 1e-9, then its run diverged);
-        # foreach Adam gives each seed the same numbers in any batch (tests/test_batched_sac.py)
-        adam = dict(lr=cfg.learning_rate, foreach=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
-        self.q_opt = torch.optim.Adam(self.qf.parameters(), **adam)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], **adam)
+        self.actor_opt = StackedAdam(self.actor.parameters(), self.S, cfg.learning_rate)
+        self.q_opt = StackedAdam(self.qf.parameters(), self.S, cfg.learning_rate)
+        self.alpha_opt = StackedAdam([self.log_alpha_padded], self.S, cfg.learning_rate)
         self._q_params = list(self.qf.parameters())
         self._q_target_params = list(self.qf_target.parameters())
         self.generators = [torch.Generator().manual_seed(int(np.random.SeedSequence([s, 0x70C4]).generate_state(1)[0]))
                            for s in seeds]
         self.last: dict[str, torch.Tensor] = {}
+
+    @property
+    def log_alpha(self) -> torch.Tensor:
+        """Each seed's log entropy coefficient, (S, 1)."""
+        return self.log_alpha_padded[:, :1]
 
     def noise(self, batch: int) -> torch.Tensor:
         """Standard normal noise (S, batch, act_dim), each seed from its own generator."""
@@ -250,7 +304,7 @@ class BatchedSACLearner:
         self.qf.load_state_dict(s["qf"])
         self.qf_target.load_state_dict(s["qf_target"])
         with torch.no_grad():
-            self.log_alpha.copy_(s["log_alpha"])
+            self.log_alpha_padded[:, :1] = s["log_alpha"]
         self.actor_opt.load_state_dict(s["actor_opt"])
         self.q_opt.load_state_dict(s["q_opt"])
         self.alpha_opt.load_state_dict(s["alpha_opt"])
@@ -371,4 +425,4 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     return out
 
 
-__all__ = ["BatchedSACLearner", "StackedActor", "StackedTwinQ", "train_batched"]
+__all__ = ["BLOCK", "BatchedSACLearner", "StackedActor", "StackedAdam", "StackedLinear", "StackedTwinQ", "train_batched"]
