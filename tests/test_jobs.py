@@ -291,3 +291,30 @@ def test_a_guided_job_trains_its_seeds_together_each_as_it_would_be_alone(tmp_pa
     alone = [dataclasses.replace(specs[1], root=str(tmp_path / "alone"), stage_seeds=(0, 1))]
     assert [r["batch_seeds"] for r in run_job(alone)] == [[1]]
     pd.testing.assert_frame_equal(table(tmp_path / "alone", 1), table(tmp_path / "pair", 1))
+
+
+def test_a_free_worker_starts_a_stage_user_as_soon_as_its_stages_are_there(tmp_path: Path) -> None:
+    """next_job: the stages' first user first; while its stages are being computed, the longest
+    job that needs none; once they are there, a (long) stage user ahead of a shorter stage-free job."""
+    from safectrl.experiments import stages
+    from safectrl.experiments.catalogue import next_job, order_jobs, stage_group
+
+    long = dataclasses.replace(SER_TINY, train_steps=30_000)
+    specs = ([RunSpec("circumnavigation", "rrl", s, SER_TINY, embodiment="point", root=str(tmp_path), stage_seeds=(0, 1))
+              for s in (0, 1)]
+             + [RunSpec("circumnavigation", "ser", s, long, embodiment="point", root=str(tmp_path), stage_seeds=(0, 1))
+                for s in (0, 1)]
+             + job(tmp_path, "mpc", (0,)) + [RunSpec("circumnavigation", "ppo_lag", 0, long, embodiment="point",
+                                                      root=str(tmp_path))])
+    jobs = order_jobs(group_jobs(specs, workers=1), specs)
+    names = [specs[j[0]].method for j in jobs]
+    assert names[0] == "rrl" and names[-1] == "ser", names  # the leader; the stage user last
+    queue = list(range(len(jobs)))
+    assert names[next_job(queue, jobs, specs)] == "rrl"
+    started = {stage_group(specs[0])}
+    rest = queue[1:]
+    assert names[next_job(rest, jobs, specs, started)] == "ppo_lag", "stages not there: the longest stage-free job"
+    for s in (0, 1):  # the leader computes the guides and critics
+        stages.shared_critic(specs[s])
+    assert stages.stages_ready(specs[2]) and stages.stages_ready(specs[3])
+    assert names[next_job(rest, jobs, specs, started)] == "ser", "its stages are there: the long stage user first"

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -380,7 +380,8 @@ def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
     distinct :func:`stage_group` whose stages some job needs, the first such job (it computes the
     guides the others wait for: the seeds' guides side by side, or one batch of them), then the
     jobs that need no shared stage, then those that do, each longest first (:func:`job_seconds`),
-    jobs with only complete runs last.
+    jobs with only complete runs last. (The local pool starts a waiting stage user as soon as its
+    stages are ready, ahead of shorter jobs: :func:`next_job`.)
     The order changes no number: a run's result depends on its spec alone, and a shared stage is
     the same whichever run computes it. ``complete``: each spec's completeness, if known (else read
     from its store)."""
@@ -401,6 +402,30 @@ def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
     return [jobs[n] for n in leaders] + [jobs[n] for n in sorted(rest, key=later)]
 
 
+def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequence[Any],
+             started: Collection[Any] = ()) -> int:
+    """Which queued job (an index into ``jobs``; ``queue`` in :func:`order_jobs`' order) a free
+    worker starts: first a job that computes shared stages nobody computes yet (its
+    :func:`stage_group` not in ``started``); else the longest job that can start without waiting
+    for another's stages (none needed, or computed:
+    :func:`~safectrl.experiments.stages.stages_ready`); else the first of the queue (it waits for
+    its stages). So a stage user starts as soon as its stages are there, ahead of shorter jobs."""
+    from safectrl.experiments.stages import stages_ready
+
+    best, best_seconds = None, -1.0
+    for j in queue:
+        first = specs[jobs[j][0]]
+        needs = method(first.method).stages
+        if needs and not all(stages_ready(specs[k], needs) for k in jobs[j]):
+            if stage_group(first) not in started:
+                return j
+            continue
+        seconds = job_seconds([specs[k] for k in jobs[j]])
+        if seconds > best_seconds:
+            best, best_seconds = j, seconds
+    return queue[0] if best is None else best
+
+
 __all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
            "describe", "estimate_seconds", "group_jobs", "job_key", "job_seconds", "load_controller", "load_controllers",
-           "method", "order_jobs", "recorded_settings", "stage_group", "stage_key"]
+           "method", "next_job", "order_jobs", "recorded_settings", "stage_group", "stage_key"]

@@ -37,7 +37,7 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any
 
 from safectrl.errors import ConfigError, Interrupted
-from safectrl.experiments.catalogue import group_jobs, order_jobs
+from safectrl.experiments.catalogue import group_jobs, method, next_job, order_jobs, stage_group
 from safectrl.experiments.locking import describe_owner
 from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
 from safectrl.experiments.results import run_name
@@ -292,6 +292,7 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
         return [results[i] for i in range(len(specs))]
     pool = _Pool(min(workers, len(jobs)))
     queue = deque(range(len(jobs)))
+    started: set[Any] = set()  # the stage groups whose stages a dispatched job computes or uses
 
     def in_flight() -> list[int]:
         return [k for w in pool.busy() for k in jobs[w["job"][0]]]
@@ -299,7 +300,10 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
     try:
         while queue or pool.busy():
             while queue and (worker := pool.idle()) is not None:
-                j = queue.popleft()
+                j = next_job(list(queue), jobs, specs, started)
+                queue.remove(j)
+                if method(specs[jobs[j][0]].method).stages:
+                    started.add(stage_group(specs[jobs[j][0]]))
                 pool.dispatch(worker, j, [specs[k] for k in jobs[j]], batch_seeds)
             for j, got in pool.collect(timeout=0.5):
                 record(j, got)

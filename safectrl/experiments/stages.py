@@ -435,9 +435,17 @@ def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
     return critic, data
 
 
+def stages_ready(spec: Any, stages: Any = ("guide", "critic")) -> bool:
+    """Whether ``spec``'s shared ``stages`` have been computed (their folders hold a ``DONE``): a
+    cheap look, no verification (the run verifies when it reads them), used to start a run that
+    would otherwise wait for another's stage training."""
+    payloads = {"guide": lambda: guide_payload(spec), "critic": lambda: critic_payload(spec, critic_config(spec))}
+    return all((shared_dir(spec, stage, payloads[stage]()) / "DONE").is_file() for stage in stages)
+
+
 STAGES = ("guide", "critic")
 """The shared stages a catalogue entry may need."""
 
 __all__ = ["STAGES", "STAGE_FILES", "critic_config", "critic_payload", "guide_cap", "guide_config", "guide_payload",
            "guide_transitions", "guiding_policy", "guiding_run", "scan_stages", "shared_critic", "shared_dir",
-           "stage_name", "task_sha256", "verify_stage"]
+           "stage_name", "stages_ready", "task_sha256", "verify_stage"]
