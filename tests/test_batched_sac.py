@@ -89,12 +89,21 @@ def test_same_seeds_same_numbers_and_warm_up_as_one_seed_runs() -> None:
 
 
 def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
-    """64 wide (the grid's width): seed 4 alone, beside seed 3, and third of three, bit for bit.
+    """64 wide (the grid's width): seed 4 alone, second of two, first of two and in the middle of
+    three, bit for bit, at an aligned and an unaligned minibatch size; its logged losses are its own.
     With fused Adam this failed (its vector loop and scalar tail round differently, and which of
     a seed's elements fall in the tail depends on the number of seeds stacked)."""
-    cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=64)
-    runs = [train_batched([_pendulum] * len(seeds), cfg, seeds=seeds)[-1] for seeds in ([4], [3, 4], [2, 3, 4])]
+    for batch_size in (64, 100):  # 100 x 1 action: a block softplus would round differently in a stack
+        cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=batch_size, log_every=100)
+        batches = [dict(zip(seeds, train_batched([_pendulum] * len(seeds), cfg, seeds=seeds)))
+                   for seeds in ([4], [3, 4], [4, 5], [3, 4, 5])]
+        _same_seed([b[4] for b in batches])
+        assert batches[1][3].updates[-1]["qf_loss"] != batches[1][4].updates[-1]["qf_loss"], "each seed logs its own"
+
+
+def _same_seed(runs: list) -> None:
     for other in runs[1:]:
+        assert other.updates == runs[0].updates, "per-seed losses, entropy and alpha, as alone"
         assert [r["return"] for r in other.records] == [r["return"] for r in runs[0].records]
         for p, q in zip(other.policy.parameters(), runs[0].policy.parameters()):
             assert torch.equal(p, q)

@@ -250,7 +250,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--address", default=None, help="with --executor ray: an existing cluster's address")
     p.add_argument("--batch-seeds", action=argparse.BooleanOptionalAction, default=True,
                    help="train the seeds of one task and method together in one process where the method can "
-                        "(un, rp, ser, rrl: seed-batched SAC, about 2x faster for 3 seeds, 3x for 10); each seed keeps its "
+                        "(un, rp, rrl: seed-batched SAC, ser: seed-batched SER; about 2x faster for 3 seeds, 3x for 10); each seed keeps its "
                         "own run folder. A seed's numbers depend on this choice, not on the executor or on which "
                         "seeds share its batch (default: on)")
     p.set_defaults(func=cmd_compare)

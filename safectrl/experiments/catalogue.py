@@ -405,8 +405,8 @@ def order_jobs(jobs: Sequence[Sequence[int]], specs: Sequence[Any],
 def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequence[Any],
              started: Collection[Any] = ()) -> int:
     """Which queued job (an index into ``jobs``; ``queue`` in :func:`order_jobs`' order) a free
-    worker starts: first a job that computes shared stages nobody computes yet (its
-    :func:`stage_group` not in ``started``); else the longest job that can start without waiting
+    worker starts: first a job that computes shared stages nobody computes yet (the
+    :func:`stage_group` of one of its runs not in ``started``); else the longest job that can start without waiting
     for another's stages (none needed, or computed:
     :func:`~safectrl.experiments.stages.stages_ready`); else the first of the queue (it waits for
     its stages). So a stage user starts as soon as its stages are there, ahead of shorter jobs."""
@@ -417,7 +417,7 @@ def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequenc
         first = specs[jobs[j][0]]
         needs = method(first.method).stages
         if needs and not all(stages_ready(specs[k], needs) for k in jobs[j]):
-            if stage_group(first) not in started:
+            if any(stage_group(specs[k]) not in started for k in jobs[j]):
                 return j
             continue
         seconds = job_seconds([specs[k] for k in jobs[j]])

@@ -303,7 +303,7 @@ def run_local(specs: list[RunSpec], workers: int = 2, on_result: Progress | None
                 j = next_job(list(queue), jobs, specs, started)
                 queue.remove(j)
                 if method(specs[jobs[j][0]].method).stages:
-                    started.add(stage_group(specs[jobs[j][0]]))
+                    started.update(stage_group(specs[k]) for k in jobs[j])
                 pool.dispatch(worker, j, [specs[k] for k in jobs[j]], batch_seeds)
             for j, got in pool.collect(timeout=0.5):
                 record(j, got)

@@ -81,6 +81,16 @@ def _linears(module: nn.Module) -> list[nn.Linear]:
     return [m for m in module.modules() if isinstance(m, nn.Linear)]
 
 
+def _softplus_per_seed(x: torch.Tensor) -> torch.Tensor:
+    """``softplus`` of (S, ...) exactly as each seed's block alone would get it. Softplus's vector
+    loop and scalar tail round differently (measured: 465 of 4,096 values differ), so where a
+    seed's block is not a multiple of :data:`BLOCK` elements (a batch size times action dimension
+    such as 100 x 2; the minibatch of 256 is one) each seed's block is computed on its own."""
+    if x[0].numel() % BLOCK == 0:
+        return F.softplus(x)
+    return torch.stack([F.softplus(block) for block in x])
+
+
 class StackedActor(nn.Module):
     """S squashed-Gaussian actors (one per seed) evaluated together: obs (S, B, o) -> (S, B, a)."""
 
@@ -112,7 +122,7 @@ class StackedActor(nn.Module):
         mu, log_std = self(obs)
         u = mu + log_std.exp() * noise
         log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
-                    - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+                    - 2.0 * (math.log(2.0) - u - _softplus_per_seed(-2.0 * u))).sum(-1)
         return torch.tanh(u), log_prob
 
     def member(self, i: int) -> SquashedGaussianActor:
@@ -259,20 +269,20 @@ class BatchedSACLearner:
         pi, log_prob = self.actor.sample(obs, self.noise(B))
         alpha = self.log_alpha.detach().exp()  # (S, 1)
         if cfg.autotune_alpha:
-            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(1).sum()
+            alpha_losses = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(1)  # (S,)
             self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
+            alpha_losses.sum().backward()
             self.alpha_opt.step()
-            self.last["alpha_loss"] = alpha_loss.detach() / self.S
+            self.last["alpha_loss"] = alpha_losses.detach()
 
         with torch.no_grad():
             next_a, next_log_prob = self.actor.sample(nxt, self.noise(B))
             next_q = self.qf_target(nxt, next_a).min(1).values - alpha * next_log_prob
             y = rew + cfg.gamma * (1.0 - term) * next_q  # bootstraps on truncation, not termination
         q = self.qf(obs, act)
-        qf_loss = 0.5 * (q - y.unsqueeze(1)).square().mean(2).sum()
+        qf_losses = 0.5 * (q - y.unsqueeze(1)).square().mean(2).sum(1)  # (S,)
         self.q_opt.zero_grad(set_to_none=True)
-        qf_loss.backward()
+        qf_losses.sum().backward()
         self.q_opt.step()
 
         for p in self._q_params:
@@ -280,18 +290,31 @@ class BatchedSACLearner:
         q_pi = self.qf(obs, pi).min(1).values
         for p in self._q_params:
             p.requires_grad_(True)
-        actor_loss = (alpha * log_prob - q_pi).mean(1).sum()
+        actor_losses = (alpha * log_prob - q_pi).mean(1)  # (S,): SAC's loss, as one seed's
+        loss = actor_losses.sum()
         if actor_extra is not None:
             extra = actor_extra(self.actor, obs, act)
-            actor_loss = actor_loss + extra.sum()
+            loss = loss + extra.sum()
             self.last["extra"] = extra.detach()
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        loss.backward()
         self.actor_opt.step()
 
         polyak_update(self._q_params, self._q_target_params, cfg.tau)
-        self.last.update(qf_loss=qf_loss.detach() / self.S, actor_loss=actor_loss.detach() / self.S,
-                         log_prob=log_prob.detach())
+        self.last.update(qf_loss=qf_losses.detach(), actor_loss=actor_losses.detach(), log_prob=log_prob.detach())
+
+    def diagnostics(self) -> list[dict[str, float]]:
+        """Each seed's last update as :meth:`SACLearner.diagnostics` gives one seed's (losses,
+        entropy, alpha)."""
+        alphas = self.alphas()
+        out = []
+        for i in range(self.S):
+            d = {k: float(v[i]) for k, v in self.last.items() if k not in ("log_prob", "extra")}
+            if "log_prob" in self.last:
+                d["entropy"] = -float(self.last["log_prob"][i].mean())
+            d["alpha"] = float(alphas[i])
+            out.append(d)
+        return out
 
     def state_dict(self) -> dict[str, Any]:
         return {"actor": self.actor.state_dict(), "qf": self.qf.state_dict(), "qf_target": self.qf_target.state_dict(),
@@ -343,7 +366,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     updates: list[dict[str, Any]] = []
     episodes = [0] * S
     if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
-        _, state = load_checkpoint(cfg.checkpoint_path, "sac-batched", cfg)
+        _, state = load_checkpoint(cfg.checkpoint_path, "sac-batched-2", cfg)
         if list(state["seeds"]) != seeds:
             raise ConfigError(f"{cfg.checkpoint_path} holds seeds {list(state['seeds'])}, not {seeds}: "
                               "remove it or give another checkpoint_path")
@@ -358,7 +381,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
 
     def checkpoint() -> None:
         if cfg.checkpoint_path:
-            save_checkpoint(cfg.checkpoint_path, "sac-batched", cfg, {
+            save_checkpoint(cfg.checkpoint_path, "sac-batched-2", cfg, {
                 "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
                 "rng": [rng_states(r) for r in rngs], "step": step, "episodes": [t.episode for t in trackers],
                 "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0})
@@ -401,8 +424,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
                                                   for r, b in zip(rngs, buffers)]))
                 learner.update(rows, (obs_dim, act_dim))
             if step % cfg.log_every == 0:
-                updates.append({"step": step, "alpha": learner.alphas().tolist(),
-                                **{k: float(v) for k, v in learner.last.items() if k not in ("log_prob", "extra")}})
+                updates.append({"step": step, "seeds": learner.diagnostics()})
         if bar is not None and step % 500 == 0:
             bar.update(step - bar.n)
         if ended and next_checkpoint is not None and step >= next_checkpoint:
@@ -419,7 +441,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     for i in range(S):
         actor = learner.actor.member(i)
         out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step,
-                               updates=[{**u, "alpha": u["alpha"][i]} for u in updates], replay_buffer=buffers[i],
+                               updates=[{"step": u["step"], **u["seeds"][i]} for u in updates], replay_buffer=buffers[i],
                                modules={"actor": actor, "qf": learner.qf.member(i),
                                         "qf_target": learner.qf_target.member(i)}))
     return out

@@ -47,7 +47,9 @@ def _seed_stream(seed: int, tag: int) -> torch.Generator:
 def _guide_sample(actor: Any, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
     """The guide's sampled action (env units), its noise from ``generator`` (so that a seed's
     guide draws do not depend on the other seeds of its batch); a guide that is not a
-    :class:`~safectrl.rl.sac.SquashedGaussianActor` acts by its own ``act(obs, deterministic=False)``."""
+    :class:`~safectrl.rl.sac.SquashedGaussianActor` acts by its own ``act(obs, deterministic=False)``
+    (if that draws from torch's global generator, its seeds' draws are not their own: the
+    comparison's guides are SAC actors)."""
     if not isinstance(actor, SquashedGaussianActor):
         return np.asarray(actor.act(obs, deterministic=False), dtype=np.float64)
     mu, log_std = actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))
@@ -169,11 +171,11 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
                     extra = _pull_term(cfg.pull_weight, flags)
                 learner.update(rows, (obs_dim, act_dim), actor_extra=extra)
             if step % sc.log_every == 0:
-                entry = {"step": step, "alpha": learner.alphas().tolist(),
-                         **{k: float(v) for k, v in learner.last.items() if k not in ("log_prob", "extra")}}
-                if "extra" in learner.last:
-                    entry["pull_loss"] = learner.last["extra"].tolist()
-                updates.append(entry)
+                per_seed = learner.diagnostics()
+                if "extra" in learner.last:  # reported apart from SAC's actor loss, as ser.train does
+                    for d, pull in zip(per_seed, learner.last["extra"].tolist()):
+                        d["pull_loss"] = pull
+                updates.append({"step": step, "seeds": per_seed})
 
         # 4. Each safe policy alone, without the filter, in its own environment.
         if cfg.eval_episodes and (step % cfg.eval_every == 0 or step == sc.total_steps):
@@ -190,8 +192,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     out = []
     for i in range(S):
         actor = learner.actor.member(i)
-        per_seed = [{**u, "alpha": u["alpha"][i], **({"pull_loss": u["pull_loss"][i]} if "pull_loss" in u else {})}
-                    for u in updates]
+        per_seed = [{"step": u["step"], **u["seeds"][i]} for u in updates]
         result = TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step, updates=per_seed,
                              replay_buffer=buffers[i],
                              modules={"actor": actor, "qf": learner.qf.member(i), "qf_target": learner.qf_target.member(i)})
