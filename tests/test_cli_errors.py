@@ -238,9 +238,18 @@ def test_a_closed_pipe_ends_quietly() -> None:
     assert shell.stdout.decode().startswith("circumnavigation") and shell.stderr == b""
 
 
+def _sigint_as_a_terminal_gives_it() -> None:
+    """In the child: SIGINT at its default disposition, as a shell gives a foreground command.
+    A process started in the background by a non-interactive shell (``nohup make test &``, how a
+    long CI run is often started) inherits SIGINT *ignored*, and so would the command under test:
+    Python then installs no KeyboardInterrupt handler and the signal does nothing (this test's
+    "did not stop within 60 s", with SIGINT handler 1 = SIG_IGN in this process too)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_is_one_line_and_exit_130() -> None:
     proc = _safectrl("bench", "env", "--tasks", "circumnavigation", "--steps", "10000000", "--repeats", "1",
-                     stdout=subprocess.PIPE)
+                     stdout=subprocess.PIPE, preexec_fn=_sigint_as_a_terminal_gives_it)
     started = b""
     deadline = time.time() + 120
     while b"bench env" not in started and time.time() < deadline:  # tqdm's bar: the benchmark runs
@@ -249,7 +258,7 @@ def test_ctrl_c_is_one_line_and_exit_130() -> None:
     proc.send_signal(signal.SIGINT)
     try:
         out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:  # seen once under a load of 5+: say why it did not stop
+    except subprocess.TimeoutExpired:  # say why it did not stop
         status = Path(f"/proc/{proc.pid}/status")
         masks = [ln for ln in status.read_text().splitlines() if ln.startswith("Sig")] if status.exists() else []
         proc.kill()
