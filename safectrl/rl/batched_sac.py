@@ -37,10 +37,30 @@ from torch import nn
 from safectrl.errors import ConfigError
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
-    ActionFilter, EnvFn, EpisodeTracker, TrainResult, action_bounds, apply_filter, episode_seed, flat_obs_dim,
-    load_checkpoint, progress_bar, restore_rng_states, rng_states, save_checkpoint, set_torch_threads,
+    ActionFilter,
+    EnvFn,
+    EpisodeTracker,
+    TrainResult,
+    action_bounds,
+    apply_filter,
+    episode_seed,
+    flat_obs_dim,
+    load_checkpoint,
+    progress_bar,
+    restore_rng_states,
+    rng_states,
+    save_checkpoint,
+    set_torch_threads,
 )
-from safectrl.rl.sac import LOG_STD_MAX, LOG_STD_MIN, SACConfig, SACLearner, SquashedGaussianActor, TwinQ, polyak_update
+from safectrl.rl.sac import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    SACConfig,
+    SACLearner,
+    SquashedGaussianActor,
+    TwinQ,
+    polyak_update,
+)
 
 BatchCallback = Callable[[int, dict[str, Any]], Any]
 """``callback(seed_index, record)`` after each finished episode of any seed."""
@@ -335,6 +355,20 @@ class BatchedSACLearner:
             g.set_state(state)
 
 
+def seeded_envs(env_fns: Sequence[EnvFn], seeds: Sequence[int]) -> tuple[list[Any], list[np.random.Generator], tuple]:
+    """Each seed's environment and algorithm generator, seeded as ``seed_everything`` seeds a
+    one-seed run's, and the action box: ``(low, high, obs_dim, act_dim, scale, bias)``."""
+    envs = [fn() for fn in env_fns]
+    rngs = []
+    for s, env in zip(seeds, envs):
+        env.action_space.seed(s)
+        env.observation_space.seed(s)
+        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
+    low, high = action_bounds(envs[0].action_space)
+    return envs, rngs, (low, high, flat_obs_dim(envs[0].observation_space), len(low),
+                        (high - low) / 2.0, (high + low) / 2.0)
+
+
 def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int], *,
                   action_filters: Sequence[ActionFilter | None] | None = None,
                   callback: BatchCallback | None = None, progress: bool = False) -> list[TrainResult]:
@@ -349,15 +383,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     filters = list(action_filters) if action_filters is not None else [None] * len(seeds)
     t0 = time.perf_counter()
     set_torch_threads(cfg.torch_threads)
-    envs = [fn() for fn in env_fns]
-    rngs = []
-    for s, env in zip(seeds, envs):  # as seed_everything does for a one-seed run
-        env.action_space.seed(s)
-        env.observation_space.seed(s)
-        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
-    low, high = action_bounds(envs[0].action_space)
-    obs_dim, act_dim = flat_obs_dim(envs[0].observation_space), len(low)
-    scale, bias = (high - low) / 2.0, (high + low) / 2.0
+    envs, rngs, (low, high, obs_dim, act_dim, scale, bias) = seeded_envs(env_fns, seeds)
     learner = BatchedSACLearner(obs_dim, act_dim, low, high, cfg, seeds)
     buffers = [ReplayBuffer(min(cfg.buffer_size, cfg.total_steps), obs_dim, act_dim) for _ in seeds]
     S = len(seeds)

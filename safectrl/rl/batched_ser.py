@@ -29,14 +29,32 @@ import numpy as np
 import torch
 
 from safectrl.errors import ConfigError
-from safectrl.rl.batched_sac import BatchCallback, BatchedSACLearner, StackedActor
+from safectrl.rl.batched_sac import (
+    BatchCallback,
+    BatchedSACLearner,
+    StackedActor,
+    seeded_envs,
+)
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
-    EnvFn, EpisodeTracker, TrainResult, action_bounds, apply_filter, episode_seed, flat_obs_dim, progress_bar,
+    EnvFn,
+    EpisodeTracker,
+    TrainResult,
+    apply_filter,
+    episode_seed,
+    progress_bar,
     set_torch_threads,
 )
 from safectrl.rl.sac import SACLearner, SquashedGaussianActor
-from safectrl.rl.ser import SERConfig, SERResult, evaluate_alone, guide_actor, make_filter, start_from_guide, twin_env_fn
+from safectrl.rl.ser import (
+    SERConfig,
+    SERResult,
+    evaluate_alone,
+    guide_actor,
+    make_filter,
+    start_from_guide,
+    twin_env_fn,
+)
 
 
 def _seed_stream(seed: int, tag: int) -> torch.Generator:
@@ -85,15 +103,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     t0 = time.perf_counter()
     sc = cfg.sac
     set_torch_threads(sc.torch_threads)
-    envs = [fn() for fn in env_fns]
-    rngs = []
-    for s, env in zip(seeds, envs):  # as seed_everything does for a one-seed run
-        env.action_space.seed(s)
-        env.observation_space.seed(s)
-        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
-    low, high = action_bounds(envs[0].action_space)
-    obs_dim, act_dim = flat_obs_dim(envs[0].observation_space), len(low)
-    scale, bias = (high - low) / 2.0, (high + low) / 2.0
+    envs, rngs, (low, high, obs_dim, act_dim, scale, bias) = seeded_envs(env_fns, seeds)
     projections = [make_filter(env, risk, cfg) for env, risk in zip(envs, risks)]
     pi_g = [guide_actor(g) for g in guides]
     seed_cfgs = [dataclasses.replace(cfg, sac=dataclasses.replace(sc, seed=s)) for s in seeds]
