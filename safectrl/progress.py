@@ -23,6 +23,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from safectrl.stopping import check_stop
+
 FILENAME = "progress.json"
 WRITE_INTERVAL = 1.0
 """Seconds between two writes of a run's progress file (the last state is always written)."""
@@ -77,6 +79,7 @@ class StageBar:
         owner.write(force=True)
 
     def update(self, k: int = 1) -> None:
+        check_stop()  # a stop that a C extension swallowed reaches the learning loop here
         self.n += int(k)
         if self._tqdm is not None:
             self._tqdm.update(k)

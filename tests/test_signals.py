@@ -13,6 +13,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from safectrl.cli.main import main
@@ -116,3 +117,42 @@ def test_a_compare_killed_outright_takes_its_workers_with_it(tmp_path: Path) -> 
     assert states and all(s.state in ("complete", "interrupted") for s in states), states
     assert any("to its worker" in s.reason for s in states if s.state == "interrupted"), states
     assert not list(out.glob("*/*/seed=*/.owner.json")) and not list(out.rglob("*.tmp"))
+
+
+def test_a_stop_swallowed_by_a_c_extension_still_ends_the_run_in_process() -> None:
+    """CasADi's solvers turn an exception raised in them into a failed solve (the MPC then falls
+    back and goes on): so the grid's handler raising GridStop is not enough in the grid's own
+    process. The stop is remembered, and an evaluation's next step and a learning stage's next bar
+    update raise it."""
+    import gymnasium
+
+    import safectrl  # noqa: F401  (registers the environments)
+    from safectrl import progress
+    from safectrl.experiments.episodes import rollout
+    from safectrl.stopping import GridStop, stop_on_signals, stopped
+
+    env = gymnasium.make("safectrl/Circumnavigation-v0")
+    steps: list[int] = []
+
+    def act(obs):
+        steps.append(1)
+        return np.zeros(env.action_space.shape), False
+
+    assert len(rollout(act, env, 1, 0, 5)) == 1 and len(steps) == 5  # no stop: the episode runs
+    with stop_on_signals():
+        try:  # what a C extension does with the handler's exception: swallow it
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)
+        except GridStop:
+            pass
+        assert stopped() == "SIGTERM"
+        steps.clear()
+        with pytest.raises(GridStop, match="SIGTERM"):
+            rollout(act, env, 1, 0, 5)
+        assert steps == [], "not one more step after the stop"
+        with progress.reporting(None, "r"):
+            bar = progress.stage_bar("sac", 10)
+            with pytest.raises(GridStop):
+                bar.update()
+    assert stopped() is None  # outside the grid again: nothing stops
+    assert len(rollout(act, env, 1, 0, 5)) == 1

@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import dijkstra
 from safectrl import tasks as _tasks
 from safectrl.defaults import FILTER_XI
 from safectrl.errors import ConfigError, SolverError
+from safectrl.stopping import check_stop
 from safectrl.tasks.spec import TaskSpec
 
 SOLVERS = ("fatrop", "ipopt")
@@ -350,12 +351,14 @@ class MPCController:
             args = {"x0": self._cold_guess(p0, np.asarray(target, dtype=float))}
         try:
             res = self._solver(p=target, lbx=self._lbx, ubx=self._ubx, lbg=pb.lbg, ubg=pb.ubg, **args)
+            check_stop()  # a grid's stop during the solve: CasADi swallows it and returns a half solve
             st = self._solver.stats()
             success, status, iters = bool(st["success"]), str(st["return_status"]), int(st.get("iter_count", -1))
             if self.config.solver == "fatrop":
                 status = f"fatrop return code {status} ({st.get('unified_return_status', '?')})"
             w = res["x"].full().ravel()
-        except RuntimeError as exc:  # an evaluation error inside the solver
+        except RuntimeError as exc:  # an evaluation error inside the solver (or a stop it turned into one)
+            check_stop()
             success, status, iters, w, res = False, f"exception: {exc}", -1, np.full(pb.lbx.size, np.nan), None
         if success and not np.isfinite(w).all():
             success, status = False, f"{status} (non-finite solution)"

@@ -19,6 +19,7 @@ import gymnasium
 import numpy as np
 
 from safectrl.errors import ModelError
+from safectrl.stopping import check_stop
 
 Controller = Callable[[np.ndarray], tuple[np.ndarray, bool]]
 """A final controller: ``obs -> (action, intervened)``. One with per-episode state (an MPC's warm
@@ -185,6 +186,7 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
         info: dict[str, Any] = {"is_success": False, "violation": False}
         terminated = truncated = False
         for _ in range(horizon):
+            check_stop()  # a stop that the controller's solver swallowed ends the episode here
             seen = obs + rng.normal(0.0, obs_noise, obs.shape) if obs_noise > 0 else obs
             t0 = time.perf_counter()
             action, intervened = act(seen)

@@ -28,11 +28,9 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from multiprocessing.connection import wait as wait_for
 from typing import Any
 
@@ -43,6 +41,7 @@ from safectrl.experiments.processes import descendants, die_with_parent, kill_li
 from safectrl.experiments.results import run_name
 from safectrl.experiments.runner import run_job
 from safectrl.experiments.spec import RunSpec
+from safectrl.stopping import STOP_SIGNALS, GridStop, check_stop, stop_on_signals
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
@@ -51,56 +50,6 @@ STOP_GRACE = 10.0
 they are killed."""
 HELD_POLL = 1.0
 """Seconds between two looks at the runs another process holds, while waiting for them."""
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-class GridStop(BaseException):
-    """Raised by SIGINT/SIGTERM in the grid's process and in its workers: unwinds the runs in
-    flight (a BaseException, so that a run's ``except Exception`` does not record it as a failure).
-    Its text is the signal's name."""
-
-    def __init__(self, signame: str) -> None:
-        super().__init__(signame)
-        self.signame = signame
-        self.in_flight: list[int] = []
-
-
-_STOP: list[str] = []
-"""The signal that stopped the grid, once one has: set by the handler, checked by the loops (an
-exception raised inside a C extension's code can come out as another exception, or not at all)."""
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[None]:
-    """While inside: the first SIGINT or SIGTERM raises :class:`GridStop` in the main thread (and
-    is remembered for :func:`check_stop`); later ones are ignored (the clean-up that follows must
-    not be cut short)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        if _STOP:
-            return
-        _STOP.append(signal.Signals(signum).name)
-        raise GridStop(_STOP[0])
-
-    _STOP.clear()
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-        _STOP.clear()
-
-
-def check_stop(in_flight: Iterable[int] = ()) -> None:
-    """Raise :class:`GridStop` if a signal has stopped the grid (``in_flight``: the runs it caught)."""
-    if _STOP:
-        stop = GridStop(_STOP[0])
-        stop.in_flight = list(in_flight)
-        raise stop
 
 
 def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
@@ -373,8 +322,10 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
 # The grid
 
 
-def _stopped(stop: GridStop, specs: list[RunSpec], ran: int) -> Interrupted:
-    """Mark the runs in flight interrupted; the one-line account of the stop."""
+def _stopped(stop: GridStop, specs: list[RunSpec], before: list[bool]) -> Interrupted:
+    """Mark the runs in flight interrupted; the one-line account of the stop (``before``: which
+    runs were complete when the grid began; those complete now besides finished in this grid,
+    whether or not their result reached it before the stop)."""
     why = f"{stop.signame} to the grid (pid {os.getpid()})"
     interrupted = []
     for i in stop.in_flight:
@@ -382,7 +333,8 @@ def _stopped(stop: GridStop, specs: list[RunSpec], ran: int) -> Interrupted:
         if not store.complete:
             store.mark_interrupted(why, stopped=True)  # also when its worker was killed before it could
             interrupted.append(specs[i].name)
-    complete = sum(s.store.complete for s in specs)
+    now = [s.store.complete for s in specs]
+    complete, ran = sum(now), sum(n and not b for n, b in zip(now, before))
     left = len(specs) - complete - len(interrupted)
     shown = ", ".join(interrupted[:3]) + (", ..." if len(interrupted) > 3 else "")
     return Interrupted(f"stopped by {stop.signame}: {complete} of {len(specs)} runs complete ({ran} finished now), "
@@ -418,6 +370,7 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
     results: dict[int, dict[str, Any]] = {}
     unverified: list[str] = []
     t0 = time.perf_counter()
+    before = [s.store.complete for s in specs]
 
     with stop_on_signals():
         bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
@@ -477,7 +430,7 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
         except GridStop as stop:
             per_run.close()
             bar.close()
-            raise _stopped(stop, specs, counts.get("done", 0)) from None
+            raise _stopped(stop, specs, before) from None
         finally:
             per_run.close()
             bar.close()
