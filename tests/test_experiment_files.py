@@ -344,9 +344,18 @@ OLD_PROFILES = {  # safectrl/experiments.py before the profiles became files (gi
 ``horizon`` of mpc_critic, written in each profile's ``[methods.mpc_critic]``."""
 
 
+PAPER = dict(train_steps=200_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
+             eval_episodes=20, perturbed_episodes=20, eval_horizon=1000, hidden=64, guide_horizon=600,
+             controller_episodes=20, guide_batched=True)
+"""The paper profile since the seventh session: its budgets set by measurement (the file says from
+which); SER and RRL (and SER's literal variant) train 50,000 steps in 600-step episodes."""
+
+
 def assert_same_as_old(old: dict[str, dict[str, object]]) -> None:
     assert set(old) == set(PROFILES) - {"demo"} == set(PROFILE_SEEDS) - {"demo"}, "demo came after the inline ones"
     for name, values in old.items():
+        if name == "paper":  # changed on purpose, by measurement: test_the_paper_profile_is_the_measured_one
+            continue
         values = dict(values)
         horizon = values.pop("mpc_horizon", 20)
         assert PROFILES[name] == Budget(**values), name
@@ -359,6 +368,16 @@ def test_profiles_are_files_with_the_old_budgets() -> None:
     assert_same_as_old(OLD_PROFILES)
     assert PROFILE_SEEDS == {"demo": 3, "quick": 3, "paper": 10}
     assert experiments.PROFILES is PROFILES, "the public import is the files' budgets"
+
+
+def test_the_paper_profile_is_the_measured_one() -> None:
+    assert PROFILES["paper"] == Budget(**PAPER)
+    paper = load_experiment("paper")
+    own = {label: paper.budget_of(label) for label in paper.labels}
+    for label in ("ser", "rrl", "ser_algorithm1"):
+        assert (own[label].train_steps, own[label].train_horizon) == (50_000, 600), label
+    assert own["un"] == own["cpo"] == Budget(**PAPER)
+    assert load_experiment("paper", select=["mpc_critic"]).runs[0].settings.horizon == 20
 
 
 def _inline_profiles(source: str) -> dict[str, dict[str, object]]:
@@ -395,7 +414,7 @@ def test_profiles_load_as_experiments() -> None:
     assert quick.budget == PROFILES["quick"] and quick.seeds == (0, 1, 2) and quick.labels == list(METHODS)
     assert len(quick.tasks) >= 3 and quick.name == "quick"
     paper = load_experiment("paper", overrides=["budget.train_steps=10"], select=["ser", "un"])
-    assert paper.budget.train_steps == 10 and paper.budget.hidden == 256 and len(paper.seeds) == 10
+    assert paper.budget.train_steps == 10 and paper.budget.hidden == 64 and len(paper.seeds) == 10
     assert paper.labels == ["ser", "un"]
 
 
