@@ -137,6 +137,30 @@ def test_a_method_without_a_batched_runner_runs_its_seeds_one_by_one(tmp_path: P
     assert group_jobs(specs) == [[0], [1]]  # nothing to share: one job each, in parallel
 
 
+def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched: Path, tmp_path: Path) -> None:
+    """The report's wall-time table: per (task, method), the seconds the runs' DONE files record
+    (a batched job's seeds their shares, summed back to the job's time) against job_seconds of the
+    same jobs: one 3-seed UN job, two one-seed MPC jobs."""
+    from safectrl.experiments.catalogue import job_seconds
+    from safectrl.report.timing import timing_table
+
+    root = tmp_path / "runs"
+    shutil.copytree(batched, root)
+    mpc = job(root, "mpc", (0, 1))
+    run_job(mpc[:1]), run_job(mpc[1:])
+    frame = timing_table(root).set_index("method")
+    done = {m: [json.loads((s.store.path / "DONE").read_text())["summary"] for s in job(root, m, seeds)]
+            for m, seeds in (("un", SEEDS), ("mpc", (0, 1)))}
+    assert frame.loc["un", "runs"] == 3 and frame.loc["un", "jobs"] == 1
+    assert frame.loc["mpc", "runs"] == 2 and frame.loc["mpc", "jobs"] == 2
+    for m in ("un", "mpc"):
+        assert frame.loc[m, "measured_s"] == pytest.approx(sum(d["seconds"] for d in done[m]))
+    assert frame.loc["un", "estimated_s"] == pytest.approx(job_seconds(job(root)))  # the batch's, not 3 runs'
+    assert job_seconds(job(root)) < sum(job_seconds([s]) for s in job(root))
+    assert frame.loc["mpc", "estimated_s"] == pytest.approx(sum(job_seconds([s]) for s in mpc))
+    assert (frame["ratio"] == frame["measured_s"] / frame["estimated_s"]).all()
+
+
 def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:
     un, rp, mpc = job(tmp_path), job(tmp_path, "rp"), job(tmp_path, "mpc", (0,))
     wide = [RunSpec("circumnavigation", "un", 5, TINY, embodiment="point", root=str(tmp_path), label="un_b")]

@@ -28,6 +28,7 @@ from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path, atomic_write_text
 from safectrl.report import claims as _claims
 from safectrl.report import figures as figs
+from safectrl.report.timing import timing_table
 from safectrl.report import robust
 from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs
@@ -269,6 +270,8 @@ def _tables(w: _Writer) -> None:
     d.p("Budget: " + " / ".join(f"{b} ({', '.join(map(label, ms))})" if len(budgets) > 1 else b
                                 for b, ms in budgets.items()) + ".")
 
+    _timing(w)
+
     sweeps = w.inp.sweeps()
     if sweeps:
         d.h(2, "Swept settings")
@@ -282,6 +285,27 @@ def _tables(w: _Writer) -> None:
                 [[r.task, label(r.base_method), r.setting, str(r.value), r.method, str(r.seeds),
                   *(interval(getattr(r, f"{m}_mean"), getattr(r, f"{m}_min"), getattr(r, f"{m}_max"))
                     for m in ("cs", "cv", "cr"))] for r in table.itertuples()])
+
+
+def _timing(w: _Writer) -> None:
+    table = timing_table(w.inp.root)
+    if table.empty:
+        return
+    w.doc.h(2, "Wall time, measured against the estimate")
+    w.doc.table(["task", "method", "runs", "jobs", "measured", "estimated", "measured / estimated"],
+                [[r.task, label(r.method), str(r.runs), str(r.jobs), _clock(r.measured_s), _clock(r.estimated_s),
+                  f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "-"] for r in table.itertuples()])
+    total, est = table["measured_s"].sum(), table["estimated_s"].sum()
+    w.doc.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
+            f"what 'safectrl compare' reckons for the same jobs before it starts. In all {_clock(total)} of runs "
+            f"against {_clock(est)} estimated ({total / est:.2f}x), one worker's time: divide by the workers for "
+            "the wall time. Not in either: the shared guides and critics. A run's time includes any wait for "
+            "shared stages another job was computing; the estimate runs every controller episode to its horizon.")
+    w.csv("timing", table)
+
+
+def _clock(seconds: float) -> str:
+    return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
 
 def _statistics(w: _Writer) -> None:
