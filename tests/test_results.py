@@ -232,15 +232,20 @@ def test_an_old_done_is_unverified_when_the_run_reads_back_and_corrupt_when_not(
     assert json.loads((readable / "DONE").read_text())["summary"] == {"seconds": 12.0, "train_seconds": 11.0}
 
 
-def test_the_committed_paper_results_are_sealed_and_read_back(tmp_path: Path) -> None:
+def committed_folders() -> list[Path]:
+    """Every comparison folder committed under results/ (one holding ``<task>/<label>/seed=<k>/DONE``)."""
+    results_dir = Path(__file__).resolve().parents[1] / "results"
+    return sorted({done.parents[3] for done in results_dir.glob("**/seed=*/DONE")})
+
+
+@pytest.mark.parametrize("committed", committed_folders(), ids=lambda p: p.relative_to(p.parents[1]).as_posix()
+                         if p.parent.name != "results" else p.name)
+def test_the_committed_results_are_sealed_and_read_back(tmp_path: Path, committed: Path) -> None:
     """Every committed run verifies against its checksummed DONE (no old-format DONE is left), a
     second sealing pass has nothing to do, and a copy of the folder reads back the same table."""
     import shutil
 
-    committed = Path(__file__).resolve().parents[1] / "results" / "paper"
-    if not committed.is_dir():
-        pytest.skip("no committed results/paper in this checkout")
-    copy = tmp_path / "paper"
+    copy = tmp_path / "copy"
     shutil.copytree(committed, copy)
     before = results.scan(copy)
     assert before and all(s.state == "complete" for s in before), [(s.path, s.state, s.reason) for s in before]
