@@ -342,3 +342,28 @@ def test_a_free_worker_starts_a_stage_user_as_soon_as_its_stages_are_there(tmp_p
         stages.shared_critic(specs[s])
     assert stages.stages_ready(specs[2]) and stages.stages_ready(specs[3])
     assert names[next_job(rest, jobs, specs, started)] == "ser", "its stages are there: the long stage user first"
+
+
+def test_publishing_copies_the_small_files_of_the_sealed_runs(batched: Path, tmp_path: Path) -> None:
+    """scripts/publish_runs.py: the copy holds every sealed run (it verifies and reads back the same
+    table), none of the files over the size cap, no lock or progress file; a second pass copies
+    nothing; a destination run with another DONE stops it."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
+    spec = importlib.util.spec_from_file_location("publish_runs", path)
+    publish = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(publish)
+    dst = tmp_path / "published"
+    assert publish.main([str(batched), str(dst)]) == 0
+    assert [s.state for s in results.scan(dst)] == ["complete"] * 3
+    pd.testing.assert_frame_equal(results.load(dst, pretrain=False), results.load(batched, pretrain=False))
+    assert not list(dst.rglob(".lock")) and not list(dst.rglob(".owner.json")) and not list(dst.rglob("*.tmp"))
+    small = tmp_path / "small"
+    assert publish.main([str(batched), str(small), "--max-bytes", "10000"]) == 0
+    assert all(p.stat().st_size <= 10000 for p in small.rglob("*") if p.is_file() and p.name != "DONE")
+    assert publish.main([str(batched), str(dst)]) == 0  # nothing new: each DONE is already there
+    done = dst / "circumnavigation" / "un" / "seed=0" / "DONE"
+    done.write_text(done.read_text().replace('"run"', '"run" ', 1))
+    with pytest.raises(SystemExit, match="another DONE"):
+        publish.main([str(batched), str(dst)])
