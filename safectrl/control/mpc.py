@@ -32,7 +32,6 @@ tissue (from the observation) and, once it is grasped, to the target.
 
 from __future__ import annotations
 
-import itertools
 import statistics
 import time
 from dataclasses import dataclass, replace
@@ -40,13 +39,12 @@ from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from safectrl import tasks as _tasks
 from safectrl.defaults import FILTER_XI
 from safectrl.errors import ConfigError, SolverError
 from safectrl.stopping import check_stop
+from safectrl.tasks.geodesic import FreeGrid
 from safectrl.tasks.spec import TaskSpec
 
 SOLVERS = ("fatrop", "ipopt")
@@ -225,54 +223,6 @@ class _Problem:
         return {**common, "ipopt": ipopt}
 
 
-class _GridPlanner:
-    """Shortest grid paths through a safe set, for cold-start guesses (one Dijkstra per target)."""
-
-    def __init__(self, spec: TaskSpec, n: int, safe: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> None:
-        dim = spec.dim
-        lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
-        mesh = np.meshgrid(*[np.linspace(lo[i], hi[i], n) for i in range(dim)], indexing="ij")
-        self.points = np.stack(mesh, -1).reshape(-1, dim)
-        spacing = (hi - lo) / (n - 1)
-        free = safe(self.points, spacing)
-        self.free = np.flatnonzero(free)
-        idx = np.arange(n**dim).reshape((n,) * dim)
-        cut = {-1: (slice(1, None), slice(None, -1)), 0: (slice(None), slice(None)), 1: (slice(None, -1), slice(1, None))}
-        rows, cols, weights = [], [], []
-        for off in itertools.product((-1, 0, 1), repeat=dim):
-            if off <= (0,) * dim:  # each undirected edge once
-                continue
-            a = idx[tuple(cut[o][0] for o in off)].ravel()
-            b = idx[tuple(cut[o][1] for o in off)].ravel()
-            keep = free[a] & free[b]
-            rows.append(a[keep])
-            cols.append(b[keep])
-            weights.append(np.full(keep.sum(), float(np.linalg.norm(np.array(off) * spacing))))
-        edges = (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols)))
-        self.graph = csr_matrix(edges, shape=(n**dim, n**dim))
-        self._trees: dict[int, np.ndarray] = {}
-
-    def nearest_free(self, p: np.ndarray) -> int:
-        return int(self.free[np.argmin(np.sum((self.points[self.free] - p) ** 2, axis=1))])
-
-    def path(self, p0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        """Waypoints p0 -> grid path -> target (m, dim), or None if the target is unreachable."""
-        if self.free.size == 0:
-            return None
-        goal, node = self.nearest_free(target), self.nearest_free(p0)
-        if goal not in self._trees:
-            if len(self._trees) >= 8:
-                self._trees.clear()
-            self._trees[goal] = dijkstra(self.graph, directed=False, indices=goal, return_predecessors=True)[1]
-        pred = self._trees[goal]
-        nodes = [node]
-        while nodes[-1] != goal:
-            nodes.append(int(pred[nodes[-1]]))
-            if nodes[-1] < 0:
-                return None
-        return np.vstack([p0, self.points[nodes], target])
-
-
 def _check_critic(critic: Any, dim: int) -> None:
     ok = isinstance(critic, ca.Function) and critic.n_in() == 1 and critic.size_in(0) == (dim, 1)
     if not (ok and critic.n_out() >= 1 and critic.size_out(0) == (1, 1)):
@@ -304,7 +254,7 @@ class MPCController:
         self.constraint = "analytic" if critic is None else "critic"
         self.problem = _Problem(self.task, self.config, critic)
         self._critic = critic
-        self._planner: _GridPlanner | None = None
+        self._planner: FreeGrid | None = None
         try:
             self._solver = ca.nlpsol("mpc", self.config.solver, self.problem.nlp, self.problem.options(self.config))
         except RuntimeError as exc:
@@ -411,7 +361,7 @@ class MPCController:
         w[pb.ix[pb.N]] = p
         return w
 
-    def planner(self) -> _GridPlanner:
+    def planner(self) -> FreeGrid:
         """The grid planner of the ``"geodesic"`` guess, built at first use."""
         if self._planner is None:
             cfg, critic, cs = self.config, self._critic, self.task.constraint_set()
@@ -422,7 +372,7 @@ class MPCController:
                 out = critic.map(len(P))(P.T)
                 return np.asarray(out[0] if isinstance(out, tuple) else out).ravel() <= cfg.xi
 
-            self._planner = _GridPlanner(self.task, cfg.guess_grid, safe)
+            self._planner = FreeGrid(self.task, cfg.guess_grid, safe)
         return self._planner
 
     @property

@@ -44,7 +44,8 @@ from safectrl import tasks as _tasks
 from safectrl.envs.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
 from safectrl.errors import ActionError, ConfigError, TaskError
 from safectrl.envs.scene import Frame, build_scene
-from safectrl.tasks.spec import TaskSpec
+from safectrl.tasks.geodesic import GeodesicField
+from safectrl.tasks.spec import REWARD_MODES, TaskSpec
 
 REWARD_TERMS = ("reward_success", "reward_shaping", "reward_distance", "reward_reach")
 RESET_OPTIONS = ("start", "target")
@@ -70,7 +71,9 @@ class SafeCtrlEnv(gymnasium.Env):
         randomize_target: draw the target uniformly in the workspace at each reset, clear of the
             constraints by ``target.random_margin`` (grasp tasks: draw the tissue position in
             ``[grasp.tissue_low, grasp.tissue_high]``). The guiding policy trains this way.
-        reward_mode: override the task's ``reward.mode`` (``"sparse"``, ``"shaped"``, ``"dense"``).
+        reward_mode: override the task's ``reward.mode`` (``"sparse"``, ``"shaped"``, ``"dense"``,
+            ``"geodesic"``: shaped with the distance around the constraints,
+            :class:`~safectrl.tasks.geodesic.GeodesicField`; two-dimensional tasks).
         render_mode: ``None`` or ``"rgb_array"`` (offscreen; set ``MUJOCO_GL=egl`` headless).
     """
 
@@ -94,14 +97,15 @@ class SafeCtrlEnv(gymnasium.Env):
                 f"task {spec.name!r} does not declare embodiment {self.embodiment_name!r}; "
                 f"it declares: {', '.join(spec.embodiments)} (add an [embodiments.{self.embodiment_name}] table to its file)"
             )
-        if reward_mode not in (None, "sparse", "shaped", "dense"):
-            raise TaskError(f"reward_mode {reward_mode!r} is not one of 'sparse', 'shaped', 'dense'")
+        if reward_mode not in (None, *REWARD_MODES):
+            raise TaskError(f"reward_mode {reward_mode!r} is not one of {', '.join(map(repr, REWARD_MODES))}")
         if render_mode not in (None, "rgb_array"):
             raise TaskError(f"render_mode {render_mode!r} is not supported; use None or 'rgb_array'")
         for name, size in (("width", width), ("height", height)):
             if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= MAX_FRAME:
                 raise ConfigError(f"{name}={size!r}: the rendered frame's {name} must be an integer in 1..{MAX_FRAME} pixels")
         self.reward_mode = reward_mode or spec.reward.mode
+        self._geodesic = GeodesicField(spec) if self.reward_mode == "geodesic" else None
         self.randomize_target = bool(randomize_target)
         self.render_mode = render_mode
         self._size = (int(height), int(width))
@@ -228,6 +232,9 @@ class SafeCtrlEnv(gymnasium.Env):
         self._t = 0
         self._grasped = False
         self._d_prev = self._goal_distance()
+        if self._geodesic is not None:
+            self._geodesic.set_target(target)
+            self._g_prev = self._geodesic(self._p)
         self._needs_reset = False
         return self._obs(), self._info(False, False, dict.fromkeys(REWARD_TERMS, 0.0))
 
@@ -308,6 +315,10 @@ class SafeCtrlEnv(gymnasium.Env):
             terms["reward_shaping"] = spec.reward.shaping_scale * (self._d_prev - d_goal)
         elif self.reward_mode == "dense":
             terms["reward_distance"] = -spec.reward.distance_weight * d_goal
+        elif self._geodesic is not None:
+            g_now = self._geodesic(p)
+            terms["reward_shaping"] = spec.reward.shaping_scale * (self._g_prev - g_now)
+            self._g_prev = g_now
         self._d_prev = d_goal
         reward = sum(terms.values())
         terminated = (violation and spec.episode.terminate_on_violation) or (success and spec.episode.terminate_on_success)

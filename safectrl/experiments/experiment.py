@@ -60,6 +60,7 @@ from safectrl.experiments.settings import (
     is_sequence_type, is_sweep, parse_override, settings_dict,
 )
 from safectrl.experiments.spec import Budget, RunSpec
+from safectrl.tasks.spec import RewardMode
 
 PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
 """The experiment files shipped in the package (``quick.toml``, ``demo.toml``, ``paper.toml``)."""
@@ -90,7 +91,7 @@ class ExperimentTable:
     methods: tuple[str, ...] | Literal["all"] | None = None
     """The catalogue methods to run at their ``[methods.<name>]`` settings, or ``"all"``; default:
     those with a table, or every method when the file has no table and no variant."""
-    reward_mode: Literal["sparse", "shaped", "dense"] | None = None
+    reward_mode: RewardMode | None = None
     """Override every task's reward mode (default: each task file's own)."""
     embodiment: Literal["point", "psm", "ur5", "panda"] | None = None
     """Run every task on this embodiment (default: each task's own); each task must declare it."""

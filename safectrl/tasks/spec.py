@@ -89,11 +89,18 @@ class Target:
     """With ``randomize_target=True``: minimum clearance of a drawn target from every constraint."""
 
 
+RewardMode = Literal["sparse", "shaped", "dense", "geodesic"]
+REWARD_MODES: tuple[str, ...] = ("sparse", "shaped", "dense", "geodesic")
+
+
 @dataclass(frozen=True)
 class Reward:
-    mode: Literal["sparse", "shaped", "dense"]
+    mode: RewardMode
     """``sparse``: only the success bonus (the paper); ``shaped``: plus potential-based shaping
-    ``shaping_scale * (d_prev - d_now)``; ``dense``: minus ``distance_weight * d`` each step."""
+    ``shaping_scale * (d_prev - d_now)``; ``dense``: minus ``distance_weight * d`` each step;
+    ``geodesic``: as ``shaped`` with ``d`` the distance around the constraints (the shortest path
+    that stays out of them, :class:`~safectrl.tasks.geodesic.GeodesicField`; two-dimensional
+    tasks without a grasp)."""
     success_bonus: float = field(default=50.0, metadata=_rng(0.0, 1e6))
     shaping_scale: float = field(default=10.0, metadata=_rng(0.0, 1e6))
     distance_weight: float = field(default=0.0, metadata=_rng(0.0, 1e6))

@@ -1,0 +1,171 @@
+"""Shortest paths around a task's constraints, on a grid over its workspace.
+
+:class:`FreeGrid` is the graph: the nodes of an ``n``-per-axis grid that a predicate calls free,
+joined to their free neighbours (the 3^dim - 1 of them) by edges as long as the step. The MPC
+plans its cold-start guesses on it (:meth:`FreeGrid.path`), and :class:`GeodesicField` turns it
+into the geodesic distance to a target: the length of the shortest path that stays out of the
+constraints, read between nodes by linear interpolation. That distance is the potential of the
+``"geodesic"`` reward mode (:class:`~safectrl.envs.SafeCtrlEnv`): the shaped reward's
+``d_prev - d_now`` with the distance measured around the constraints instead of through them, so
+that moving towards a wall that blocks the straight line is not rewarded (the straight-line
+potential's local optimum in front of navigation's wall). Both are potential-based shaping (Ng et
+al. 1999): they leave the optimal policies of the sparse task unchanged.
+
+    >>> field = GeodesicField(tasks.load("navigation"))
+    >>> field.set_target(np.array([0.8, 0.0]))
+    >>> field(np.array([-0.8, 0.0]))      # ~1.95: up through the gap above the wall and down, not 1.6
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from safectrl.errors import TaskError
+from safectrl.tasks.spec import TaskSpec
+
+Predicate = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""``safe(points (m, dim), spacing (dim,)) -> (m,) bool``: which grid nodes are free."""
+
+
+class FreeGrid:
+    """The free nodes of an ``n``-per-axis grid over ``spec``'s workspace and the edges between
+    neighbouring free nodes (Euclidean lengths), with one Dijkstra tree per goal node, cached."""
+
+    def __init__(self, spec: TaskSpec, n: int, safe: Predicate, *, cache: int = 8, knight: bool = False) -> None:
+        dim = self.dim = spec.dim
+        self.n = n
+        self.low, self.high = np.array(spec.workspace.low, dtype=float), np.array(spec.workspace.high, dtype=float)
+        mesh = np.meshgrid(*[np.linspace(self.low[i], self.high[i], n) for i in range(dim)], indexing="ij")
+        self.points = np.stack(mesh, -1).reshape(-1, dim)
+        self.spacing = (self.high - self.low) / (n - 1)
+        self.is_free = np.asarray(safe(self.points, self.spacing), dtype=bool)
+        self.free = np.flatnonzero(self.is_free)
+        idx = np.arange(n**dim).reshape((n,) * dim)
+        cut = {-1: (slice(1, None), slice(None, -1)), 0: (slice(None), slice(None)), 1: (slice(None, -1), slice(1, None))}
+        rows, cols, weights = [], [], []
+        for off in itertools.product((-1, 0, 1), repeat=dim):
+            if off <= (0,) * dim:  # each undirected edge once
+                continue
+            a = idx[tuple(cut[o][0] for o in off)].ravel()
+            b = idx[tuple(cut[o][1] for o in off)].ravel()
+            keep = self.is_free[a] & self.is_free[b]
+            rows.append(a[keep])
+            cols.append(b[keep])
+            weights.append(np.full(keep.sum(), float(np.linalg.norm(np.array(off) * self.spacing))))
+        if knight and dim == 2:  # (1, 2) and (2, 1) steps too: at most 2.7% longer than the straight line, not 8.2%
+            xs, ys = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+            for dx, dy in ((1, 2), (2, 1), (1, -2), (2, -1)):
+                ok = (xs + dx < n) & (ys + dy >= 0) & (ys + dy < n)
+                x, y = xs[ok], ys[ok]
+                a, b = idx[x, y], idx[x + dx, y + dy]
+                keep = self.is_free[a] & self.is_free[b]
+                for cx, cy in ((dx // 2, dy // 2), (-(-dx // 2), -(-dy // 2))):  # the two cells the step crosses
+                    keep &= self.is_free[idx[x + cx, y + cy]]
+                rows.append(a[keep])
+                cols.append(b[keep])
+                weights.append(np.full(keep.sum(), float(np.hypot(dx * self.spacing[0], dy * self.spacing[1]))))
+        edges = (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols)))
+        self.graph = csr_matrix(edges, shape=(n**dim, n**dim))
+        self._cache = cache
+        self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def nearest_free(self, p: np.ndarray) -> int:
+        return int(self.free[np.argmin(np.sum((self.points[self.free] - p) ** 2, axis=1))])
+
+    def tree(self, goal: int) -> tuple[np.ndarray, np.ndarray]:
+        """(distance to ``goal`` of every node (inf: not connected), predecessor towards it)."""
+        if goal not in self._trees:
+            if len(self._trees) >= self._cache:
+                self._trees.clear()
+            dist, pred = dijkstra(self.graph, directed=False, indices=goal, return_predecessors=True)
+            self._trees[goal] = (dist, pred)
+        return self._trees[goal]
+
+    def path(self, p0: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """Waypoints p0 -> grid path -> target (m, dim), or None if the target is unreachable."""
+        if self.free.size == 0:
+            return None
+        goal, node = self.nearest_free(target), self.nearest_free(p0)
+        pred = self.tree(goal)[1]
+        nodes = [node]
+        while nodes[-1] != goal:
+            nodes.append(int(pred[nodes[-1]]))
+            if nodes[-1] < 0:
+                return None
+        return np.vstack([p0, self.points[nodes], target])
+
+
+class GeodesicField:
+    """The geodesic distance to a target around ``spec``'s constraints: :meth:`set_target`, then
+    call with a point. On the grid (``n`` nodes per axis; free: the node's signed distance to every
+    constraint at least 0) it is Dijkstra's distance from the target's nearest free node plus the
+    straight step from the target to that node; between nodes, multilinear interpolation of the
+    ``2^dim`` corners of the point's cell. A node inside a constraint takes its nearest free
+    neighbour's value plus the step between them (a point outside a constraint may have such a
+    corner); a free node that no path connects to the target takes the largest connected value
+    plus the workspace's diagonal, so the potential never rewards moving into a sealed pocket.
+    Two-dimensional tasks only (a grasp task's goal moves with the tissue)."""
+
+    def __init__(self, spec: TaskSpec, n: int = 161) -> None:
+        if spec.grasp is not None or spec.dim != 2:
+            raise TaskError(f"task {spec.name!r}: the geodesic reward is for two-dimensional tasks without a grasp "
+                            f"(this one has dim {spec.dim}{' and a grasp' if spec.grasp is not None else ''}); use "
+                            "reward mode 'shaped' or 'dense'")
+        cs = spec.constraint_set()
+        self.grid = FreeGrid(spec, n, lambda P, spacing: cs.signed_distance(P) >= 0.0, knight=True)
+        self._values: dict[tuple[float, ...], np.ndarray] = {}
+        self._field = np.zeros((n,) * spec.dim)
+        self._inv = 1.0 / self.grid.spacing
+
+    def set_target(self, target: np.ndarray) -> None:
+        key = tuple(float(x) for x in target)
+        if key not in self._values:
+            if len(self._values) >= 64:
+                self._values.clear()
+            self._values[key] = self._compute(np.asarray(target, dtype=float))
+        self._field = self._values[key]
+
+    def _compute(self, target: np.ndarray) -> np.ndarray:
+        g = self.grid
+        goal = g.nearest_free(target)
+        dist = g.tree(goal)[0] + float(np.linalg.norm(g.points[goal] - target))
+        sealed = g.is_free & ~np.isfinite(dist)
+        if sealed.any():
+            dist[sealed] = dist[np.isfinite(dist)].max() + float(np.linalg.norm(g.high - g.low))
+        field = dist.reshape((g.n,) * g.dim)
+        blocked = ~g.is_free.reshape(field.shape)
+        if blocked.any():  # one layer: a constraint's nodes next to free ones (the only ones a safe point reads)
+            filled = np.full(field.shape, np.inf)
+            for off in itertools.product((-1, 0, 1), repeat=g.dim):
+                if not any(off):
+                    continue
+                step = float(np.linalg.norm(np.array(off) * g.spacing))
+                shifted = np.full(field.shape, np.inf)
+                src = tuple(slice(max(0, o), g.n + min(0, o)) for o in off)
+                dst = tuple(slice(max(0, -o), g.n + min(0, -o)) for o in off)
+                shifted[dst] = np.where(blocked[src], np.inf, field[src]) + step
+                filled = np.minimum(filled, shifted)
+            field = np.where(blocked, filled, field)
+            rest = ~np.isfinite(field)
+            if rest.any():
+                field[rest] = field[~rest].max()
+        return field
+
+    def __call__(self, p: np.ndarray) -> float:
+        g = self.grid
+        u = (np.minimum(np.maximum(p, g.low), g.high) - g.low) * self._inv
+        i = np.minimum(u.astype(int), g.n - 2)
+        f = u - i
+        x, y = int(i[0]), int(i[1])
+        fx, fy = float(f[0]), float(f[1])
+        v = self._field
+        return ((1 - fx) * ((1 - fy) * v[x, y] + fy * v[x, y + 1])
+                + fx * ((1 - fy) * v[x + 1, y] + fy * v[x + 1, y + 1]))
+
+
+__all__ = ["FreeGrid", "GeodesicField", "Predicate"]
