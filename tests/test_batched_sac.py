@@ -172,3 +172,12 @@ def test_batched_and_one_at_a_time_learn_pendulum_alike() -> None:
         spread = max(np.std(other), 50.0)
         assert min(other) - spread <= np.mean(side) <= max(other) + spread, (batched, single)
     assert np.mean(batched) > -600 and np.mean(single) > -600, "both learn to swing up (random: about -1200)"
+
+
+def test_the_training_bar_says_what_the_episodes_did() -> None:
+    from safectrl.rl.batched_sac import outcomes_text
+
+    assert outcomes_text([[], []]) == "no episode ended yet"
+    seeds = [[{"success": k % 2 == 0, "violation": k % 2 == 1} for k in range(30)], [{"success": False,
+                                                                                      "violation": True}] * 5]
+    assert outcomes_text(seeds) == "ep 35, succ 15, viol 20, last 20: succ 40%"  # 10 of the 25 last

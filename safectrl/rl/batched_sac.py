@@ -355,6 +355,19 @@ class BatchedSACLearner:
             g.set_state(state)
 
 
+def outcomes_text(records: Sequence[Sequence[dict[str, Any]]], last: int = 20) -> str:
+    """A progress bar's summary of the seeds' training episodes so far: totals over the seeds,
+    and the success rate over each seed's ``last`` episodes (``ep 812, succ 240, viol 331, last 20:
+    succ 85%``)."""
+    episodes = sum(len(r) for r in records)
+    if not episodes:
+        return "no episode ended yet"
+    succ = sum(bool(e.get("success")) for r in records for e in r)
+    viol = sum(bool(e.get("violation")) for r in records for e in r)
+    recent = [bool(e.get("success")) for r in records for e in r[-last:]]
+    return f"ep {episodes}, succ {succ}, viol {viol}, last {last}: succ {100 * sum(recent) / len(recent):.0f}%"
+
+
 def seeded_envs(env_fns: Sequence[EnvFn], seeds: Sequence[int]) -> tuple[list[Any], list[np.random.Generator], tuple]:
     """Each seed's environment and algorithm generator, seeded as ``seed_everything`` seeds a
     one-seed run's, and the action box: ``(low, high, obs_dim, act_dim, scale, bias)``."""
@@ -452,6 +465,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
             if step % cfg.log_every == 0:
                 updates.append({"step": step, "seeds": learner.diagnostics()})
         if bar is not None and step % 500 == 0:
+            bar.set_postfix_str(outcomes_text(records))
             bar.update(step - bar.n)
         if ended and next_checkpoint is not None and step >= next_checkpoint:
             checkpoint()

@@ -33,6 +33,7 @@ from safectrl.rl.batched_sac import (
     BatchCallback,
     BatchedSACLearner,
     StackedActor,
+    outcomes_text,
     seeded_envs,
 )
 from safectrl.rl.buffers import ReplayBuffer
@@ -192,6 +193,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
             for i in range(S):
                 evaluations[i].append(evaluate_alone(learner.actor.member(i), eval_fns[i], seed_cfgs[i], step))
         if bar is not None and step % 500 == 0:
+            bar.set_postfix_str(outcomes_text(records))
             bar.update(step - bar.n)
     if bar is not None:
         bar.update(step - bar.n)
