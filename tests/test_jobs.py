@@ -158,7 +158,24 @@ def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched
     assert frame.loc["un", "estimated_s"] == pytest.approx(job_seconds(job(root)))  # the batch's, not 3 runs'
     assert job_seconds(job(root)) < sum(job_seconds([s]) for s in job(root))
     assert frame.loc["mpc", "estimated_s"] == pytest.approx(sum(job_seconds([s]) for s in mpc))
-    assert (frame["ratio"] == frame["measured_s"] / frame["estimated_s"]).all()
+    assert (frame["ratio"] == frame["measured_s"] / frame["estimated_s"]).all() and (frame["not_estimated"] == 0).all()
+    # a run whose config today's code cannot read keeps its seconds, unestimated; the report still builds
+    config = mpc[1].store.path / "config.json"
+    raw = json.loads(config.read_text())
+    raw["budget"]["an_old_knob"] = 1
+    config.write_text(json.dumps(raw))
+    from safectrl.experiments.sealing import write_seal  # re-sealed, as an old run upgraded in place would be
+
+    done = json.loads((mpc[1].store.path / "DONE").read_text())
+    write_seal(mpc[1].store.path, done["run"], done["summary"])
+    again = timing_table(root).set_index("method")
+    assert again.loc["mpc", "runs"] == 2 and again.loc["mpc", "not_estimated"] == 1
+    assert again.loc["mpc", "measured_s"] == pytest.approx(frame.loc["mpc", "measured_s"])
+    assert again.loc["mpc", "estimated_s"] == pytest.approx(job_seconds(mpc[:1]))
+    from safectrl.report import write_report
+
+    text = write_report(root, tmp_path / "report").markdown.read_text()
+    assert "## Wall time, measured against the estimate" in text and "1 run(s) could not be estimated" in text
 
 
 def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:

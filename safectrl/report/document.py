@@ -296,11 +296,15 @@ def _timing(w: _Writer) -> None:
                 [[r.task, label(r.method), str(r.runs), str(r.jobs), _clock(r.measured_s), _clock(r.estimated_s),
                   f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "-"] for r in table.itertuples()])
     total, est = table["measured_s"].sum(), table["estimated_s"].sum()
+    ratio = f" ({(table['ratio'] * table['estimated_s']).sum() / est:.2f}x over the runs estimated)" if est > 0 else ""
+    missing = int(table["not_estimated"].sum())
     w.doc.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
-            f"what 'safectrl compare' reckons for the same jobs before it starts. In all {_clock(total)} of runs "
-            f"against {_clock(est)} estimated ({total / est:.2f}x), one worker's time: divide by the workers for "
-            "the wall time. Not in either: the shared guides and critics. A run's time includes any wait for "
-            "shared stages another job was computing; the estimate runs every controller episode to its horizon.")
+            f"what 'safectrl compare' reckons for the same jobs before it starts, by today's cost model. In all "
+            f"{_clock(total)} of runs against {_clock(est)} estimated{ratio}, one worker's time: divide by the "
+            "workers for the wall time. Not in either: the shared guides and critics. A run's time includes any "
+            "wait for shared stages another job was computing; the estimate runs every controller episode to its "
+            "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
+                          if missing else ""))
     w.csv("timing", table)
 
 
