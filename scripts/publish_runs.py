@@ -35,24 +35,47 @@ def _copy(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def publish_folder(src: Path, dst: Path, listed: list[str], max_bytes: int, left_out: list[str]) -> bool:
-    """Copy ``src``'s DONE and its listed files of at most ``max_bytes`` to ``dst``; False if
-    ``dst`` already holds the same DONE."""
-    done = (src / "DONE").read_bytes()
-    if (dst / "DONE").is_file():
-        if (dst / "DONE").read_bytes() == done:
-            return False
-        raise SystemExit(f"{dst} holds another DONE than {src}: a different run; move it away first")
-    for name in listed:
-        path = src / name
-        if not path.is_file() or path.name in SKIP:
+def _listed(folder: Path) -> dict[str, int]:
+    """The files a folder's DONE lists, with their sizes (an old-format DONE lists none)."""
+    try:
+        files = json.loads((folder / "DONE").read_text(encoding="utf-8")).get("files", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return {name: int(entry.get("size", -1)) for name, entry in files.items()} if isinstance(files, dict) else {}
+
+
+def _checksums(folder: Path) -> dict[str, str]:
+    files = json.loads((folder / "DONE").read_text(encoding="utf-8")).get("files", {})
+    return {name: entry.get("sha256", "") for name, entry in files.items()}
+
+
+def plan(src: Path, max_bytes: int) -> tuple[list[tuple[Path, list[str], bool]], list[str]]:
+    """What to copy: (folder, its files to copy, whether it is a shared stage) and what is left
+    out, with the reason. A run is copied whole or not at all (a run without one of its files
+    would not verify); a shared stage without its large files (its checkpoint, the transitions)
+    is copied for its episodes and weights: it is read by a report, never reused by a grid (it
+    does not verify, and ``stages_ready`` does not count it)."""
+    todo, left_out = [], []
+    for status in results.scan(src):
+        if status.state != "complete":
+            if status.state == "unverified":
+                left_out.append(f"{status.path.relative_to(src)}: an old-format run (seal it first: "
+                                "python -m safectrl.experiments.results seal)")
             continue
-        if path.stat().st_size > max_bytes:
-            left_out.append(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
+        files = _listed(status.path)
+        big = {n: b for n, b in files.items() if b > max_bytes}
+        if big:
+            left_out.append(f"{status.path.relative_to(src)}: the whole run, its "
+                            + ", ".join(f"{n} ({b / 1e3:,.0f} kB)" for n, b in big.items()) + " over the cap")
             continue
-        _copy(path, dst / name)
-    _copy(src / "DONE", dst / "DONE")  # last: a copy without DONE is not a run
-    return True
+        todo.append((status.path, sorted(files), False))
+    for done in sorted(src.glob("_shared/*/seed=*/*/DONE")):
+        files = _listed(done.parent)
+        keep = sorted(n for n, b in files.items() if 0 <= b <= max_bytes)
+        left_out += [f"{done.parent.relative_to(src)}/{n} ({b / 1e3:,.0f} kB)" for n, b in files.items()
+                     if n not in keep]
+        todo.append((done.parent, keep, True))
+    return todo, left_out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,24 +84,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("dst", type=Path)
     parser.add_argument("--max-bytes", type=int, default=2_000_000)
     args = parser.parse_args(argv)
-    left_out: list[str] = []
+    todo, left_out = plan(args.src, args.max_bytes)
+    clashes = [f"{args.dst / folder.relative_to(args.src)}" for folder, _, _ in todo
+               if (args.dst / folder.relative_to(args.src) / "DONE").is_file()
+               and _checksums(args.dst / folder.relative_to(args.src)) != _checksums(folder)]
+    if clashes:  # before anything is copied
+        raise SystemExit(f"{len(clashes)} folder(s) in {args.dst} hold another run than {args.src} (other files): "
+                         f"{', '.join(clashes[:3])}{' ...' if len(clashes) > 3 else ''}; move them away first")
     copied = kept = 0
-    for status in results.scan(args.src):
-        if status.state != "complete":
-            continue
-        files = list(json.loads((status.path / "DONE").read_text())["files"])
-        rel = status.path.relative_to(args.src)
-        if publish_folder(status.path, args.dst / rel, files, args.max_bytes, left_out):
-            copied += 1
-        else:
+    for folder, files, _ in todo:
+        dst = args.dst / folder.relative_to(args.src)
+        missing = [n for n in files if not (dst / n).is_file()
+                   or (dst / n).stat().st_size != (folder / n).stat().st_size]
+        if (dst / "DONE").is_file() and not missing:
             kept += 1
-    stages = 0
-    for done in sorted(args.src.glob("_shared/*/seed=*/*/DONE")):
-        folder = done.parent
-        files = [p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() and p.name != "DONE"]
-        if publish_folder(folder, args.dst / folder.relative_to(args.src), files, args.max_bytes, left_out):
-            stages += 1
-    print(f"{copied} run(s) copied, {kept} already there, {stages} shared stage(s) copied into {args.dst}")
+            continue
+        for name in missing:
+            _copy(folder / name, dst / name)
+        _copy(folder / "DONE", dst / "DONE")  # last: a copy without DONE is not a run
+        copied += 1
+    print(f"{copied} folder(s) copied or completed, {kept} already there, into {args.dst}")
     for line in left_out:
         print(f"  left out: {line}")
     return 0

@@ -376,11 +376,18 @@ def test_publishing_copies_the_small_files_of_the_sealed_runs(batched: Path, tmp
     assert [s.state for s in results.scan(dst)] == ["complete"] * 3
     pd.testing.assert_frame_equal(results.load(dst, pretrain=False), results.load(batched, pretrain=False))
     assert not list(dst.rglob(".lock")) and not list(dst.rglob(".owner.json")) and not list(dst.rglob("*.tmp"))
-    small = tmp_path / "small"
-    assert publish.main([str(batched), str(small), "--max-bytes", "10000"]) == 0
-    assert all(p.stat().st_size <= 10000 for p in small.rglob("*") if p.is_file() and p.name != "DONE")
-    assert publish.main([str(batched), str(dst)]) == 0  # nothing new: each DONE is already there
-    done = dst / "circumnavigation" / "un" / "seed=0" / "DONE"
-    done.write_text(done.read_text().replace('"run"', '"run" ', 1))
-    with pytest.raises(SystemExit, match="another DONE"):
+    small = tmp_path / "small"  # a cap below a file of each run: no run is copied without its files
+    assert publish.main([str(batched), str(small), "--max-bytes", "2000"]) == 0  # below config.json
+    assert results.scan(small) == [] and not (small / "circumnavigation" / "un" / "seed=0" / "DONE").exists()
+    (dst / "circumnavigation" / "un" / "seed=1" / "episodes.parquet").unlink()  # a copy damaged by hand
+    assert publish.main([str(batched), str(dst)]) == 0  # completes it; copies nothing else
+    assert [s.state for s in results.scan(dst)] == ["complete"] * 3
+    config = dst / "circumnavigation" / "un" / "seed=2" / "config.json"  # another run of that name
+    config.write_text(config.read_text() + " ")
+    from safectrl.experiments.sealing import write_seal
+
+    write_seal(config.parent, "circumnavigation/un/seed=2", {})
+    (dst / "circumnavigation" / "un" / "seed=0" / "episodes.parquet").unlink()
+    with pytest.raises(SystemExit, match="another run"):
         publish.main([str(batched), str(dst)])
+    assert not (dst / "circumnavigation" / "un" / "seed=0" / "episodes.parquet").exists(), "nothing copied before"

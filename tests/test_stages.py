@@ -174,3 +174,20 @@ def test_guides_trained_together_are_each_the_guide_trained_alone(tmp_path: Path
         k: v for k, v in dataclasses.asdict(budget).items() if k != "guide_batched"}}
     (folder / "config.json").write_text(json.dumps(config))
     assert spec_from_run(folder).budget.guide_batched is False
+
+
+def test_a_stage_without_the_files_a_run_reads_is_not_ready(tmp_path: Path) -> None:
+    """A published copy of a stage (its DONE and episodes, not its checkpoint) is not counted as
+    computed by the scheduler's cheap look, so the job that computes the stages still goes first."""
+    spec = RunSpec("circumnavigation", "ser", 0, Budget(train_steps=10), root=str(tmp_path))
+    folders = {stage: stages.shared_dir(spec, stage, payload) for stage, payload in (
+        ("guide", stages.guide_payload(spec)), ("critic", stages.critic_payload(spec, stages.critic_config(spec))))}
+    for stage, folder in folders.items():
+        folder.mkdir(parents=True)
+        (folder / "DONE").write_text("{}")
+        (folder / ("episodes.parquet" if stage == "guide" else "critic.pt")).write_bytes(b"x")
+    assert not stages.stages_ready(spec) and not stages.stages_ready(spec, ("guide",))
+    for stage, folder in folders.items():
+        for name in stages.STAGE_FILES[stage]:
+            (folder / name).write_bytes(b"x")
+    assert stages.stages_ready(spec)

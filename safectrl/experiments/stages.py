@@ -436,11 +436,13 @@ def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
 
 
 def stages_ready(spec: Any, stages: Any = ("guide", "critic")) -> bool:
-    """Whether ``spec``'s shared ``stages`` have been computed (their folders hold a ``DONE``): a
-    cheap look, no verification (the run verifies when it reads them), used to start a run that
+    """Whether ``spec``'s shared ``stages`` have been computed (their folders hold a ``DONE`` and the
+    files a run reads): a cheap look, no verification (the run verifies when it reads them), used to start a run that
     would otherwise wait for another's stage training."""
     payloads = {"guide": lambda: guide_payload(spec), "critic": lambda: critic_payload(spec, critic_config(spec))}
-    return all((shared_dir(spec, stage, payloads[stage]()) / "DONE").is_file() for stage in stages)
+    folders = [shared_dir(spec, stage, payloads[stage]()) for stage in stages]
+    return all((f / "DONE").is_file() and all((f / name).is_file() for name in STAGE_FILES[stage])
+               for f, stage in zip(folders, stages))  # a published copy (without its checkpoint) is not ready
 
 
 STAGES = ("guide", "critic")
