@@ -6,6 +6,7 @@ corners), and in a real MuJoCo episode."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -101,12 +102,13 @@ def test_no_constraint_face_lies_on_the_workspace_edge(name: str) -> None:
     wall, until the seventh session). So no point of the workspace's boundary may be on a face."""
     spec = tasks.load(name)
     lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
-    grid = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], 201) for i in range(spec.dim)], indexing="ij"),
-                    -1).reshape(-1, spec.dim)
-    cs, eps = spec.constraint_set(), 1e-3
+    cs, eps, m = spec.constraint_set(), 1e-3, 201 if spec.dim == 2 else 61
     for axis in range(spec.dim):
+        others = [k for k in range(spec.dim) if k != axis]
+        face = np.stack(np.meshgrid(*[np.linspace(lo[k], hi[k], m) for k in others], indexing="ij"), -1).reshape(-1, len(others))
         for bound, outward in ((lo[axis], -1.0), (hi[axis], 1.0)):
-            side = grid[np.isclose(grid[:, axis], bound)]
+            side = np.zeros((len(face), spec.dim))
+            side[:, others], side[:, axis] = face, bound
             beyond = side.copy()
             beyond[:, axis] += outward * eps
             # on a face whose constraint lies inside the workspace and whose outside is beyond the edge
@@ -124,3 +126,39 @@ def test_a_tip_pushed_along_the_lower_edge_meets_navigations_wall() -> None:
         if terminated:
             break
     assert info["violation"] and info["tip_position"][0] < 0.0
+
+
+def test_off_grid_targets_are_exact_at_the_target_and_close_around_it() -> None:
+    field = GeodesicField(NAV)
+    rng = np.random.default_rng(2)
+    cell = float(np.linalg.norm(field.grid.spacing))
+    for _ in range(5):
+        target = TARGET + rng.uniform(-0.1, 0.1, 2)
+        field.set_target(target)
+        assert field(target) == pytest.approx(0.0, abs=1e-12)
+        for p in np.column_stack([rng.uniform(-0.95, -0.1, 20), rng.uniform(-0.95, 0.45, 20)]):
+            want = exact(p, target)
+            assert want - 2 * cell <= field(p) <= want * (1 + SIXTEEN_CONNECTED) + cell
+
+
+def _task_file(tmp_path: Path, name: str, edit) -> Path:
+    text = tasks.resolve(name).read_text()
+    path = tmp_path / f"{name}.toml"
+    path.write_text(edit(text))
+    return path
+
+
+def test_a_task_file_asking_for_the_geodesic_reward_where_it_is_undefined_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(TaskError, match="reward.mode.*two-dimensional tasks without a grasp"):
+        tasks.load(_task_file(tmp_path, "debridement", lambda t: t.replace('mode = "dense"', 'mode = "geodesic"')))
+    thin = _task_file(tmp_path, "navigation", lambda t: t.replace('mode = "shaped"', 'mode = "geodesic"').replace(
+        "half_extents = [0.05, 1.0]", "half_extents = [0.002, 1.0]").replace("max_step = 0.02", "max_step = 0.001"))
+    with pytest.raises(TaskError, match="too thin for the geodesic"):
+        tasks.load(thin)
+    ok = tasks.load(_task_file(tmp_path, "navigation", lambda t: t.replace('mode = "shaped"', 'mode = "geodesic"')))
+    assert ok.reward.mode == "geodesic" and SafeCtrlEnv(ok).reward_mode == "geodesic"
+    from safectrl.errors import ConfigError
+    from safectrl.experiments.experiment import load_experiment
+
+    with pytest.raises(ConfigError, match="cannot run task 'debridement'"):  # before any run starts
+        load_experiment("quick", overrides=["experiment.reward_mode=geodesic"])

@@ -6,7 +6,7 @@ settings, variants and sweeps; :func:`load_experiment` validates it as strictly 
     tasks = ["circumnavigation"]      # names or task files (relative to this file); default: all
     seeds = 3                         # a count (seeds 0, 1, 2) or a list [0, 3, 7]
     methods = ["un", "ser"]           # or "all"; default: those with a [methods.*] table (all, if none)
-    reward_mode = "shaped"            # optional: sparse, shaped or dense (default: each task's own)
+    reward_mode = "shaped"            # optional: sparse, shaped, dense or geodesic (default: each task's own)
     embodiment = "point"              # optional: point, psm, ur5 or panda (default: each task's own)
 
     [budget]                          # the Budget fields; the rest keep their defaults
@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
 from safectrl import tasks as task_files
-from safectrl.errors import ConfigError, SafeCtrlError
+from safectrl.errors import ConfigError, SafeCtrlError, TaskError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.experiments.settings import (
     Override, Run, apply_override, check_key, check_settings, check_value, closest, expand, field_types,
@@ -346,6 +346,15 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
         raise ConfigError(f"{source}: the experiment runs nothing: list methods in experiment.methods, or give "
                           f"[methods.<name>] or [variants.<label>] tables")
     budgets = {r.label: own_budgets[made_by[r.label]] for r in runs if made_by[r.label] in own_budgets}
+    if exp.reward_mode == "geodesic":  # before any run starts: the mode is not defined on every task
+        from safectrl.tasks.geodesic import check_geodesic
+
+        for name in tasks:
+            try:
+                check_geodesic(task_files.load(name))
+            except TaskError as exc:
+                raise ConfigError(f"{source}: experiment.reward_mode = 'geodesic' cannot run task {name!r}: {exc}; "
+                                  "leave that task out (--tasks) or choose another reward mode") from None
     return Experiment(exp.name or default_name, tasks, seeds, budget, tuple(runs), exp.embodiment, exp.reward_mode,
                       source, exp.description, budgets)
 

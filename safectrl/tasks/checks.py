@@ -96,6 +96,13 @@ def validate_geometry(spec: TaskSpec, fail: Fail) -> None:
                                       "or the step")
     if spec.grasp is None:
         _validate_random_targets(spec, fail, cs, lo, hi, start)
+    if spec.reward.mode == "geodesic":
+        from safectrl.tasks.geodesic import check_geodesic
+
+        try:
+            check_geodesic(spec)
+        except TaskError as exc:
+            raise fail("reward.mode", f"'geodesic' is not defined here: {exc}") from None
 
 
 def _validate_dynamics(spec: TaskSpec, fail: Fail, side: float) -> None:

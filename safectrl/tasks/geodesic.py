@@ -19,6 +19,7 @@ al. 1999): they leave the optimal policies of the sparse task unchanged.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -100,24 +101,59 @@ class FreeGrid:
         return np.vstack([p0, self.points[nodes], target])
 
 
+MAX_GRID = 641
+"""The most nodes per axis :class:`GeodesicField` uses (641^2: a field in about 0.1 s)."""
+MIN_CELLS_ACROSS = 4
+"""A constraint must be at least this many grid cells thick, so that no path leaks through it."""
+
+
+def thinnest(spec: TaskSpec) -> float:
+    """The smallest thickness of a constraint of ``spec`` (a box's smallest side, a ball's or a
+    capsule's diameter)."""
+    sizes = [2 * min(c.half_extents) if c.kind == "box" else 2 * c.radius for c in spec.constraints]
+    return min(sizes, default=float("inf"))
+
+
+def grid_size(spec: TaskSpec) -> int:
+    """Nodes per axis for :class:`GeodesicField`: at least 161, enough for every constraint to be
+    :data:`MIN_CELLS_ACROSS` cells thick, at most :data:`MAX_GRID`."""
+    extent = float(np.max(np.subtract(spec.workspace.high, spec.workspace.low)))
+    return int(min(MAX_GRID, max(161, np.ceil(extent * MIN_CELLS_ACROSS / thinnest(spec)) + 1)))
+
+
+def check_geodesic(spec: TaskSpec) -> None:
+    """A :class:`~safectrl.errors.TaskError` unless the geodesic reward is defined for ``spec``:
+    two dimensions, no grasp, and every constraint at least :data:`MIN_CELLS_ACROSS` cells of the
+    finest grid thick."""
+    if spec.grasp is not None or spec.dim != 2:
+        raise TaskError(f"task {spec.name!r}: the geodesic reward is for two-dimensional tasks without a grasp "
+                        f"(this one has dim {spec.dim}{' and a grasp' if spec.grasp is not None else ''}); use "
+                        "reward mode 'shaped' or 'dense'")
+    extent = float(np.max(np.subtract(spec.workspace.high, spec.workspace.low)))
+    if thinnest(spec) < MIN_CELLS_ACROSS * extent / (MAX_GRID - 1):
+        raise TaskError(f"task {spec.name!r}: a constraint {thinnest(spec):.4g} thick is too thin for the geodesic "
+                        f"reward's grid ({MAX_GRID} nodes across {extent:.3g}: at least "
+                        f"{MIN_CELLS_ACROSS * extent / (MAX_GRID - 1):.4g}); thicken it or use reward mode 'shaped'")
+
+
 class GeodesicField:
     """The geodesic distance to a target around ``spec``'s constraints: :meth:`set_target`, then
-    call with a point. On the grid (``n`` nodes per axis; free: the node's signed distance to every
-    constraint at least 0) it is Dijkstra's distance from the target's nearest free node plus the
-    straight step from the target to that node; between nodes, multilinear interpolation of the
-    ``2^dim`` corners of the point's cell. A node inside a constraint takes its nearest free
+    call with a point. On the grid (``n`` nodes per axis, default :func:`grid_size`; free: the
+    node's signed distance to every constraint at least 0) it is Dijkstra's distance from the free
+    corners of the target's cell, each plus its straight distance to the target; between nodes, multilinear interpolation of the
+    ``2^dim`` corners of the point's cell, and within two cells of the target (when no constraint
+    is that close to it) the straight distance where that is shorter. A node inside a constraint takes its nearest free
     neighbour's value plus the step between them (a point outside a constraint may have such a
     corner); a free node that no path connects to the target takes the largest connected value
     plus the workspace's diagonal, so the potential never rewards moving into a sealed pocket.
     Two-dimensional tasks only (a grasp task's goal moves with the tissue)."""
 
-    def __init__(self, spec: TaskSpec, n: int = 161) -> None:
-        if spec.grasp is not None or spec.dim != 2:
-            raise TaskError(f"task {spec.name!r}: the geodesic reward is for two-dimensional tasks without a grasp "
-                            f"(this one has dim {spec.dim}{' and a grasp' if spec.grasp is not None else ''}); use "
-                            "reward mode 'shaped' or 'dense'")
-        cs = spec.constraint_set()
+    def __init__(self, spec: TaskSpec, n: int | None = None) -> None:
+        check_geodesic(spec)
+        n = grid_size(spec) if n is None else n
+        cs = self._cs = spec.constraint_set()
         self.grid = FreeGrid(spec, n, lambda P, spacing: cs.signed_distance(P) >= 0.0, knight=True)
+        self._target, self._near = np.zeros(spec.dim), 0.0
         self._values: dict[tuple[float, ...], np.ndarray] = {}
         self._field = np.zeros((n,) * spec.dim)
         self._inv = 1.0 / self.grid.spacing
@@ -129,11 +165,21 @@ class GeodesicField:
                 self._values.clear()
             self._values[key] = self._compute(np.asarray(target, dtype=float))
         self._field = self._values[key]
+        self._target = np.array(key)
+        # within two cells of the target the straight line is exact, if no constraint is that close
+        self._near = 2.0 * float(np.linalg.norm(self.grid.spacing))
+        if float(self._cs.signed_distance(self._target[None])[0]) < self._near:
+            self._near = 0.0
 
     def _compute(self, target: np.ndarray) -> np.ndarray:
         g = self.grid
-        goal = g.nearest_free(target)
-        dist = g.tree(goal)[0] + float(np.linalg.norm(g.points[goal] - target))
+        # from the free corners of the target's cell, each at its straight distance (exact at the target)
+        u = (np.minimum(np.maximum(target, g.low), g.high) - g.low) / g.spacing
+        i = np.minimum(u.astype(int), g.n - 2)
+        corners = [int(np.ravel_multi_index(tuple(i + np.array(c)), (g.n,) * g.dim))
+                   for c in itertools.product((0, 1), repeat=g.dim)]
+        corners = [c for c in corners if g.is_free[c]] or [g.nearest_free(target)]
+        dist = np.min([g.tree(c)[0] + float(np.linalg.norm(g.points[c] - target)) for c in corners], axis=0)
         sealed = g.is_free & ~np.isfinite(dist)
         if sealed.any():
             dist[sealed] = dist[np.isfinite(dist)].max() + float(np.linalg.norm(g.high - g.low))
@@ -164,8 +210,15 @@ class GeodesicField:
         x, y = int(i[0]), int(i[1])
         fx, fy = float(f[0]), float(f[1])
         v = self._field
-        return ((1 - fx) * ((1 - fy) * v[x, y] + fy * v[x, y + 1])
-                + fx * ((1 - fy) * v[x + 1, y] + fy * v[x + 1, y + 1]))
+        value = ((1 - fx) * ((1 - fy) * v[x, y] + fy * v[x, y + 1])
+                 + fx * ((1 - fy) * v[x + 1, y] + fy * v[x + 1, y + 1]))
+        if self._near:
+            dx, dy = float(p[0]) - float(self._target[0]), float(p[1]) - float(self._target[1])
+            straight = math.sqrt(dx * dx + dy * dy)
+            if straight < self._near:
+                return min(value, straight)
+        return value
 
 
-__all__ = ["FreeGrid", "GeodesicField", "Predicate"]
+__all__ = ["FreeGrid", "GeodesicField", "MAX_GRID", "MIN_CELLS_ACROSS", "Predicate", "check_geodesic", "grid_size",
+           "thinnest"]
