@@ -150,7 +150,7 @@ def _task_file(tmp_path: Path, name: str, edit) -> Path:
 
 def test_a_task_file_asking_for_the_geodesic_reward_where_it_is_undefined_is_refused(tmp_path: Path) -> None:
     with pytest.raises(TaskError, match="reward.mode.*two-dimensional tasks without a grasp"):
-        tasks.load(_task_file(tmp_path, "debridement", lambda t: t.replace('mode = "dense"', 'mode = "geodesic"')))
+        tasks.load(_task_file(tmp_path, "debridement", lambda t: t.replace('mode = "shaped"', 'mode = "geodesic"')))
     thin = _task_file(tmp_path, "navigation", lambda t: t.replace(
         "half_extents = [0.05, 1.0]", "half_extents = [0.002, 1.0]").replace("max_step = 0.02", "max_step = 0.001"))
     with pytest.raises(TaskError, match="too thin for the geodesic"):

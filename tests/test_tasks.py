@@ -40,7 +40,7 @@ def test_paper_settings_of_planar_tasks() -> None:
         assert spec.reward.success_bonus == 50.0
         assert spec.episode.terminate_on_violation and spec.episode.terminate_on_success
     deb = tasks.load("debridement")
-    assert deb.dim == 3 and deb.reward.mode == "dense" and deb.reward.reach_bonus == 30.0
+    assert deb.dim == 3 and deb.reward.mode == "shaped" and deb.reward.reach_bonus == 30.0
     assert deb.default_embodiment == "psm" and deb.grasp is not None
 
 
