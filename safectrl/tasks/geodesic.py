@@ -21,13 +21,16 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from safectrl.errors import TaskError
-from safectrl.tasks.spec import TaskSpec
+
+if TYPE_CHECKING:  # annotations only: the task format's checks use this module
+    from safectrl.tasks.spec import TaskSpec
 
 Predicate = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``safe(points (m, dim), spacing (dim,)) -> (m,) bool``: which grid nodes are free."""
