@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
 from safectrl import tasks as task_files
-from safectrl.errors import ConfigError, SafeCtrlError, TaskError
+from safectrl.errors import ConfigError, SafeCtrlError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.experiments.settings import (
     Override, Run, apply_override, check_key, check_settings, check_value, closest, expand, field_types,
@@ -347,14 +347,9 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
                           f"[methods.<name>] or [variants.<label>] tables")
     budgets = {r.label: own_budgets[made_by[r.label]] for r in runs if made_by[r.label] in own_budgets}
     if exp.reward_mode == "geodesic":  # before any run starts: the mode is not defined on every task
-        from safectrl.tasks.geodesic import check_geodesic
+        from safectrl.tasks.geodesic import check_tasks
 
-        for name in tasks:
-            try:
-                check_geodesic(task_files.load(name))
-            except TaskError as exc:
-                raise ConfigError(f"{source}: experiment.reward_mode = 'geodesic' cannot run task {name!r}: {exc}; "
-                                  "leave that task out (--tasks) or choose another reward mode") from None
+        check_tasks([task_files.load(name) for name in tasks], source)
     return Experiment(exp.name or default_name, tasks, seeds, budget, tuple(runs), exp.embodiment, exp.reward_mode,
                       source, exp.description, budgets)
 

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from safectrl.errors import TaskError
+from safectrl.errors import ConfigError, TaskError
 
 if TYPE_CHECKING:  # annotations only: the task format's checks use this module
     from safectrl.tasks.spec import TaskSpec
@@ -139,6 +139,17 @@ def check_geodesic(spec: TaskSpec) -> None:
                         f"{MIN_CELLS_ACROSS * extent / (MAX_GRID - 1):.4g}); thicken it or use reward mode 'shaped'")
 
 
+def check_tasks(specs: list[TaskSpec], source: str) -> None:
+    """A :class:`~safectrl.errors.ConfigError` (naming ``source``, an experiment) unless the
+    geodesic reward is defined on every task of ``specs``."""
+    for spec in specs:
+        try:
+            check_geodesic(spec)
+        except TaskError as exc:
+            raise ConfigError(f"{source}: experiment.reward_mode = 'geodesic' cannot run task {spec.name!r}: {exc}; "
+                              "leave that task out (--tasks) or choose another reward mode") from None
+
+
 class GeodesicField:
     """The geodesic distance to a target around ``spec``'s constraints: :meth:`set_target`, then
     call with a point. On the grid (``n`` nodes per axis, default :func:`grid_size`; free: the
@@ -223,5 +234,5 @@ class GeodesicField:
         return value
 
 
-__all__ = ["FreeGrid", "GeodesicField", "MAX_GRID", "MIN_CELLS_ACROSS", "Predicate", "check_geodesic", "grid_size",
+__all__ = ["FreeGrid", "GeodesicField", "MAX_GRID", "MIN_CELLS_ACROSS", "Predicate", "check_geodesic", "check_tasks", "grid_size",
            "thinnest"]
