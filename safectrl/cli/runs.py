@@ -97,7 +97,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         writable_folder("--out-dir", args.out_dir)
     else:
         writable_folder("results folder", args.folder)  # the report goes there: say so now, not after the figures
-    paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None)
+    if args.base:
+        existing_folder("--base", args.base, FOLDER_HINT)
+    paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None, base=args.base)
     print(f"report: {Path(paths.html).resolve()}")
     print(f"        {Path(paths.markdown).resolve()}")
     return 0
@@ -180,6 +182,9 @@ def add_parsers(sub: Any) -> None:
     p = sub.add_parser("report", help="figures, significance tests and tables of a results folder")
     p.add_argument("folder", help="the comparison folder (the --out of compare)")
     p.add_argument("--out-dir", default=None, help="where to write the report (default: the folder itself)")
+    p.add_argument("--base", default=None,
+                   help="the comparison folder this one is a sensitivity check of: the report then says what "
+                        "changed (from the configs) and whether each claim's verdict survives it")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("evaluate", help="a finished run's policy or controller under perturbation (paper Fig. 8)")

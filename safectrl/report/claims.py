@@ -35,6 +35,8 @@ from safectrl.report.stats import _phase, base_of, per_seed, stalled_of, stalls_
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
+NOT_RUN = "was not run on this task"
+"""The evidence of a row whose method (or one of a pair) a folder did not run."""
 
 # ---------------------------------------------------------------------------------------------
 # The thresholds
@@ -198,7 +200,7 @@ def _mean(s: pd.DataFrame, m: str, col: str) -> float:
 
 
 def _missing(name: str) -> Row:
-    return (label(name), INCONCLUSIVE, f"{label(name)} was not run on this task")
+    return (label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}")
 
 
 def _compared(s: pd.DataFrame, base: str) -> list[str]:
@@ -357,7 +359,7 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
             others = [m for m in _labels(s, (base,)) if m != ser]
             if not others:
                 out.append((f"{label(ser)} vs {label(base)}", INCONCLUSIVE,
-                            f"{label(base)} was not run on this task (paper: {star})"))
+                            f"{label(base)} {NOT_RUN} (paper: {star})"))
             for other in others:
                 t = tests[tests["method"] == other].iloc[0]
                 subject = f"{label(ser)} vs {label(other)}"

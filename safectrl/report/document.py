@@ -27,11 +27,12 @@ from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path, atomic_write_text
 from safectrl.report import claims as _claims
+from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
 from safectrl.report.timing import timing_table
 from safectrl.report import robust
 from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
-from safectrl.report.inputs import ReportInput, load_runs
+from safectrl.report.inputs import ReportInput, load_runs, runs_root
 from safectrl.report.markup import Document, interval, num, pm, seconds
 from safectrl.report.stats import (
     BASELINE, METRICS, PAPER_BASELINES, STAR_NOTE, _phase, deployment_table, outcome_table, per_seed,
@@ -101,15 +102,6 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
     return out
 
 
-def runs_root(folder: str | Path) -> Path:
-    """``folder/runs`` if it exists (a comparison folder), else ``folder`` itself (a runs folder)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ConfigError(f"report folder '{folder}' does not exist or is not a folder; give the comparison folder "
-                          "(the one holding runs/)")
-    return folder / "runs" if (folder / "runs").is_dir() else folder
-
-
 # ---------------------------------------------------------------------------------------------
 # The report
 
@@ -152,20 +144,26 @@ class _Writer:
         return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
 
 
-def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int = robust.REPS) -> ReportPaths:
+def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int = robust.REPS,
+                 base: str | Path | None = None) -> ReportPaths:
     """Read every good run below ``folder`` (verified; corrupt and incomplete runs are left out and
     listed) and write report.html, report.md, the CSV tables and the PNG figures into ``out``
     (default: ``folder``). Every file is written atomically. ``reps``: bootstrap replications.
-    A folder without a good run is a :class:`ConfigError`."""
+    ``base``: the comparison folder this one is a sensitivity check of (a section after the
+    claims: what changed, read from the configs, and whether each verdict survives it). A folder
+    without a good run is a :class:`ConfigError`."""
     root = runs_root(folder)
     out = Path(out) if out is not None else Path(folder)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"report --out-dir '{out}' is a file; give a folder (it is created if missing)")
     inp = load_runs(root)
+    check = _sensitivity.compare_folders(base, folder) if base is not None else None
     out.mkdir(parents=True, exist_ok=True)
     w = _Writer(inp, out, reps)
     _header(w)
     _claims_section(w)
+    if check is not None:
+        _sensitivity_section(w, check)
     _tables(w)
     _statistics(w)
     _paper_figures(w)
@@ -210,6 +208,27 @@ def _claims_section(w: _Writer) -> None:
                  "mean over seeds, ending at the dot; thin: each seed). Up is success, right is violation.")
     if w.train.empty:
         d.p("There are no training episodes, so there are no training figures.")
+
+
+def _sensitivity_section(w: _Writer, check: _sensitivity.Check) -> None:
+    d, t = w.doc, check.table
+    w.csv("sensitivity", t)
+    d.h(2, "Sensitivity: does each verdict survive the change?")
+    d.p(f"Against the base comparison {w.rel(check.base)}. What differs, read from the runs' configs (each run "
+        "against the base run of the same task, method and seed): "
+        + ("; ".join(check.changes) if check.changes else "nothing (the same set-up)") + ".")
+    if check.unmatched:
+        d.p(f"{len(check.unmatched)} run(s) here have no base run and are judged only here: "
+            + ", ".join(check.unmatched[:6]) + (" ..." if len(check.unmatched) > 6 else "") + ".")
+    d.table(["claim", "task", "subject", "base, all its runs", "base, the same runs", "changed", "survives",
+             "evidence (changed)"],
+            [[r.claim, r.task, r.subject, r.base_all, r.base_same, r.changed, r.survives, r.evidence]
+             for r in t.itertuples()], left=(2, 7))
+    held = t[t["base_all"] == _claims.REPRODUCED]
+    d.p(f"Of the {len(held)} row(s) reproduced in the base on all its runs, {int((held['survives'] == 'yes').sum())} "
+        "keep their like-for-like verdict under the change. 'The same runs': the base judged again on exactly "
+        "the task, method and seed runs this folder has, so that a verdict does not move only because there "
+        "are fewer seeds here. Claims about a method this folder did not run are left out.")
 
 
 def _tables(w: _Writer) -> None:

@@ -133,6 +133,15 @@ class ReportInput:
         return {k: out[k] for k in sorted(out, key=lambda m: figs.method_key(m, out[m][0].base_method))}
 
 
+def runs_root(folder: str | Path) -> Path:
+    """``folder/runs`` if it exists (a comparison folder), else ``folder`` itself (a runs folder)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"report folder '{folder}' does not exist or is not a folder; give the comparison folder "
+                          "(the one holding runs/)")
+    return folder / "runs" if (folder / "runs").is_dir() else folder
+
+
 def load_runs(root: str | Path) -> ReportInput:
     """Read every run below ``root`` through the store's verification (:func:`results.collect`):
     the good runs' episodes and configs, the others by name with the reason. A folder with no run
