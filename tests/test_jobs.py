@@ -176,6 +176,38 @@ def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched
 
     text = write_report(root, tmp_path / "report").markdown.read_text()
     assert "## Wall time, measured against the estimate" in text and "1 run(s) could not be estimated" in text
+    assert "The grid's own wall time" in text
+
+
+def test_the_grids_wall_time_is_the_union_of_its_jobs_intervals(batched: Path, tmp_path: Path) -> None:
+    """grid_wall against a slow route: every DONE's [finished - job duration, finished] (a batched
+    seed's seconds are its share: the job took the share times its seeds) swept at 1 ms. The UN batch
+    of three and two MPC jobs run one after another, so their union is the three jobs' durations.
+    Intervals are rounded to 0.1 s, hence the tolerance."""
+    from safectrl.report.timing import grid_wall
+
+    root = tmp_path / "runs"
+    shutil.copytree(batched, root)
+    mpc = job(root, "mpc", (0, 1))
+    run_job(mpc[:1]), run_job(mpc[1:])
+    def interval(spec) -> tuple[float, float]:
+        done = json.loads((spec.store.path / "DONE").read_text())
+        n = len(done["summary"].get("batch_seeds") or [0])
+        return done["finished"] - done["summary"]["seconds"] * n, done["finished"]
+
+    un, controllers = [interval(s) for s in job(root)], [interval(s) for s in mpc]
+    # the batch's seeds are sealed one after another: three overlapping intervals of one job
+    assert max(a for a, _ in un) < min(b for _, b in un)
+    t0 = min(a for a, _ in un)
+    ticks = set()
+    for a, b in un + controllers:
+        ticks.update(range(int((a - t0) * 1000), int((b - t0) * 1000)))
+    wall = grid_wall(root).set_index("task")
+    assert wall.loc["all", "busy_s"] == pytest.approx(len(ticks) / 1000, abs=0.3)
+    one_after_another = (max(b for _, b in un) - min(a for a, _ in un)) + sum(b - a for a, b in controllers)
+    assert wall.loc["all", "busy_s"] == pytest.approx(one_after_another, abs=0.3)
+    assert wall.loc["all", "busy_s"] < sum(b - a for a, b in un + controllers)  # not the runs' sum
+    assert wall.loc[job(root)[0].task, "busy_s"] == wall.loc["all", "busy_s"]
 
 
 def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:

@@ -29,7 +29,7 @@ from safectrl.io import atomic_path, atomic_write_text
 from safectrl.report import claims as _claims
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
-from safectrl.report.timing import timing_table
+from safectrl.report.timing import grid_wall, timing_table
 from safectrl.report import robust
 from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs, runs_root
@@ -325,6 +325,14 @@ def _timing(w: _Writer) -> None:
             "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
                           if missing else ""))
     w.csv("timing", table)
+    wall = grid_wall(w.inp.root)
+    if not wall.empty:
+        w.doc.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
+                "read from its DONE (when it finished, how long it took), so time between sessions is not counted "
+                "and a pause (SIGSTOP) is; on however many workers it ran.")
+        w.doc.table(["task", "jobs' intervals", "wall time (busy)", "first start to last finish"],
+                    [[r.task, str(r.intervals), _clock(r.busy_s), _clock(r.last - r.first)] for r in wall.itertuples()])
+        w.csv("wall", wall)
 
 
 def _clock(seconds: float) -> str:

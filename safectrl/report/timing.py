@@ -9,6 +9,13 @@ with, ``batch_seeds`` in its summary), rebuilt from the runs' recorded specs. Th
 (the guides and critics) are not in either column.
 
     >>> timing_table("comparison/runs")  # task, method, runs, jobs, measured_s, estimated_s, ratio, not_estimated
+    >>> grid_wall("comparison/runs")     # task, intervals, busy_s, first, last: the grid's own wall time
+
+The wall time of the grid itself, per task, is the union of its jobs' intervals: each run's and
+each shared stage's ``DONE`` records when it finished and how long it took (a seed of a batched job
+its share, so the job took the share times its seeds), so the intervals are read from the sealed
+files alone (a published copy has new file times, the same DONE files). Time between sessions,
+when nothing ran, is not counted; a grid paused with SIGSTOP is.
 """
 
 from __future__ import annotations
@@ -71,4 +78,41 @@ def timing_table(root: str | Path) -> pd.DataFrame:
     return frame.sort_values(["task", "method"]).reset_index(drop=True)
 
 
-__all__ = ["COLUMNS", "timing_table"]
+WALL_COLUMNS = ["task", "intervals", "busy_s", "first", "last"]
+
+
+def grid_wall(root: str | Path) -> pd.DataFrame:
+    """Per task (and a last row ``all``): the number of job intervals found, the seconds during
+    which at least one of them was running (their union), and the first start and last finish
+    (epoch seconds). Runs and shared stages whose DONE lacks a finish time or seconds are skipped."""
+    root = Path(root)
+    spans: dict[str, set[tuple[float, float]]] = {}
+    for done in [*root.glob("*/*/seed=*/DONE"), *root.glob("_shared/*/seed=*/*/DONE")]:
+        try:
+            record = json.loads(done.read_text(encoding="utf-8"))
+            finished, summary = float(record["finished"]), record.get("summary") or {}
+            seconds = float(summary["seconds"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue
+        rel = done.relative_to(root).parts
+        task = rel[1] if rel[0] == "_shared" else rel[0]
+        batch = summary.get("batch_seeds") if isinstance(summary, dict) else None
+        share = rel[0] != "_shared" and isinstance(batch, list) and len(batch) > 1  # a run's seconds: its share
+        duration = seconds * len(batch) if share else seconds
+        spans.setdefault(task, set()).add((round(finished - duration, 1), round(finished, 1)))
+    rows = [_wall_row(task, spans[task]) for task in sorted(spans)]
+    if rows:
+        rows.append(_wall_row("all", set().union(*spans.values())))
+    return pd.DataFrame(rows, columns=WALL_COLUMNS)
+
+
+def _wall_row(task: str, intervals: set[tuple[float, float]]) -> dict[str, object]:
+    busy, end = 0.0, float("-inf")
+    for a, b in sorted(intervals):
+        busy += max(0.0, b - max(a, end))
+        end = max(end, b)
+    return {"task": task, "intervals": len(intervals), "busy_s": busy, "first": min(a for a, _ in intervals),
+            "last": end}
+
+
+__all__ = ["COLUMNS", "WALL_COLUMNS", "grid_wall", "timing_table"]
