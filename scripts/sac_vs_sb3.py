@@ -80,10 +80,71 @@ class EpisodeRecorder(gymnasium.Wrapper):
 
 TRACE_EVERY, TRACE_UNTIL = 250, 10_000
 """The entropy coefficient is recorded every TRACE_EVERY steps up to TRACE_UNTIL (``alpha_trace``:
-[step, alpha, entropy]; sb3's entropy is not recorded): where a seed's outcome is decided."""
+[step, alpha, entropy]; sb3's entropy is not recorded): where a seed's outcome is decided. So is
+the policy at the start state (``start_probe``: :func:`probe_row`), for both learners: the
+deterministic action and mean log std of the policy, and the smaller of the two Q values of that
+action, at the task's start observation (reset seed 0), with where the tip is at that step."""
+
+
+class LastObs(gymnasium.Wrapper):
+    """Keeps the latest observation (where the tip is when a probe is taken)."""
+
+    def reset(self, **kwargs: Any):
+        self.last, info = self.env.reset(**kwargs)
+        return self.last, info
+
+    def step(self, action: Any):
+        self.last, *rest = self.env.step(action)
+        return (self.last, *rest)
+
+
+def start_observation(env_fn) -> np.ndarray:
+    env = env_fn()
+    obs = env.reset(seed=0)[0]
+    env.close()
+    return np.asarray(obs, dtype=np.float32)
+
+
+def probe_row(step: int, mean: Any, log_std: Any, q: Any, where: Any) -> list[float]:
+    """[step, mean action (x, y) at the start state, mean log std there, min Q there, the tip's x, y now]."""
+    return [int(step), *(float(v) for v in mean), float(log_std.mean()), float(q), *(float(v) for v in where[:2])]
 
 
 def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
+    import torch
+
+    from safectrl.rl import sac
+
+    start = torch.as_tensor(start_observation(env_fn)).unsqueeze(0)
+    envs: list[LastObs] = []
+
+    def wrapped():
+        envs.append(LastObs(env_fn()))
+        return envs[-1]
+
+    probe: list[list[float]] = []
+    original, updates = sac.SACLearner.update, [0]
+
+    def update(self, batch):  # the k-th update is made at step learning_starts + k - 1 (train_freq 1)
+        original(self, batch)
+        updates[0] += 1
+        step = hp["learning_starts"] + updates[0] - 1
+        if step % TRACE_EVERY == 0 and step <= TRACE_UNTIL:
+            with torch.no_grad():
+                mu, log_std = self.actor(start)
+                a = torch.tanh(mu)
+                probe.append(probe_row(step, a[0], log_std, self.qf(start, a).min(0).values[0], envs[-1].last))
+
+    sac.SACLearner.update = update
+    try:
+        records, wall, extra = _run_safectrl(wrapped, seed, steps, hp)
+    finally:
+        sac.SACLearner.update = original
+    extra["start_probe"] = probe
+    return records, wall, extra
+
+
+def _run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
     from safectrl.rl import sac
 
     cfg = sac.SACConfig(seed=seed, total_steps=steps, buffer_size=steps, hidden_sizes=tuple(hp["hidden"]),
@@ -107,8 +168,9 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
+    start = torch.as_tensor(start_observation(env_fn)).unsqueeze(0)
     t0 = time.perf_counter()
-    env = EpisodeRecorder(env_fn())
+    env = EpisodeRecorder(LastObs(env_fn()))
     model = SAC("MlpPolicy", env, learning_rate=hp["lr"], buffer_size=steps, learning_starts=hp["learning_starts"],
                 batch_size=hp["batch_size"], tau=hp["tau"], gamma=hp["gamma"], train_freq=1, gradient_steps=1,
                 ent_coef=f"auto_{hp['alpha_init']}", policy_kwargs={"net_arch": list(hp["hidden"])}, seed=seed,
@@ -116,17 +178,24 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
     from stable_baselines3.common.callbacks import BaseCallback
 
     trace: list[list[float]] = []
+    probe: list[list[float]] = []
 
     class AlphaTrace(BaseCallback):  # the entropy coefficient as ours logs it (after the step's update)
         def _on_step(self) -> bool:
             t = self.num_timesteps
             if t % TRACE_EVERY == 0 and t <= TRACE_UNTIL and t >= hp["learning_starts"]:
                 trace.append([t, float(torch.exp(model.log_ent_coef.detach()).item()), math.nan])
+                with torch.no_grad():
+                    mean, log_std, _ = model.actor.get_action_dist_params(start)
+                    a = torch.tanh(mean)
+                    q = torch.min(torch.cat(model.critic(start, a), dim=1), dim=1).values[0]
+                probe.append(probe_row(t, a[0], log_std, q, env.env.last))
             return True
 
     model.learn(total_timesteps=steps, callback=AlphaTrace())
     wall = time.perf_counter() - t0
-    extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item()), "alpha_trace": trace}
+    extra = {"final_alpha": float(torch.exp(model.log_ent_coef.detach()).item()), "alpha_trace": trace,
+             "start_probe": probe}
     return env.records, wall, extra
 
 
