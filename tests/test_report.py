@@ -400,3 +400,18 @@ def test_a_folder_without_runs_is_an_error(tmp_path: Path) -> None:
     build_folder(tmp_path / "one", methods=("un",), seeds=(0,), tasks=("navigation",), perturbed=0, variants=False)
     with pytest.raises(ConfigError, match="is a file"):
         report.write_report(tmp_path / "one", out=tmp_path / "file")
+
+
+def test_a_report_in_a_repository_does_not_name_a_folder_outside_it(tmp_path: Path, folder: Path) -> None:
+    """A report written into a git work tree from a runner's scratch folder elsewhere names that
+    folder by its name only: no path climbing out of the repository (``../../../tmp/...``)."""
+    repo = tmp_path / "repo"
+    (repo / ".git").mkdir(parents=True)
+    md = report.write_report(folder, repo / "results" / "study", reps=100).markdown.read_text()
+    assert "Results: <outside the repository>/runs (not committed with this report)" in md
+    assert "../" not in md and str(folder) not in md
+    inside = repo / "results" / "comparison"
+    shutil.copytree(folder, inside)
+    md = report.write_report(inside, reps=100).markdown.read_text()
+    assert "Results: runs (relative to this report)" in md
+

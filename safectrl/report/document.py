@@ -140,8 +140,18 @@ class _Writer:
         return text
 
     def rel(self, path: Path) -> str:
-        """``path`` relative to the report's folder (never an absolute path of this machine)."""
+        """``path`` relative to the report's folder (never an absolute path of this machine); a
+        path outside the git work tree the report is written in (a runner's scratch folder, which
+        is not committed with it) as ``<outside the repository>/<its name>``."""
+        if not self.inside(path):
+            return f"<outside the repository>/{Path(path).resolve().name}"
         return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
+
+    def inside(self, path: Path) -> bool:
+        """Whether ``path`` is in the git work tree of the report's folder (True when the report is
+        not in one: then every path is given relative to it)."""
+        top = next((p for p in [self.out.resolve(), *self.out.resolve().parents] if (p / ".git").exists()), None)
+        return top is None or Path(path).resolve().is_relative_to(top)
 
 
 def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int = robust.REPS,
@@ -176,7 +186,8 @@ def _header(w: _Writer) -> None:
     d, inp = w.doc, w.inp
     d.h(1, "safectrl comparison report")
     tasks = figs.ordered({r.task for r in inp.runs}, figs.TASK_ORDER)
-    d.p(f"Results: {w.rel(inp.root)} (relative to this report). {len(inp.runs)} runs loaded on "
+    where = "relative to this report" if w.inside(inp.root) else "not committed with this report"
+    d.p(f"Results: {w.rel(inp.root)} ({where}). {len(inp.runs)} runs loaded on "
         f"{len(tasks)} task(s) ({', '.join(tasks)}), {len(w.df)} episode rows; {len(inp.left_out)} run(s) left out.")
     if inp.left_out:
         d.items([f"left out: {name}: {why}" for name, why in inp.left_out])
