@@ -120,3 +120,18 @@ def test_compare_and_report_a_task_of_your_own(tmp_path: Path, capsys: pytest.Ca
     assert (out / "report.html").is_file() and (out / "report.md").read_text().count("two_tumours") > 2
     assert main(["compare", "--tasks", "navigaton", "--out", str(out)]) == 2
     assert "Did you mean" in capsys.readouterr().err
+
+
+def test_python_dash_m_safectrl_is_the_command() -> None:
+    """``python -m safectrl`` runs the same command line, without runpy's warning about a module
+    imported twice (``python -m safectrl.cli.main`` gives one)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "safectrl", "tasks"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "circumnavigation" in out.stdout
+    assert "RuntimeWarning" not in out.stderr
+    bad = subprocess.run([sys.executable, "-m", "safectrl", "tasks", "circumnavigatoin"], capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr and "circumnavigation" in bad.stderr
+

@@ -24,6 +24,8 @@ def module_name(path: Path) -> str:
 
 def layer_of(module: str) -> str:
     parts = module.split(".")
+    if parts[1:] == ["__main__"]:  # ``python -m safectrl``: the command line's entry point, on top
+        return "cli"
     if len(parts) >= 2 and parts[1] in LAYERS:
         return parts[1]
     return "base"
