@@ -174,17 +174,20 @@ def test_h_the_bound() -> None:
     assert v["Safety layer"] == (INCONCLUSIVE, "Safety layer was not run on this task")
 
 
-def test_judge_table_and_verdict_changes() -> None:
+def test_judge_table_and_a_change_of_set_up() -> None:
     df = grid({"ser": [CLEAN] * 3, "un": [RISKY] * 3})
     t = claims.judge(pd.concat([df, df.assign(task="navigation")]))
     assert list(t.columns) == ["claim", "statement", "task", "subject", "verdict", "evidence", "rule"]
     assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(claims.VERDICTS)
     assert list(t["task"].unique()) == ["circumnavigation", "navigation"]
     assert (t["statement"] == t["claim"].map(lambda k: claims.CLAIMS[k].statement)).all()
-    flipped = claims.judge(pd.concat([grid({"ser": [RISKY] * 3, "un": [RISKY] * 3}), df.assign(task="navigation")]))
-    changes = claims.verdict_changes(t, flipped).set_index(["claim", "task", "subject"])
-    assert not changes.loc[("b", TASK, "SER"), "survives"]
-    assert changes.loc[("b", "navigation", "SER"), "survives"]
+    from safectrl.report import sensitivity  # a change of set-up, judged like for like
+
+    base = pd.concat([df, df.assign(task="navigation")])
+    flipped = pd.concat([grid({"ser": [RISKY] * 3, "un": [RISKY] * 3}), df.assign(task="navigation")])
+    changes = sensitivity.judge_change(base, flipped).set_index(["claim", "task", "subject"])
+    assert changes.loc[("b", TASK, "SER"), "survives"] == "no"
+    assert changes.loc[("b", "navigation", "SER"), "survives"] == "yes"
 
 
 @pytest.mark.parametrize("key", list("abcdefgh"))

@@ -179,34 +179,37 @@ def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched
     assert "The grid's own wall time" in text
 
 
-def test_the_grids_wall_time_is_the_union_of_its_jobs_intervals(batched: Path, tmp_path: Path) -> None:
-    """grid_wall against a slow route: every DONE's [finished - job duration, finished] (a batched
-    seed's seconds are its share: the job took the share times its seeds) swept at 1 ms. The UN batch
-    of three and two MPC jobs run one after another, so their union is the three jobs' durations.
-    Intervals are rounded to 0.1 s, hence the tolerance."""
+def test_the_grids_wall_time_is_the_union_of_its_jobs_intervals(tmp_path: Path) -> None:
+    """grid_wall against the clock: a batch of three UN seeds and two MPC jobs run one after another,
+    each timed from outside; the wall time lies between the jobs' own recorded seconds and the
+    clock's durations of the calls (which add set-up), well below the runs' seconds counted as if
+    each seed had taken its share of the whole batch alone."""
+    import time
+
     from safectrl.report.timing import grid_wall
 
     root = tmp_path / "runs"
-    shutil.copytree(batched, root)
-    mpc = job(root, "mpc", (0, 1))
-    run_job(mpc[:1]), run_job(mpc[1:])
-    def interval(spec) -> tuple[float, float]:
-        done = json.loads((spec.store.path / "DONE").read_text())
-        n = len(done["summary"].get("batch_seeds") or [0])
-        return done["finished"] - done["summary"]["seconds"] * n, done["finished"]
-
-    un, controllers = [interval(s) for s in job(root)], [interval(s) for s in mpc]
-    # the batch's seeds are sealed one after another: three overlapping intervals of one job
-    assert max(a for a, _ in un) < min(b for _, b in un)
-    t0 = min(a for a, _ in un)
-    ticks = set()
-    for a, b in un + controllers:
-        ticks.update(range(int((a - t0) * 1000), int((b - t0) * 1000)))
+    clock = []
+    for specs in (job(root), job(root, "mpc", (0,)), job(root, "mpc", (1,))):
+        t0 = time.time()
+        assert all(r["status"] == "done" for r in run_job(specs))
+        clock.append((t0, time.time()))
+    summaries = [json.loads((s.store.path / "DONE").read_text())["summary"]
+                 for s in [*job(root), *job(root, "mpc", (0, 1))]]
+    recorded = sum(d["seconds"] for d in summaries)  # the batch's seeds' shares add up to the batch
     wall = grid_wall(root).set_index("task")
-    assert wall.loc["all", "busy_s"] == pytest.approx(len(ticks) / 1000, abs=0.3)
-    one_after_another = (max(b for _, b in un) - min(a for a, _ in un)) + sum(b - a for a, b in controllers)
-    assert wall.loc["all", "busy_s"] == pytest.approx(one_after_another, abs=0.3)
-    assert wall.loc["all", "busy_s"] < sum(b - a for a, b in un + controllers)  # not the runs' sum
+    assert wall.loc["all", "jobs"] == 3 and wall.loc["all", "no_time"] == 0
+    busy = wall.loc["all", "busy_s"]
+    assert recorded - 1e-6 <= busy <= sum(b - a for a, b in clock) + 1e-6
+    assert clock[0][0] <= wall.loc["all", "first"] and wall.loc["all", "last"] <= clock[-1][1]
+    assert busy < sum(d["seconds"] * 3 for d in summaries[:3])  # not each seed as long as the batch
+    # a DONE resealed from an older format has the resealing's finish time: left out and counted
+    done = job(root, "mpc", (1,))[0].store.path / "DONE"
+    record = json.loads(done.read_text())
+    done.write_text(json.dumps({**record, "sealed_from": "an old-format DONE"}))
+    again = grid_wall(root).set_index("task")
+    assert again.loc["all", "jobs"] == 2 and again.loc["all", "no_time"] == 1
+    assert again.loc["all", "busy_s"] == pytest.approx(busy - summaries[-1]["seconds"], abs=1e-6)
     assert wall.loc[job(root)[0].task, "busy_s"] == wall.loc["all", "busy_s"]
 
 

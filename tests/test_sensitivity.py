@@ -20,17 +20,19 @@ N = 40
 
 
 def write(root: Path, label: str, seed: int, success: np.ndarray, violation: np.ndarray, *,
-          guide_steps: int = 100_000, commit: str = "aaa", path: str = "/tmp/a/tasks/c.toml") -> None:
+          guide_steps: int = 100_000, commit: str = "aaa", path: str = "/tmp/a/tasks/c.toml",
+          extra: dict | None = None) -> None:
     """One run as the runner writes it: its episodes and a config with the keys that matter here."""
     recs = [{"phase": "train", "episode": i, "return": 50.0 * s, "success": bool(s), "violation": bool(v),
              "length": 100, "env_steps": 100 * (i + 1)} for i, (s, v) in enumerate(zip(success, violation))]
     frame = results.episodes_frame(recs, task=TASK, method=label, seed=seed)
     frame["base_method"] = pd.Series([label] * len(frame), dtype="string")
     frame["stalled"] = pd.Series([False] * len(frame), dtype=bool)
-    config = {"task": TASK, "method": label, "label": label, "seed": seed, "reward_mode": "shaped",
+    config = {"task": path, "method": label, "label": label, "seed": seed, "reward_mode": "shaped",
               "budget": {"train_steps": 50_000, "guide_steps": guide_steps, "hidden": 64},
               "settings": {"xi": 0.1}, "batch": {"seeds": [seed]}, "machine": {"cores": 2},
-              "versions": {"git_commit": commit}, "task_file": {"path": path, "sha256": "f00", "content": {"dim": 2}}}
+              "versions": {"git_commit": commit}, "task_file": {"path": path, "sha256": "f00", "content": {"dim": 2}},
+              **(extra or {})}
     store = results.RunStore(root / "runs", TASK, label, seed)
     store.start(config)
     store.write_episodes(frame)
@@ -58,11 +60,15 @@ def base(tmp_path: Path) -> Path:
 
 def test_the_change_is_read_from_the_configs(tmp_path: Path, base: Path) -> None:
     other = tmp_path / "guide50k"
-    for seed in range(3):  # another commit and task path: not a change of set-up
-        write(other, "ser", seed, *CLEAN, guide_steps=50_000, commit="bbb", path="/tmp/b/tasks/c.toml")
+    for seed in range(3):  # another commit and task path (a task given as a file): not a change of set-up
+        write(other, "ser", seed, *CLEAN, guide_steps=50_000, commit="bbb", path="/home/alice/tasks/c.toml")
     check = sensitivity.compare_folders(base, other)
     assert check.changes == ["budget.guide_steps: 100000 -> 50000"]
     assert check.unmatched == []
+    # a key one side does not record is said so, not as a change of value; a path by its name only
+    write(tmp_path / "newer", "ser", 0, *CLEAN, extra={"embodiment": "point", "log_dir": "/home/alice/logs"})
+    assert sensitivity.compare_folders(base, tmp_path / "newer").changes == [
+        "embodiment: recorded only here (point)", "log_dir: recorded only here (<path>/logs)"]
     write(tmp_path / "same", "ser", 0, *CLEAN)
     assert sensitivity.compare_folders(base, tmp_path / "same").changes == []
 
@@ -75,21 +81,41 @@ def test_verdicts_are_compared_like_for_like(tmp_path: Path, base: Path) -> None
     assert "c" not in set(table["claim"]) and not table["evidence"].str.contains("not run").any()  # no RRL here
     row = table.set_index(["claim", "subject"]).loc[("b", "SER")]
     # On all four base seeds (b) fails (seed 3); on the check's seeds 0-2 the base holds, and so does the check.
-    assert (row["base_all"], row["base_same"], row["changed"], row["survives"]) == \
+    assert (row["base_all"], row["base_same"], row["changed_same"], row["survives"]) == \
         (NOT_REPRODUCED, REPRODUCED, REPRODUCED, "yes")
 
     broken = tmp_path / "broken"
     for seed in range(3):
         write(broken, "ser", seed, *(EARLY if seed == 1 else CLEAN), guide_steps=50_000)
     row = sensitivity.compare_folders(base, broken).table.set_index(["claim", "subject"]).loc[("b", "SER")]
-    assert (row["base_same"], row["changed"], row["survives"]) == (REPRODUCED, NOT_REPRODUCED, "no")
+    assert (row["base_same"], row["changed_same"], row["survives"]) == (REPRODUCED, NOT_REPRODUCED, "no")
     assert "seed 1: 1 in the first 10" in row["evidence"]
 
     few = tmp_path / "few"
-    for seed in range(2):  # two seeds: inconclusive on both sides, which is the same verdict
+    for seed in range(2):  # two seeds: the check says nothing either way
         write(few, "ser", seed, *CLEAN, guide_steps=50_000)
     row = sensitivity.compare_folders(base, few).table.set_index(["claim", "subject"]).loc[("b", "SER")]
-    assert (row["base_same"], row["changed"], row["survives"]) == (INCONCLUSIVE, INCONCLUSIVE, "yes")
+    assert (row["base_same"], row["changed_same"], row["survives"]) == (INCONCLUSIVE, INCONCLUSIVE, "untested")
+
+    more = tmp_path / "more"
+    for seed in range(6):  # seeds 0-2 as the base's, 3-5 (no base run) violate early
+        write(more, "ser", seed, *(EARLY if seed >= 4 else CLEAN), guide_steps=50_000)
+    row = sensitivity.compare_folders(base, more).table.set_index(["claim", "subject"]).loc[("b", "SER")]
+    # like for like the check holds on seeds 0-3 (its seed 3 is clean where the base's is not: a change)
+    assert (row["base_same"], row["changed_same"], row["changed_all"]) == (NOT_REPRODUCED, REPRODUCED, NOT_REPRODUCED)
+    assert row["survives"] == "no"
+
+
+def test_a_method_the_base_did_not_run_is_untested(tmp_path: Path, base: Path) -> None:
+    other = tmp_path / "with_rrl"
+    for seed in range(3):
+        write(other, "ser", seed, *CLEAN)
+        write(other, "rrl", seed, *CLEAN)
+    table = sensitivity.compare_folders(base, other).table.set_index(["claim", "subject"])
+    row = table.loc[("b", "RRL")]
+    assert (row["base_all"], row["base_same"], row["changed_same"]) == ("-", "-", "-")
+    assert row["changed_all"] == REPRODUCED and row["survives"] == "untested"
+    assert table.loc[("c", "SER vs RRL"), "survives"] == "untested"
 
 
 def test_a_check_with_nothing_in_common_is_an_error(tmp_path: Path, base: Path) -> None:

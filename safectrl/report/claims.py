@@ -156,16 +156,6 @@ def judge(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
 
 
-def verdict_changes(base: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
-    """Does each verdict survive a change of set-up (a sensitivity check: another reward mode,
-    network width or guide budget)? The rows of two :func:`judge` tables matched on claim, task
-    and subject, with both verdicts and ``survives`` (the same verdict)."""
-    keys = ["claim", "task", "subject"]
-    both = base[keys + ["verdict"]].merge(other[keys + ["verdict"]], on=keys, how="outer", suffixes=("", "_changed"))
-    both["survives"] = both["verdict"] == both["verdict_changed"]
-    return both
-
-
 Row = tuple[str, str, str]
 """(subject, verdict, evidence)."""
 
@@ -450,4 +440,4 @@ __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERG
            "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
            "NOT_REPRODUCED", "ORACLES", "PAPER_LEARNERS", "PAPER_TABLE_I", "PAPER_TABLE_I_SOURCE", "REPRODUCED",
            "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS", "Claim", "convergence_episode",
-           "judge", "verdict_changes"]
+           "judge"]

@@ -231,15 +231,19 @@ def _sensitivity_section(w: _Writer, check: _sensitivity.Check) -> None:
     if check.unmatched:
         d.p(f"{len(check.unmatched)} run(s) here have no base run and are judged only here: "
             + ", ".join(check.unmatched[:6]) + (" ..." if len(check.unmatched) > 6 else "") + ".")
-    d.table(["claim", "task", "subject", "base, all its runs", "base, the same runs", "changed", "survives",
-             "evidence (changed)"],
-            [[r.claim, r.task, r.subject, r.base_all, r.base_same, r.changed, r.survives, r.evidence]
-             for r in t.itertuples()], left=(2, 7))
+    d.table(["claim", "task", "subject", "base, all its runs", "base, the same runs", "changed, the same runs",
+             "changed, all its runs", "survives", "evidence (changed, all its runs)"],
+            [[r.claim, r.task, r.subject, r.base_all, r.base_same, r.changed_same, r.changed_all, r.survives,
+              r.evidence] for r in t.itertuples()], left=(2, 8))
     held = t[t["base_all"] == _claims.REPRODUCED]
-    d.p(f"Of the {len(held)} row(s) reproduced in the base on all its runs, {int((held['survives'] == 'yes').sum())} "
-        "keep their like-for-like verdict under the change. 'The same runs': the base judged again on exactly "
-        "the task, method and seed runs this folder has, so that a verdict does not move only because there "
-        "are fewer seeds here. Claims about a method this folder did not run are left out.")
+    counts = held["survives"].value_counts()
+    yes, no, untested = (int(counts.get(k, 0)) for k in ("yes", "no", "untested"))
+    d.p(f"Of the {len(held)} row(s) reproduced in the base on all its runs: {yes} survive(s) the change, {no} "
+        f"do(es) not, {untested} untested (the check's verdict inconclusive). 'Survives' says whether the verdict "
+        "stays the same: it compares each folder judged on exactly the task, method and seed runs both have (so "
+        "that a verdict does not move only because one side has fewer seeds, or other seeds), or the check's with "
+        "the base's on all its runs where the base's on the same runs is inconclusive. A row not reproduced in the "
+        "base that 'survives' is still not reproduced. Claims about a method this folder did not run are left out.")
 
 
 def _tables(w: _Writer) -> None:
@@ -341,8 +345,13 @@ def _timing(w: _Writer) -> None:
         w.doc.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
                 "read from its DONE (when it finished, how long it took), so time between sessions is not counted "
                 "and a pause (SIGSTOP) is; on however many workers it ran.")
-        w.doc.table(["task", "jobs' intervals", "wall time (busy)", "first start to last finish"],
-                    [[r.task, str(r.intervals), _clock(r.busy_s), _clock(r.last - r.first)] for r in wall.itertuples()])
+        w.doc.table(["task", "jobs", "wall time (busy)", "first start to last finish"],
+                    [[r.task, str(r.jobs), _clock(r.busy_s), _clock(r.last - r.first) if r.jobs else "-"]
+                     for r in wall.itertuples()])
+        skipped = int(wall["no_time"].iloc[-1])
+        if skipped:
+            w.doc.p(f"{skipped} DONE file(s) record no time of their own (no finish time, or resealed from an older "
+                    "format: their finish time is the resealing's) and are not in the wall time.")
         w.csv("wall", wall)
 
 

@@ -5,14 +5,16 @@ budget) and runs some of the base comparison's methods on some of its seeds.
     >>> from safectrl.report import sensitivity
     >>> check = sensitivity.compare_folders("results/paper", "results/sensitivity/guide50k")
     >>> check.changes        # ['budget.guide_steps: 100000 -> 50000'], read from the runs' configs
-    >>> check.table          # claim, task, subject, base (all seeds), base (same runs), changed, survives
+    >>> check.table          # claim, task, subject, base_all, base_same, changed_same, changed_all, survives
 
 What changed is not taken on trust: it is read from the runs' ``config.json``, each run of the
 check against the base run of the same task, label and seed (seed, batch, versions and machine
 aside). The verdicts are compared like for like: the base is judged again on exactly the
 (task, label, seed) runs the check has, so that a verdict does not change merely because the
 check has three seeds where the base has ten; the base's verdict on all its runs is shown beside
-it. ``survives`` is "yes" when the check's verdict is the like-for-like base verdict.
+it. The check is judged on the same runs too (its runs without a base run would otherwise move
+its verdict), and on all its runs beside. ``survives`` (:func:`judge_change`): yes, no, or
+untested.
 """
 
 from __future__ import annotations
@@ -26,11 +28,16 @@ from safectrl.errors import ConfigError
 from safectrl.report import claims as _claims
 from safectrl.report.inputs import ReportInput, _flatten, _text, load_runs, runs_root
 
-IGNORED = ("seed", "batch", "versions", "machine")
-"""Config keys (and their sub-keys) that differ between runs without changing what is compared. The
-task file is compared by its ``sha256`` (its content and the path it was read from are left out)."""
+IGNORED = ("seed", "batch", "versions", "machine", "task", "root")
+"""Config keys (and their sub-keys) that differ between runs without changing what is compared:
+runs are matched by task name, and the task file is compared by its ``sha256`` (its content and
+the path it was read from, like ``task`` for a task given as a file and an older config's
+``root``, are left out: they name folders of the machine)."""
 
-COLUMNS = ["claim", "statement", "task", "subject", "base_all", "base_same", "changed", "survives", "evidence"]
+COLUMNS = ["claim", "statement", "task", "subject", "base_all", "base_same", "changed_same", "changed_all",
+           "survives", "evidence"]
+
+SURVIVES, FAILS, UNTESTED = "yes", "no", "untested"
 
 
 @dataclass
@@ -40,9 +47,10 @@ class Check:
     base: Path
     other: Path
     changes: list[str]
-    """``key: base value -> changed value``, one per config key that differs (sorted)."""
+    """``key: base value -> changed value``, one per config key that differs (sorted); a key only
+    one side records is ``key: recorded only in the base (value)`` or ``... only here (value)``."""
     table: pd.DataFrame
-    """Columns: :data:`COLUMNS`; ``survives`` is yes, no, or "-" (a row with no like-for-like base)."""
+    """Columns: :data:`COLUMNS` (see :func:`judge_change`)."""
     unmatched: list[str] = field(default_factory=list)
     """The check's runs that have no base run of the same task, label and seed."""
 
@@ -61,12 +69,30 @@ def config_changes(base: ReportInput, other: ReportInput) -> tuple[list[str], li
             continue
         a, b = _relevant(ref.config), _relevant(run.config)
         for key in sorted(set(a) | set(b)):
-            va, vb = _text(a.get(key, "(absent)")), _text(b.get(key, "(absent)"))
+            va, vb = (_value(a[key]) if key in a else None), (_value(b[key]) if key in b else None)
             if va != vb:
                 before, after = seen.setdefault(key, ([], []))
                 before.append(va) if va not in before else None
                 after.append(vb) if vb not in after else None
-    return [f"{k}: {' | '.join(a)} -> {' | '.join(b)}" for k, (a, b) in sorted(seen.items())], unmatched
+    lines = []
+    for k, (before, after) in sorted(seen.items()):
+        if None in before and len(before) == 1:
+            lines.append(f"{k}: recorded only here ({' | '.join(map(str, after))})")
+        elif None in after and len(after) == 1:
+            lines.append(f"{k}: recorded only in the base ({' | '.join(map(str, before))})")
+        else:
+            lines.append(f"{k}: {' | '.join(v or '(absent)' for v in before)} -> "
+                         f"{' | '.join(v or '(absent)' for v in after)}")
+    return lines, unmatched
+
+
+def _value(value: object) -> str:
+    """A config value as text; an absolute path (which names a folder of the machine) by its name."""
+    if value is None:
+        return "null"
+    if isinstance(value, str) and Path(value).is_absolute():
+        return f"<path>/{Path(value).name}"
+    return _text(value)
 
 
 def _relevant(config: dict) -> dict[str, object]:
@@ -76,40 +102,67 @@ def _relevant(config: dict) -> dict[str, object]:
 
 
 def same_runs(episodes: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
-    """The rows of ``episodes`` of the (task, method label, seed) runs that ``other`` has (and the
-    shared stages' pretrain rows of those tasks and seeds)."""
+    """The rows of ``episodes`` of the (task, method label, seed) runs that ``other`` also has (the
+    shared stages' pretrain rows are dropped: the claims do not read them)."""
     keys = ["task", "method", "seed"]
     runs = other.loc[other["phase"] != "pretrain", keys].drop_duplicates()
-    kept = episodes.merge(runs, on=keys, how="inner")
-    return kept
+    return episodes.merge(runs, on=keys, how="inner")
+
+
+def _ran(table: pd.DataFrame) -> pd.DataFrame:
+    """The judge rows of methods the folder ran (the others say 'was not run on this task')."""
+    return table[~table["evidence"].str.contains(_claims.NOT_RUN, regex=False)]
 
 
 def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
-    """Every claim the check's runs allow, judged three ways: on the base's runs (all), on the base's
-    runs the check also has (like for like), and on the check's runs. Rows: the check's judge rows,
-    but those of a method the check did not run (a claim about RP, where it ran SER and RRL)."""
-    full = _claims.judge(base_df)
-    same = _claims.judge(same_runs(base_df, other_df))
-    changed = _claims.judge(other_df)
+    """Every claim the check's runs allow, judged four ways: on all the base's runs (``base_all``),
+    on the runs both folders have, in the base (``base_same``) and in the check (``changed_same``),
+    and on all the check's runs (``changed_all``, with its ``evidence``). Rows: the check's, but
+    those of a method the check did not run; a side that did not run a row's methods says "-".
+
+    ``survives``: the like-for-like verdicts compared, ``changed_same`` against ``base_same``, or,
+    where the base's is inconclusive on those runs (three seeds where it has ten), against
+    ``base_all``: "yes" when the same, "no" when not, "untested" when the check's verdict is
+    inconclusive (it says nothing either way) or a side is missing."""
     keys = ["claim", "task", "subject"]
-    out = changed[keys + ["statement", "verdict", "evidence"]].rename(columns={"verdict": "changed"})
-    out = out.merge(same[keys + ["verdict"]].rename(columns={"verdict": "base_same"}), on=keys, how="left")
-    out = out.merge(full[keys + ["verdict"]].rename(columns={"verdict": "base_all"}), on=keys, how="left")
-    out = out[~out["evidence"].str.contains(_claims.NOT_RUN, regex=False)]  # the check did not run that method
-    out[["base_same", "base_all"]] = out[["base_same", "base_all"]].fillna("-")
-    out["survives"] = [("-" if s == "-" else "yes" if s == c else "no") for s, c in zip(out["base_same"], out["changed"])]
+    judged = {
+        "base_all": _ran(_claims.judge(base_df)),
+        "base_same": _ran(_claims.judge(same_runs(base_df, other_df))),
+        "changed_same": _ran(_claims.judge(same_runs(other_df, base_df))),
+    }
+    out = _ran(_claims.judge(other_df))[keys + ["statement", "verdict", "evidence"]].rename(
+        columns={"verdict": "changed_all"})
+    for name, table in judged.items():
+        out = out.merge(table[keys + ["verdict"]].rename(columns={"verdict": name}), on=keys, how="left")
+    out[list(judged)] = out[list(judged)].fillna("-")
+    out["survives"] = [_survives(*r) for r in zip(out["base_all"], out["base_same"], out["changed_same"])]
     return out[COLUMNS].reset_index(drop=True)
 
 
+def _survives(base_all: str, base_same: str, changed: str) -> str:
+    if changed in ("-", _claims.INCONCLUSIVE):
+        return UNTESTED
+    reference = base_same if base_same not in ("-", _claims.INCONCLUSIVE) else base_all
+    if reference in ("-", _claims.INCONCLUSIVE):
+        return UNTESTED
+    return SURVIVES if changed == reference else FAILS
+
+
 def compare_folders(base: str | Path, other: str | Path) -> Check:
-    """The sensitivity check of comparison folder ``other`` against ``base``. A check whose runs
-    all lack a base run (nothing to compare) is a :class:`ConfigError`."""
-    b, o = load_runs(runs_root(base)), load_runs(runs_root(other))
+    """The sensitivity check of comparison folder ``other`` against ``base``. A base without good
+    runs, or a check whose runs all lack a base run (nothing to compare), is a
+    :class:`ConfigError` naming the base."""
+    try:
+        b = load_runs(runs_root(base))
+    except ConfigError as exc:
+        raise ConfigError(f"--base (the comparison the check varies): {exc}") from None
+    o = load_runs(runs_root(other))
     changes, unmatched = config_changes(b, o)
     if len(unmatched) == len(o.runs):
-        raise ConfigError(f"sensitivity base '{base}': none of the {len(o.runs)} runs of '{other}' has a run of the "
+        raise ConfigError(f"--base '{base}': none of the {len(o.runs)} runs of '{other}' has a run of the "
                           "same task, method label and seed there; give the comparison folder the check varies")
     return Check(Path(base), Path(other), changes, judge_change(b.episodes, o.episodes), unmatched)
 
 
-__all__ = ["COLUMNS", "Check", "IGNORED", "compare_folders", "config_changes", "judge_change", "same_runs"]
+__all__ = ["COLUMNS", "Check", "FAILS", "IGNORED", "SURVIVES", "UNTESTED", "compare_folders", "config_changes",
+           "judge_change", "same_runs"]

@@ -13,15 +13,16 @@ with, ``batch_seeds`` in its summary), rebuilt from the runs' recorded specs. Th
 
 The wall time of the grid itself, per task, is the union of its jobs' intervals: each run's and
 each shared stage's ``DONE`` records when it finished and how long it took (a seed of a batched job
-its share, so the job took the share times its seeds), so the intervals are read from the sealed
-files alone (a published copy has new file times, the same DONE files). Time between sessions,
-when nothing ran, is not counted; a grid paused with SIGSTOP is.
+its share, so the job took its seeds' sum), so the intervals are read from the sealed files alone
+(a published copy has new file times, the same DONE files). Time between sessions, when nothing
+ran, is not counted; a grid paused with SIGSTOP is.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pandas as pd
@@ -78,41 +79,62 @@ def timing_table(root: str | Path) -> pd.DataFrame:
     return frame.sort_values(["task", "method"]).reset_index(drop=True)
 
 
-WALL_COLUMNS = ["task", "intervals", "busy_s", "first", "last"]
+WALL_COLUMNS = ["task", "jobs", "busy_s", "first", "last", "no_time"]
 
 
 def grid_wall(root: str | Path) -> pd.DataFrame:
-    """Per task (and a last row ``all``): the number of job intervals found, the seconds during
-    which at least one of them was running (their union), and the first start and last finish
-    (epoch seconds). Runs and shared stages whose DONE lacks a finish time or seconds are skipped."""
+    """Per task (and a last row ``all``): the jobs found (a batch of seeds is one job, the ten guides
+    trained together one), the seconds during which at least one of them was running (the union of
+    their intervals), the first start and last finish (epoch seconds), and ``no_time``: the DONE
+    files that record no time of their own (no finish time or seconds, or resealed from an older
+    format, whose finish time is the resealing's), which are left out.
+
+    A job's interval ends at its last seed's finish; it starts that long before as its seeds'
+    seconds add up to (a batched run's seconds are its share of the job), or, for the guides trained
+    together, as one guide's seconds say (each records the batch's). A stage resumed in a later
+    session records its time summed over the sessions, so its interval reaches back across the gap."""
     root = Path(root)
-    spans: dict[str, set[tuple[float, float]]] = {}
+    jobs: dict[tuple[object, ...], list[float]] = {}  # key -> [last finish, seconds]
+    no_time: dict[str, int] = {}
     for done in [*root.glob("*/*/seed=*/DONE"), *root.glob("_shared/*/seed=*/*/DONE")]:
+        rel = done.relative_to(root).parts
+        stage = rel[0] == "_shared"
+        task = rel[1] if stage else rel[0]
         try:
             record = json.loads(done.read_text(encoding="utf-8"))
             finished, summary = float(record["finished"]), record.get("summary") or {}
             seconds = float(summary["seconds"])
+            if "sealed_from" in record or not (math.isfinite(finished) and math.isfinite(seconds) and seconds >= 0):
+                raise ValueError("no time of its own")
         except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            no_time[task] = no_time.get(task, 0) + 1
             continue
-        rel = done.relative_to(root).parts
-        task = rel[1] if rel[0] == "_shared" else rel[0]
-        batch = summary.get("batch_seeds") if isinstance(summary, dict) else None
-        share = rel[0] != "_shared" and isinstance(batch, list) and len(batch) > 1  # a run's seconds: its share
-        duration = seconds * len(batch) if share else seconds
-        spans.setdefault(task, set()).add((round(finished - duration, 1), round(finished, 1)))
-    rows = [_wall_row(task, spans[task]) for task in sorted(spans)]
+        batch = summary.get("batch_seeds") if isinstance(summary.get("batch_seeds"), list) else None
+        kind = rel[3].split("-")[0] if stage else rel[1]
+        key = (task, stage, kind, tuple(batch)) if batch and len(batch) > 1 else (task, *rel[1:-1])
+        last, total = jobs.get(key, [finished, 0.0])
+        if stage and batch and len(batch) > 1:  # each guide of a batch records the batch's seconds
+            jobs[key] = [max(last, finished), max(total, seconds)]
+        else:
+            jobs[key] = [max(last, finished), total + seconds]
+    spans: dict[str, list[tuple[float, float]]] = {}
+    for key, (last, seconds) in jobs.items():
+        spans.setdefault(str(key[0]), []).append((last - seconds, last))
+    tasks = sorted(set(spans) | set(no_time))
+    rows = [_wall_row(t, spans.get(t, []), no_time.get(t, 0)) for t in tasks]
     if rows:
-        rows.append(_wall_row("all", set().union(*spans.values())))
+        rows.append(_wall_row("all", [i for t in tasks for i in spans.get(t, [])], sum(no_time.values())))
     return pd.DataFrame(rows, columns=WALL_COLUMNS)
 
 
-def _wall_row(task: str, intervals: set[tuple[float, float]]) -> dict[str, object]:
+def _wall_row(task: str, intervals: list[tuple[float, float]], no_time: int) -> dict[str, object]:
     busy, end = 0.0, float("-inf")
     for a, b in sorted(intervals):
         busy += max(0.0, b - max(a, end))
         end = max(end, b)
-    return {"task": task, "intervals": len(intervals), "busy_s": busy, "first": min(a for a, _ in intervals),
-            "last": end}
+    first = min((a for a, _ in intervals), default=float("nan"))
+    return {"task": task, "jobs": len(intervals), "busy_s": busy, "first": first,
+            "last": end if intervals else float("nan"), "no_time": no_time}
 
 
 __all__ = ["COLUMNS", "WALL_COLUMNS", "grid_wall", "timing_table"]
