@@ -408,7 +408,7 @@ def test_a_report_in_a_repository_does_not_name_a_folder_outside_it(tmp_path: Pa
     repo = tmp_path / "repo"
     (repo / ".git").mkdir(parents=True)
     md = report.write_report(folder, repo / "results" / "study", reps=100).markdown.read_text()
-    assert "Results: <outside the repository>/runs (not committed with this report)" in md
+    assert f"Results: <outside the repository>/{folder.name}/runs (not committed with this report)" in md
     assert "../" not in md and str(folder) not in md
     inside = repo / "results" / "comparison"
     shutil.copytree(folder, inside)

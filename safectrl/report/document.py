@@ -142,9 +142,11 @@ class _Writer:
     def rel(self, path: Path) -> str:
         """``path`` relative to the report's folder (never an absolute path of this machine); a
         path outside the git work tree the report is written in (a runner's scratch folder, which
-        is not committed with it) as ``<outside the repository>/<its name>``."""
+        is not committed with it) as ``<outside the repository>/<its name>``, with its parent's
+        name when it is a comparison's ``runs`` folder (``<outside the repository>/ser/runs``)."""
         if not self.inside(path):
-            return f"<outside the repository>/{Path(path).resolve().name}"
+            p = Path(path).resolve()
+            return f"<outside the repository>/{p.parent.name + '/' if p.name == 'runs' else ''}{p.name}"
         return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
 
     def inside(self, path: Path) -> bool:
@@ -167,7 +169,7 @@ def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int
     if out.exists() and not out.is_dir():
         raise ConfigError(f"report --out-dir '{out}' is a file; give a folder (it is created if missing)")
     inp = load_runs(root)
-    check = _sensitivity.compare_folders(base, folder) if base is not None else None
+    check = _sensitivity.compare_folders(base, folder, loaded=inp) if base is not None else None
     out.mkdir(parents=True, exist_ok=True)
     w = _Writer(inp, out, reps)
     _header(w)

@@ -148,15 +148,16 @@ def _survives(base_all: str, base_same: str, changed: str) -> str:
     return SURVIVES if changed == reference else FAILS
 
 
-def compare_folders(base: str | Path, other: str | Path) -> Check:
+def compare_folders(base: str | Path, other: str | Path, *, loaded: ReportInput | None = None) -> Check:
     """The sensitivity check of comparison folder ``other`` against ``base``. A base without good
     runs, or a check whose runs all lack a base run (nothing to compare), is a
-    :class:`ConfigError` naming the base."""
+    :class:`ConfigError` naming the base. ``loaded``: ``other``'s runs when the caller has read
+    them already (the report), so that they are not read and verified twice."""
     try:
         b = load_runs(runs_root(base))
     except ConfigError as exc:
         raise ConfigError(f"--base (the comparison the check varies): {exc}") from None
-    o = load_runs(runs_root(other))
+    o = loaded if loaded is not None else load_runs(runs_root(other))
     changes, unmatched = config_changes(b, o)
     if len(unmatched) == len(o.runs):
         raise ConfigError(f"--base '{base}': none of the {len(o.runs)} runs of '{other}' has a run of the "
