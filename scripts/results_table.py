@@ -1,0 +1,97 @@
+"""The results page's per-task table, printed from a report's CSV tables (not typed by hand).
+
+    python scripts/results_table.py results/paper [--task navigation]
+
+Reads ``table_summary_train.csv``, ``table_deployment.csv`` and ``table_perturbed.csv`` that
+``safectrl report`` wrote into the folder, and prints, per task, one Markdown row per method:
+seeds, training episodes, training success rate, violating training episodes per seed (mean),
+CR (mean of the per-seed mean returns), ``eval`` and ``eval_unfiltered`` success / violation
+(with stalls where there are any) and the violating perturbed episodes. Then the claims table of
+the task from ``table_claims.csv``: claim, subject, verdict, evidence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from safectrl.report.figures import label
+
+HEAD = ("| method | seeds | training episodes | success rate | violating episodes per seed (mean) | CR (mean) "
+        "| eval success / violation | eval_unfiltered success / violation | perturbed violations |")
+
+
+def _pct(x: float, digits: int = 0) -> str:
+    return "" if pd.isna(x) else f"{100 * x:.{digits}f}%"
+
+
+def _eval_pair(ev: pd.DataFrame) -> str:
+    """``eval`` success / violation from the evaluation summary (methods with no unfiltered phase)."""
+    if ev.empty:
+        return ""
+    r = ev.iloc[0]
+    text = f"{_pct(r.success_rate)} / {_pct(r.cv_mean * r.seeds / r.episodes)}"
+    return text + (f" ({_pct(r.stalled / r.episodes)} stalled)" if r.stalled else "")
+
+
+def _pair(row: pd.Series | None, phase: str) -> str:
+    if row is None or pd.isna(row.get(f"{phase}_success")):
+        return ""
+    text = f"{_pct(row[f'{phase}_success'])} / {_pct(row[f'{phase}_violation'])}"
+    stalled = row.get(f"{phase}_stalled", 0.0)
+    return text + (f" ({_pct(stalled)} stalled)" if stalled and not pd.isna(stalled) else "")
+
+
+def task_rows(folder: Path, task: str) -> list[str]:
+    """The Markdown rows of ``task``'s table, learners first in the summary's order."""
+    train = pd.read_csv(folder / "table_summary_train.csv")
+    dep = pd.read_csv(folder / "table_deployment.csv")
+    pert = pd.read_csv(folder / "table_perturbed.csv")
+    ev = pd.read_csv(folder / "table_summary_eval.csv")
+    rows = [HEAD, "|" + "---|" * 9]
+    for r in train[train["task"] == task].itertuples():
+        d = dep[(dep["task"] == task) & (dep["method"] == r.method)]
+        p = pert[(pert["task"] == task) & (pert["method"] == r.method)]
+        d = d.iloc[0] if len(d) else None
+        learner = r.episodes > 0 and not pd.isna(r.cv_mean) and r.method not in ("mpc", "mpc_critic", "cbf",
+                                                                                   "safety_layer")
+        cells = [label(r.method), str(int(r.seeds)),
+                 f"{int(r.episodes):,}" if learner else "", _pct(r.success_rate, 1) if learner else "",
+                 f"{r.cv_mean:.1f}" if learner else "", f"{r.cr_mean:.2f}" if learner else "",
+                 _pair(d, "eval") if d is not None else _eval_pair(ev[(ev["task"] == task) & (ev["method"] == r.method)]),
+                 _pair(d, "eval_unfiltered"),
+                 f"{int(p.iloc[0].violations)} / {int(p.iloc[0].runs)}" if len(p) else ""]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def claim_rows(folder: Path, task: str) -> list[str]:
+    claims = pd.read_csv(folder / "table_claims.csv")
+    rows = ["| claim | subject | verdict | evidence |", "|---|---|---|---|"]
+    for r in claims[claims["task"] == task].itertuples():
+        rows.append(f"| ({r.claim}) {r.statement} | {r.subject} | **{r.verdict}** | {r.evidence} |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("folder", type=Path, help="a folder 'safectrl report' wrote its tables into")
+    p.add_argument("--task", action="append", help="only this task (repeatable; default: every task)")
+    a = p.parse_args(argv)
+    if not (a.folder / "table_summary_train.csv").is_file():
+        print(f"results_table: '{a.folder}' has no table_summary_train.csv; run 'safectrl report {a.folder}' "
+              "first", file=sys.stderr)
+        return 2
+    tasks = a.task or list(dict.fromkeys(pd.read_csv(a.folder / "table_summary_train.csv")["task"]))
+    for task in tasks:
+        print(f"### {task}\n")
+        print("\n".join(task_rows(a.folder, task)) + "\n")
+        print("\n".join(claim_rows(a.folder, task)) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
