@@ -139,9 +139,13 @@ def test_descendants_are_found_and_killed_but_never_a_reused_pid() -> None:
         shell.wait()
 
 
-def test_a_stopped_pool_leaves_no_process(tmp_path: Path) -> None:
+def test_a_stopped_pool_leaves_no_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from safectrl.experiments import executors
     from safectrl.experiments.executors import _Pool, descendants
 
+    # A long grace period, so that "stopped by SIGTERM" and "killed after the grace period" stay
+    # apart on a loaded machine (two workers starting torch beside other jobs took 9 s here).
+    monkeypatch.setattr(executors, "STOP_GRACE", 60.0)
     pool = _Pool(2)
     workers = [pool._start_worker(), pool._start_worker()]  # stopped while they are still starting
     for w in workers:
@@ -150,6 +154,6 @@ def test_a_stopped_pool_leaves_no_process(tmp_path: Path) -> None:
     pids = [w["proc"].pid for w in workers]
     started = time.monotonic()
     pool.terminate()
-    assert time.monotonic() - started < 8, "they stop on SIGTERM, not after the grace period"
+    assert time.monotonic() - started < 30, "they stop on SIGTERM, not after the grace period"
     assert all(w["proc"].exitcode is not None for w in workers) and pool.workers == []
     assert not [p for p in descendants(os.getpid()) if p in pids]

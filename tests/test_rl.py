@@ -491,3 +491,23 @@ def test_bench_rl_runs_both_libraries() -> None:
     assert {(r["algo"], r["library"]) for r in res.runs} == pairs
     assert all(r["us_per_step"] > 0 and r["episodes"] >= 1 for r in res.runs)
     assert len(res.summary) == 2 and "time ratio" in res.to_markdown()
+
+
+def test_cpo_writes_its_step_into_the_parameters_own_storage() -> None:
+    """CPO's line search sets the actor's weights in place: each parameter keeps its own
+    (aligned) storage, so that the policy as trained and the same weights loaded from a
+    checkpoint compute the same actions to the last bit (torch's vector_to_parameters made the
+    weights views into one flat vector, and on an AMD EPYC the evaluation and its replay from
+    the checkpoint then differed in the ninth decimal of the return)."""
+    actor = ppo.GaussianActor(5, 2, (32, 32), np.full(2, -1.0), np.ones(2))
+    params = list(actor.parameters())
+    before = [p.data_ptr() for p in params]
+    vec = torch.nn.utils.parameters_to_vector(params).detach() + 0.5
+    cpo._assign(vec, params)
+    assert [p.data_ptr() for p in params] == before
+    assert all(p.is_contiguous() and p.storage_offset() == 0 for p in params)
+    assert torch.equal(torch.nn.utils.parameters_to_vector(params), vec)
+    obs = torch.randn(7, 5)
+    fresh = ppo.GaussianActor(5, 2, (32, 32), np.full(2, -1.0), np.ones(2))
+    fresh.load_state_dict({k: v.clone() for k, v in actor.state_dict().items()})
+    assert torch.equal(actor(obs)[0], fresh(obs)[0])

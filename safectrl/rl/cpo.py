@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.nn.utils import parameters_to_vector, vector_to_parameters
+from torch.nn.utils import parameters_to_vector
 
 from safectrl.rl.buffers import RolloutBatch, RolloutBuffer
 from safectrl.rl.common import (
@@ -123,6 +123,21 @@ def conjugate_gradient(Avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Ten
     return x
 
 
+@torch.no_grad()
+def _assign(vec: torch.Tensor, params: list[nn.Parameter]) -> None:
+    """Write the flat vector ``vec`` into ``params`` in place. Not torch's
+    ``vector_to_parameters``, which rebinds each parameter to a view into ``vec``: the later
+    layers' weights then start at unaligned offsets, and on some CPUs (seen on an AMD EPYC) the
+    matrix products over them round differently from the same weights in their own storage, so
+    the run's evaluation and the same policy loaded from its checkpoint differed in the ninth
+    decimal of the return."""
+    i = 0
+    for p in params:
+        n = p.numel()
+        p.copy_(vec[i:i + n].view_as(p))
+        i += n
+
+
 def _flat_grad(y: torch.Tensor, params: list[nn.Parameter], **kw: Any) -> torch.Tensor:
     return torch.cat([g.reshape(-1) for g in torch.autograd.grad(y, params, **kw)])
 
@@ -213,7 +228,7 @@ def cpo_policy_update(actor: GaussianActor, batch: RolloutBatch, c: float, cfg: 
     theta0 = parameters_to_vector(params).detach()
     frac, accepted, kl, new_r, new_c = 1.0, False, 0.0, surr_r0, surr_c0
     for _ in range(cfg.backtrack_iters):
-        vector_to_parameters(theta0 + frac * step, params)
+        _assign(theta0 + frac * step, params)
         with torch.no_grad():
             sr, sc = surrogates()
             mu, log_std = actor(obs)
@@ -225,7 +240,7 @@ def cpo_policy_update(actor: GaussianActor, batch: RolloutBatch, c: float, cfg: 
             break
         frac *= cfg.backtrack_coef
     if not accepted:
-        vector_to_parameters(theta0, params)
+        _assign(theta0, params)
         frac, kl, new_r, new_c = 0.0, 0.0, surr_r0, surr_c0
     return {"optim_case": case, "lambda_star": lam, "nu_star": nu, "step_fraction": frac, "kl": kl,
             "accepted": accepted, "surrogate_reward_gain": new_r - surr_r0, "surrogate_cost_change": new_c - surr_c0,
