@@ -53,8 +53,12 @@ RISKY = (ones(N, range(10, N)), ones(N, range(0, 10, 2)))  # 30 successes, 5 vio
 
 def test_a_most_successes_and_violations() -> None:
     un = [(ones(N, range(5, N)), ones(N, range(0, 5)))] * 3  # 35 successes, 5 violations
-    df = grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": [RISKY] * 3})
+    rest = {m: [CLEAN] * 3 for m in ("rp", "cpo", "rrl")}
+    df = grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": [RISKY] * 3, **rest})
     assert verdicts(df, "a")["UN"][0] == REPRODUCED
+    # the same data without RP, CPO and RRL: a missing learner could have more
+    v, evidence = verdicts(grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": [RISKY] * 3}), "a")["UN"]
+    assert v == INCONCLUSIVE and evidence.endswith("RP, CPO, RRL was not run on this task")
     worse = [(ones(N, range(10, N)), ones(N, range(0, 9)))] * 3  # PPO-Lag: 9 violations, more than UN's 5
     v, evidence = verdicts(grid({"un": un, "ser": [CLEAN] * 3, "ppo_lag": worse}), "a")["UN"]
     assert v == NOT_REPRODUCED and "CV 5 vs max other PPO-Lag 9" in evidence
@@ -127,7 +131,9 @@ def test_e_rp_worst() -> None:
     parts = []
     for method, r in (("rp", 1.0), ("un", 30.0), ("ser", 20.0)):
         parts += [run(method, s, ones(N), ones(N), ret=r + s) for s in range(3)]
-    assert verdicts(pd.concat(parts), "e")["RP"][0] == REPRODUCED
+    assert verdicts(pd.concat(parts), "e")["RP"][0] == INCONCLUSIVE     # PPO-Lag, CPO, RRL not run
+    full = parts + [run(m, s, ones(N), ones(N), ret=10.0 + s) for m in ("ppo_lag", "cpo", "rrl") for s in range(3)]
+    assert verdicts(pd.concat(full), "e")["RP"][0] == REPRODUCED
     parts += [run("cpo", s, ones(N), ones(N), ret=0.5) for s in range(3)]
     v, evidence = verdicts(pd.concat(parts), "e")["RP"]
     assert v == NOT_REPRODUCED and "min other CPO 0.5" in evidence

@@ -231,12 +231,24 @@ def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, a
     return out
 
 
+def _all_learners(s: pd.DataFrame, rows: list[Row]) -> list[Row]:
+    """A "most" or "worst" among the paper's learners is reproduced only when every one of them
+    ran on the task: with one missing the verdict is inconclusive (a missing method could beat
+    it); a "not reproduced" stands (a method that ran already beats it)."""
+    missing = [label(m) for m in PAPER_LEARNERS if not _labels(s, (m,))]
+    if not missing:
+        return rows
+    return [(subject, INCONCLUSIVE if verdict == REPRODUCED else verdict,
+             f"{evidence}; {', '.join(missing)} {NOT_RUN}" if verdict == REPRODUCED else evidence)
+            for subject, verdict, evidence in rows]
+
+
 def _rule_a(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    return _most(s, "un", ("cs", "cv"), highest=True)
+    return _all_learners(s, _most(s, "un", ("cs", "cv"), highest=True))
 
 
 def _rule_e(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    return _most(s, "rp", ("cr",), highest=False, also=("cs",))
+    return _all_learners(s, _most(s, "rp", ("cr",), highest=False, also=("cs",)))
 
 
 def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
