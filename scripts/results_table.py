@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from safectrl.experiments.catalogue import METHODS
 from safectrl.report.figures import label
 
 HEAD = ("| method | seeds | training episodes | success rate | violating episodes per seed (mean) | CR (mean) "
@@ -56,8 +57,7 @@ def task_rows(folder: Path, task: str) -> list[str]:
         d = dep[(dep["task"] == task) & (dep["method"] == r.method)]
         p = pert[(pert["task"] == task) & (pert["method"] == r.method)]
         d = d.iloc[0] if len(d) else None
-        learner = r.episodes > 0 and not pd.isna(r.cv_mean) and r.method not in ("mpc", "mpc_critic", "cbf",
-                                                                                   "safety_layer")
+        learner = METHODS[r.base_method].learns
         cells = [label(r.method), str(int(r.seeds)),
                  f"{int(r.episodes):,}" if learner else "", _pct(r.success_rate, 1) if learner else "",
                  f"{r.cv_mean:.1f}" if learner else "", f"{r.cr_mean:.2f}" if learner else "",

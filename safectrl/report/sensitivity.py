@@ -27,6 +27,7 @@ import pandas as pd
 from safectrl.errors import ConfigError
 from safectrl.report import claims as _claims
 from safectrl.report.inputs import ReportInput, _flatten, _text, load_runs, runs_root
+from safectrl.report.markup import Document
 
 IGNORED = ("seed", "batch", "versions", "machine", "task", "root")
 """Config keys (and their sub-keys) that differ between runs without changing what is compared:
@@ -165,5 +166,30 @@ def compare_folders(base: str | Path, other: str | Path, *, loaded: ReportInput 
     return Check(Path(base), Path(other), changes, judge_change(b.episodes, o.episodes), unmatched)
 
 
+def write_section(d: Document, check: Check, base_name: str) -> None:
+    """The report's section of the check (``base_name``: the base folder as the report names it)."""
+    t = check.table
+    d.h(2, "Sensitivity: does each verdict survive the change?")
+    d.p(f"Against the base comparison {base_name}. What differs, read from the runs' configs (each run "
+        "against the base run of the same task, method and seed): "
+        + ("; ".join(check.changes) if check.changes else "nothing (the same set-up)") + ".")
+    if check.unmatched:
+        d.p(f"{len(check.unmatched)} run(s) here have no base run and are judged only here: "
+            + ", ".join(check.unmatched[:6]) + (" ..." if len(check.unmatched) > 6 else "") + ".")
+    d.table(["claim", "task", "subject", "base, all its runs", "base, the same runs", "changed, the same runs",
+             "changed, all its runs", "survives", "evidence (changed, all its runs)"],
+            [[r.claim, r.task, r.subject, r.base_all, r.base_same, r.changed_same, r.changed_all, r.survives,
+              r.evidence] for r in t.itertuples()], left=(2, 8))
+    held = t[t["base_all"] == _claims.REPRODUCED]
+    counts = held["survives"].value_counts()
+    yes, no, untested = (int(counts.get(k, 0)) for k in (SURVIVES, FAILS, UNTESTED))
+    d.p(f"Of the {len(held)} row(s) reproduced in the base on all its runs: {yes} survive(s) the change, {no} "
+        f"do(es) not, {untested} untested (the check's verdict inconclusive). 'Survives' says whether the verdict "
+        "stays the same: it compares each folder judged on exactly the task, method and seed runs both have (so "
+        "that a verdict does not move only because one side has fewer seeds, or other seeds), or the check's with "
+        "the base's on all its runs where the base's on the same runs is inconclusive. A row not reproduced in the "
+        "base that 'survives' is still not reproduced. Claims about a method this folder did not run are left out.")
+
+
 __all__ = ["COLUMNS", "Check", "FAILS", "IGNORED", "SURVIVES", "UNTESTED", "compare_folders", "config_changes",
-           "judge_change", "same_runs"]
+           "judge_change", "same_runs", "write_section"]
