@@ -104,7 +104,9 @@ def write_run(root: Path, task: str, label: str, base: str, seed: int, recs: lis
         frame["stalled"] = pd.Series([r["stalled"] for r in recs], dtype=bool)
         config.update(label=label, settings={"xi": xi, "sac": {"hidden": [8, 8]}} if base == "ser" else {"gain": 1.0},
                       variant={"label": label, "method": base,
-                               "sweep": None if sweep is None else {"setting": sweep[0], "value": sweep[1]}})
+                               "sweep": None if sweep is None else {"setting": sweep[0], "value": sweep[1]}},
+                      versions={"git_commit": ("b" if (label, seed) == ("ser", 0) else "a") * 40,
+                                "git_dirty": (label, seed) == ("ser", 0), "numpy": "2.4.6", "torch": "2.13.0+cpu"})
     store = results.RunStore(root, task, label, seed)
     store.start(config)
     store.write_episodes(frame)
@@ -285,7 +287,7 @@ def test_the_report_files(folder: Path, written: report.ReportPaths) -> None:
     for path in written.figures.values():
         assert path.stat().st_size > 5000 and path.read_bytes()[:8] == PNG
     assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "summary_eval", "deployment",
-                                   "outcomes", "settings", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
+                                   "outcomes", "settings", "code", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
                                    "wilson", "perturbed"}
     for path in written.tables.values():
         assert len(pd.read_csv(path)) > 0
@@ -339,6 +341,17 @@ def test_variants_settings_sweeps_and_both_evaluations(written: report.ReportPat
     assert np.isnan(outcomes.loc[("navigation", "rp", "train"), "stalled"])
     assert "runs do not record stalls (older runs)" in md and "not recorded" in md
     assert "no base_method column" in md
+
+
+def test_the_code_that_made_each_run_is_on_the_report(written: report.ReportPaths) -> None:
+    code = pd.read_csv(written.tables["code"]).set_index(["task", "method"])
+    assert code.loc[("navigation", "ser"), "code"] == "aaaaaaaaaa (2); bbbbbbbbbb with uncommitted changes (1)"
+    assert code.loc[("navigation", "un"), "code"] == "aaaaaaaaaa (3)"
+    assert code.loc[("navigation", "rp"), "code"] == "not recorded (3)"  # old runs record no versions
+    assert code.loc[("navigation", "un"), "libraries"] == "numpy 2.4.6, torch 2.13.0+cpu"
+    md = written.markdown.read_text()
+    assert "made by 3 version(s) of the code" in md
+    assert "| navigation | SER | 3 | aaaaaaaaaa (2); bbbbbbbbbb with uncommitted changes (1) |" in md
 
 
 def test_fig3_is_drawn_at_the_xi_the_ser_run_used(written: report.ReportPaths) -> None:

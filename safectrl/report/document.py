@@ -8,7 +8,7 @@
 
 The page opens with the claims table (:mod:`safectrl.report.claims`) and one figure per task of
 successes against violations over training; then the tables, each with a few sentences under it:
-summary, deployed against policy alone, outcomes and stalls, settings, sweeps, the rank-sum tests
+summary, deployed against policy alone, outcomes and stalls, settings, code and libraries, sweeps, the rank-sum tests
 with Holm's correction beside the paper's Table I, the interval estimates
 (:mod:`safectrl.report.robust`), and the paper's figures. Paths in it are relative to the report.
 """
@@ -30,7 +30,7 @@ from safectrl.report import claims as _claims
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
 from safectrl.report.timing import grid_wall, timing_table
-from safectrl.report import robust
+from safectrl.report import provenance, robust
 from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs, runs_root
 from safectrl.report.markup import Document, interval, num, pm, seconds
@@ -53,7 +53,7 @@ class ReportPaths:
     markdown: Path
     tables: dict[str, Path] = field(default_factory=dict)
     """CSV tables by name: claims, summary_train, [summary_eval], per_seed_train, outcomes, [deployment],
-    settings, [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
+    settings, code, [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
     figures: dict[str, Path] = field(default_factory=dict)
     """PNG figures by name: tradeoff_<task> (one per task), learning_curves, cumulative_successes,
     cumulative_violations, iqm, poi, holm, wilson, [sweep], [critics], [min_distance]."""
@@ -285,6 +285,7 @@ def _tables(w: _Writer) -> None:
     budgets = w.inp.budgets()
     d.p("Budget: " + " / ".join(f"{b} ({', '.join(map(label, ms))})" if len(budgets) > 1 else b
                                 for b, ms in budgets.items()) + ".")
+    w.csv("code", provenance.write_section(d, w.inp.runs, label))
 
     _timing(w)
 
