@@ -176,9 +176,11 @@ def test_geometry_score_counts_what_it_says(trained) -> None:
     truth = h < spec.dynamics.max_step * np.sqrt(2)
     assert score.iou == pytest.approx((risky & truth).sum() / (risky | truth).sum())
     assert score.dilation == pytest.approx(0.02 * np.sqrt(2))
+    band = (h >= 0) & (h < spec.dynamics.max_step)
+    assert band.sum() > 100 and score.gap_fraction == pytest.approx((band & ~risky).sum() / band.sum())
     # a threshold above every value marks nothing risky: all of the inside is missed
     never = C.geometry_score(critic, spec, xi=1.0, resolution=101)
-    assert never.iou == 0.0 and never.miss_fraction == 1.0
+    assert never.iou == 0.0 and never.miss_fraction == 1.0 and never.gap_fraction == 1.0
     # an untrained critic is far from the constraint
     assert C.geometry_score(C.make_critic(spec), spec, resolution=101).iou < 0.5
 

@@ -287,7 +287,7 @@ def test_the_report_files(folder: Path, written: report.ReportPaths) -> None:
     for path in written.figures.values():
         assert path.stat().st_size > 5000 and path.read_bytes()[:8] == PNG
     assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "summary_eval", "deployment",
-                                   "outcomes", "settings", "code", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
+                                   "outcomes", "settings", "code", "critics", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
                                    "wilson", "perturbed"}
     for path in written.tables.values():
         assert len(pd.read_csv(path)) > 0
@@ -352,6 +352,61 @@ def test_the_code_that_made_each_run_is_on_the_report(written: report.ReportPath
     md = written.markdown.read_text()
     assert "made by 3 version(s) of the code" in md
     assert "| navigation | SER | 3 | aaaaaaaaaa (2); bbbbbbbbbb with uncommitted changes (1) |" in md
+
+
+def test_each_critic_is_scored_beside_the_violations_of_the_runs_that_used_it(folder: Path,
+                                                                            written: report.ReportPaths) -> None:
+    table = pd.read_csv(written.tables["critics"])
+    assert len(table) == 1 and table.loc[0, "task"] == "circumnavigation" and table.loc[0, "seed"] == 0
+    critic = _critic.load_critic(folder / "runs" / table.loc[0, "critic"])
+    score = _critic.geometry_score(critic, "circumnavigation", xi=SER_XI)
+    assert table.loc[0, "xi"] == SER_XI
+    assert (table.loc[0, "iou"], table.loc[0, "gap"]) == pytest.approx((score.iou, score.gap_fraction))
+    train = results.load(folder / "runs").query("task == 'circumnavigation' and seed == 0 and phase == 'train'")
+    # SER and its variants read the critic; UN, RP and the CBF (guide only) do not
+    assert {"ser", "ser_xi0.05", "ser_xi0.2"} <= set(table.columns) and not {"un", "rp", "cbf"} & set(table.columns)
+    assert table.loc[0, "ser"] == train[train["method"] == "ser"]["violation"].sum()
+    assert "SER: violating episodes" in written.markdown.read_text()
+
+
+def test_the_critics_gaps_are_ranked_against_the_violations_of_their_seeds(tmp_path: Path, folder: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+    from scipy.stats import spearmanr
+
+    from safectrl.report import critics
+    from safectrl.report.inputs import load_runs
+    from safectrl.report.markup import Document
+
+    root = tmp_path / "runs"
+    shutil.copytree(folder / "runs", root)
+    for seed, bias in ((0, 20.0), (1, -20.0), (2, 0.0)):  # G = 1 everywhere, G = 0 everywhere, untrained
+        critic = _critic.make_critic("circumnavigation", _critic.CriticConfig(hidden=(8,)))
+        with torch.no_grad():
+            critic.linears()[-1].bias.add_(bias)
+        _critic.save_critic(critic, root / f"_shared/circumnavigation/seed={seed}/critic-abc/critic.pt")
+    env = SafeCtrlEnv("circumnavigation")
+    for seed in SEEDS:  # a method that reads the critic and violates: the straight-line stand-in, as "rrl"
+        recs = run_episodes(env, Policy("un", env, seed), "train", 6 + seed, np.random.default_rng([seed, 7]))
+        write_run(root, "circumnavigation", "rrl", "rrl", seed, recs)
+    env.close()
+    inp = load_runs(root)
+    d = Document()
+    assert critics.write_section(d, inp) is not None and "Spearman" not in d.markdown()  # 3 seeds: too few
+    monkeypatch.setattr(critics, "MIN_SEEDS", 3)
+    d = Document()
+    table = critics.write_section(d, inp).set_index("seed")
+    assert table.loc[0, "gap"] == 0.0 and table.loc[1, "gap"] == 1.0 and table.loc[1, "miss"] == 1.0
+    train = results.load(root).query("task == 'circumnavigation' and phase == 'train'")
+    for name in ("ser", "rrl"):
+        g = train[train["method"] == name]
+        assert table[name].tolist() == [int(g[g["seed"] == k]["violation"].sum()) for k in SEEDS]
+    violations = table["rrl"].tolist()
+    assert len(set(violations)) > 1 and table["gap"].nunique() > 1  # so that a rank correlation exists
+    rho, _ = spearmanr(table["gap"], violations)
+    md = d.markdown()
+    assert f"circumnavigation, RRL: Spearman's rho between gap and violating episodes {rho:.2f} over 3 seeds" in md
+    assert "circumnavigation, SER: Spearman" not in md  # SER's stand-in never violates: nothing to rank
 
 
 def test_fig3_is_drawn_at_the_xi_the_ser_run_used(written: report.ReportPaths) -> None:

@@ -41,6 +41,11 @@ class GeometryScore:
     """Fraction of grid points inside the true (undilated) constraint with ``G <= xi``."""
     false_alarm_fraction: float
     """Fraction of the risky grid points outside the dilated constraint."""
+    gap_fraction: float
+    """Fraction of the grid points within one control step outside the true constraint
+    (``0 <= h < max_step``) with ``G <= xi``: where the learned boundary lies on or inside the
+    true one. A filter that trusts such a critic lets the tip reach the constraint there (a
+    grazing violation), however well the rest of the set matches."""
     xi: float
     dilation: float
     """One control step's reach, ``max_step * sqrt(dim)`` (task units)."""
@@ -71,11 +76,13 @@ def geometry_score(critic: Any, task: str | TaskSpec, xi: float | None = None,
     dilation = spec.dynamics.max_step * math.sqrt(spec.dim)
     truth = h < dilation
     inside = h < 0.0
+    band = (h >= 0.0) & (h < spec.dynamics.max_step)
     union = np.count_nonzero(risky | truth)
     return GeometryScore(
         iou=float(np.count_nonzero(risky & truth) / max(union, 1)),
         miss_fraction=float(np.count_nonzero(inside & ~risky) / max(np.count_nonzero(inside), 1)),
         false_alarm_fraction=float(np.count_nonzero(risky & ~truth) / max(np.count_nonzero(risky), 1)),
+        gap_fraction=float(np.count_nonzero(band & ~risky) / max(np.count_nonzero(band), 1)),
         xi=xi, dilation=dilation, resolution=resolution)
 
 

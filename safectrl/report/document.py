@@ -27,6 +27,7 @@ from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path, atomic_write_text
 from safectrl.report import claims as _claims
+from safectrl.report import critics as _critics
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
 from safectrl.report.timing import grid_wall, timing_table
@@ -53,7 +54,7 @@ class ReportPaths:
     markdown: Path
     tables: dict[str, Path] = field(default_factory=dict)
     """CSV tables by name: claims, summary_train, [summary_eval], per_seed_train, outcomes, [deployment],
-    settings, code, [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
+    settings, code, [critics], [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
     figures: dict[str, Path] = field(default_factory=dict)
     """PNG figures by name: tradeoff_<task> (one per task), learning_curves, cumulative_successes,
     cumulative_violations, iqm, poi, holm, wilson, [sweep], [critics], [min_distance]."""
@@ -443,6 +444,9 @@ def _paper_figures(w: _Writer) -> None:
                                 f"{w.rel(root / '_shared')} (<task>/seed=<k>/critic-*/critic.pt).")
     if notes:
         d.items(notes)
+    table = _critics.write_section(d, w.inp)
+    if table is not None:
+        w.csv("critics", table)
 
     d.h(3, "Minimum distance under perturbation (paper Fig. 8 analogue)")
     path = figs.plot_min_distance(_phase(df, "perturbed"), w.out / "fig_min_distance.png")
