@@ -16,6 +16,7 @@ method that uses the critic, the seed's violating training episodes.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -26,12 +27,15 @@ from safectrl.experiments.catalogue import METHODS
 from safectrl.report.figures import find_critics, label
 from safectrl.report.markup import Document, num
 
+if TYPE_CHECKING:
+    from safectrl.report.inputs import ReportInput
+
 BASE = ["task", "seed", "critic", "xi", "iou", "miss", "false_alarm", "gap"]
 MIN_SEEDS = 4
 """Seeds a rank correlation of gap and violations needs before the report states it."""
 
 
-def users(inp) -> list[str]:
+def users(inp: ReportInput) -> list[str]:
     """The labels of the runs whose method reads the shared critic, in the report's order."""
     seen = []
     for run in inp.runs:
@@ -41,7 +45,7 @@ def users(inp) -> list[str]:
     return seen
 
 
-def critic_table(inp) -> pd.DataFrame:
+def critic_table(inp: ReportInput) -> pd.DataFrame:
     """One row per critic file below ``inp.root/_shared`` that loads: its task, seed, file (relative
     to the root), the ``xi`` it is scored at (the seed's SER run's, else the default filter
     threshold), its geometry score, and one column per :func:`users` label: that label's violating
@@ -83,7 +87,7 @@ def critic_table(inp) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=BASE + labels)
 
 
-def write_section(d: Document, inp) -> pd.DataFrame | None:
+def write_section(d: Document, inp: ReportInput) -> pd.DataFrame | None:
     """The report's table of the learned constraints per seed (nothing when there are no critics).
     Returns the table (for its CSV)."""
     table = critic_table(inp)

@@ -13,7 +13,8 @@ made it.
 from __future__ import annotations
 
 from collections import Counter
-from typing import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import pandas as pd
 
@@ -24,23 +25,23 @@ COLUMNS = ["task", "method", "runs", "code", "libraries"]
 _CODE_KEYS = ("git_commit", "git_dirty", "safectrl")
 
 
-def _code(versions: dict) -> str:
+def _code(versions: dict[str, Any]) -> str:
     commit = versions.get("git_commit")
     if not commit:
         return "not recorded (not a git checkout)" if "git_commit" in versions else "not recorded"
     return str(commit)[:10] + (" with uncommitted changes" if versions.get("git_dirty") else "")
 
 
-def _libraries(versions: dict) -> str:
+def _libraries(versions: dict[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(versions.items()) if k not in _CODE_KEYS)
 
 
-def code_table(runs: Sequence) -> pd.DataFrame:
+def code_table(runs: Sequence[Any]) -> pd.DataFrame:
     """Per (task, method label), in the runs' order: how many runs, the commits that made them
     (``abcdef1234 (n)``, most runs first, ``; ``-joined) and the library versions (each distinct
     set with its count). ``runs``: :class:`~safectrl.report.inputs.Run` objects (``task``,
     ``label``, ``config``)."""
-    groups: dict[tuple[str, str], list] = {}
+    groups: dict[tuple[str, str], list[Any]] = {}
     for run in runs:
         groups.setdefault((run.task, run.label), []).append(run)
     rows = []
@@ -54,12 +55,12 @@ def code_table(runs: Sequence) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
-def commits(runs: Sequence) -> Counter:
+def commits(runs: Sequence[Any]) -> Counter[str]:
     """How many runs each recorded code (as :func:`code_table` writes it) made."""
     return Counter(_code(run.config.get("versions") or {}) for run in runs)
 
 
-def write_section(d: Document, runs: Sequence, label=str) -> pd.DataFrame:
+def write_section(d: Document, runs: Sequence[Any], label: Callable[[str], str] = str) -> pd.DataFrame:
     """The report's section: one table of code per (task, method), the libraries once when every
     run shares them. Returns the table (for its CSV)."""
     table = code_table(runs)
