@@ -10,7 +10,9 @@ A stage is sealed as a run is (:func:`~safectrl.experiments.sealing.write_seal`:
 last, lists the size and sha256 of its files, :data:`STAGE_FILES` among them) and verified under its
 lock each time a run enters it (:func:`verify_stage`). A sealed stage is reused; one with an
 old-format ``DONE`` (a bare summary) is reused and sealed when its files are all there and load;
-a guiding policy left without ``DONE`` resumes from its checkpoint when that loads. Anything else
+a guiding policy whose checkpoint was written but not its ``DONE`` (a stop between the two) is
+finished from that checkpoint when it loads. No stage writes a checkpoint while it trains (the
+runner sets no ``checkpoint_every``), so a stop mid-training redoes the stage. Anything else
 (a corrupt stage, one only partly kept, a checkpoint that does not load) is moved to
 ``<root>/_replaced/_shared/...`` and recomputed, said in one line on stderr.
 :func:`scan_stages` gives every stage's state (``safectrl status`` lists them).
