@@ -181,3 +181,48 @@ def test_the_training_bar_says_what_the_episodes_did() -> None:
     seeds = [[{"success": k % 2 == 0, "violation": k % 2 == 1} for k in range(30)], [{"success": False,
                                                                                       "violation": True}] * 5]
     assert outcomes_text(seeds) == "ep 35, succ 15, viol 20, last 20: succ 40%"  # 10 of the 25 last
+
+
+class _Stop(Exception):
+    pass
+
+
+def _task_envs(caps: tuple[int, ...]) -> list:
+    """Circumnavigation, each seed's episodes capped at its own length (so that a checkpoint falls
+    inside episodes of different ages), wrapped as the runner wraps a learner's environment."""
+    from safectrl.envs import SafeCtrlEnv
+    from safectrl.experiments.episodes import EpisodeMetrics
+
+    return [EpisodeMetrics(gymnasium.wrappers.TimeLimit(SafeCtrlEnv("circumnavigation"), max_episode_steps=c))
+            for c in caps]
+
+
+def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(tmp_path) -> None:
+    """A checkpoint taken in the middle of the seeds' episodes, a stop after it, and a resume from
+    it give every number and weight of the uninterrupted batch: the episodes in progress are
+    replayed from their reset, the wrapper's finished rows restored."""
+    cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(16, 16), batch_size=32)
+    caps, seeds = (97, 131), [0, 1]
+    envs = _task_envs(caps)
+    whole = train_batched([lambda e=e: e for e in envs], cfg, seeds)
+    path = tmp_path / "batch.pt"
+    resumable = dataclasses.replace(cfg, checkpoint_path=str(path), checkpoint_every=250)
+
+    def stop_late(i: int, record: dict) -> None:
+        if record["step"] > 560:
+            raise _Stop  # after the checkpoint at step 500, which is inside both seeds' episodes
+    with pytest.raises(_Stop):
+        train_batched([lambda e=e: e for e in _task_envs(caps)], resumable, seeds, callback=stop_late)
+    from safectrl.rl.common import load_checkpoint
+
+    _, state = load_checkpoint(path, "sac-batched-2", resumable)
+    assert state["step"] == 500 and all(len(flags) > 0 for _, flags in state["current"])
+    again = _task_envs(caps)
+    resumed = train_batched([lambda e=e: e for e in again], resumable, seeds)
+    for x, y, ex, ey in zip(whole, resumed, envs, again):
+        assert [(r["return"], r["length"], r["step"]) for r in x.records] == \
+            [(r["return"], r["length"], r["step"]) for r in y.records]
+        assert ex.min_distances == ey.min_distances and ex.stalls == ey.stalls
+        for name in ("actor", "qf"):
+            for a, b in zip(x.modules[name].state_dict().values(), y.modules[name].state_dict().values()):
+                assert torch.equal(a, b)

@@ -132,6 +132,15 @@ class EpisodeMetrics(gymnasium.Wrapper):
                                                    violation=self._violation))
         return obs, reward, terminated, truncated, info
 
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The finished episodes' rows, for a learner's checkpoint (plain lists: weights-only
+        loadable); the episode in progress is rebuilt by replaying its steps after a reset."""
+        return {"min_distances": list(self.min_distances), "stalls": list(self.stalls)}
+
+    def restore_checkpoint_state(self, state: dict[str, Any]) -> None:
+        self.min_distances = [float(d) for d in state["min_distances"]]
+        self.stalls = [bool(s) for s in state["stalls"]]
+
     def attach(self, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The training records (same order as the episodes seen here) with ``min_distance`` and
         ``stalled`` attached."""

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     ActionFilter,
@@ -416,18 +416,46 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
             restore_rng_states(rs, r)
         step, wall_offset, episodes = int(state["step"]), float(state["wall_time"]), list(state["episodes"])
         records, updates = [list(r) for r in state["records"]], list(state["updates"])
+        resumed = state.get("current")  # each seed's episode in progress (absent: all at a boundary)
+        for env, saved in zip(envs, state.get("env_states") or [None] * S):
+            if saved is not None:
+                env.restore_checkpoint_state(saved)
+    else:
+        resumed = None
     trackers = [EpisodeTracker(t0, episodes[i], wall_offset) for i in range(S)]
+    current: list[list[tuple[np.ndarray, bool]]] = [[] for _ in seeds]  # (action, intervened) since the reset
 
     def checkpoint() -> None:
         if cfg.checkpoint_path:
             save_checkpoint(cfg.checkpoint_path, "sac-batched-2", cfg, {
                 "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
                 "rng": [rng_states(r) for r in rngs], "step": step, "episodes": [t.episode for t in trackers],
-                "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0})
+                "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0,
+                "current": [(torch.from_numpy(np.array([a for a, _ in c], dtype=np.float64).reshape(len(c), act_dim)),
+                             torch.tensor([f for _, f in c], dtype=torch.bool)) for c in current],
+                "env_states": [env.checkpoint_state() if hasattr(env, "checkpoint_state") else None for env in envs]})
+
+    def start(i: int) -> np.ndarray:
+        """Seed ``i``'s observation: its episode reset, then (resuming) the steps it had taken in it."""
+        o = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
+        if resumed is None:
+            return o
+        actions, flags = resumed[i]
+        for action, flag in zip(actions.numpy(), flags.tolist()):
+            o, reward, terminated, truncated, info = envs[i].step(action)
+            trackers[i].step(reward, info, flag)
+            current[i].append((action, flag))
+            if terminated or truncated:
+                raise ModelError(f"{cfg.checkpoint_path}: seed {seeds[i]}'s episode in progress ended while it was "
+                                 "replayed: the environment does not repeat itself; delete the checkpoint")
+        if len(flags) and not np.array_equal(np.asarray(o, dtype=np.float32), buffers[i].last_next_obs()):
+            raise ModelError(f"{cfg.checkpoint_path}: seed {seeds[i]}'s replayed episode does not end where its "
+                             "replay buffer does: the environment does not repeat itself; delete the checkpoint")
+        return o
 
     bar = progress_bar(progress, cfg.total_steps, step, f"sac x{S}")
     next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
-    obs = np.stack([env.reset(seed=episode_seed(s, t.episode))[0] for env, s, t in zip(envs, seeds, trackers)])
+    obs = np.stack([start(i) for i in range(S)])
     while step < cfg.total_steps:
         if step < cfg.learning_starts:
             a_all = np.stack([r.uniform(-1.0, 1.0, act_dim) for r in rngs])
@@ -448,7 +476,9 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
             cost = trackers[i].step(reward, info, intervened)
             buffers[i].add(obs[i], a, float(reward) - cfg.cost_penalty * cost, cost, next_obs, terminated, truncated)
             obs[i] = next_obs
+            current[i].append((np.array(action, dtype=np.float64), bool(intervened)))
             if terminated or truncated:
+                current[i] = []
                 record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], seed=seeds[i])
                 records[i].append(record)
                 ended = True
@@ -467,7 +497,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
         if bar is not None and step % 500 == 0:
             bar.set_postfix_str(outcomes_text(records))
             bar.update(step - bar.n)
-        if ended and next_checkpoint is not None and step >= next_checkpoint:
+        if next_checkpoint is not None and step >= next_checkpoint:  # mid-episode too: resuming replays it
             checkpoint()
             next_checkpoint = step + cfg.checkpoint_every
     checkpoint()

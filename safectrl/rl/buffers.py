@@ -68,6 +68,12 @@ class ReplayBuffer:
         if self.pos == self.capacity:
             self.pos, self.full = 0, True
 
+    def last_next_obs(self) -> np.ndarray:
+        """The next observation of the transition added last (float32, as stored)."""
+        if len(self) == 0:
+            raise ValueError("the buffer is empty")
+        return self._data[(self.pos - 1) % self.capacity, self._sl_next].copy()
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> ReplayBatch:
         """``batch_size`` transitions drawn uniformly with replacement using ``rng``."""
         idx = rng.integers(0, len(self), size=batch_size)
