@@ -426,3 +426,43 @@ def test_publishing_copies_the_small_files_of_the_sealed_runs(batched: Path, tmp
     with pytest.raises(SystemExit, match="another run"):
         publish.main([str(batched), str(dst)])
     assert not (dst / "circumnavigation" / "un" / "seed=0" / "episodes.parquet").exists(), "nothing copied before"
+
+
+def test_a_batched_job_resumes_its_learners_checkpoint_to_the_same_numbers(batched: Path, tmp_path: Path) -> None:
+    """A job stopped while its seeds trained leaves the learner's checkpoint at its key; rerun, it
+    resumes from there (here: 170 of 300 steps, inside the seeds' episodes) and its tables equal an
+    uninterrupted job's, to the last digit; the checkpoint is removed once the runs are sealed."""
+    from safectrl.experiments.episodes import EpisodeMetrics
+    from safectrl.experiments.methods.sac_methods import _un_config
+    from safectrl.experiments.runner import batch_checkpoint_path
+    from safectrl.rl.batched_sac import train_batched
+
+    specs, seeds = job(tmp_path), list(SEEDS)
+    path = batch_checkpoint_path(specs, seeds)
+    assert path.parent == tmp_path / "_resume" and path.name.startswith("circumnavigation-un-")
+    assert batch_checkpoint_path(job(tmp_path, seeds=(0, 1)), [0, 1]) != path  # another batch, another key
+    part = dataclasses.replace(_un_config(specs[0]), total_steps=170, checkpoint_path=str(path))
+    train_batched([lambda s=s: EpisodeMetrics(make_env(s, training=True)) for s in specs], part, seeds)
+    assert path.is_file()
+    out = run_job(specs)
+    assert [r["status"] for r in out] == ["done"] * 3, out
+    assert not path.exists()
+    pd.testing.assert_frame_equal(table(tmp_path), table(batched))
+
+
+def test_the_job_reads_the_checkpoint_at_its_key_and_drops_it_when_training_fails(tmp_path: Path) -> None:
+    """The runner hands the learner the job's checkpoint: one made with other learner settings is
+    refused (the job fails, naming the difference) and removed, so the rerun starts afresh."""
+    from safectrl.experiments.episodes import EpisodeMetrics
+    from safectrl.experiments.methods.sac_methods import _un_config
+    from safectrl.experiments.runner import batch_checkpoint_path
+    from safectrl.rl.batched_sac import train_batched
+
+    specs, seeds = job(tmp_path, seeds=(0, 1)), [0, 1]
+    path = batch_checkpoint_path(specs, seeds)
+    other = dataclasses.replace(_un_config(specs[0]), total_steps=50, gamma=0.5, checkpoint_path=str(path))
+    train_batched([lambda s=s: EpisodeMetrics(make_env(s, training=True)) for s in specs], other, seeds)
+    out = run_job(specs)
+    assert [r["status"] for r in out] == ["failed"] * 2 and "gamma" in out[0]["error"], out
+    assert not path.exists()
+    assert [r["status"] for r in run_job(specs)] == ["done"] * 2

@@ -43,6 +43,7 @@ from safectrl.experiments.episodes import (
 )
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.locking import describe_owner
+from safectrl.experiments.methods.base import BATCH_CHECKPOINT
 from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.settings import settings_dict
 from safectrl.experiments.spec import RunSpec, read_config
@@ -411,22 +412,46 @@ def _train_job(entry: Method, pending: list[tuple[int, RunSpec, dict[str, Any]]]
             out[i] = {**_failed(spec, exc, t0), **notes}
     if not live:
         return out
+    resume = batch_checkpoint_path([spec for _, spec, _ in live], seeds)
     with reporting_to_all({s.name: s.store.path / progress.FILENAME for _, s, _ in live}, echo=echo) as shared:
+        token = BATCH_CHECKPOINT.set(resume)
         try:
             set_torch_threads(1)
             seed_everything(live[0][1].seed)
             outputs = entry.run_batched([spec for _, spec, _ in live])
             if len(outputs) != len(live):
                 raise SafeCtrlError(f"{entry.name}'s batched runner gave {len(outputs)} outputs for {len(live)} seeds")
-        except Exception as exc:  # the shared training failed: every seed of it records it
+        except Exception as exc:  # the shared training failed: every seed of it records it (and starts afresh)
+            resume.unlink(missing_ok=True)
             return {**out, **{i: {**_failed(spec, exc, t0), **notes} for i, spec, notes in live}}
+        finally:
+            BATCH_CHECKPOINT.reset(token)
         share = (time.perf_counter() - t0) / len(live)
         for (i, spec, notes), output in zip(live, outputs):
             shared.drop(spec.name)
             with progress.reporting(spec.store.path / progress.FILENAME, spec.name, echo=echo):
                 seed_everything(spec.seed)
                 out[i] = {**_complete(spec, output, time.perf_counter() - share), **notes}
+    resume.unlink(missing_ok=True)  # every seed sealed (a stop before this resumes from the trained batch)
     return out
+
+
+def batch_checkpoint_path(specs: Sequence[RunSpec], seeds: Sequence[int]) -> Path:
+    """Where a seed-batched job keeps its learner's checkpoint while it trains:
+    ``<root>/_resume/<task>-<label>-<key>.pt``, the key a hash of every seed's full run config
+    (settings, task file, code and library versions, machine, the batch's seeds). A rerun of the
+    same job resumes from it; any change of what the runs record gives another key, so a checkpoint
+    is never resumed into runs it was not made for. Removed once the job's runs are sealed, or
+    when its training fails."""
+    import hashlib
+    import json
+
+    configs = [run_config(spec, batch=seeds) for spec in specs]
+    key = hashlib.sha256(json.dumps(configs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    first = specs[0]
+    path = Path(first.root) / "_resume" / f"{task_label(first.task)}-{first.label}-{key}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, Any]]:

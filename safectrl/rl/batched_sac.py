@@ -463,7 +463,6 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
             with torch.no_grad():
                 a_all = learner.actor.sample(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1),
                                              learner.noise(1))[0][:, 0].numpy().astype(np.float64)
-        ended = False
         for i in range(S):
             a = a_all[i]
             action = bias + scale * a
@@ -481,7 +480,6 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
                 current[i] = []
                 record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], seed=seeds[i])
                 records[i].append(record)
-                ended = True
                 if callback is not None:
                     callback(i, record)
                 obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
-from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
+from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none, resumable
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ def _sac_outputs(specs: list[Any], cfg: Any) -> list[MethodOutput]:
 
     metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
     seeds = [int(spec.seed) for spec in specs]
-    results = train_batched([lambda m=m: m for m in metrics], cfg, seeds)
+    results = train_batched([lambda m=m: m for m in metrics], resumable(cfg), seeds)
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].wall_time,
                "train_seconds": results[0].wall_time / len(specs)}  # its share of the batch
     return [MethodOutput(m.attach(r.records), policy_act(r.policy), summary=dict(summary), modules={"actor": r.policy})
