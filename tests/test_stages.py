@@ -14,7 +14,7 @@ import torch
 
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
-from safectrl.errors import ModelError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.experiments import Budget, RunSpec, results, stages
 from safectrl.experiments.sealing import DONE_FORMAT
 from safectrl.rl import sac
@@ -191,3 +191,39 @@ def test_a_stage_without_the_files_a_run_reads_is_not_ready(tmp_path: Path) -> N
         for name in stages.STAGE_FILES[stage]:
             (folder / name).write_bytes(b"x")
     assert stages.stages_ready(spec)
+
+
+def test_a_batch_of_guides_resumes_its_checkpoint_to_the_same_guides(tmp_path: Path) -> None:
+    """Guides stopped while they trained together resume from the batch's checkpoint (here at 350
+    of 600 steps, inside the seeds' episodes) to the guides an uninterrupted batch writes; the
+    checkpoint is removed once they are written."""
+    import dataclasses
+
+    from safectrl.rl.batched_sac import train_batched
+
+    budget = dataclasses.replace(TINY, hidden=16)
+
+    def grid(root: Path, seed: int = 0) -> RunSpec:
+        return RunSpec("circumnavigation", "cbf", seed, budget, embodiment="point", root=str(root), stage_seeds=(0, 1))
+
+    whole = stages.guiding_run(grid(tmp_path / "whole"))
+    spec, cfg = grid(tmp_path / "resumed"), stages.guide_config(grid(tmp_path / "resumed"))
+    path = stages._guides_checkpoint(spec, cfg, [0, 1])
+    part = dataclasses.replace(cfg, total_steps=350, checkpoint_path=str(path))
+    train_batched([stages._guide_env_fn(grid(tmp_path / "resumed", s)) for s in (0, 1)], part, [0, 1])
+    resumed = stages.guiding_run(spec)
+    assert not path.exists()
+    for name in ("actor", "qf"):
+        a, b = whole.modules[name].state_dict(), resumed.modules[name].state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+    assert [r["return"] for r in whole.records] == [r["return"] for r in resumed.records]
+    other = stages.guiding_run(grid(tmp_path / "resumed", 1))  # seed 1's, from the same batch
+    assert [r["return"] for r in other.records] == [r["return"] for r in stages.guiding_run(grid(tmp_path / "whole", 1)).records]
+    # the batch reads the checkpoint at its key: one made with other settings is refused and removed
+    bad = grid(tmp_path / "bad")
+    path = stages._guides_checkpoint(bad, cfg, [0, 1])
+    train_batched([stages._guide_env_fn(grid(tmp_path / "bad", s)) for s in (0, 1)],
+                  dataclasses.replace(cfg, total_steps=50, gamma=0.5, checkpoint_path=str(path)), [0, 1])
+    with pytest.raises(ConfigError, match="gamma"):
+        stages.guiding_run(bad)
+    assert not path.exists()

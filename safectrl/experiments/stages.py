@@ -11,8 +11,9 @@ last, lists the size and sha256 of its files, :data:`STAGE_FILES` among them) an
 lock each time a run enters it (:func:`verify_stage`). A sealed stage is reused; one with an
 old-format ``DONE`` (a bare summary) is reused and sealed when its files are all there and load;
 a guiding policy whose checkpoint was written but not its ``DONE`` (a stop between the two) is
-finished from that checkpoint when it loads. No stage writes a checkpoint while it trains (the
-runner sets no ``checkpoint_every``), so a stop mid-training redoes the stage. Anything else
+finished from that checkpoint when it loads. Guides trained in a seed batch keep the batch's
+checkpoint while they train (``<root>/_resume/``, :func:`_guides_checkpoint`) and a stop
+resumes it to the same numbers; a guide trained alone and a critic do not. Anything else
 (a corrupt stage, one only partly kept, a checkpoint that does not load) is moved to
 ``<root>/_replaced/_shared/...`` and recomputed, said in one line on stderr.
 :func:`scan_stages` gives every stage's state (``safectrl status`` lists them).
@@ -283,6 +284,7 @@ def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
     holds (taken without waiting), one :func:`~safectrl.rl.batched_sac.train_batched` batch, and
     write each. A seed's guide does not depend on its batch-mates, so who computes which changes
     no number."""
+    from safectrl.experiments.methods.base import CHECKPOINT_EVERY
     from safectrl.rl.batched_sac import train_batched
 
     members = [(spec, folder)]
@@ -299,10 +301,31 @@ def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
             if _prepare(other_folder) is None and not _content(other_folder):
                 members.append((other, other_folder))
         seeds = [int(m.seed) for m, _ in members]
+        resume = _guides_checkpoint(spec, cfg, seeds)
+        batch_cfg = dataclasses.replace(cfg, checkpoint_path=str(resume), checkpoint_every=CHECKPOINT_EVERY)
         with progress.stage("guide" if len(seeds) == 1 else f"guide x{len(seeds)}"):
-            results = train_batched([_guide_env_fn(m) for m, _ in members], cfg, seeds)
+            try:
+                results = train_batched([_guide_env_fn(m) for m, _ in members], batch_cfg, seeds)
+            except Exception:  # a failure starts afresh next time; a stop (not an Exception) resumes
+                resume.unlink(missing_ok=True)
+                raise
         for (member, member_folder), result in zip(members, results):
             _write_batched_guide(member_folder, member, dataclasses.replace(cfg, seed=int(member.seed)), result, seeds)
+        resume.unlink(missing_ok=True)
+
+
+def _guides_checkpoint(spec: Any, cfg: Any, seeds: list[int]) -> Path:
+    """Where a batch of guides keeps its checkpoint while it trains:
+    ``<root>/_resume/<task>-guides-<key>.pt``, the key a hash of the guide's payload (its cache
+    key, without the seed), the batch's seeds and the code and library versions; removed once
+    the guides are written."""
+    from safectrl.experiments.provenance import versions
+
+    payload = {"guide": guide_payload(dataclasses.replace(spec, seed=0), dataclasses.replace(cfg, seed=0)),
+               "seeds": seeds, "versions": versions()}
+    path = Path(spec.root) / "_resume" / f"{task_label(spec.task)}-guides-{_key(payload)}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def guiding_run(spec: Any) -> Any:
