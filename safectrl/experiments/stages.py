@@ -317,12 +317,11 @@ def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
 def _guides_checkpoint(spec: Any, cfg: Any, seeds: list[int]) -> Path:
     """Where a batch of guides keeps its checkpoint while it trains:
     ``<root>/_resume/<task>-guides-<key>.pt``, the key a hash of the guide's payload (its cache
-    key, without the seed), the batch's seeds and the code and library versions; removed once
+    key, without the seed) and the batch's seeds: what the stage itself is keyed by (as a finished
+    guide is reused by another commit of the code, a stopped batch is resumed by one); removed once
     the guides are written."""
-    from safectrl.experiments.provenance import versions
-
     payload = {"guide": guide_payload(dataclasses.replace(spec, seed=0), dataclasses.replace(cfg, seed=0)),
-               "seeds": seeds, "versions": versions()}
+               "seeds": seeds}
     path = Path(spec.root) / "_resume" / f"{task_label(spec.task)}-guides-{_key(payload)}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     return path
