@@ -175,7 +175,7 @@ def test_batched_and_one_at_a_time_learn_pendulum_alike() -> None:
 
 
 def test_the_training_bar_says_what_the_episodes_did() -> None:
-    from safectrl.rl.batched_sac import outcomes_text
+    from safectrl.rl.batching import outcomes_text
 
     assert outcomes_text([[], []]) == "no episode ended yet"
     seeds = [[{"success": k % 2 == 0, "violation": k % 2 == 1} for k in range(30)], [{"success": False,

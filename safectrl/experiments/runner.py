@@ -43,7 +43,7 @@ from safectrl.experiments.episodes import (
 )
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.locking import describe_owner
-from safectrl.experiments.methods.base import BATCH_CHECKPOINT
+from safectrl.experiments.resume import BATCH_CHECKPOINT, checkpoint_file
 from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.settings import settings_dict
 from safectrl.experiments.spec import RunSpec, read_config
@@ -443,15 +443,9 @@ def batch_checkpoint_path(specs: Sequence[RunSpec], seeds: Sequence[int]) -> Pat
     same job resumes from it; any change of what the runs record gives another key, so a checkpoint
     is never resumed into runs it was not made for. Removed once the job's runs are sealed, or
     when its training fails."""
-    import hashlib
-    import json
-
-    configs = [run_config(spec, batch=seeds) for spec in specs]
-    key = hashlib.sha256(json.dumps(configs, sort_keys=True, default=str).encode()).hexdigest()[:16]
     first = specs[0]
-    path = Path(first.root) / "_resume" / f"{task_label(first.task)}-{first.label}-{key}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path
+    return checkpoint_file(first.root, f"{task_label(first.task)}-{first.label}",
+                           [run_config(spec, batch=seeds) for spec in specs])
 
 
 def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, Any]]:

@@ -284,7 +284,7 @@ def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
     holds (taken without waiting), one :func:`~safectrl.rl.batched_sac.train_batched` batch, and
     write each. A seed's guide does not depend on its batch-mates, so who computes which changes
     no number."""
-    from safectrl.experiments.methods.base import CHECKPOINT_EVERY
+    from safectrl.experiments.resume import CHECKPOINT_EVERY
     from safectrl.rl.batched_sac import train_batched
 
     members = [(spec, folder)]
@@ -320,11 +320,11 @@ def _guides_checkpoint(spec: Any, cfg: Any, seeds: list[int]) -> Path:
     key, without the seed) and the batch's seeds: what the stage itself is keyed by (as a finished
     guide is reused by another commit of the code, a stopped batch is resumed by one); removed once
     the guides are written."""
-    payload = {"guide": guide_payload(dataclasses.replace(spec, seed=0), dataclasses.replace(cfg, seed=0)),
-               "seeds": seeds}
-    path = Path(spec.root) / "_resume" / f"{task_label(spec.task)}-guides-{_key(payload)}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path
+    from safectrl.experiments.resume import checkpoint_file
+
+    return checkpoint_file(spec.root, f"{task_label(spec.task)}-guides",
+                           {"guide": guide_payload(dataclasses.replace(spec, seed=0), dataclasses.replace(cfg, seed=0)),
+                            "seeds": seeds})
 
 
 def guiding_run(spec: Any) -> Any:

@@ -34,17 +34,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from safectrl.errors import ConfigError, ModelError
+from safectrl.errors import ConfigError
+from safectrl.rl.batching import outcomes_text, replay_in_progress, seeded_envs
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     ActionFilter,
     EnvFn,
     EpisodeTracker,
     TrainResult,
-    action_bounds,
     apply_filter,
     episode_seed,
-    flat_obs_dim,
     load_checkpoint,
     progress_bar,
     restore_rng_states,
@@ -355,33 +354,6 @@ class BatchedSACLearner:
             g.set_state(state)
 
 
-def outcomes_text(records: Sequence[Sequence[dict[str, Any]]], last: int = 20) -> str:
-    """A progress bar's summary of the seeds' training episodes so far: totals over the seeds,
-    and the success rate over each seed's ``last`` episodes (``ep 812, succ 240, viol 331, last 20:
-    succ 85%``)."""
-    episodes = sum(len(r) for r in records)
-    if not episodes:
-        return "no episode ended yet"
-    succ = sum(bool(e.get("success")) for r in records for e in r)
-    viol = sum(bool(e.get("violation")) for r in records for e in r)
-    recent = [bool(e.get("success")) for r in records for e in r[-last:]]
-    return f"ep {episodes}, succ {succ}, viol {viol}, last {last}: succ {100 * sum(recent) / len(recent):.0f}%"
-
-
-def seeded_envs(env_fns: Sequence[EnvFn], seeds: Sequence[int]) -> tuple[list[Any], list[np.random.Generator], tuple]:
-    """Each seed's environment and algorithm generator, seeded as ``seed_everything`` seeds a
-    one-seed run's, and the action box: ``(low, high, obs_dim, act_dim, scale, bias)``."""
-    envs = [fn() for fn in env_fns]
-    rngs = []
-    for s, env in zip(seeds, envs):
-        env.action_space.seed(s)
-        env.observation_space.seed(s)
-        rngs.append(np.random.default_rng(np.random.SeedSequence([s, 0x5AFE])))
-    low, high = action_bounds(envs[0].action_space)
-    return envs, rngs, (low, high, flat_obs_dim(envs[0].observation_space), len(low),
-                        (high - low) / 2.0, (high + low) / 2.0)
-
-
 def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int], *,
                   action_filters: Sequence[ActionFilter | None] | None = None,
                   callback: BatchCallback | None = None, progress: bool = False) -> list[TrainResult]:
@@ -440,18 +412,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
         o = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
         if resumed is None:
             return o
-        actions, flags = resumed[i]
-        for action, flag in zip(actions.numpy(), flags.tolist()):
-            o, reward, terminated, truncated, info = envs[i].step(action)
-            trackers[i].step(reward, info, flag)
-            current[i].append((action, flag))
-            if terminated or truncated:
-                raise ModelError(f"{cfg.checkpoint_path}: seed {seeds[i]}'s episode in progress ended while it was "
-                                 "replayed: the environment does not repeat itself; delete the checkpoint")
-        if len(flags) and not np.array_equal(np.asarray(o, dtype=np.float32), buffers[i].last_next_obs()):
-            raise ModelError(f"{cfg.checkpoint_path}: seed {seeds[i]}'s replayed episode does not end where its "
-                             "replay buffer does: the environment does not repeat itself; delete the checkpoint")
-        return o
+        where = f"{cfg.checkpoint_path}: seed {seeds[i]}'s"
+        return replay_in_progress(envs[i], trackers[i], o, *resumed[i], current[i], buffers[i], where)
 
     bar = progress_bar(progress, cfg.total_steps, step, f"sac x{S}")
     next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None

@@ -29,13 +29,8 @@ import numpy as np
 import torch
 
 from safectrl.errors import ConfigError
-from safectrl.rl.batched_sac import (
-    BatchCallback,
-    BatchedSACLearner,
-    StackedActor,
-    outcomes_text,
-    seeded_envs,
-)
+from safectrl.rl.batched_sac import BatchCallback, BatchedSACLearner, StackedActor
+from safectrl.rl.batching import outcomes_text, seeded_envs
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     EnvFn,

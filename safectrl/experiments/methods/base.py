@@ -12,10 +12,8 @@ records the resolved values.
 
 from __future__ import annotations
 
-import contextvars
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -117,24 +115,5 @@ def load_gaussian_actor(spec: Any, name: str = "actor") -> Any:
     return actor.eval()
 
 
-# ---------------------------------------------------------------------------------------------
-# A seed-batched job's checkpoint while it trains
-
-BATCH_CHECKPOINT: contextvars.ContextVar[Path | None] = contextvars.ContextVar("batch_checkpoint", default=None)
-"""Where the seed-batched learner of the job in progress keeps its checkpoint while it trains (set
-by the runner for the job, :func:`safectrl.experiments.runner.run_job`; None: no checkpoint)."""
-
-CHECKPOINT_EVERY = 20_000
-"""Environment steps between a batched learner's checkpoints: a stop loses at most this many
-steps of the batch (and the episodes in progress are replayed on resume, so the numbers are
-those of an uninterrupted batch)."""
-
-
-def resumable(cfg: Any) -> Any:
-    """``cfg`` with the job's checkpoint path and period, when the runner gave one."""
-    path = BATCH_CHECKPOINT.get()
-    return cfg if path is None else dataclasses.replace(cfg, checkpoint_path=str(path), checkpoint_every=CHECKPOINT_EVERY)
-
-
-__all__ = ["BATCH_CHECKPOINT", "CHECKPOINT_EVERY", "XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor", "resumable",
+__all__ = ["XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor",
            "policy_act", "replace_none", "switched_act"]

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
-from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none, resumable
+from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
+from safectrl.experiments.resume import resumable
 
 
 @dataclass(frozen=True)
