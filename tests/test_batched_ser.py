@@ -127,3 +127,62 @@ def test_bad_batches_are_refused() -> None:
         train_batched([env_fn] * 2, short_config(), [0, 0], guides=[GoToGoal()] * 2, risks=[RISK] * 2)
     with pytest.raises(ConfigError, match="one environment, guide and risk per seed"):
         train_batched([env_fn] * 2, short_config(), [0, 1], guides=[GoToGoal()], risks=[RISK] * 2)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _capped_envs(caps: tuple[int, ...]) -> list:
+    """Circumnavigation wrapped as the runner wraps a learner's environment, each seed's episodes
+    capped at its own length (so that a checkpoint falls inside episodes of different ages)."""
+    import gymnasium
+
+    from safectrl.envs import SafeCtrlEnv
+    from safectrl.experiments.episodes import EpisodeMetrics
+
+    return [EpisodeMetrics(gymnasium.wrappers.TimeLimit(SafeCtrlEnv("circumnavigation"), max_episode_steps=c))
+            for c in caps]
+
+
+@pytest.mark.parametrize("fields", [dict(behaviour="policy", init="guide", pull_weight=5.0),
+                                    dict(behaviour="schedule", schedule_steps=1000)], ids=["default", "schedule"])
+def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(tmp_path, fields: dict) -> None:
+    """A checkpoint inside both seeds' episodes, a stop after it, a resume: every record,
+    evaluation, wrapper row and weight equals the uninterrupted batch's (the guide's noise, the
+    schedule's draws and the reshaped flags included); a checkpoint of other settings is refused."""
+    import dataclasses
+
+    from safectrl.rl.batched_ser import CHECKPOINT
+    from safectrl.rl.common import load_checkpoint
+
+    guide, caps, seeds = cloned_guide(), (97, 131), [0, 1]
+    cfg = short_config(steps=700, **fields)
+    kwargs = dict(guides=[guide] * 2, risks=[RISK] * 2)
+    envs = _capped_envs(caps)
+    whole = train_batched([lambda e=e: e for e in envs], cfg, seeds, **kwargs)
+    path = tmp_path / "batch.pt"
+    resumable = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(path),
+                                                                 checkpoint_every=250))
+
+    def stop_late(i: int, record: dict) -> None:
+        if record["step"] > 560:
+            raise _Stop  # after the checkpoint at step 500, inside both seeds' episodes
+    with pytest.raises(_Stop):
+        train_batched([lambda e=e: e for e in _capped_envs(caps)], resumable, seeds, callback=stop_late, **kwargs)
+    _, state = load_checkpoint(path, CHECKPOINT)
+    assert state["step"] == 500 and all(len(flags) > 0 for _, flags in state["current"])
+    assert sum(sum(r["interventions"] for r in rs) for rs in state["records"]) > 0, "the projection acted"
+    again = _capped_envs(caps)
+    resumed = train_batched([lambda e=e: e for e in again], resumable, seeds, **kwargs)
+    for x, y, ex, ey in zip(whole, resumed, envs, again):
+        _same(x, y)
+        assert [(r["length"], r["step"], r["guide_steps"]) for r in x.records] == \
+            [(r["length"], r["step"], r["guide_steps"]) for r in y.records]
+        assert ex.min_distances == ey.min_distances and ex.stalls == ey.stalls
+        for name in ("qf", "qf_target"):
+            for a, b in zip(x.train.modules[name].state_dict().values(), y.train.modules[name].state_dict().values()):
+                assert torch.equal(a, b)
+    other = dataclasses.replace(resumable, xi=0.0)
+    with pytest.raises(ConfigError, match="xi"):
+        train_batched([lambda e=e: e for e in _capped_envs(caps)], other, seeds, **kwargs)

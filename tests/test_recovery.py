@@ -277,3 +277,67 @@ def test_batched_recovery_is_each_seed_as_in_a_batch_of_one_and_shielded(offline
         assert differ.sum() == total(run.records, "interventions") > 0
     with pytest.raises(ConfigError, match="one offline data set per seed"):
         recovery.train_batched([env_fn] * 2, cfg, [0, 1], offlines=[data])
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("task_action", ["proposed", "executed"])
+def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(offline: Transitions, tmp_path,
+                                                                  task_action: str) -> None:
+    """A checkpoint inside both seeds' episodes (capped at 97 and 131 steps), a stop after it and a
+    resume give every record, wrapper row, Q_risk loss, stored transition and weight of the
+    uninterrupted batch: each seed's Q_risk, its store and the switch's counts are in the
+    checkpoint, and the episode in progress is replayed without learning from it twice. A
+    checkpoint made with another switch threshold is refused."""
+    import gymnasium
+
+    from safectrl.experiments.episodes import EpisodeMetrics
+
+    class Stopping(EpisodeMetrics):
+        def __init__(self, env, stop_at: int | None) -> None:
+            super().__init__(env)
+            self.n, self.stop_at = 0, stop_at
+
+        def step(self, action):
+            self.n += 1
+            if self.n == self.stop_at:
+                raise _Stop
+            return super().step(action)
+
+    def envs(stop_at: int | None = None) -> list:
+        return [Stopping(gymnasium.wrappers.TimeLimit(SafeCtrlEnv(SPEC), max_episode_steps=c), stop_at)
+                for c in (97, 131)]
+
+    data = Transitions(offline.p[:8000], offline.a[:8000], offline.p_next[:8000], offline.c[:8000],
+                       offline.done[:8000])
+    cfg = small_config(total_steps=700, pretrain_updates=100, task_action=task_action)
+    cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, learning_starts=100))
+    seeds, offlines = [0, 1], [data, data]
+    first = envs()
+    whole = recovery.train_batched([lambda e=e: e for e in first], cfg, seeds, offlines=offlines)
+    path = tmp_path / "batch.pt"
+    resumable = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(path),
+                                                                 checkpoint_every=250))
+    with pytest.raises(_Stop):
+        recovery.train_batched([lambda e=e: e for e in envs(stop_at=560)], resumable, seeds, offlines=offlines)
+    from safectrl.rl.common import load_checkpoint
+
+    _, state = load_checkpoint(path, "sac-batched-2")
+    assert state["step"] == 500 and all(len(s["executed"]) > 0 for s in state["env_states"])
+    again = envs()
+    resumed = recovery.train_batched([lambda e=e: e for e in again], resumable, seeds, offlines=offlines)
+    for x, y, ex, ey in zip(whole, resumed, first, again):
+        assert total(x.records, "interventions") > 0
+        assert [(r["return"], r["length"], r["interventions"]) for r in x.records] == \
+            [(r["return"], r["length"], r["interventions"]) for r in y.records]
+        assert ex.min_distances == ey.min_distances and ex.stalls == ey.stalls
+        assert np.array_equal(x.pretrain_losses, y.pretrain_losses) and np.array_equal(x.online_losses, y.online_losses)
+        assert np.array_equal(x.online.a, y.online.a) and np.array_equal(x.online.p_next, y.online.p_next)
+        for name in ("actor", "qf", "safety_critic", "safety_critic_target"):
+            for a, b in zip(x.train.modules[name].state_dict().values(), y.train.modules[name].state_dict().values()):
+                assert torch.equal(a, b), name
+    other = dataclasses.replace(resumable, eps_risk=0.3)
+    with pytest.raises(ConfigError, match="eps_risk"):
+        recovery.train_batched([lambda e=e: e for e in envs()], other, seeds, offlines=offlines)

@@ -1,7 +1,7 @@
 """Checkpoints of seed-batched training while it runs: where they live, how they are keyed, and
 how the runner hands one to a job's learner.
 
-A job's batched learner (UN, RP) and a batch of guides write their learner's checkpoint every
+A job's batched learner (UN, RP, SER, Recovery RL) and a batch of guides write their learner's checkpoint every
 :data:`CHECKPOINT_EVERY` environment steps to ``<root>/_resume/<name>-<key>.pt``
 (:func:`checkpoint_file`), the key a hash of what the batch is made for; a rerun of the same
 batch resumes from it to the numbers an uninterrupted batch gives; the file is removed once the
@@ -40,9 +40,14 @@ def checkpoint_file(root: str | Path, name: str, made_for: Any) -> Path:
 
 
 def resumable(cfg: Any) -> Any:
-    """``cfg`` with the job's checkpoint path and period, when the runner gave one."""
+    """``cfg`` with the job's checkpoint path and period, when the runner gave one (SER's and
+    Recovery RL's configs: in the SAC config they hold, ``cfg.sac``)."""
     path = BATCH_CHECKPOINT.get()
-    return cfg if path is None else dataclasses.replace(cfg, checkpoint_path=str(path), checkpoint_every=CHECKPOINT_EVERY)
+    if path is None:
+        return cfg
+    if not hasattr(cfg, "checkpoint_path"):
+        return dataclasses.replace(cfg, sac=resumable(cfg.sac))
+    return dataclasses.replace(cfg, checkpoint_path=str(path), checkpoint_every=CHECKPOINT_EVERY)
 
 
 __all__ = ["BATCH_CHECKPOINT", "CHECKPOINT_EVERY", "checkpoint_file", "resumable"]

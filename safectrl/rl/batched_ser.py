@@ -16,11 +16,18 @@ As for batched SAC, a seed's numbers are not bit-identical to its one-seed :func
 matrix products round differently and the policy and guide noise come from per-seed generators)
 but they do not depend on which other seeds share the batch: ``tests/test_batched_ser.py`` checks
 both that and that the two learn the same on a small real task.
+
+With ``cfg.sac.checkpoint_path`` set, the batch writes its whole state there every
+``cfg.sac.checkpoint_every`` steps and at its end, and a rerun resumes from it to the numbers an
+uninterrupted batch gives (every seed's learner, buffer, reshaped flags, generators, guide noise,
+records and evaluations; the episodes in progress replayed from their reset, as
+:func:`safectrl.rl.batching.replay_in_progress` does for batched SAC).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -30,7 +37,7 @@ import torch
 
 from safectrl.errors import ConfigError
 from safectrl.rl.batched_sac import BatchCallback, BatchedSACLearner, StackedActor
-from safectrl.rl.batching import outcomes_text, seeded_envs
+from safectrl.rl.batching import outcomes_text, replay_in_progress, seeded_envs
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     EnvFn,
@@ -38,7 +45,11 @@ from safectrl.rl.common import (
     TrainResult,
     apply_filter,
     episode_seed,
+    load_checkpoint,
     progress_bar,
+    restore_rng_states,
+    rng_states,
+    save_checkpoint,
     set_torch_threads,
 )
 from safectrl.rl.sac import SACLearner, SquashedGaussianActor
@@ -51,6 +62,15 @@ from safectrl.rl.ser import (
     start_from_guide,
     twin_env_fn,
 )
+
+
+CHECKPOINT = "ser-batched-1"
+"""The algorithm name of a batched SER checkpoint (:func:`safectrl.rl.common.save_checkpoint`)."""
+
+
+def _what_it_trains(cfg: SERConfig) -> SERConfig:
+    """``cfg`` without where and how often it is checkpointed: what a checkpoint must match."""
+    return dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=None, checkpoint_every=0))
 
 
 def _seed_stream(seed: int, tag: int) -> torch.Generator:
@@ -119,8 +139,50 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     records: list[list[dict[str, Any]]] = [[] for _ in seeds]
     evaluations: list[list[dict[str, Any]]] = [[] for _ in seeds]
     updates: list[dict[str, Any]] = []
-    trackers = [EpisodeTracker(t0) for _ in seeds]
-    guide_steps = [0] * S
+    guide_steps, episodes = [0] * S, [0] * S
+    step, wall_offset, resumed = 0, 0.0, None
+    path, keyed = sc.checkpoint_path, _what_it_trains(cfg)
+    if path and os.path.exists(path):
+        _, state = load_checkpoint(path, CHECKPOINT, keyed)
+        if list(state["seeds"]) != seeds:
+            raise ConfigError(f"{path} holds seeds {list(state['seeds'])}, not {seeds}: remove it or give another "
+                              "checkpoint_path")
+        learner.load_state_dict(state["learner"])
+        for b, bs, f, fs in zip(buffers, state["buffers"], reshaped, state["reshaped"]):
+            b.load_state_dict(bs)
+            f[:] = fs.numpy()
+        for r, rs, g, gs in zip(rngs, state["rng"], guide_noise, state["guide_noise"]):
+            restore_rng_states(rs, r)
+            g.set_state(gs)
+        for env, saved in zip(envs, state["env_states"]):
+            if saved is not None:
+                env.restore_checkpoint_state(saved)
+        step, wall_offset = int(state["step"]), float(state["wall_time"])
+        episodes, guide_steps = list(state["episodes"]), list(state["guide_steps"])
+        records, evaluations = [list(r) for r in state["records"]], [list(e) for e in state["evaluations"]]
+        updates, resumed = list(state["updates"]), state["current"]
+    trackers = [EpisodeTracker(t0, episodes[i], wall_offset) for i in range(S)]
+    current: list[list[tuple[np.ndarray, bool]]] = [[] for _ in seeds]  # (action, reshaped) since the reset
+
+    def checkpoint() -> None:
+        if path:
+            save_checkpoint(path, CHECKPOINT, keyed, {
+                "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
+                "reshaped": [torch.from_numpy(f.copy()) for f in reshaped], "rng": [rng_states(r) for r in rngs],
+                "guide_noise": [g.get_state() for g in guide_noise], "step": step,
+                "episodes": [t.episode for t in trackers], "guide_steps": guide_steps, "records": records,
+                "evaluations": evaluations, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0,
+                "current": [(torch.from_numpy(np.array([a for a, _ in c], dtype=np.float64).reshape(len(c), act_dim)),
+                             torch.tensor([f for _, f in c], dtype=torch.bool)) for c in current],
+                "env_states": [env.checkpoint_state() if hasattr(env, "checkpoint_state") else None for env in envs]})
+
+    def start(i: int) -> np.ndarray:
+        """Seed ``i``'s observation: its episode reset, then (resuming) the steps it had taken in it."""
+        o = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
+        if resumed is None:
+            return o
+        return replay_in_progress(envs[i], trackers[i], o, *resumed[i], current[i], buffers[i],
+                                  f"{path}: seed {seeds[i]}'s")
 
     def guide_acts(i: int, t: int) -> bool:
         if cfg.behaviour == "guide":
@@ -129,9 +191,9 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
             return False
         return bool(rngs[i].random() < 1.0 - t / cfg.schedule_steps)  # "schedule"
 
-    bar = progress_bar(progress, sc.total_steps, 0, f"ser x{S}")
-    obs = np.stack([env.reset(seed=episode_seed(s, 0))[0] for env, s in zip(envs, seeds)])
-    step = 0
+    bar = progress_bar(progress, sc.total_steps, step, f"ser x{S}")
+    next_checkpoint = step + sc.checkpoint_every if sc.checkpoint_every else None
+    obs = np.stack([start(i) for i in range(S)])
     while step < sc.total_steps:
         # 1. The behaviour actions: the guide's, or the safe policy's own (random while warming up).
         who = [guide_acts(i, step) for i in range(S)]
@@ -157,7 +219,9 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
             buffers[i].add(obs[i], (action - bias) / scale, float(reward) - sc.cost_penalty * cost, cost, next_obs,
                            terminated, truncated)
             obs[i] = next_obs
+            current[i].append((np.array(action, dtype=np.float64), bool(intervened)))
             if terminated or truncated:
+                current[i] = []
                 record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], guide_steps=guide_steps[i])
                 records[i].append(record)
                 guide_steps[i] = 0
@@ -190,12 +254,16 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
         if bar is not None and step % 500 == 0:
             bar.set_postfix_str(outcomes_text(records))
             bar.update(step - bar.n)
+        if next_checkpoint is not None and step >= next_checkpoint:  # mid-episode too: resuming replays it
+            checkpoint()
+            next_checkpoint = step + sc.checkpoint_every
+    checkpoint()
     if bar is not None:
         bar.update(step - bar.n)
         bar.close()
     for env in envs:
         env.close()
-    wall = time.perf_counter() - t0
+    wall = wall_offset + time.perf_counter() - t0
     out = []
     for i in range(S):
         actor = learner.actor.member(i)

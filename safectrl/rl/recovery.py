@@ -53,7 +53,17 @@ from safectrl import tasks
 from safectrl.critic.model import Transitions
 from safectrl.errors import ConfigError
 from safectrl.rl import sac
-from safectrl.rl.common import EnvFn, TrainResult, action_bounds, check_config, mlp, set_torch_threads
+from safectrl.rl.common import (
+    EnvFn,
+    TrainResult,
+    action_bounds,
+    check_config,
+    config_to_dict,
+    generator_state,
+    mlp,
+    set_generator_state,
+    set_torch_threads,
+)
 from safectrl.rl.sac import SACConfig
 
 TASK_ACTIONS = ("proposed", "executed")
@@ -269,6 +279,26 @@ class SafetyCriticLearner:
         self.losses.append(loss.item())
         return self.losses[-1]
 
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes while it learns online (for a batch's checkpoint)."""
+        return {"critic": self.critic.state_dict(), "target": self.target.state_dict(), "opt": self.opt.state_dict(),
+                "rng": generator_state(self.rng), "data": self.data[:self.n].clone(),
+                "violating": torch.from_numpy(self.violating[:self.n_violating].copy()),
+                "losses": torch.tensor(self.losses, dtype=torch.float64)}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        if len(s["data"]) > len(self.data):
+            raise ConfigError(f"a safety critic's checkpoint holds {len(s['data'])} transitions, this store "
+                              f"{len(self.data)}")
+        self.critic.load_state_dict(s["critic"])
+        self.target.load_state_dict(s["target"])
+        self.opt.load_state_dict(s["opt"])
+        set_generator_state(self.rng, s["rng"])
+        self.n, self.n_violating = len(s["data"]), len(s["violating"])
+        self.data[:self.n] = s["data"]
+        self.violating[:self.n_violating] = s["violating"].numpy()
+        self.losses = s["losses"].tolist()
+
     def transitions(self, start: int = 0) -> Transitions:
         """The stored transitions from row ``start`` on, as float64 :class:`Transitions`."""
         d, rows = self.dim, self.data[start:self.n].double().numpy()
@@ -303,11 +333,24 @@ def pretrain_safety_critic(offline: Transitions, task: Any, cfg: RecoveryConfig,
 # Training
 
 
+def _settings(cfg: RecoveryConfig) -> dict[str, Any]:
+    """``cfg`` as a checkpoint compares it: without where, how often and how long it trains."""
+    import dataclasses
+
+    sac_cfg = dataclasses.replace(cfg.sac, checkpoint_path=None, checkpoint_every=0, total_steps=1)
+    return config_to_dict(dataclasses.replace(cfg, sac=sac_cfg))
+
+
 class RecoveryEnv(gymnasium.Wrapper):
     """The task policy's environment: feeds every executed transition to the safety critic's
     store and updates it online every ``cfg.online_every`` steps; with a ``switch`` (the paper's
     ``task_action="proposed"``) it also executes the switch's action in place of the one it is
-    given, and counts the switch's interventions per finished episode (:attr:`interventions`)."""
+    given, and counts the switch's interventions per finished episode (:attr:`interventions`).
+
+    For a batch's checkpoint (:func:`safectrl.rl.batched_sac.train_batched`) it saves its learner,
+    counters and the actions it executed in the episode in progress; restored, the next reset
+    replays those actions into the wrapped environment without learning from them again (they are
+    in the restored store) and the wrapper goes on as if it had not stopped."""
 
     def __init__(self, env: gymnasium.Env, learner: SafetyCriticLearner, cfg: RecoveryConfig,
                  switch: RecoverySwitch | None = None) -> None:
@@ -316,13 +359,45 @@ class RecoveryEnv(gymnasium.Wrapper):
         self.steps = self._episode_interventions = 0
         self.interventions: list[int] = []
         self._obs = np.zeros(self.observation_space.shape)
+        self._executed: list[np.ndarray] = []  # this episode's executed actions (a checkpoint replays them)
+        self._replay: list[np.ndarray] | None = None
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        inner = getattr(self.env, "checkpoint_state", None)
+        return {"config": _settings(self.cfg), "learner": self.learner.state_dict(), "steps": self.steps,
+                "interventions": list(self.interventions), "episode_interventions": self._episode_interventions,
+                "executed": torch.from_numpy(np.array(self._executed, dtype=np.float64).reshape(-1, self.dim)),
+                "inner": inner() if inner is not None else None}
+
+    def restore_checkpoint_state(self, state: dict[str, Any]) -> None:
+        if state["config"] != _settings(self.cfg):
+            theirs, ours = state["config"], _settings(self.cfg)
+            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            raise ConfigError(f"a Recovery RL checkpoint of other settings ({', '.join(diff)}): delete it to start "
+                              "afresh")
+        self.learner.load_state_dict(state["learner"])
+        self.steps, self.interventions = int(state["steps"]), [int(n) for n in state["interventions"]]
+        self._episode_interventions = int(state["episode_interventions"])
+        self._replay = list(state["executed"].numpy()) or None
+        self._executed = []
+        if state["inner"] is not None:
+            self.env.restore_checkpoint_state(state["inner"])
 
     def reset(self, **kwargs: Any) -> Any:
         obs, info = self.env.reset(**kwargs)
-        self._obs, self._episode_interventions = obs, 0
+        self._obs = obs
+        if self._replay is None:
+            self._episode_interventions, self._executed = 0, []
         return obs, info
 
     def step(self, action: Any) -> Any:
+        if self._replay is not None:  # the episode in progress at a checkpoint: as executed, learnt already
+            action = self._replay.pop(0)
+            self._replay = self._replay or None
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self._obs = obs
+            self._executed.append(action)
+            return obs, reward, terminated, truncated, info
         if self.switch is not None:
             outcome = self.switch(self._obs, action)
             action = outcome.action
@@ -330,6 +405,7 @@ class RecoveryEnv(gymnasium.Wrapper):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         p = np.array(self._obs[:self.dim], dtype=np.float64)
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self._executed.append(action)
         cost = float(info.get("cost", 0.0))
         self.learner.add(p[None], action[None], np.array(obs[:self.dim], dtype=np.float64)[None], [cost],
                          [float(terminated and cost > 0)])
@@ -422,7 +498,9 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence
     :func:`safectrl.rl.batched_sac.train_batched` batch (``cfg.seed`` and ``cfg.sac.seed`` are not
     used: each seed's are its own). Returns one :class:`RecoveryResult` per seed, in order; each
     one's ``wall_time`` is the whole batch's. A seed's numbers do not depend on the other seeds of
-    its batch (as for batched SAC)."""
+    its batch (as for batched SAC). With ``cfg.sac.checkpoint_path`` the batch resumes as batched
+    SAC does, each seed's ``Q_risk`` and store in its :class:`RecoveryEnv`'s share of the checkpoint
+    (``Q_risk`` is pretrained again first, then replaced by the checkpoint's)."""
     import dataclasses
 
     from safectrl.rl.batched_sac import train_batched as sac_batched
@@ -432,9 +510,6 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence
     if len(offlines) != len(seeds) or len(env_fns) != len(seeds):
         raise ConfigError(f"batched Recovery RL: need one environment and one offline data set per seed; got "
                           f"{len(env_fns)} environments and {len(offlines)} data sets for seeds {seeds}")
-    if cfg.sac.checkpoint_path:
-        raise ConfigError("RecoveryConfig.sac.checkpoint_path: Recovery RL runs cannot be resumed (SAC's checkpoint "
-                          "does not hold Q_risk); leave it None")
     set_torch_threads(cfg.sac.torch_threads)
     envs, learners, switches, filters = [], [], [], []
     for fn, s, offline in zip(env_fns, seeds, offlines):

@@ -13,6 +13,7 @@ import numpy as np
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, load_state, make_env
 from safectrl.experiments.methods.base import deterministic, load_sac_actor, policy_act, replace_none, switched_act
 from safectrl.experiments.methods.sac_methods import SACSettings
+from safectrl.experiments.resume import resumable
 from safectrl.experiments.stages import shared_critic
 
 
@@ -79,7 +80,7 @@ def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
     for spec in specs:
         _, data = shared_critic(spec)
         offlines.append(Transitions(**{k: data[k] for k in ("p", "a", "p_next", "c", "done")}))
-    cfg = recovery_config(specs[0])
+    cfg = resumable(recovery_config(specs[0]))
     seeds = [int(spec.seed) for spec in specs]
     metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
     results = recovery.train_batched([lambda m=m: m for m in metrics], cfg, seeds, offlines=offlines)

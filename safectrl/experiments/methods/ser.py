@@ -13,6 +13,7 @@ from safectrl import progress
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import XI, deterministic, filtered_act, load_sac_actor, policy_act, replace_none
 from safectrl.experiments.methods.sac_methods import SACSettings
+from safectrl.experiments.resume import resumable
 from safectrl.experiments.stages import guiding_run, shared_critic
 
 
@@ -106,7 +107,7 @@ def run_ser_batched(specs: list[Any]) -> list[MethodOutput]:
 
     critics = [shared_critic(spec)[0] for spec in specs]
     guides = [guiding_run(spec) for spec in specs]
-    cfg = ser_config(specs[0])
+    cfg = resumable(ser_config(specs[0]))
     seeds = [int(spec.seed) for spec in specs]
     metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
     with progress.stage("ser", total=specs[0].budget.train_steps):
