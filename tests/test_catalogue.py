@@ -30,7 +30,7 @@ from safectrl.experiments.episodes import StallTracker
 from safectrl.experiments.methods import (
     MPCCriticSettings, MPCSettings, RRLSettings, SafetyLayerSettings, SERSettings,
 )
-from safectrl.experiments.runner import (
+from safectrl.experiments.run_record import (
     ABSENT, check_grid, describe_changes, identity, identity_diff, plan, run_state, set_aside,
 )
 from safectrl.experiments.settings import check_settings, settings_dict
@@ -164,13 +164,13 @@ def test_only_the_budget_fields_a_method_uses_are_part_of_its_identity(tmp_path:
 def test_another_library_version_changes_a_run_and_other_code_is_announced(tmp_path: Path, monkeypatch) -> None:
     """A complete run made with another torch is "changed" (not reused); one made by another commit
     of safectrl is reused, and code_changes says so, naming the commit."""
-    from safectrl.experiments import provenance, runner
+    from safectrl.experiments import provenance
 
     spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5))
     assert run_one(spec)["status"] == "done"
-    real = runner.versions()
+    real = provenance.versions()
     assert run_state(spec).status == "complete"
-    assert runner.code_changes(plan([spec])) is None or real["git_dirty"]
+    assert provenance.code_changes(plan([spec])) is None or real["git_dirty"]
 
     monkeypatch.setattr(provenance, "versions", lambda: {**real, "torch": "9.9.9"})
     state = run_state(spec)
@@ -179,7 +179,7 @@ def test_another_library_version_changes_a_run_and_other_code_is_announced(tmp_p
     monkeypatch.setattr(provenance, "versions", lambda: {**real, "git_commit": "f" * 40, "git_dirty": False})
     (state,) = plan([spec])
     assert state.status == "complete"
-    note = runner.code_changes([state])
+    note = provenance.code_changes([state])
     recorded = json.loads((spec.store.path / "config.json").read_text())["versions"]["git_commit"]
     if recorded is None:
         assert note is not None and "commit unknown: 1" in note

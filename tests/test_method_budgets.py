@@ -6,7 +6,7 @@ import pytest
 
 from safectrl.errors import ConfigError
 from safectrl.experiments.experiment import experiment_from_dict, load_experiment
-from safectrl.experiments.runner import identity, run_config
+from safectrl.experiments.run_record import identity, run_config
 
 
 def _raw(**ser_budget):

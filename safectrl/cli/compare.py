@@ -23,7 +23,7 @@ MAX_GRID = 10_000
 
 REPLACED = "_replaced"
 """Where ``--redo-changed`` moves the old folders of the runs it redoes (below ``--out``;
-:func:`safectrl.experiments.runner.set_aside`)."""
+:func:`safectrl.experiments.run_record.set_aside`)."""
 
 STATUS_WORDS = {"held": "held by another process (left to it)", "changed": "changed since the check (not run)"}
 """How the end-of-grid line names the rarer statuses of :func:`~safectrl.experiments.runner.run_one`."""
@@ -127,11 +127,12 @@ def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = ""
 
 
 def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
-    """Every run's state (:func:`safectrl.experiments.runner.plan`: a clash of two task files of
+    """Every run's state (:func:`safectrl.experiments.run_record.plan`: a clash of two task files of
     one name is an error). Complete runs made with other settings than requested stop the command,
     naming them and the keys that differ; with ``--redo-changed`` they are moved to
     ``OUT/_replaced/`` and redone. Nothing has run when this raises."""
-    from safectrl.experiments.runner import code_changes, describe_changes, plan, set_aside
+    from safectrl.experiments.provenance import code_changes
+    from safectrl.experiments.run_record import describe_changes, plan, set_aside
 
     states = plan(specs)
     changed = [s for s in states if s.status == "changed"]
