@@ -450,6 +450,35 @@ def test_a_batched_job_resumes_its_learners_checkpoint_to_the_same_numbers(batch
     pd.testing.assert_frame_equal(table(tmp_path), table(batched))
 
 
+def test_a_crash_in_training_keeps_the_checkpoint(batched: Path, tmp_path: Path, monkeypatch) -> None:
+    """A failure that is not the checkpoint's (here every environment step raises, as a simulator
+    crash would) fails the job's seeds but leaves the learner's checkpoint: the rerun resumes from
+    it to the numbers of an uninterrupted job."""
+    from safectrl.envs.env import SafeCtrlEnv
+    from safectrl.experiments.episodes import EpisodeMetrics
+    from safectrl.experiments.methods.sac_methods import _un_config
+    from safectrl.experiments.runner import batch_checkpoint_path
+    from safectrl.rl.batched_sac import train_batched
+
+    specs, seeds = job(tmp_path), list(SEEDS)
+    path = batch_checkpoint_path(specs, seeds)
+    part = dataclasses.replace(_un_config(specs[0]), total_steps=170, checkpoint_path=str(path))
+    train_batched([lambda s=s: EpisodeMetrics(make_env(s, training=True)) for s in specs], part, seeds)
+    saved = path.read_bytes()
+
+    def crash(self, action):
+        raise RuntimeError("the simulator crashed")
+
+    with monkeypatch.context() as m:
+        m.setattr(SafeCtrlEnv, "step", crash)
+        out = run_job(specs)
+    assert [r["status"] for r in out] == ["failed"] * 3 and "simulator crashed" in out[0]["error"], out
+    assert path.read_bytes() == saved
+    assert [r["status"] for r in run_job(specs)] == ["done"] * 3
+    assert not path.exists()
+    pd.testing.assert_frame_equal(table(tmp_path), table(batched))
+
+
 def test_the_job_reads_the_checkpoint_at_its_key_and_drops_it_when_training_fails(tmp_path: Path) -> None:
     """The runner hands the learner the job's checkpoint: one made with other learner settings is
     refused (the job fails, naming the difference) and removed, so the rerun starts afresh."""

@@ -328,6 +328,7 @@ def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(offline: Transi
     assert state["step"] == 500 and all(len(s["executed"]) > 0 for s in state["env_states"])
     again = envs()
     resumed = recovery.train_batched([lambda e=e: e for e in again], resumable, seeds, offlines=offlines)
+    assert all(y.wall_time > state["wall_time"] for y in resumed)  # every segment's time, not the last one's
     for x, y, ex, ey in zip(whole, resumed, first, again):
         assert total(x.records, "interventions") > 0
         assert [(r["return"], r["length"], r["interventions"]) for r in x.records] == \
@@ -341,3 +342,13 @@ def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(offline: Transi
     other = dataclasses.replace(resumable, eps_risk=0.3)
     with pytest.raises(ConfigError, match="eps_risk"):
         recovery.train_batched([lambda e=e: e for e in envs()], other, seeds, offlines=offlines)
+    from safectrl.rl.batched_sac import train_batched as sac_batched
+
+    plain = tmp_path / "plain.pt"  # a plain SAC batch's checkpoint (no Q_risk in it) is refused by name
+    sac_batched([lambda e=e: e for e in envs()], dataclasses.replace(resumable.sac, total_steps=120,
+                                                                      checkpoint_path=str(plain)), seeds)
+    with pytest.raises(ConfigError, match="without Recovery RL's state"):
+        recovery.train_batched([lambda e=e: e for e in envs()],
+                               dataclasses.replace(resumable, sac=dataclasses.replace(resumable.sac,
+                                                                                      checkpoint_path=str(plain))),
+                               seeds, offlines=offlines)

@@ -3,8 +3,12 @@
 Both sides train the same seeds for the same steps with the same hyperparameters (64-wide
 networks, batch 256, one torch thread, rl-baselines3-zoo's Pendulum-v1 settings); the ratio of
 their wall times is what one process gains by training all seeds of a run together.
+``env_id`` is a Gymnasium id or a safectrl task (a built-in name or a task file): on a task the
+environment step (MuJoCo, the constraint's distances) is a larger share of a step, so batching,
+which shares the networks' work only, gains less than on Pendulum.
 
     python -m safectrl.bench.rl --algos batched --seeds 0 1 2 3 4 5 6 7 8 9
+    python -m safectrl.bench.rl --algos batched --seeds 0 1 2 3 4 5 6 7 8 9 --batched-env circumnavigation
 """
 
 from __future__ import annotations
@@ -30,7 +34,11 @@ def bench_batched(seeds: Sequence[int], steps: int = 3000, hidden: tuple[int, ..
     cfg = SACConfig(total_steps=steps, hidden_sizes=hidden, buffer_size=steps, **SETTINGS)
 
     def make() -> gymnasium.Env:
-        return gymnasium.make(env_id)
+        if env_id in gymnasium.registry:
+            return gymnasium.make(env_id)
+        from safectrl.envs.env import SafeCtrlEnv
+
+        return SafeCtrlEnv(env_id)
 
     t0 = time.perf_counter()
     one_by_one = [train(make, dataclasses.replace(cfg, seed=s)) for s in seeds]

@@ -162,7 +162,7 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("batched", "sac", "ppo"),
                  sac_steps: int = 20_000, batched_steps: int = 3000, ppo_steps: int = 100_000, sac_hidden: tuple[int, ...] = (256, 256),
-                 ppo_hidden: tuple[int, ...] = (64, 64), last_episodes: int = 10,
+                 ppo_hidden: tuple[int, ...] = (64, 64), last_episodes: int = 10, batched_env: str = "Pendulum-v1",
                  out: str | None = None, verbose: bool = False) -> RLBenchResult:
     """Train both libraries' SAC on Pendulum-v1 and PPO on InvertedPendulum-v5 for each seed.
 
@@ -172,8 +172,15 @@ def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("b
     unknown = set(algos) - {"batched", "sac", "ppo"}
     if unknown:
         raise ConfigError(f"unknown algos {sorted(unknown)}; choose from 'batched', 'sac', 'ppo'")
+    if "batched" in algos:
+        import gymnasium
+
+        if batched_env not in gymnasium.registry:
+            from safectrl import tasks
+
+            tasks.resolve(batched_env)  # a TaskError naming the known tasks, before any work
     runs: list[dict[str, Any]] = []
-    batched = bench_batched(seeds, batched_steps, verbose=verbose) if "batched" in algos else None
+    batched = bench_batched(seeds, batched_steps, env_id=batched_env, verbose=verbose) if "batched" in algos else None
     for algo in (a for a in algos if a != "batched"):
         env_id, steps, hidden = (SAC_ENV, sac_steps, sac_hidden) if algo == "sac" else (PPO_ENV, ppo_steps, ppo_hidden)
         for i, seed in enumerate(seeds):
@@ -199,12 +206,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--sac-steps", type=int, default=20_000)
     p.add_argument("--batched-steps", type=int, default=3000)
+    p.add_argument("--batched-env", default="Pendulum-v1",
+                   help="batched: a Gymnasium id or a safectrl task (name or file)")
     p.add_argument("--ppo-steps", type=int, default=100_000)
     p.add_argument("--last-episodes", type=int, default=10)
     p.add_argument("--out", default=None, help="write the runs and summary as JSON here")
     args = p.parse_args(argv)
     result = run_rl_bench(args.seeds, algos=args.algos, sac_steps=args.sac_steps, ppo_steps=args.ppo_steps,
-                          batched_steps=args.batched_steps, last_episodes=args.last_episodes, out=args.out, verbose=True)
+                          batched_steps=args.batched_steps, last_episodes=args.last_episodes,
+                          batched_env=args.batched_env, out=args.out, verbose=True)
     print(result.to_markdown())
     return 0
 

@@ -5,7 +5,8 @@ A job's batched learner (UN, RP, SER, Recovery RL) and a batch of guides write t
 :data:`CHECKPOINT_EVERY` environment steps to ``<root>/_resume/<name>-<key>.pt``
 (:func:`checkpoint_file`), the key a hash of what the batch is made for; a rerun of the same
 batch resumes from it to the numbers an uninterrupted batch gives; the file is removed once the
-batch's results are written, or when its training fails.
+batch's results are written, or when the checkpoint itself cannot be used (other settings, an
+unreadable file); a crash of anything else keeps it.
 
     >>> token = BATCH_CHECKPOINT.set(checkpoint_file(root, "navigation-un", configs))  # the runner
     >>> cfg = resumable(cfg)          # a batched method: checkpoint_path and checkpoint_every set

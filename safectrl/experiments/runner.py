@@ -25,7 +25,7 @@ from typing import Any
 import pandas as pd
 
 from safectrl import progress
-from safectrl.errors import SafeCtrlError
+from safectrl.errors import ConfigError, ModelError, SafeCtrlError
 from safectrl.experiments.catalogue import Method, check_job, method
 from safectrl.experiments.episodes import (
     PERTURBATION, MethodOutput, make_env, normalise_records, rollout, save_modules,
@@ -185,8 +185,9 @@ def _train_job(entry: Method, pending: list[tuple[int, RunSpec, dict[str, Any]]]
             outputs = entry.run_batched([spec for _, spec, _ in live])
             if len(outputs) != len(live):
                 raise SafeCtrlError(f"{entry.name}'s batched runner gave {len(outputs)} outputs for {len(live)} seeds")
-        except Exception as exc:  # the shared training failed: every seed of it records it (and starts afresh)
-            resume.unlink(missing_ok=True)
+        except Exception as exc:  # the shared training failed: every seed of it records it
+            if isinstance(exc, (ConfigError, ModelError)):  # the checkpoint cannot be used: the rerun starts afresh
+                resume.unlink(missing_ok=True)  # (any other failure keeps it: the rerun resumes from it)
             return {**out, **{i: {**_failed(spec, exc, t0), **notes} for i, spec, notes in live}}
         finally:
             BATCH_CHECKPOINT.reset(token)
@@ -206,7 +207,9 @@ def batch_checkpoint_path(specs: Sequence[RunSpec], seeds: Sequence[int]) -> Pat
     (settings, task file, code and library versions, machine, the batch's seeds). A rerun of the
     same job resumes from it; any change of what the runs record gives another key, so a checkpoint
     is never resumed into runs it was not made for. Removed once the job's runs are sealed, or
-    when its training fails."""
+    when its training fails on the checkpoint itself (a :class:`~safectrl.errors.ConfigError` or
+    :class:`~safectrl.errors.ModelError`: other settings, an unreadable file); any other failure
+    (a crash of the simulator, of a solver, out of memory) keeps it for the rerun."""
     first = specs[0]
     return checkpoint_file(first.root, f"{task_label(first.task)}-{first.label}",
                            [run_config(spec, batch=seeds) for spec in specs])

@@ -370,6 +370,9 @@ class RecoveryEnv(gymnasium.Wrapper):
                 "inner": inner() if inner is not None else None}
 
     def restore_checkpoint_state(self, state: dict[str, Any]) -> None:
+        if not isinstance(state, dict) or "config" not in state or "learner" not in state:
+            raise ConfigError("a batch checkpoint without Recovery RL's state (one of plain SAC?) given to Recovery "
+                              "RL: delete it to start afresh")
         if state["config"] != _settings(self.cfg):
             theirs, ours = state["config"], _settings(self.cfg)
             diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
@@ -497,7 +500,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence
     one seed at a time, as :func:`train` does) and its own switch; the task policies are one
     :func:`safectrl.rl.batched_sac.train_batched` batch (``cfg.seed`` and ``cfg.sac.seed`` are not
     used: each seed's are its own). Returns one :class:`RecoveryResult` per seed, in order; each
-    one's ``wall_time`` is the whole batch's. A seed's numbers do not depend on the other seeds of
+    one's ``wall_time`` is the whole batch's (after a resume: this call's pretraining of ``Q_risk``
+    and the SAC batch's time over all its segments). A seed's numbers do not depend on the other seeds of
     its batch (as for batched SAC). With ``cfg.sac.checkpoint_path`` the batch resumes as batched
     SAC does, each seed's ``Q_risk`` and store in its :class:`RecoveryEnv`'s share of the checkpoint
     (``Q_risk`` is pretrained again first, then replaced by the checkpoint's)."""
@@ -526,6 +530,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence
         filters.append(None if proposed else switch)
         learners.append(learner)
         switches.append(switch)
+    pretraining = time.perf_counter() - t0  # redone on a resume (then replaced by the checkpoint's Q_risk)
     results = sac_batched([lambda e=e: e for e in envs], cfg.sac, seeds, action_filters=filters, progress=progress)
     out = []
     for env, learner, switch, offline, result in zip(envs, learners, switches, offlines, results):
@@ -536,7 +541,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: RecoveryConfig, seeds: Sequence
         n_pretrain = cfg.pretrain_updates
         out.append(RecoveryResult(result, learner.critic, switch, np.array(learner.losses[:n_pretrain]),
                                   np.array(learner.losses[n_pretrain:]), learner.transitions(len(offline)),
-                                  len(offline), time.perf_counter() - t0))
+                                  len(offline), pretraining + result.wall_time))  # SAC's: every segment's
     return out
 
 
