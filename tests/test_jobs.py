@@ -23,7 +23,7 @@ from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, spec_from_run
 from safectrl.experiments import results
-from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, load_controller
+from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, job_seconds, load_controller
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.runner import run_job
@@ -135,6 +135,30 @@ def test_a_method_without_a_batched_runner_runs_its_seeds_one_by_one(tmp_path: P
     assert [r["status"] for r in out] == ["done", "done"] and "batch_seeds" not in out[0]
     assert [json.loads((s.store.path / "config.json").read_text())["batch"] for s in specs] == [None, None]
     assert group_jobs(specs) == [[0], [1]]  # nothing to share: one job each, in parallel
+
+
+def test_the_estimate_and_the_timing_table_count_the_shared_stages(tmp_path: Path) -> None:
+    """The pre-grid estimate counts a guide and a critic the runs still need, and stops counting
+    them once they are computed; the timing table has a row per stage kind, measured from the
+    stages' DONE files and estimated by guide_seconds / critic_seconds."""
+    from safectrl.experiments.catalogue import critic_seconds, guide_seconds
+    from safectrl.report.timing import timing_table
+
+    budget = dataclasses.replace(TINY, guide_steps=300, critic_steps=2000, critic_updates=20, guide_horizon=60)
+    specs = [RunSpec("circumnavigation", "safety_layer", 0, budget, embodiment="point", root=str(tmp_path))]
+    before = estimate_seconds(specs, 1)
+    assert before == pytest.approx(job_seconds(specs) + guide_seconds(budget, 1) + critic_seconds(budget))
+    assert [r["status"] for r in run_job(specs)] == ["done"]
+    again = [dataclasses.replace(specs[0], label="safety_layer_again")]  # another run over the same stages
+    assert estimate_seconds(again, 1) == pytest.approx(job_seconds(again))
+    frame = timing_table(tmp_path).set_index("method")
+    stages = {kind: json.loads(next(tmp_path.glob(f"_shared/circumnavigation/seed=0/{kind}-*/DONE")).read_text())
+              for kind in ("guide", "critic")}
+    for kind, label, estimate in (("guide", "guides (shared)", guide_seconds(budget, 1)),
+                                  ("critic", "critics (shared)", critic_seconds(budget))):
+        assert frame.loc[label, "runs"] == 1 and frame.loc[label, "jobs"] == 1
+        assert frame.loc[label, "measured_s"] == pytest.approx(stages[kind]["summary"]["seconds"])
+        assert frame.loc[label, "estimated_s"] == pytest.approx(estimate)
 
 
 def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched: Path, tmp_path: Path) -> None:

@@ -38,9 +38,16 @@ from safectrl.experiments.stages import (  # noqa: F401  (re-exported: the share
 class CostModel:
     """A method's time per run on one core of this machine, for the estimate only:
     ``seconds_per_1k * max(0.5, (hidden / 64) ** width_exponent)`` per 1,000 training steps of a
-    learner, or per 1,000 control steps of a controller (all its episodes counted at their cap,
-    ``eval_horizon``: an upper bound, since a controller that reaches the target stops early)
-    (calibrated on short runs at 64-wide networks and on the paper profile's first runs)."""
+    learner (one seed alone; a batch of seeds costs :func:`batch_time` runs), or per 1,000 control
+    steps of a controller (all its episodes counted at their cap, ``eval_horizon``: an upper bound,
+    since a controller that reaches the target stops early).
+
+    Fitted to circumnavigation's paper grid (eighth session, 64 wide, the grid's two workers on
+    the two cores; ``scripts/fit_costs.py results/paper`` repeats the fit): a learner's constant is
+    its measured training seconds per 1,000 steps of a seed in its batch of ten, times
+    ``10 / batch_time(10)``; a controller's its seconds per 1,000 control steps it ran. The
+    machine's speed swings several-fold from day to day, so the estimate is a rough guide: the
+    report's wall-time table checks it against every grid's own times."""
 
     seconds_per_1k: float
     """Seconds per 1,000 training steps (a controller: control steps) at 64-wide networks."""
@@ -114,42 +121,42 @@ _SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
 
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
-                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
+                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(6.2, OFF_POLICY),
                  label="UN", legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
-                 sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(2.5, OFF_POLICY),
+                 sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(6.5, OFF_POLICY),
                  label="RP", legacy=Legacy({**_SAC, "cost_penalty": 50.0}), run_batched=sac_methods.run_rp_batched),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
-                      CostModel(0.7, ON_POLICY),
+                      CostModel(0.5, ON_POLICY),
                       label="PPO-Lag", legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
     "cpo": Method("cpo", "Constrained Policy Optimization (CPO)", on_policy.CPOSettings, on_policy.run_cpo,
-                  on_policy.load_gaussian_policy, (), True, CostModel(0.7, ON_POLICY),
+                  on_policy.load_gaussian_policy, (), True, CostModel(0.4, ON_POLICY),
                   label="CPO", legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
-                  rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(4.0, OFF_POLICY), unfiltered=True,
+                  rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(11.7, OFF_POLICY), unfiltered=True,
                   label="RRL", run_batched=rrl.run_rrl_batched, legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
                                  "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
-                  ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(3.0, OFF_POLICY), unfiltered=True,
+                  ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(6.4, OFF_POLICY), unfiltered=True,
                   label="SER", run_batched=ser.run_ser_batched,
                   legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
                                  "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,
-                  controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.0),
+                  controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.1),
                   label="MPC", legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
     "mpc_critic": Method("mpc_critic", "nonlinear MPC with the learned critic as its constraint",
                          controllers.MPCCriticSettings, controllers.run_mpc_critic, controllers.load_mpc_critic,
-                         ("guide", "critic"), False, CostModel(6.0),
+                         ("guide", "critic"), False, CostModel(30.0),
                          # it ran at the critic's own xi then, its horizon the budget's mpc_horizon
                          label="MPC (critic)",
                          legacy=Legacy({"xi": 0.25, "solver": "fatrop"}, {"horizon": ("mpc_horizon", 20)})),
     "safety_layer": Method("safety_layer", "Dalal et al.'s safety layer over the guiding policy",
                            controllers.SafetyLayerSettings, controllers.run_safety_layer, controllers.load_safety_layer,
-                           ("guide", "critic"), False, CostModel(0.3),
+                           ("guide", "critic"), False, CostModel(0.55),
                            label="Safety layer", legacy=Legacy({"margin": 0.05, "updates": 5000})),
     "cbf": Method("cbf", "discrete-time CBF filter (analytic barrier) over the guiding policy", controllers.CBFSettings,
-                  controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.2),
+                  controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.15),
                   label="CBF", legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
 }
 """Every method a comparison can run, by name."""
@@ -287,10 +294,14 @@ def group_jobs(specs: Sequence[Any], *, batch: bool = True, workers: int = 1,
 # ---------------------------------------------------------------------------------------------
 # The pre-grid estimate
 
-SHARED_SECONDS_PER_1K = 2.5
-"""The guiding policy's SAC, once per task, seed and budget (at 64-wide networks, scaled as SAC)."""
-SHARED_OVERHEAD_SECONDS = 10.0
-"""The critic stage and set-up of the shared stages, per task, seed and budget."""
+GUIDE_SECONDS_PER_1K = 5.5
+"""The guiding policy's SAC, per 1,000 steps of one seed at 64 wide (scaled with the width as SAC,
+a batch of guides as :func:`batch_time`): circumnavigation's paper grid, ten guides of 100,000
+steps trained together in 1,872 s (navigation's, tenth session: 1,790 s)."""
+CRITIC_SECONDS_PER_1K = 0.4
+"""The critic stage of one seed (the guide's rollouts, the critic's training at the paper
+profile's 10,000 updates), per 1,000 of its transitions (``critic_steps``): circumnavigation's
+paper grid, 79-82 s a seed for 200,000 (navigation's, under heavier load, 232-249 s)."""
 RUN_OVERHEAD_SECONDS = 2.0
 """Set-up of one run (imports, environment, writing its folder)."""
 EVAL_SECONDS_PER_STEP = 3e-4
@@ -321,23 +332,41 @@ def batch_time(seeds: int) -> float:
 
 def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> float:
     """A rough wall-time estimate (seconds) of the incomplete runs of ``specs`` on ``workers``
-    parallel workers, from each method's :class:`CostModel`, counted by jobs
+    parallel workers, from each method's :class:`CostModel` and the shared stages they still need
+    (:func:`guide_seconds`, :func:`critic_seconds`; a stage computed already is not counted), counted by jobs
     (:func:`group_jobs`): a batched job's training costs :func:`batch_time` one-seed runs, its
     evaluations one per seed. The jobs share the workers (total / workers), but no grid is faster
     than its longest job."""
+    from safectrl.experiments.stages import stages_ready
+
     todo = [s for s in specs if not s.store.complete]
     jobs = group_jobs(todo, batch=batch, workers=workers)
     times = [job_seconds([todo[k] for k in job]) for job in jobs]
     total = sum(times)
-    groups: dict[tuple[Any, ...], tuple[Any, set[int]]] = {}  # the guides trained together, and their seeds
+    groups: dict[tuple[Any, ...], tuple[Any, set[int], set[int]]] = {}  # guides trained together: seeds, critics
     for s in todo:
-        if method(s.method).stages:
-            groups.setdefault(stage_group(s), (s.budget, set()))[1].add(int(s.seed))
-    for b, seeds in groups.values():
-        guide = SHARED_SECONDS_PER_1K * max(0.5, (b.hidden / 64) ** OFF_POLICY) * b.guide_steps / 1000
-        total += guide * (batch_time(len(seeds)) if b.guide_batched else len(seeds))
-        total += SHARED_OVERHEAD_SECONDS * len(seeds)
+        stages = method(s.method).stages
+        if stages:
+            _, seeds, critics = groups.setdefault(stage_group(s), (s.budget, set(), set()))
+            if not stages_ready(s, ("guide",)):  # a stage computed already costs nothing
+                seeds.add(int(s.seed))
+            if "critic" in stages and not stages_ready(s, ("critic",)):
+                critics.add(int(s.seed))
+    for b, seeds, critics in groups.values():
+        total += (guide_seconds(b, len(seeds)) if seeds else 0.0) + critic_seconds(b) * len(critics)
     return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
+
+
+def guide_seconds(budget: Any, seeds: int) -> float:
+    """The estimated seconds of training ``seeds`` guides of ``budget`` (together when its
+    ``guide_batched``, else one after another)."""
+    one = GUIDE_SECONDS_PER_1K * max(0.5, (budget.hidden / 64) ** OFF_POLICY) * budget.guide_steps / 1000
+    return one * (batch_time(seeds) if budget.guide_batched else max(1, int(seeds)))
+
+
+def critic_seconds(budget: Any) -> float:
+    """The estimated seconds of one seed's critic stage of ``budget``."""
+    return CRITIC_SECONDS_PER_1K * budget.critic_steps / 1000
 
 
 def job_seconds(specs: Sequence[Any]) -> float:
@@ -427,5 +456,5 @@ def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequenc
 
 
 __all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
-           "describe", "estimate_seconds", "group_jobs", "job_key", "job_seconds", "load_controller", "load_controllers",
+           "critic_seconds", "describe", "estimate_seconds", "group_jobs", "guide_seconds", "job_key", "job_seconds", "load_controller", "load_controllers",
            "method", "next_job", "order_jobs", "recorded_settings", "stage_group", "stage_key"]

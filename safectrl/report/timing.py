@@ -6,7 +6,11 @@ table checks it, per (task, method): each run's ``DONE`` records the seconds it 
 batched job its share of the job), so a job's time is the sum over its seeds; the estimate is
 :func:`~safectrl.experiments.catalogue.job_seconds` of the same job (the seeds it was trained
 with, ``batch_seeds`` in its summary), rebuilt from the runs' recorded specs. The shared stages
-(the guides and critics) are not in either column.
+have rows of their own (``guides (shared)``: each batch of guides once, ``critics (shared)``: one
+per seed), measured from their ``DONE`` files and estimated by
+:func:`~safectrl.experiments.catalogue.guide_seconds` and
+:func:`~safectrl.experiments.catalogue.critic_seconds` with the budget of the task's runs that use
+them.
 
     >>> timing_table("comparison/runs")  # task, method, runs, jobs, measured_s, estimated_s, ratio, not_estimated
     >>> grid_wall("comparison/runs")     # task, intervals, busy_s, first, last: the grid's own wall time
@@ -24,12 +28,13 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
 from safectrl.errors import SafeCtrlError
 from safectrl.experiments import results
-from safectrl.experiments.catalogue import job_seconds
+from safectrl.experiments.catalogue import critic_seconds, guide_seconds, job_seconds, method
 from safectrl.experiments.spec import spec_from_run
 
 COLUMNS = ["task", "method", "runs", "jobs", "measured_s", "estimated_s", "ratio", "not_estimated"]
@@ -45,6 +50,7 @@ def timing_table(root: str | Path) -> pd.DataFrame:
     rows: dict[tuple[str, str], dict[str, float]] = {}
     jobs: dict[tuple[str, str], set[tuple[int, ...]]] = {}
     shares: dict[tuple[str, str, tuple[int, ...]], float] = {}
+    budgets: dict[str, Any] = {}  # per task, the budget of a run that uses the shared stages
     for status in results.scan(Path(root)):
         if status.state not in ("complete", "unverified"):
             continue
@@ -72,11 +78,47 @@ def timing_table(root: str | Path) -> pd.DataFrame:
         jobs.setdefault((task, label), set()).add(batch)
         row["estimated_s"] += shares[key]
         row["measured_estimated"] += float(seconds)
+        if method(spec.method).stages:
+            budgets.setdefault(task, spec.budget)
+    _stage_rows(Path(root), budgets, rows, jobs)
     frame = pd.DataFrame([{"task": t, "method": m, "runs": int(r["runs"]), "jobs": len(jobs.get((t, m), ())),
                            "measured_s": r["measured_s"], "estimated_s": r["estimated_s"],
                            "ratio": r["measured_estimated"] / r["estimated_s"] if r["estimated_s"] > 0 else float("nan"),
                            "not_estimated": int(r["not_estimated"])} for (t, m), r in rows.items()], columns=COLUMNS)
     return frame.sort_values(["task", "method"]).reset_index(drop=True)
+
+
+def _stage_rows(root: Path, budgets: dict[str, Any], rows: dict[tuple[str, str], dict[str, float]],
+                jobs: dict[tuple[str, str], set[tuple[int, ...]]]) -> None:
+    """Add the shared stages' rows: a batch of guides is one job (each guide's DONE records the
+    batch's seconds: counted once), each critic one; estimated with the task's runs' budget
+    (a stage of a task with no such run is measured, not estimated)."""
+    for done in sorted(root.glob("_shared/*/seed=*/*/DONE")):
+        task, kind = done.parts[-4], done.parent.name.split("-")[0]
+        if kind not in ("guide", "critic"):
+            continue
+        try:
+            summary = json.loads(done.read_text(encoding="utf-8")).get("summary") or {}
+            seconds = float(summary["seconds"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue
+        label = "guides (shared)" if kind == "guide" else "critics (shared)"
+        batch = tuple(int(k) for k in (summary.get("batch_seeds") if kind == "guide" else None)
+                      or [done.parts[-3].split("=")[-1]])
+        if kind == "guide" and len(batch) > 1 and batch in jobs.get((task, label), set()):
+            rows[(task, label)]["runs"] += 1  # a guide of a batch already counted
+            continue
+        row = rows.setdefault((task, label), {"runs": 0, "measured_s": 0.0, "estimated_s": 0.0,
+                                              "measured_estimated": 0.0, "not_estimated": 0})
+        row["runs"] += 1
+        row["measured_s"] += seconds
+        jobs.setdefault((task, label), set()).add(batch)
+        budget = budgets.get(task)
+        if budget is None:
+            row["not_estimated"] += 1
+            continue
+        row["estimated_s"] += guide_seconds(budget, len(batch)) if kind == "guide" else critic_seconds(budget)
+        row["measured_estimated"] += seconds
 
 
 WALL_COLUMNS = ["task", "jobs", "busy_s", "first", "last", "no_time"]
