@@ -155,3 +155,34 @@ def test_a_reused_old_format_run_is_said_unverified(tmp_path: Path, capsys: pyte
     assert said[0].startswith("1 complete run(s) reused unverified (an old DONE without checksums")
     assert "circumnavigation/mpc/seed=0" in said[0] and "seed=1" not in said[0]
     assert f"'python -m safectrl.experiments.results seal {out}'" in said[0]
+
+
+def test_a_signal_while_a_run_is_being_claimed_leaves_no_half_written_pid_file(tmp_path: Path, monkeypatch) -> None:
+    """A worker's SIGTERM handler ends the process with os._exit, so atomic_path's own clean-up
+    never runs; if the signal comes while the claim writes its pid file, the handler's
+    abandon_claiming removes the temporary file (seen flakily in the SIGKILL test under load)."""
+    from safectrl.experiments import locking
+    from safectrl.io import atomic_path
+
+    seen: list[list[str]] = []
+
+    def write_then_signal(path, text):  # the pid file's write, interrupted where a signal could come
+        with atomic_path(path) as tmp:
+            tmp.write_text(text)
+            before = sorted(p.name for p in Path(path).parent.glob(".*.tmp"))
+            locking.abandon_claiming()  # what the worker's handler does before os._exit
+            seen.append(before + ["|"] + sorted(p.name for p in Path(path).parent.glob(".*.tmp")))
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(locking, "atomic_write_text", write_then_signal)
+    folder = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        locking.acquire(folder)
+    (before, after) = " ".join(seen[0]).split("|")
+    assert before.strip().startswith(".") and after.strip() == ""
+    assert locking._CLAIMING == [] and not locking.held_here(folder)
+    monkeypatch.undo()
+    locking.abandon_claiming()  # no claim in progress: touches nothing
+    claim = locking.acquire(folder)
+    assert claim is not None and locking.read_owner(folder)["pid"] == os.getpid()
+    claim.release()

@@ -36,7 +36,7 @@ from typing import Any
 
 from safectrl.errors import ConfigError, Interrupted
 from safectrl.experiments.catalogue import group_jobs, method, next_job, order_jobs, stage_group
-from safectrl.experiments.locking import describe_owner
+from safectrl.experiments.locking import abandon_claiming, describe_owner
 from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
 from safectrl.experiments.results import run_name
 from safectrl.experiments.runner import run_job
@@ -79,6 +79,7 @@ def _worker_stop(signum: int, frame: Any) -> None:
     try:
         for spec in _current:
             spec.store.abandon(f"{signal.Signals(signum).name} to its worker (pid {os.getpid()})")
+        abandon_claiming()  # a run it was claiming when the signal came: its half-written pid file
         kill_listed(descendants(os.getpid()))
     finally:
         os._exit(128 + signum)

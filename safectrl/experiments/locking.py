@@ -41,6 +41,8 @@ OWNER_FILE = ".owner.json"
 
 _HELD: dict[str, Claim] = {}
 """The folders this process holds, by real path (a second claim here returns the first)."""
+_CLAIMING: list[Path] = []
+"""A folder whose lock this process has just taken and whose pid file it is writing."""
 
 
 def _key(folder: Path) -> str:
@@ -139,6 +141,7 @@ def acquire(folder: Path, *, wait: bool = False) -> Claim | None:
     except BaseException:  # a signal while waiting
         os.close(fd)
         raise
+    _CLAIMING.append(folder)
     try:
         previous = read_owner(folder)
         took_over = previous if previous and previous.get("pid") != os.getpid() else None
@@ -148,9 +151,20 @@ def acquire(folder: Path, *, wait: bool = False) -> Claim | None:
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
         raise
+    finally:
+        _CLAIMING.remove(folder)
     claim = Claim(folder, fd, took_over)
     _HELD[_key(folder)] = claim
     return claim
+
+
+def abandon_claiming() -> None:
+    """For a signal handler about to end the process (``os._exit``, so no ``finally`` runs): remove
+    the half-written pid file of a claim in progress. Its lock goes with the process; the folder
+    is left as the claim found it."""
+    for folder in list(_CLAIMING):
+        for tmp in folder.glob(f".{OWNER_FILE}.*.tmp"):
+            tmp.unlink(missing_ok=True)
 
 
 def holder(folder: Path) -> dict[str, Any] | None:
