@@ -318,7 +318,7 @@ def _timing(w: _Writer) -> None:
     missing = int(table["not_estimated"].sum())
     w.doc.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
             f"what 'safectrl compare' reckons for the same jobs before it starts, by today's cost model. In all "
-            f"{_clock(total)} of runs against {_clock(est)} estimated{ratio}, one worker's time: divide by the "
+            f"{_clock(total)} of runs and shared stages against {_clock(est)} estimated{ratio}, one worker's time: divide by the "
             "workers for the wall time. The shared stages are rows of their own (a batch of guides one job). A run's time includes any "
             "wait for shared stages another job was computing; the estimate runs every controller episode to its "
             "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
