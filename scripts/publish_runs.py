@@ -10,7 +10,10 @@ copy has the guides' pretraining episodes and the critics' heatmaps. Left out an
 files (the guides' checkpoints with their optimiser state, the critics' transitions, replay
 buffers) and everything of runs not finished (locks, progress files, partial tables). A run
 already in the destination with the same ``DONE`` is left as it is; one with another ``DONE`` is
-an error (a changed run must not be overwritten silently). Each file is copied to a temporary
+an error (a changed run must not be overwritten silently). A shared stage already published
+under the same key (the hash of everything it is made from) but made again (a grid folder lost
+and rebuilt: a guide's episodes then differ in their timing column only) keeps the published
+copy, which the published runs read, and is listed. Each file is copied to a temporary
 name and renamed, so a crash leaves no half-written file.
 """
 
@@ -85,15 +88,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-bytes", type=int, default=2_000_000)
     args = parser.parse_args(argv)
     todo, left_out = plan(args.src, args.max_bytes)
-    clashes = [f"{args.dst / folder.relative_to(args.src)}" for folder, _, _ in todo
-               if (args.dst / folder.relative_to(args.src) / "DONE").is_file()
+    clashes = [f"{args.dst / folder.relative_to(args.src)}" for folder, _, stage in todo
+               if not stage and (args.dst / folder.relative_to(args.src) / "DONE").is_file()
                and _checksums(args.dst / folder.relative_to(args.src)) != _checksums(folder)]
     if clashes:  # before anything is copied
         raise SystemExit(f"{len(clashes)} folder(s) in {args.dst} hold another run than {args.src} (other files): "
                          f"{', '.join(clashes[:3])}{' ...' if len(clashes) > 3 else ''}; move them away first")
     copied = kept = 0
-    for folder, files, _ in todo:
+    for folder, files, stage in todo:
         dst = args.dst / folder.relative_to(args.src)
+        if stage and (dst / "DONE").is_file() and _checksums(dst) != _checksums(folder):
+            kept += 1  # the same stage made again (its key is what it is made from): the published one stays
+            left_out.append(f"{folder.relative_to(args.src)}: made again; the published copy is kept")
+            continue
         missing = [n for n in files if not (dst / n).is_file()
                    or (dst / n).stat().st_size != (folder / n).stat().st_size]
         if (dst / "DONE").is_file() and not missing:

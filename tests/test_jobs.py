@@ -159,6 +159,27 @@ def test_the_estimate_and_the_timing_table_count_the_shared_stages(tmp_path: Pat
         assert frame.loc[label, "runs"] == 1 and frame.loc[label, "jobs"] == 1
         assert frame.loc[label, "measured_s"] == pytest.approx(stages[kind]["summary"]["seconds"])
         assert frame.loc[label, "estimated_s"] == pytest.approx(estimate)
+    # published, then the guide made again (as after a lost grid folder: other timings, other DONE):
+    # the published stage is kept and listed, not an error as for a run
+    import importlib.util
+
+    from safectrl.experiments.sealing import write_seal
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
+    module = importlib.util.spec_from_file_location("publish_runs", path)
+    publish = importlib.util.module_from_spec(module)
+    module.loader.exec_module(publish)
+    dst = tmp_path / "published"
+    assert publish.main([str(tmp_path), str(dst)]) == 0
+    guide = next(tmp_path.glob("_shared/circumnavigation/seed=0/guide-*"))
+    published = (dst / guide.relative_to(tmp_path) / "DONE").read_text()
+    episodes = pd.read_parquet(guide / "episodes.parquet")
+    episodes["compute_time_per_step"] *= 2
+    episodes.to_parquet(guide / "episodes.parquet")
+    write_seal(guide, json.loads((guide / "DONE").read_text())["run"], stages["guide"]["summary"],
+               required=())
+    assert publish.main([str(tmp_path), str(dst)]) == 0
+    assert (dst / guide.relative_to(tmp_path) / "DONE").read_text() == published
 
 
 def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched: Path, tmp_path: Path) -> None:
