@@ -489,9 +489,12 @@ def test_a_batched_job_resumes_its_learners_checkpoint_to_the_same_numbers(batch
     part = dataclasses.replace(_un_config(specs[0]), total_steps=170, checkpoint_path=str(path))
     train_batched([lambda s=s: EpisodeMetrics(make_env(s, training=True)) for s in specs], part, seeds)
     assert path.is_file()
+    lines = status_lines(tmp_path)
+    assert any(line.startswith(f"_resume/{path.name}") and " checkpoint " in line for line in lines), lines
+    assert "1 batch checkpoint(s)" in lines[-1]
     out = run_job(specs)
     assert [r["status"] for r in out] == ["done"] * 3, out
-    assert not path.exists()
+    assert not path.exists() and not any("checkpoint" in line for line in status_lines(tmp_path))
     pd.testing.assert_frame_equal(table(tmp_path), table(batched))
 
 

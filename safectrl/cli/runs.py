@@ -28,7 +28,8 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     not verify: the reason, and that compare redoes it if it is part of the grid), failed, running
     (held by a live process: its stage, steps, elapsed and ETA from its progress file) or
     interrupted (the signal that stopped it, or its last progress); then one line per shared
-    stage (:func:`safectrl.experiments.stages.scan_stages`), and the counts."""
+    stage (:func:`safectrl.experiments.stages.scan_stages`), one per batch checkpoint kept for a
+    resume (``_resume/*.pt``: its size and age), and the counts."""
     from pathlib import Path
 
     from safectrl import progress
@@ -72,11 +73,20 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
                 }.get(kind, f"({stage.reason}; the next compare that needs it resumes or recomputes it)")
         stage_counts[kind] = stage_counts.get(kind, 0) + 1
         lines.append(f"{stage.path.relative_to(root).as_posix():45s} {kind:11s} {text}".rstrip())
+    resume = sorted((root / "_resume").glob("*.pt"))  # batches stopped while they trained
+    for path in resume:
+        info = path.stat()
+        when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(info.st_mtime))
+        lines.append(f"{path.relative_to(root).as_posix():45s} {'checkpoint':11s} ({info.st_size / 1e6:,.0f} MB, "
+                     f"written {when}: the batch it was made for resumes from it; one no grid asks for any more "
+                     "is of other settings or code and may be deleted)")
     if not lines:
         lines.append(f"no runs in {root} yet")
     total = ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "0 runs"
     if stage_counts:
         total += "; shared stages: " + ", ".join(f"{v} {k}" for k, v in sorted(stage_counts.items()))
+    if resume:
+        total += f"; {len(resume)} batch checkpoint(s), {sum(p.stat().st_size for p in resume) / 1e6:,.0f} MB"
     lines.append(total)
     return lines
 
