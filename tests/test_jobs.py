@@ -46,6 +46,17 @@ def table(root: Path, seed: int | None = None) -> pd.DataFrame:
     return df.sort_values(["task", "method", "seed", "phase", "episode"]).reset_index(drop=True)
 
 
+def publish_script():
+    """``scripts/publish_runs.py`` as a module (it is a script, not part of the package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
+    spec = importlib.util.spec_from_file_location("publish_runs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="module")
 def batched(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("job")
@@ -161,14 +172,9 @@ def test_the_estimate_and_the_timing_table_count_the_shared_stages(tmp_path: Pat
         assert frame.loc[label, "estimated_s"] == pytest.approx(estimate)
     # published, then the guide made again (as after a lost grid folder: other timings, other DONE):
     # the published stage is kept and listed, not an error as for a run
-    import importlib.util
-
     from safectrl.experiments.sealing import write_seal
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
-    module = importlib.util.spec_from_file_location("publish_runs", path)
-    publish = importlib.util.module_from_spec(module)
-    module.loader.exec_module(publish)
+    publish = publish_script()
     dst = tmp_path / "published"
     assert publish.main([str(tmp_path), str(dst)]) == 0
     guide = next(tmp_path.glob("_shared/circumnavigation/seed=0/guide-*"))
@@ -445,12 +451,8 @@ def test_publishing_copies_the_small_files_of_the_sealed_runs(batched: Path, tmp
     """scripts/publish_runs.py: the copy holds every sealed run (it verifies and reads back the same
     table), none of the files over the size cap, no lock or progress file; a second pass copies
     nothing; a destination run with another DONE stops it."""
-    import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
-    spec = importlib.util.spec_from_file_location("publish_runs", path)
-    publish = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(publish)
+    publish = publish_script()
     dst = tmp_path / "published"
     assert publish.main([str(batched), str(dst)]) == 0
     assert [s.state for s in results.scan(dst)] == ["complete"] * 3

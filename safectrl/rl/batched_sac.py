@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from safectrl.errors import ConfigError
-from safectrl.rl.batching import outcomes_text, replay_in_progress, seeded_envs
+from safectrl.rl.batching import in_progress_state, outcomes_text, replay_in_progress, seeded_envs
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     ActionFilter,
@@ -403,9 +403,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
                 "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
                 "rng": [rng_states(r) for r in rngs], "step": step, "episodes": [t.episode for t in trackers],
                 "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0,
-                "current": [(torch.from_numpy(np.array([a for a, _ in c], dtype=np.float64).reshape(len(c), act_dim)),
-                             torch.tensor([f for _, f in c], dtype=torch.bool)) for c in current],
-                "env_states": [env.checkpoint_state() if hasattr(env, "checkpoint_state") else None for env in envs]})
+                **in_progress_state(current, act_dim, envs)})
 
     def start(i: int) -> np.ndarray:
         """Seed ``i``'s observation: its episode reset, then (resuming) the steps it had taken in it."""

@@ -37,7 +37,7 @@ import torch
 
 from safectrl.errors import ConfigError
 from safectrl.rl.batched_sac import BatchCallback, BatchedSACLearner, StackedActor
-from safectrl.rl.batching import outcomes_text, replay_in_progress, seeded_envs
+from safectrl.rl.batching import in_progress_state, outcomes_text, replay_in_progress, seeded_envs
 from safectrl.rl.buffers import ReplayBuffer
 from safectrl.rl.common import (
     EnvFn,
@@ -172,9 +172,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
                 "guide_noise": [g.get_state() for g in guide_noise], "step": step,
                 "episodes": [t.episode for t in trackers], "guide_steps": guide_steps, "records": records,
                 "evaluations": evaluations, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0,
-                "current": [(torch.from_numpy(np.array([a for a, _ in c], dtype=np.float64).reshape(len(c), act_dim)),
-                             torch.tensor([f for _, f in c], dtype=torch.bool)) for c in current],
-                "env_states": [env.checkpoint_state() if hasattr(env, "checkpoint_state") else None for env in envs]})
+                **in_progress_state(current, act_dim, envs)})
 
     def start(i: int) -> np.ndarray:
         """Seed ``i``'s observation: its episode reset, then (resuming) the steps it had taken in it."""

@@ -70,4 +70,14 @@ def replay_in_progress(env: Any, tracker: EpisodeTracker, obs: np.ndarray, actio
     return obs
 
 
-__all__ = ["outcomes_text", "replay_in_progress", "seeded_envs"]
+def in_progress_state(current: Sequence[Sequence[tuple[np.ndarray, bool]]], act_dim: int,
+                      envs: Sequence[Any]) -> dict[str, Any]:
+    """A batch checkpoint's share for the episodes in progress: each seed's actions and flags since
+    its reset (``current``, what :func:`replay_in_progress` replays) and each environment's own
+    state where it keeps one (``checkpoint_state``)."""
+    return {"current": [(torch.from_numpy(np.array([a for a, _ in c], dtype=np.float64).reshape(len(c), act_dim)),
+                         torch.tensor([f for _, f in c], dtype=torch.bool)) for c in current],
+            "env_states": [env.checkpoint_state() if hasattr(env, "checkpoint_state") else None for env in envs]}
+
+
+__all__ = ["in_progress_state", "outcomes_text", "replay_in_progress", "seeded_envs"]
