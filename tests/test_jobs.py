@@ -494,10 +494,20 @@ def test_a_batched_job_resumes_its_learners_checkpoint_to_the_same_numbers(batch
     lines = status_lines(tmp_path)
     assert any(line.startswith(f"_resume/{path.name}") and " checkpoint " in line for line in lines), lines
     assert "1 batch checkpoint(s)" in lines[-1]
+    from safectrl.rl.common import load_checkpoint
+
+    earlier = float(load_checkpoint(path)[1]["wall_time"])  # the first process's training seconds
     out = run_job(specs)
     assert [r["status"] for r in out] == ["done"] * 3, out
     assert not path.exists() and not any("checkpoint" in line for line in status_lines(tmp_path))
     pd.testing.assert_frame_equal(table(tmp_path), table(batched))
+    for s in specs:  # the seeds' seconds count the first process's training too
+        summary = json.loads((s.store.path / "DONE").read_text())["summary"]
+        assert summary["batch_resumed_seconds"] == pytest.approx(earlier)
+        assert summary["batch_train_seconds"] > earlier
+        assert summary["seconds"] > summary["train_seconds"] > earlier / len(specs)
+    uninterrupted = json.loads((batched / "circumnavigation" / "un" / "seed=0" / "DONE").read_text())["summary"]
+    assert uninterrupted["batch_resumed_seconds"] == 0.0
 
 
 def test_a_crash_in_training_keeps_the_checkpoint(batched: Path, tmp_path: Path, monkeypatch) -> None:

@@ -124,6 +124,8 @@ def run_job(specs: Sequence[RunSpec], *, batched: bool = True, echo_progress: bo
     own folder as :func:`run_one` writes it. A failure of the shared training is recorded in every
     pending seed's folder, one after it in that seed's only. A seed's ``seconds`` is its share of
     the training plus its own evaluation (``batch_seeds``, ``batch_train_seconds`` in its DONE).
+    A job resumed from its checkpoint counts the earlier processes' training too
+    (``batch_resumed_seconds``), so its seeds' seconds add up to what the job took in all.
     Without a batched runner, or not ``batched``, the seeds run one by one (:func:`run_one`)."""
     specs = list(specs)
     check_job(specs)
@@ -191,7 +193,8 @@ def _train_job(entry: Method, pending: list[tuple[int, RunSpec, dict[str, Any]]]
             return {**out, **{i: {**_failed(spec, exc, t0), **notes} for i, spec, notes in live}}
         finally:
             BATCH_CHECKPOINT.reset(token)
-        share = (time.perf_counter() - t0) / len(live)
+        resumed = float(outputs[0].summary.get("batch_resumed_seconds", 0.0))  # earlier processes' training
+        share = (time.perf_counter() - t0 + resumed) / len(live)
         for (i, spec, notes), output in zip(live, outputs):
             shared.drop(spec.name)
             with progress.reporting(spec.store.path / progress.FILENAME, spec.name, echo=echo):

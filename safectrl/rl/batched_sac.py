@@ -468,7 +468,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     out = []
     for i in range(S):
         actor = learner.actor.member(i)
-        out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step,
+        out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, resumed_seconds=wall_offset, total_steps=step,
                                updates=[{"step": u["step"], **u["seeds"][i]} for u in updates], replay_buffer=buffers[i],
                                modules={"actor": actor, "qf": learner.qf.member(i),
                                         "qf_target": learner.qf_target.member(i)}))

@@ -266,7 +266,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     for i in range(S):
         actor = learner.actor.member(i)
         per_seed = [{"step": u["step"], **u["seeds"][i]} for u in updates]
-        result = TrainResult(policy=actor, records=records[i], wall_time=wall, total_steps=step, updates=per_seed,
+        result = TrainResult(policy=actor, records=records[i], wall_time=wall, resumed_seconds=wall_offset, total_steps=step,
+                             updates=per_seed,
                              replay_buffer=buffers[i],
                              modules={"actor": actor, "qf": learner.qf.member(i), "qf_target": learner.qf_target.member(i)})
         out.append(SERResult(result, evaluations[i], copied[i]))

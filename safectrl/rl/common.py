@@ -166,6 +166,8 @@ class TrainResult:
     """One dict per finished episode (:data:`EPISODE_FIELDS` and the algorithm's extras)."""
     wall_time: float
     """Seconds of training (summed over resumed segments)."""
+    resumed_seconds: float = 0.0
+    """Of ``wall_time``, the seconds of the segments before the last resume (0 when it ran in one go)."""
     total_steps: int = 0
     """Environment steps taken."""
     updates: list[dict[str, Any]] = field(default_factory=list)

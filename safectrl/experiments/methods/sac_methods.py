@@ -80,6 +80,7 @@ def _sac_outputs(specs: list[Any], cfg: Any) -> list[MethodOutput]:
     seeds = [int(spec.seed) for spec in specs]
     results = train_batched([lambda m=m: m for m in metrics], resumable(cfg), seeds)
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].wall_time,
+               "batch_resumed_seconds": results[0].resumed_seconds,
                "train_seconds": results[0].wall_time / len(specs)}  # its share of the batch
     return [MethodOutput(m.attach(r.records), policy_act(r.policy), summary=dict(summary), modules={"actor": r.policy})
             for m, r in zip(metrics, results)]

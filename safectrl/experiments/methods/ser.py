@@ -115,6 +115,7 @@ def run_ser_batched(specs: list[Any]) -> list[MethodOutput]:
             [lambda m=m: m for m in metrics], cfg, seeds, guides=[g if cfg.init == "guide" else g.policy for g in guides],
             risks=[CasadiRisk(to_casadi(c)) for c in critics])
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].train.wall_time,
+               "batch_resumed_seconds": results[0].train.resumed_seconds,
                "train_seconds": results[0].train.wall_time / len(specs)}  # its share of the batch
     return [MethodOutput(m.attach(r.records), filtered_act(deterministic(r.policy), _projection(spec, c)),
                          act_unfiltered=policy_act(r.policy), modules={"actor": r.policy},
