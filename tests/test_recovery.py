@@ -16,7 +16,7 @@ from safectrl import tasks
 from safectrl.critic import Transitions, explore
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
-from safectrl.rl import recovery
+from safectrl.rl import recovery, safety_critic
 from safectrl.rl.common import evaluate
 from safectrl.rl.recovery import RecoveryConfig
 from safectrl.rl.sac import SACConfig
@@ -40,9 +40,9 @@ def offline() -> Transitions:
 
 
 @pytest.fixture(scope="module")
-def learner(offline: Transitions) -> recovery.SafetyCriticLearner:
+def learner(offline: Transitions) -> safety_critic.SafetyCriticLearner:
     torch.set_num_threads(1)
-    return recovery.pretrain_safety_critic(offline, SPEC, RecoveryConfig())
+    return safety_critic.pretrain_safety_critic(offline, SPEC, RecoveryConfig())
 
 
 class StraightToTarget:
@@ -66,7 +66,7 @@ def total(records: list[dict], key: str) -> float:
 
 
 def test_safety_critic_ranks_actions_near_the_tumour(offline: Transitions,
-                                                     learner: recovery.SafetyCriticLearner) -> None:
+                                                     learner: safety_critic.SafetyCriticLearner) -> None:
     assert offline.violations > 100
     q = learner.critic.evaluate
     theta = np.linspace(0, 2 * np.pi, 64, endpoint=False)
@@ -89,7 +89,7 @@ def test_safety_critic_ranks_actions_near_the_tumour(offline: Transitions,
     assert enters.sum() > 100 and flagged[enters].mean() > 0.98 and flagged[~enters].mean() < 0.15
 
 
-def test_bellman_target_is_terminal_at_violations(learner: recovery.SafetyCriticLearner) -> None:
+def test_bellman_target_is_terminal_at_violations(learner: safety_critic.SafetyCriticLearner) -> None:
     p_next = torch.tensor([[0.0, 0.0], [0.8, 0.8], [0.8, 0.8]])
     y = learner.bellman_target(p_next, torch.tensor([1.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 1.0]))
     assert y[0] == 1.0 and y[2] == 1.0  # not bootstrapped, whatever Q_target says at p_next
@@ -99,7 +99,7 @@ def test_bellman_target_is_terminal_at_violations(learner: recovery.SafetyCritic
 
 def test_candidates_cover_the_box() -> None:
     for dim, n in ((2, 16), (3, 26)):
-        c = recovery.candidate_actions(dim, n)
+        c = safety_critic.candidate_actions(dim, n)
         assert c.shape == (2 * n + 1, dim) and np.abs(c).max() <= 1.0 and not c[-1].any()
         unit = c[:n]
         assert np.allclose(np.linalg.norm(unit, axis=1), 1.0) and np.allclose(c[n:2 * n], 0.5 * unit)
@@ -112,7 +112,7 @@ def test_candidates_cover_the_box() -> None:
 
 
 @pytest.mark.parametrize("randomize_target", [False, True])
-def test_switch_prevents_violations_of_a_blind_policy(learner: recovery.SafetyCriticLearner,
+def test_switch_prevents_violations_of_a_blind_policy(learner: safety_critic.SafetyCriticLearner,
                                                       randomize_target: bool) -> None:
     # Noise: without it the head-on approach to the fixed target deadlocks (the recovery policy,
     # blind to the task, pushes straight back), safe but never successful; with it, it slides
@@ -120,7 +120,7 @@ def test_switch_prevents_violations_of_a_blind_policy(learner: recovery.SafetyCr
     def env_fn() -> SafeCtrlEnv:
         return SafeCtrlEnv(SHORT, randomize_target=randomize_target)
 
-    switch = recovery.recovery_filter(learner.critic, RecoveryConfig().eps_risk)
+    switch = safety_critic.recovery_filter(learner.critic, RecoveryConfig().eps_risk)
     episodes = 20
     alone = evaluate(StraightToTarget(0.3), env_fn, episodes=episodes)
     shielded = evaluate(StraightToTarget(0.3), env_fn, episodes=episodes, action_filter=switch)
@@ -144,9 +144,9 @@ def test_the_recovery_environment_executes_the_switch_and_counts_its_interventio
     recovery action; every executed transition reaches Q_risk's store; the count per episode
     is the number of steps where the executed action is not the one given."""
     cfg = RecoveryConfig(online_every=0)
-    learner = recovery.pretrain_safety_critic(offline, SPEC, dataclasses.replace(cfg, pretrain_updates=500),
+    learner = safety_critic.pretrain_safety_critic(offline, SPEC, dataclasses.replace(cfg, pretrain_updates=500),
                                               capacity=200)
-    switch = recovery.RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
+    switch = safety_critic.RecoverySwitch(learner.critic, cfg.eps_risk, learner.candidates.numpy())
     env = recovery.RecoveryEnv(SafeCtrlEnv(with_horizon(100)), learner, cfg, switch)
     blind = StraightToTarget()
     n0 = learner.n
@@ -245,7 +245,7 @@ def test_config_and_data_are_validated() -> None:
         recovery.train(SafeCtrlEnv, RecoveryConfig(sac=SACConfig(checkpoint_path="x.pt")))
     safe = Transitions(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((5, 2)), np.zeros(5), np.zeros(5))
     with pytest.raises(ConfigError, match="violations"):
-        recovery.pretrain_safety_critic(safe, SPEC, RecoveryConfig())
+        safety_critic.pretrain_safety_critic(safe, SPEC, RecoveryConfig())
 
 
 def test_batched_recovery_is_each_seed_as_in_a_batch_of_one_and_shielded(offline: Transitions) -> None:

@@ -96,14 +96,14 @@ def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
 def load_rrl(spec: Any) -> Controllers:
     """The task policy and ``Q_risk`` of ``checkpoint/``, and the switch over them."""
     from safectrl import tasks
-    from safectrl.rl import recovery
+    from safectrl.rl import safety_critic
 
     cfg = recovery_config(spec)
     task = tasks.load(spec.task)
-    critic = recovery.SafetyCritic(task.dim, np.array(task.workspace.low), np.array(task.workspace.high),
-                                   cfg.hidden_sizes, cfg.input_scale)
+    critic = safety_critic.SafetyCritic(task.dim, np.array(task.workspace.low), np.array(task.workspace.high),
+                                        cfg.hidden_sizes, cfg.input_scale)
     critic.load_state_dict(load_state(spec.store.path / "checkpoint", "safety_critic"))
-    switch = recovery.recovery_filter(critic.eval(), cfg.eps_risk, cfg.n_directions)
+    switch = safety_critic.recovery_filter(critic.eval(), cfg.eps_risk, cfg.n_directions)
     actor = load_sac_actor(spec)
     return Controllers(switched_act(deterministic(actor), switch), policy_act(actor))
 
