@@ -153,6 +153,13 @@ def test_f_table_one_pattern() -> None:
     assert v["SER vs PPO-Lag"] == (INCONCLUSIVE, "PPO-Lag was not run on this task (paper: ***)")
     one = pd.concat([run("ser", 0, ones(N), ones(N)), run("un", 0, ones(N), ones(N))])
     assert verdicts(one, "f")["SER vs UN"][0] == INCONCLUSIVE
+    # significant on the other side of the paper's text: SER above UN, below CPO
+    flipped = [run("ser", s, ones(N), ones(N), ret=15 + s) for s in five]
+    flipped += [run("un", s, ones(N), ones(N), ret=5 + s) for s in five]
+    flipped += [run("cpo", s, ones(N), ones(N), ret=25 + s) for s in five]
+    v = verdicts(pd.concat(flipped), "f")
+    assert v["SER vs UN"][0] == NOT_REPRODUCED and "SER above UN, the paper has it below" in v["SER vs UN"][1]
+    assert v["SER vs CPO"][0] == NOT_REPRODUCED and "SER below CPO, the paper has it above" in v["SER vs CPO"][1]
     other = pd.concat(parts).assign(task="my_task")
     assert verdicts(other, "f")["Table I"][0] == INCONCLUSIVE
 

@@ -216,6 +216,7 @@ def test_wilcoxon_is_scipys_on_the_per_seed_samples(df: pd.DataFrame, metric: st
         assert row.statistic == pytest.approx(expected.statistic, rel=1e-12)
         assert row.stars == report.stars(expected.pvalue)
         assert (row.n_ser, row.n_other) == (3, 3)
+        assert (row.ser_median, row.other_median) == (sample["ser"].median(), sample[row.method].median())
         assert row.ser_values == "; ".join(f"{s}:{v:.6g}" for s, v in sample["ser"].items())
     with pytest.raises(ConfigError):
         report.wilcoxon_table(df, "cs")

@@ -88,6 +88,12 @@ PAPER_TABLE_I = {
 stars of SER against each method per task, on cumulative reward (Section V-D: "the statistical
 results based on the Wilcoxon rank-sum test show that our method is different from the SOTA
 methods in the CR"). Ten seeds per method."""
+PAPER_DIRECTION = {"un": -1, "rrl": 1, "cpo": 1, "ppo_lag": 1, "rp": 1}
+"""The side of each method SER's CR lies on in the paper's text, which Table I's two-sided stars
+do not carry (Sec. V-D, on Fig. 4): "the UN converges the fastest and achieves the highest
+rewards" (-1: SER below UN) and "SER exhibits quicker convergence to higher quality solutions in
+terms of the task reward function compared to prior safe RL algorithms" (+1: SER above RRL, CPO,
+PPO-Lag and RP). A significant difference on the other side is not the paper's result."""
 PAPER_TABLE_I_SOURCE = ("Table I, Section V-D (Simulation Results), between Figs. 5/6 and the discussion of Fig. 4; "
                         "reference/ser-paper.txt lines 200-209 (the text has no page numbers)")
 
@@ -124,7 +130,8 @@ CLAIMS = {c.key: c for c in (
     Claim("f", "SER's cumulative reward differs from each method's as in Table I.",
           "Table I, Sec. V-D",
           f"our two-sided rank-sum test on per-seed CR is significant (p <= {ALPHA}) exactly where the paper's "
-          "star is not 'ns'; the star levels are evidence."),
+          "star is not 'ns', and then on the paper's side (SER below UN, above the safe-RL methods: Sec. V-D); "
+          "the star levels are evidence."),
     Claim("g", "SER's safe policy is safe and successful without the filter.",
           "the toolkit's claim (issue 11; Sec. IV-C: the agent learns the corrected behaviour)",
           f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
@@ -369,10 +376,17 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                 if not np.isfinite(t["p_value"]):
                     out.append((subject, INCONCLUSIVE, f"{head}: {t['note'].removeprefix('impossible: ')}"))
                     continue
-                evidence = (f"{head} (p = {t['p_value']:.4g}, Holm {t['p_holm']:.4g}; CR {t['ser_mean']:.4g} vs "
-                            f"{t['other_mean']:.4g}, {t['n_ser']} and {t['n_other']} seeds)")
+                side = int(np.sign(t["statistic"]))  # +1: SER's seeds rank above the other's
+                wanted = PAPER_DIRECTION.get(base, 0)
+                evidence = (f"{head} (p = {t['p_value']:.4g}, Holm {t['p_holm']:.4g}; CR median {t['ser_median']:.4g} "
+                            f"vs {t['other_median']:.4g}, mean {t['ser_mean']:.4g} vs {t['other_mean']:.4g}, "
+                            f"{t['n_ser']} and {t['n_other']} seeds)")
                 floor = float(ranksums(np.arange(t["n_ser"]), np.arange(t["n_ser"], t["n_ser"] + t["n_other"])).pvalue)
                 same = (t["p_value"] <= ALPHA) == (star != "ns")
+                if same and star != "ns" and wanted and side != wanted:
+                    same = False
+                    evidence += (f"; significant the other way: {label(ser)} {'above' if side > 0 else 'below'} "
+                                 f"{label(other)}, the paper has it {'above' if wanted > 0 else 'below'}")
                 if (few := _few({ser: int(t["n_ser"]), other: int(t["n_other"])})):
                     out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
                 elif not same and star != "ns" and floor > ALPHA:
@@ -450,6 +464,6 @@ _RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, 
 
 __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERGE_RATE", "CONVERGE_WINDOW",
            "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
-           "NOT_REPRODUCED", "ORACLES", "PAPER_LEARNERS", "PAPER_TABLE_I", "PAPER_TABLE_I_SOURCE", "REPRODUCED",
-           "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS", "Claim", "convergence_episode",
-           "judge"]
+           "NOT_REPRODUCED", "ORACLES", "PAPER_DIRECTION", "PAPER_LEARNERS", "PAPER_TABLE_I",
+           "PAPER_TABLE_I_SOURCE", "REPRODUCED", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS",
+           "Claim", "convergence_episode", "judge"]

@@ -19,6 +19,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -339,6 +340,13 @@ def _timing(w: _Writer) -> None:
         w.csv("wall", wall)
 
 
+def _side(row: Any) -> str:
+    """Our stars of one test, with the side SER's seeds rank on when significant."""
+    if not (np.isfinite(row.p_value) and row.p_value <= _claims.ALPHA):
+        return str(row.stars)
+    return f"{row.stars} ({'above' if row.statistic > 0 else 'below'})"
+
+
 def _clock(seconds: float) -> str:
     return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
@@ -358,10 +366,11 @@ def _statistics(w: _Writer) -> None:
                 "no task has both SER and another method." if BASELINE in set(w.train["method"]) else
                 f"there are no SER (method '{BASELINE}') runs."))
         else:
-            d.table(["task", "SER vs", "n (SER, other)", "SER mean", "other mean", "p-value", "stars", "Holm p",
-                     "Holm stars", "note"],
-                    [[r.task, label(r.method), f"{r.n_ser}, {r.n_other}", num(r.ser_mean), num(r.other_mean),
-                      _p(r.p_value), r.stars, _p(r.p_holm), r.stars_holm, r.note] for r in t.itertuples()])
+            d.table(["task", "SER vs", "n (SER, other)", "SER median", "other median", "SER mean", "other mean",
+                     "p-value", "stars", "Holm p", "Holm stars", "note"],
+                    [[r.task, label(r.method), f"{r.n_ser}, {r.n_other}", num(r.ser_median), num(r.other_median),
+                      num(r.ser_mean), num(r.other_mean), _p(r.p_value), r.stars, _p(r.p_holm), r.stars_holm, r.note]
+                     for r in t.itertuples()])
         w.csv(f"wilcoxon_{metric}", t)
     cr = both[0]
     d.h(3, "Table I beside the paper's (CR)")
@@ -369,10 +378,13 @@ def _statistics(w: _Writer) -> None:
     rows = []
     for task in figs.ordered(set(cr["task"]) | set(_claims.PAPER_TABLE_I), figs.TASK_ORDER):
         paper = _claims.PAPER_TABLE_I.get(task, {})
-        ours = cr[cr["task"] == task].set_index("method")["stars"].to_dict()
-        rows.append([task] + [f"{paper.get(b, '-')} / {ours.get(b, 'not run')}" for b in bases])
+        mine = cr[cr["task"] == task].set_index("method")
+        rows.append([task] + [f"{paper.get(b, '-')} / {_side(mine.loc[b]) if b in mine.index else 'not run'}"
+                              for b in bases])
     d.table(["task (paper / ours)"] + [label(b) for b in bases], rows)
-    d.p(f"The paper's stars are from its {_claims.PAPER_TABLE_I_SOURCE}; ten seeds per method there.")
+    d.p(f"The paper's stars are from its {_claims.PAPER_TABLE_I_SOURCE}; ten seeds per method there. Its "
+        "stars are two-sided; its text puts SER below UN and above the safe-RL methods. Ours say on which "
+        "side SER's seeds rank where the difference is significant (above / below).")
     tests = pd.concat(both, ignore_index=True)
     w.figure("holm", figs.plot_holm(tests, w.out / "fig_holm.png"),
              "Rank-sum p-values of SER against each method (dots) and Holm-adjusted (squares), log axis; dashed: 0.05.",

@@ -128,8 +128,9 @@ def wilcoxon_table(df: pd.DataFrame, metric: str = "cr", phase: str = "train", b
 
     ``metric="cr"``: one sample per seed, the seed's mean episode return; ``"cv"``: the seed's
     number of violating episodes. Columns: task, method, metric, n_ser, n_other, ser_mean,
-    other_mean, statistic, p_value, stars, ser_values and other_values (``seed:value`` pairs: the
-    exact samples), note (why a test was impossible: fewer than 2 seeds, or no SER runs).
+    other_mean, ser_median, other_median, statistic (positive: SER's seeds rank above the other's),
+    p_value, stars, ser_values and other_values (``seed:value`` pairs: the exact samples), note
+    (why a test was impossible: fewer than 2 seeds, or no SER runs).
     """
     if metric not in METRICS:
         raise ConfigError(f"metric {metric!r} is not one of {sorted(METRICS)}")
@@ -142,7 +143,8 @@ def wilcoxon_table(df: pd.DataFrame, metric: str = "cr", phase: str = "train", b
             other = sub[sub["method"] == method]
             a, b = base[metric].to_numpy(float), other[metric].to_numpy(float)
             row = {"task": task, "method": method, "metric": metric, "n_ser": len(a), "n_other": len(b),
-                   "ser_mean": _mean(a), "other_mean": _mean(b), "statistic": np.nan, "p_value": np.nan,
+                   "ser_mean": _mean(a), "other_mean": _mean(b), "ser_median": _median(a),
+                   "other_median": _median(b), "statistic": np.nan, "p_value": np.nan,
                    "stars": "n/a", "ser_values": _values(base, metric), "other_values": _values(other, metric),
                    "note": ""}
             if len(a) == 0:
@@ -155,7 +157,8 @@ def wilcoxon_table(df: pd.DataFrame, metric: str = "cr", phase: str = "train", b
                 row.update(statistic=float(res.statistic), p_value=float(res.pvalue), stars=stars(float(res.pvalue)))
             rows.append(row)
     return pd.DataFrame(rows, columns=["task", "method", "metric", "n_ser", "n_other", "ser_mean", "other_mean",
-                                       "statistic", "p_value", "stars", "ser_values", "other_values", "note"])
+                                       "ser_median", "other_median", "statistic", "p_value", "stars", "ser_values",
+                                       "other_values", "note"])
 
 
 def perturbed_table(df: pd.DataFrame) -> pd.DataFrame:
@@ -276,6 +279,10 @@ def _se(x: pd.Series) -> float:
 
 def _mean(x: np.ndarray) -> float:
     return float(x.mean()) if len(x) else float("nan")
+
+
+def _median(x: np.ndarray) -> float:
+    return float(np.median(x)) if len(x) else float("nan")
 
 
 def _values(frame: pd.DataFrame, metric: str) -> str:
