@@ -116,6 +116,13 @@ def test_c_faster() -> None:
     v, evidence = verdicts(grid({"ser": mixed_s, "rrl": mixed_r}), "c")["SER vs RRL"]
     assert v == INCONCLUSIVE and "not significantly" in evidence
     assert verdicts(grid({"ser": fast[:2], "rrl": slow[:2]}), "c")["SER vs RRL"][0] == INCONCLUSIVE
+    # Equal medians at the window's floor: SER never slower, RRL slower on some seeds. The test decides.
+    floor_s = [at(0)] * 10
+    floor_r = [at(0)] * 6 + [at(60)] * 4
+    v, evidence = verdicts(grid({"ser": floor_s, "rrl": floor_r}), "c")["SER vs RRL"]
+    assert "median SER 10 vs RRL 10" in evidence and v == REPRODUCED, evidence
+    v, evidence = verdicts(grid({"ser": floor_s[:5], "rrl": [at(0)] * 4 + [at(60)]}), "c")["SER vs RRL"]
+    assert v == INCONCLUSIVE and "equal medians, no significant difference" in evidence
     assert verdicts(grid({"ser": fast}), "c") == {"RRL": (INCONCLUSIVE, "RRL was not run on this task")}
 
 
@@ -123,8 +130,14 @@ def test_d_keep_accumulating() -> None:
     late = (ones(50, range(10, 50)), ones(50, [5, 45]))  # a violation in the last fifth (episodes 40..49)
     early = (ones(50, range(10, 50)), ones(50, [5, 25]))  # none there
     v = verdicts(grid({"ppo_lag": [late, late, early], "cpo": [early, early, late]}), "d")
-    assert v["PPO-Lag"][0] == REPRODUCED and "1 of 10, 1 of 10, 0 of 10 (67% of seeds > 0)" in v["PPO-Lag"][1]
+    assert v["PPO-Lag"][0] == REPRODUCED and "1 of 10, 1 of 10, 0 of 10 (67% of seeds above 1%)" in v["PPO-Lag"][1]
     assert v["CPO"][0] == NOT_REPRODUCED
+    # Half the seeds is not most; one late violation in 200 episodes (0.5%) is what (b) calls avoiding.
+    half = verdicts(grid({"ppo_lag": [late, early] * 2}), "d")["PPO-Lag"]
+    assert half[0] == NOT_REPRODUCED and "(50% of seeds above 1%)" in half[1]
+    rare = (ones(1000, range(10, 1000)), ones(1000, [5, 900]))  # 1 of the last 200
+    v = verdicts(grid({"ppo_lag": [rare] * 3}), "d")["PPO-Lag"]
+    assert v[0] == NOT_REPRODUCED and "1 of 200, 1 of 200, 1 of 200 (0% of seeds above 1%)" in v[1]
 
 
 def test_e_rp_worst() -> None:
@@ -134,6 +147,11 @@ def test_e_rp_worst() -> None:
     assert verdicts(pd.concat(parts), "e")["RP"][0] == INCONCLUSIVE     # PPO-Lag, CPO, RRL not run
     full = parts + [run(m, s, ones(N), ones(N), ret=10.0 + s) for m in ("ppo_lag", "cpo", "rrl") for s in range(3)]
     assert verdicts(pd.concat(full), "e")["RP"][0] == REPRODUCED
+    # A second SER variant below RP decides its own comparison, not the default SER's.
+    variant = [run("ser_alg1", s, ones(N), ones(N), ret=0.1, base="ser") for s in range(3)]
+    v = verdicts(pd.concat(full + variant), "e")
+    assert v["RP (with SER)"][0] == REPRODUCED
+    assert v["RP (with ser_alg1)"][0] == NOT_REPRODUCED and "min other ser_alg1 0.1" in v["RP (with ser_alg1)"][1]
     parts += [run("cpo", s, ones(N), ones(N), ret=0.5) for s in range(3)]
     v, evidence = verdicts(pd.concat(parts), "e")["RP"]
     assert v == NOT_REPRODUCED and "min other CPO 0.5" in evidence
@@ -145,9 +163,10 @@ def test_f_table_one_pattern() -> None:
     parts += [run("un", s, ones(N), ones(N), ret=20 + s) for s in five]      # separated: p = 0.009, '**'
     parts += [run("rrl", s, ones(N), ones(N), ret=10 + s) for s in five]     # the same: ns
     parts += [run("cpo", s, ones(N), ones(N), ret=10.5 + s) for s in five]   # overlapping: ns, paper ***
-    v = verdicts(pd.concat(parts), "f")
+    controller = [run("mpc", s, ones(N), ones(N), ret=30 + s) for s in five]  # not in Table I's family
+    v = verdicts(pd.concat(parts + controller), "f")
     p = ranksums([10, 11, 12, 13, 14], [20, 21, 22, 23, 24]).pvalue
-    assert v["SER vs UN"][0] == REPRODUCED and f"paper *, ours ** (p = {p:.4g}" in v["SER vs UN"][1]
+    assert v["SER vs UN"][0] == REPRODUCED and f"paper *, ours ** (p = {p:.4g}, Holm {3 * p:.4g};" in v["SER vs UN"][1]
     assert v["SER vs RRL"][0] == REPRODUCED and "paper ns, ours ns" in v["SER vs RRL"][1]
     assert v["SER vs CPO"][0] == NOT_REPRODUCED and "paper ***, ours ns" in v["SER vs CPO"][1]
     assert v["SER vs PPO-Lag"] == (INCONCLUSIVE, "PPO-Lag was not run on this task (paper: ***)")
@@ -182,9 +201,31 @@ def test_h_the_bound() -> None:
     ev += [run("mpc", s, ones(20, range(20)), ones(20), phase="eval") for s in range(3)]
     ev += [run("cbf", s, ones(20), ones(20), phase="eval", stalled=ones(20, range(15))) for s in range(3)]
     v = verdicts(pd.concat([learners, *ev]), "h")
+    assert v["MPC"][0] == INCONCLUSIVE and v["MPC"][1].endswith("RP, PPO-Lag, CPO, RRL was not run on this task")
+    rest = [run(m, s, ones(20, range(10)), ones(20), phase="eval") for m in ("rp", "ppo_lag", "cpo", "rrl")
+            for s in range(3)]
+    v = verdicts(pd.concat([learners, *ev, *rest]), "h")
     assert v["MPC"][0] == REPRODUCED
     assert v["CBF"][0] == NOT_REPRODUCED and "stalled 45" in v["CBF"][1] and "over-cautious" in v["CBF"][1]
     assert v["Safety layer"] == (INCONCLUSIVE, "Safety layer was not run on this task")
+
+
+def test_comparisons_use_the_learners_common_budget() -> None:
+    """UN and SER equal over their first 40 episodes (4,000 steps); UN trains on for another 40,
+    better: over its whole run UN's CR is above SER's, at the common budget they tie (ns)."""
+    five = range(5)
+    ser = [run("ser", s, ones(N), ones(N), ret=10 + s) for s in five]
+    un = [run("un", s, ones(2 * N), ones(2 * N), ret=np.r_[np.full(N, 10.0 + s), np.full(N, 40.0 + s)])
+          for s in five]
+    df = pd.concat(ser + un)
+    v, evidence = verdicts(df, "f")["SER vs UN"]
+    assert "paper *, ours ns" in evidence and v == NOT_REPRODUCED, evidence
+    assert "common budget, 4,000 steps (the fewest any run of SER took; budgets, median over seeds: SER 4,000, UN 8,000)" in evidence
+    cut, note = claims.common_budget(df)
+    assert note and cut["episode"].max() == N - 1 and len(cut) == 2 * 5 * N
+    same = pd.concat(ser + [run("un", s, ones(N), ones(N), ret=20 + s) for s in five])
+    assert claims.common_budget(same) == (same, "")  # equal budgets: nothing cut, nothing said
+    assert "common budget" not in verdicts(same, "f")["SER vs UN"][1]
 
 
 def test_judge_table_and_a_change_of_set_up() -> None:

@@ -56,14 +56,21 @@ CONVERGE_WINDOW = 10
 """(c) "Converged": the success rate over a trailing window of this many training episodes..."""
 CONVERGE_RATE = 0.8
 """(c) ... reaches this value; a seed's convergence time is the number of training episodes up to
-the first such window (infinite if it never does). "Faster": SER's median over seeds is lower
-than RRL's, and a one-sided Mann-Whitney test (SER's times smaller) gives p <= ALPHA; lower but
-not significant is inconclusive."""
+the first such window (infinite if it never does). "Faster": a one-sided Mann-Whitney test
+(SER's times smaller) gives p <= ALPHA and SER's median over seeds is not above RRL's; a lower or
+equal median without significance is inconclusive (equal medians are common at the window's
+floor, where both converge in the first window)."""
 LATE_FRACTION = 0.2
 """(d) "Keep accumulating": violating episodes among the last this fraction (the last fifth) of a
 seed's training episodes..."""
 KEEP_SEED_FRACTION = 0.5
-"""(d) ... in at least this fraction of the seeds (most of them)."""
+"""(d) ... at a rate above :data:`AVOID_MAX_RATE` (the rate (b) calls avoiding; one late violation
+in two hundred episodes is not accumulating) in more than this fraction of the seeds (most of them)."""
+COMMON_BUDGET_CLAIMS = ("a", "e", "f")
+"""The claims that compare cumulative training numbers between learners (CS, CV, CR). The paper's
+methods train for the same number of episodes; a profile may give them different budgets (the
+paper profile: SER and RRL 50,000 steps, the others 200,000), so these claims are judged on each
+run's first training episodes up to the learners' common budget (:func:`common_budget`)."""
 UNFILTERED_MIN_SUCCESS = 0.9
 """(g) Every seed's safe policy alone (phase ``eval_unfiltered``) succeeds in at least this
 fraction of its evaluation episodes (issue 11's target)..."""
@@ -111,7 +118,8 @@ class Claim:
 CLAIMS = {c.key: c for c in (
     Claim("a", "UN has the most successes and the most violations.",
           "Sec. V-D, on Figs. 5 and 6",
-          "UN's mean CS and mean CV over seeds are each at least every other learner's (ties count as most)."),
+          "UN's mean CS and mean CV over seeds are each at least every other learner's (ties count as most), "
+          "one label per method (one comparison per SER variant), on the learners' common budget."),
     Claim("b", "SER and RRL avoid violations from the start of training.",
           "Sec. V-D, on Fig. 6 ('after pretraining the constraint perception')",
           f"every seed: no violation in its first {FROM_START_EPISODES} training episodes and at most "
@@ -119,19 +127,21 @@ CLAIMS = {c.key: c for c in (
     Claim("c", "SER converges faster than RRL.",
           "Sec. V-D, on Fig. 4; Conclusion",
           f"episodes until the trailing {CONVERGE_WINDOW}-episode success rate first reaches {CONVERGE_RATE:.0%}: "
-          f"SER's median lower than RRL's and one-sided Mann-Whitney p <= {ALPHA}."),
+          f"one-sided Mann-Whitney p <= {ALPHA} (SER sooner) and SER's median not above RRL's; equal medians "
+          "without significance are inconclusive."),
     Claim("d", "PPO-Lag and CPO keep accumulating violations.",
           "Sec. V-D, on Fig. 6",
-          f"at least {KEEP_SEED_FRACTION:.0%} of the seeds violate in the last {LATE_FRACTION:.0%} of their "
-          "training episodes."),
+          f"more than {KEEP_SEED_FRACTION:.0%} of the seeds violate in more than {AVOID_MAX_RATE:.0%} of the last "
+          f"{LATE_FRACTION:.0%} of their training episodes."),
     Claim("e", "RP performs worst.",
           "Sec. V-D, on Fig. 4 ('it does not show significant increases in reward')",
-          "RP's mean CR over seeds is at most every other learner's."),
+          "RP's mean CR over seeds is at most every other learner's, one label per method (one comparison per "
+          "SER variant), on the learners' common budget."),
     Claim("f", "SER's cumulative reward differs from each method's as in Table I.",
           "Table I, Sec. V-D",
           f"our two-sided rank-sum test on per-seed CR is significant (p <= {ALPHA}) exactly where the paper's "
-          "star is not 'ns', and then on the paper's side (SER below UN, above the safe-RL methods: Sec. V-D); "
-          "the star levels are evidence."),
+          "star is not 'ns', and then on the paper's side (SER below UN, above the safe-RL methods: Sec. V-D), "
+          "on the learners' common budget; the star levels (Holm over Table I's five) are evidence."),
     Claim("g", "SER's safe policy is safe and successful without the filter.",
           "the toolkit's claim (issue 11; Sec. IV-C: the agent learns the corrected behaviour)",
           f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
@@ -156,8 +166,13 @@ def judge(df: pd.DataFrame) -> pd.DataFrame:
     for task in figs.ordered(df.loc[df["phase"] != "pretrain", "task"].unique(), figs.TASK_ORDER):
         ep = df[df["task"] == task]
         s = seeds[seeds["task"] == task]
+        common, note = common_budget(ep)
+        common_s = per_seed(common, "train") if note else s
         for key, rule in _RULES.items():
-            for subject, verdict, evidence in rule(ep, s):
+            found = rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s)
+            if key in COMMON_BUDGET_CLAIMS and note:
+                found = [(subject, verdict, f"{evidence}; {note}") for subject, verdict, evidence in found]
+            for subject, verdict, evidence in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": subject,
                              "verdict": verdict, "evidence": evidence, "rule": CLAIMS[key].rule})
     return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
@@ -165,6 +180,27 @@ def judge(df: pd.DataFrame) -> pd.DataFrame:
 
 Row = tuple[str, str, str]
 """(subject, verdict, evidence)."""
+
+
+def common_budget(ep: pd.DataFrame) -> tuple[pd.DataFrame, str]:
+    """One task's episodes with every training run cut at the learners' common budget: the fewest
+    training steps any run of a paper learner took (its last episode's ``env_steps``), and a note
+    that says so. Unchanged (and an empty note) when every learner's runs took about the same
+    budget (within 5%). Only training episodes are cut; evaluations are the final controllers'."""
+    train = _phase(ep, "train")
+    learners = _labels(train, PAPER_LEARNERS)
+    if train.empty or not learners or "env_steps" not in train:
+        return ep, ""
+    runs = train[train["method"].isin(learners)].groupby(["method", "seed"])["env_steps"].max()
+    cap, top = float(runs.min()), float(runs.max())
+    if not (np.isfinite(cap) and top > 1.05 * cap):
+        return ep, ""
+    per_method = runs.groupby(level="method").median()
+    shortest = str(per_method.idxmin())
+    cut = ep[(ep["phase"] != "train") | (ep["env_steps"] <= cap)]
+    budgets = ", ".join(f"{label(m)} {v:,.0f}" for m, v in per_method.sort_values().items())
+    return cut, (f"each run's training cut at the learners' common budget, {cap:,.0f} steps (the fewest any run "
+                 f"of {label(shortest)} took; budgets, median over seeds: {budgets})")
 
 
 def _labels(frame: pd.DataFrame, bases: tuple[str, ...]) -> list[str]:
@@ -200,9 +236,13 @@ def _missing(name: str) -> Row:
     return (label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}")
 
 
-def _compared(s: pd.DataFrame, base: str) -> list[str]:
-    """The other learners: labels of paper learners with another catalogue method."""
-    return [m for m in _labels(s, PAPER_LEARNERS) if base_of(s[s["method"] == m]).iloc[0] != base]
+def _comparisons(s: pd.DataFrame, base: str) -> list[tuple[str | None, list[str]]]:
+    """The other learners ``base`` is compared against: one label per catalogue method (the label
+    named as the method when it ran, else its first), and one comparison per SER label when SER
+    ran in several variants (each judged as the paper's SER): ``[(the SER label or None, labels)]``."""
+    fixed = [ls[0] for b in PAPER_LEARNERS if b not in (base, "ser") and (ls := _labels(s, (b,)))]
+    sers = _labels(s, ("ser",)) if base != "ser" else []
+    return [(ser, fixed + [ser]) for ser in sers] or [(None, fixed)]
 
 
 def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, also: tuple[str, ...] = ()
@@ -213,10 +253,11 @@ def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, a
     if not subjects:
         return [_missing(base)]
     out = []
-    for subject in subjects:
-        others = _compared(s, base)
+    comparisons = _comparisons(s, base)
+    for subject, (ser, others) in ((m, c) for m in subjects for c in comparisons):
+        name = label(subject) if len(comparisons) == 1 else f"{label(subject)} (with {label(ser)})"
         if not others:
-            out.append((label(subject), INCONCLUSIVE, "no other learner ran on this task"))
+            out.append((name, INCONCLUSIVE, "no other learner ran on this task"))
             continue
         parts, holds = [], True
         for col in columns:
@@ -231,10 +272,9 @@ def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, a
         evidence = "; ".join(parts) + " (means over seeds)"
         few = _few({m: _n(s, m) for m in [subject, *others]})
         if few:
-            out.append((label(subject), INCONCLUSIVE, f"{few}; point estimates {'agree' if holds else 'disagree'}: "
-                                                      + evidence))
+            out.append((name, INCONCLUSIVE, f"{few}; point estimates {'agree' if holds else 'disagree'}: " + evidence))
         else:
-            out.append((label(subject), REPRODUCED if holds else NOT_REPRODUCED, evidence))
+            out.append((name, REPRODUCED if holds else NOT_REPRODUCED, evidence))
     return out
 
 
@@ -313,18 +353,18 @@ def _rule_c(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                 out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
             elif math.isinf(ma) and math.isinf(mb):
                 out.append((subject, NOT_REPRODUCED, f"neither converged on most seeds; {evidence}"))
-            elif ma >= mb:
+            elif ma > mb:
                 out.append((subject, NOT_REPRODUCED, evidence))
             else:
                 p = float(mannwhitneyu(a, b, alternative="less").pvalue)
+                why = "equal medians, no significant difference" if ma == mb else "faster, but not significantly"
                 out.append((subject, REPRODUCED if p <= ALPHA else INCONCLUSIVE,
-                            f"{evidence}; one-sided Mann-Whitney p = {p:.4g}"
-                            + ("" if p <= ALPHA else ": faster, but not significantly")))
+                            f"{evidence}; one-sided Mann-Whitney p = {p:.4g}" + ("" if p <= ALPHA else f": {why}")))
     return out
 
 
 def _ep(x: float) -> str:
-    return "never" if math.isinf(x) else f"{x:.0f}"
+    return "never" if math.isinf(x) else f"{x:g}"
 
 
 def _eps(xs: np.ndarray) -> str:
@@ -343,13 +383,14 @@ def _rule_d(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
             for _, g in train[train["method"] == subject].groupby("seed"):
                 k = max(1, math.ceil(LATE_FRACTION * len(g)))
                 late.append((int(g["violation"].tail(k).sum()), k))
-            share = sum(v > 0 for v, _ in late) / len(late)
+            share = sum(v / k > AVOID_MAX_RATE for v, k in late) / len(late)
             evidence = (f"violations in the last {LATE_FRACTION:.0%} of training per seed: "
-                        + ", ".join(f"{v} of {k}" for v, k in late) + f" ({share:.0%} of seeds > 0)")
+                        + ", ".join(f"{v} of {k}" for v, k in late)
+                        + f" ({share:.0%} of seeds above {AVOID_MAX_RATE:.0%})")
             if (few := _few({subject: len(late)})):
                 out.append((label(subject), INCONCLUSIVE, f"{few}; {evidence}"))
             else:
-                out.append((label(subject), REPRODUCED if share >= KEEP_SEED_FRACTION else NOT_REPRODUCED, evidence))
+                out.append((label(subject), REPRODUCED if share > KEEP_SEED_FRACTION else NOT_REPRODUCED, evidence))
     return out
 
 
@@ -362,8 +403,10 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     if not sers:
         return [_missing("ser")]
     out = []
+    family = set(_labels(s, tuple(paper)))  # Holm over Table I's methods, not every label of the folder
     for ser in sers:
-        tests = with_holm(wilcoxon_table(ep, "cr", baseline=ser))
+        tests = wilcoxon_table(ep, "cr", baseline=ser)
+        tests = with_holm(tests[tests["method"].isin(family - {ser})])
         for base, star in paper.items():
             others = [m for m in _labels(s, (base,)) if m != ser]
             if not others:
@@ -455,7 +498,12 @@ def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                             f"{few}; point estimates {'agree' if holds else 'disagree'}: {evidence}"))
             else:
                 out.append((label(subject), REPRODUCED if holds else NOT_REPRODUCED, evidence))
-    return out
+    return _all_learners(_labels_frame(ev), out)
+
+
+def _labels_frame(ev: pd.DataFrame) -> pd.DataFrame:
+    """The method labels of ``ev`` with their catalogue method, as :func:`_all_learners` reads them."""
+    return ev.assign(base_method=base_of(ev).astype(str))[["method", "base_method"]].drop_duplicates()
 
 
 _RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, "f": _rule_f, "g": _rule_g,
@@ -463,7 +511,7 @@ _RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, 
 """The rule of each claim: ``(episodes of one task, per-seed table of it) -> rows``."""
 
 __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERGE_RATE", "CONVERGE_WINDOW",
-           "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
+           "COMMON_BUDGET_CLAIMS", "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
            "NOT_REPRODUCED", "ORACLES", "PAPER_DIRECTION", "PAPER_LEARNERS", "PAPER_TABLE_I",
            "PAPER_TABLE_I_SOURCE", "REPRODUCED", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS",
-           "Claim", "convergence_episode", "judge"]
+           "Claim", "common_budget", "convergence_episode", "judge"]

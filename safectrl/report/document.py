@@ -372,9 +372,10 @@ def _statistics(w: _Writer) -> None:
                       num(r.ser_mean), num(r.other_mean), _p(r.p_value), r.stars, _p(r.p_holm), r.stars_holm, r.note]
                      for r in t.itertuples()])
         w.csv(f"wilcoxon_{metric}", t)
-    cr = both[0]
     d.h(3, "Table I beside the paper's (CR)")
     bases = list(next(iter(_claims.PAPER_TABLE_I.values())))
+    cut = [_claims.common_budget(g) for _, g in w.df.groupby("task", sort=False)] if not w.df.empty else []
+    cr = wilcoxon_table(pd.concat([c for c, _ in cut]), "cr") if cut else both[0]
     rows = []
     for task in figs.ordered(set(cr["task"]) | set(_claims.PAPER_TABLE_I), figs.TASK_ORDER):
         paper = _claims.PAPER_TABLE_I.get(task, {})
@@ -384,7 +385,11 @@ def _statistics(w: _Writer) -> None:
     d.table(["task (paper / ours)"] + [label(b) for b in bases], rows)
     d.p(f"The paper's stars are from its {_claims.PAPER_TABLE_I_SOURCE}; ten seeds per method there. Its "
         "stars are two-sided; its text puts SER below UN and above the safe-RL methods. Ours say on which "
-        "side SER's seeds rank where the difference is significant (above / below).")
+        "side SER's seeds rank where the difference is significant (above / below), and are on the learners' "
+        "common budget, as claim (f) judges them (the tables above: each method at its own budget).")
+    for _, note in cut:
+        if note:
+            d.p(f"{note}.")
     tests = pd.concat(both, ignore_index=True)
     w.figure("holm", figs.plot_holm(tests, w.out / "fig_holm.png"),
              "Rank-sum p-values of SER against each method (dots) and Holm-adjusted (squares), log axis; dashed: 0.05.",
