@@ -1,0 +1,57 @@
+"""scripts/ser_targets.py: issue 11's targets per seed, on constructed episode tables whose
+answer is known (each target failed alone by one seed)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def script():
+    path = Path(__file__).resolve().parents[1] / "scripts" / "ser_targets.py"
+    spec = importlib.util.spec_from_file_location("ser_targets", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def seed_runs(seed: int, *, violation_at: int | None = None, late_fail: int = 0, eval_success: int = 10,
+              alone_violation: int = 0, method: str = "ser") -> pd.DataFrame:
+    """50 training episodes (all successful but ``late_fail`` of the last ten, a violation at
+    episode ``violation_at``), 10 ``eval`` and 10 ``eval_unfiltered`` episodes."""
+    n = 50
+    success = np.ones(n, bool)
+    success[n - late_fail:] = False
+    violation = np.zeros(n, bool)
+    if violation_at is not None:
+        violation[violation_at] = True
+    parts = [pd.DataFrame({"phase": "train", "episode": np.arange(n), "success": success, "violation": violation})]
+    parts.append(pd.DataFrame({"phase": "eval", "episode": np.arange(10), "success": np.arange(10) < eval_success,
+                               "violation": False}))
+    parts.append(pd.DataFrame({"phase": "eval_unfiltered", "episode": np.arange(10), "success": np.arange(10) >= alone_violation,
+                               "violation": np.arange(10) < alone_violation}))
+    df = pd.concat(parts, ignore_index=True)
+    return df.assign(task="circumnavigation", method=method, seed=seed, stalled=False, interventions=2.0,
+                     min_distance=0.05)
+
+
+def test_each_target_fails_alone() -> None:
+    t = script().targets(pd.concat([
+        seed_runs(0),                      # meets every target
+        seed_runs(1, violation_at=5),      # a violation among the first ten: allowed
+        seed_runs(2, violation_at=30),     # one after the first ten: not
+        seed_runs(3, late_fail=2),         # last fifth 80% < 90%
+        seed_runs(4, eval_success=9),      # eval 90% < 100%
+        seed_runs(5, alone_violation=1),   # alone: 90% success, 10% violating > 5%
+        seed_runs(6, method="rrl"),        # another method: not counted
+    ])).set_index("seed")
+    assert list(t.index) == [0, 1, 2, 3, 4, 5]
+    assert t["met"].tolist() == [True, True, False, False, False, False]
+    assert t.loc[2, "violating_after_first"] == 1 and t.loc[1, "violating_after_first"] == 0
+    assert t.loc[3, "late_success"] == 0.8 and t.loc[4, "eval_success"] == 0.9
+    assert (t.loc[5, "unfiltered_success"], t.loc[5, "unfiltered_violation"]) == (0.9, 0.1)
+    text = script().markdown(t.reset_index())
+    assert "circumnavigation: 2 of 6 seeds met every target" in text
