@@ -150,7 +150,7 @@ def test_e_rp_worst() -> None:
     # A second SER variant below RP decides its own comparison, not the default SER's.
     variant = [run("ser_alg1", s, ones(N), ones(N), ret=0.1, base="ser") for s in range(3)]
     v = verdicts(pd.concat(full + variant), "e")
-    assert v["RP (with SER)"][0] == REPRODUCED
+    assert v["RP"][0] == REPRODUCED  # with the default SER: the plain subject, as a folder with one SER has
     assert v["RP (with ser_alg1)"][0] == NOT_REPRODUCED and "min other ser_alg1 0.1" in v["RP (with ser_alg1)"][1]
     parts += [run("cpo", s, ones(N), ones(N), ret=0.5) for s in range(3)]
     v, evidence = verdicts(pd.concat(parts), "e")["RP"]
@@ -194,6 +194,17 @@ def test_g_unfiltered() -> None:
     assert v == INCONCLUSIVE and "predate" in evidence
 
 
+def test_d_names_its_verdict_at_the_common_budget() -> None:
+    """PPO-Lag violates late in its first 40 episodes and never after (it trains twice as long as
+    SER): over its own budget it does not keep accumulating, at the common budget it does."""
+    early_late = ones(2 * N, range(30, 40))  # violations in episodes 30-39: the last fifth of the first 40
+    ppo = [run("ppo_lag", s, ones(2 * N, range(40, 2 * N)), early_late) for s in range(3)]
+    ser = [run("ser", s, ones(N), ones(N)) for s in range(3)]
+    v, evidence = verdicts(pd.concat(ppo + ser), "d")["PPO-Lag"]
+    assert v == NOT_REPRODUCED and "(0% of seeds above 1%)" in evidence
+    assert evidence.endswith("; at the learners' common budget: reproduced (100% of seeds above 1%)"), evidence
+
+
 def test_h_the_bound() -> None:
     learners = grid({"ser": [CLEAN] * 3, "un": [RISKY] * 3})
     ev = [run("ser", s, ones(20, range(18)), ones(20), phase="eval") for s in range(3)]
@@ -220,9 +231,23 @@ def test_comparisons_use_the_learners_common_budget() -> None:
     df = pd.concat(ser + un)
     v, evidence = verdicts(df, "f")["SER vs UN"]
     assert "paper *, ours ns" in evidence and v == NOT_REPRODUCED, evidence
-    assert "common budget, 4,000 steps (the fewest any run of SER took; budgets, median over seeds: SER 4,000, UN 8,000)" in evidence
+    assert ("common budget, 4,000 steps (the fewest any run took: SER seed 0; whole episodes; pretraining not "
+            "counted; budgets, median over seeds: SER 4,000, UN 8,000)") in evidence
     cut, note = claims.common_budget(df)
     assert note and cut["episode"].max() == N - 1 and len(cut) == 2 * 5 * N
+    assert claims.budget_caps(df) == {TASK: 4000.0}
+    # a folder's cap given from outside: a subset is judged at the whole folder's budget
+    wider = claims.judge(df, caps={TASK: 2000.0})
+    f = wider[(wider["claim"] == "f") & (wider["subject"] == "SER vs UN")].iloc[0]
+    assert "2,000 steps (the fewest any learner's run of the whole folder took" in f["evidence"]
+    # runs that record no training steps (older folders): nothing is cut, nothing dropped, and it is said
+    old = df.assign(env_steps=np.where(df["method"] == "un", np.nan, df["env_steps"]))
+    cut, note = claims.common_budget(old)
+    assert cut is old and "budgets not compared" in note
+    v = verdicts(old, "f")["SER vs UN"]
+    assert "not run" not in v[1] and "budgets not compared" in v[1]
+    zero = df.assign(env_steps=np.where(df["method"] == "un", 0, df["env_steps"]))
+    assert claims.common_budget(zero)[0] is zero
     same = pd.concat(ser + [run("un", s, ones(N), ones(N), ret=20 + s) for s in five])
     assert claims.common_budget(same) == (same, "")  # equal budgets: nothing cut, nothing said
     assert "common budget" not in verdicts(same, "f")["SER vs UN"][1]
@@ -255,3 +280,24 @@ def test_paper_table_one_as_data() -> None:
                                                        "rp": "***"}
     assert claims.PAPER_TABLE_I["navigation"]["rrl"] == "**" and claims.PAPER_TABLE_I["debridement"]["un"] == "**"
     assert "Table I" in claims.PAPER_TABLE_I_SOURCE
+
+
+def test_a_check_with_one_ser_meets_the_base_with_two() -> None:
+    """Subjects do not depend on how many SER variants a folder has: a sensitivity check with SER
+    alone finds the base's (a) and (e) rows (the default SER's comparison has the plain name)."""
+    from safectrl.report import sensitivity
+
+    def folder(with_variant: bool) -> pd.DataFrame:
+        parts = [run(m, s, ones(N, range(5, N)), ones(N, [1] if m == "un" else []), ret=r + s)
+                 for m, r in (("ser", 30.0), ("un", 20.0), ("rp", 1.0), ("ppo_lag", 10.0), ("cpo", 10.0),
+                              ("rrl", 10.0)) for s in range(3)]
+        if with_variant:
+            parts += [run("ser_alg1", s, ones(N), ones(N), ret=0.5, base="ser") for s in range(3)]
+        return pd.concat(parts)
+
+    table = sensitivity.judge_change(folder(True), folder(False))
+    rows = table.set_index(["claim", "subject"])
+    assert rows.loc[("e", "RP"), "base_all"] == REPRODUCED and rows.loc[("e", "RP"), "survives"] == "yes"
+    assert rows.loc[("a", "UN"), "base_all"] != "-"
+    base = claims.judge(folder(True))
+    assert set(base.loc[base["claim"] == "e", "subject"]) == {"RP", "RP (with ser_alg1)"}

@@ -22,6 +22,7 @@ section, paragraph and figure it comes from.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +72,10 @@ COMMON_BUDGET_CLAIMS = ("a", "e", "f")
 methods train for the same number of episodes; a profile may give them different budgets (the
 paper profile: SER and RRL 50,000 steps, the others 200,000), so these claims are judged on each
 run's first training episodes up to the learners' common budget (:func:`common_budget`)."""
+OWN_BUDGET_CLAIMS = ("d",)
+"""Claims about one method's training alone, judged over each run's whole training (the longer
+budget tests "keep accumulating" harder); their verdict at the common budget is added as
+evidence."""
 UNFILTERED_MIN_SUCCESS = 0.9
 """(g) Every seed's safe policy alone (phase ``eval_unfiltered``) succeeds in at least this
 fraction of its evaluation episodes (issue 11's target)..."""
@@ -158,49 +163,98 @@ CLAIMS = {c.key: c for c in (
 # The rules
 
 
-def judge(df: pd.DataFrame) -> pd.DataFrame:
+def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.DataFrame:
     """Every claim on every task of ``df``: one row per claim, task and subject (a method, a
-    variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule."""
+    variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule.
+
+    ``caps``: each task's common training budget (:func:`budget_caps`) when ``df`` is part of a
+    folder and its claims must be judged at the whole folder's budget; by default each task's
+    own (:func:`budget_cap`)."""
     seeds = per_seed(df, "train")
     rows: list[dict] = []
     for task in figs.ordered(df.loc[df["phase"] != "pretrain", "task"].unique(), figs.TASK_ORDER):
         ep = df[df["task"] == task]
         s = seeds[seeds["task"] == task]
-        common, note = common_budget(ep)
-        common_s = per_seed(common, "train") if note else s
+        common, note = common_budget(ep, caps[task] if caps is not None and task in caps else _OWN)
+        common_s = per_seed(common, "train") if common is not ep else s
         for key, rule in _RULES.items():
             found = rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s)
-            if key in COMMON_BUDGET_CLAIMS and note:
+            if note and key in COMMON_BUDGET_CLAIMS:
                 found = [(subject, verdict, f"{evidence}; {note}") for subject, verdict, evidence in found]
+            elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
+                at_cap = {subject: (verdict, evidence) for subject, verdict, evidence in rule(common, common_s)}
+                found = [(subject, verdict, evidence + _at_cap(at_cap.get(subject))) for subject, verdict, evidence
+                         in found]
             for subject, verdict, evidence in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": subject,
                              "verdict": verdict, "evidence": evidence, "rule": CLAIMS[key].rule})
     return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
 
 
+def _at_cap(row: tuple[str, str] | None) -> str:
+    """The verdict of an own-budget claim at the learners' common budget, as evidence."""
+    if row is None:
+        return ""
+    share = re.search(r"\((\d+% of seeds above [^)]*)\)", row[1])
+    return f"; at the learners' common budget: {row[0]}" + (f" ({share.group(1)})" if share else "")
+
+
 Row = tuple[str, str, str]
 """(subject, verdict, evidence)."""
 
 
-def common_budget(ep: pd.DataFrame) -> tuple[pd.DataFrame, str]:
-    """One task's episodes with every training run cut at the learners' common budget: the fewest
-    training steps any run of a paper learner took (its last episode's ``env_steps``), and a note
-    that says so. Unchanged (and an empty note) when every learner's runs took about the same
-    budget (within 5%). Only training episodes are cut; evaluations are the final controllers'."""
+_OWN = object()
+"""``common_budget``'s default: the cap of the episodes it is given."""
+
+
+def _learner_runs(ep: pd.DataFrame) -> pd.Series:
+    """Each paper learner's run (method label, seed) of one task: its training steps (its last
+    training episode's ``env_steps``; NaN where not recorded)."""
     train = _phase(ep, "train")
     learners = _labels(train, PAPER_LEARNERS)
     if train.empty or not learners or "env_steps" not in train:
-        return ep, ""
-    runs = train[train["method"].isin(learners)].groupby(["method", "seed"])["env_steps"].max()
+        return pd.Series(dtype=float)
+    return train[train["method"].isin(learners)].groupby(["method", "seed"])["env_steps"].max().astype(float)
+
+
+def budget_cap(ep: pd.DataFrame) -> float | None:
+    """The learners' common training budget of one task's episodes: the fewest training steps any
+    run of a paper learner took; None when there is nothing to cut (every learner's runs within
+    5% of each other) or a run's steps are not recorded (older runs, NaN or 0: then no claim is
+    cut, rather than the run dropped)."""
+    runs = _learner_runs(ep)
+    if runs.empty or runs.isna().any() or (runs <= 0).any():
+        return None
     cap, top = float(runs.min()), float(runs.max())
-    if not (np.isfinite(cap) and top > 1.05 * cap):
+    return cap if top > 1.05 * cap else None
+
+
+def budget_caps(df: pd.DataFrame) -> dict[str, float | None]:
+    """:func:`budget_cap` of every task of ``df``."""
+    return {str(t): budget_cap(g) for t, g in df.groupby("task", sort=False)}
+
+
+def common_budget(ep: pd.DataFrame, cap: float | None | object = _OWN) -> tuple[pd.DataFrame, str]:
+    """One task's episodes with every training run cut at the learners' common budget (``cap``;
+    by default :func:`budget_cap` of ``ep``), and a note that says so: whole episodes, those that
+    end by the cap (a run with long episodes keeps up to one episode less); pretraining (SER's
+    guide, RRL's offline data) not counted. ``ep`` itself and an empty note when nothing is cut;
+    when the learners' steps are not recorded, ``ep`` and a note that says the budgets could not
+    be compared. Only training episodes are cut; evaluations are the final controllers'."""
+    runs = _learner_runs(ep)
+    if not runs.empty and (runs.isna().any() or (runs <= 0).any()):
+        return ep, "each method at its own budget (some runs record no training steps: budgets not compared)"
+    cap = budget_cap(ep) if cap is _OWN else cap
+    if cap is None or runs.empty:
         return ep, ""
     per_method = runs.groupby(level="method").median()
-    shortest = str(per_method.idxmin())
+    fewest = runs.idxmin()
     cut = ep[(ep["phase"] != "train") | (ep["env_steps"] <= cap)]
+    who = (f"the fewest any run took: {label(fewest[0])} seed {fewest[1]}" if runs.min() == cap
+           else "the fewest any learner's run of the whole folder took")
     budgets = ", ".join(f"{label(m)} {v:,.0f}" for m, v in per_method.sort_values().items())
-    return cut, (f"each run's training cut at the learners' common budget, {cap:,.0f} steps (the fewest any run "
-                 f"of {label(shortest)} took; budgets, median over seeds: {budgets})")
+    return cut, (f"each run's training cut at the learners' common budget, {cap:,.0f} steps ({who}; whole "
+                 f"episodes; pretraining not counted; budgets, median over seeds: {budgets})")
 
 
 def _labels(frame: pd.DataFrame, bases: tuple[str, ...]) -> list[str]:
@@ -255,7 +309,7 @@ def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, a
     out = []
     comparisons = _comparisons(s, base)
     for subject, (ser, others) in ((m, c) for m in subjects for c in comparisons):
-        name = label(subject) if len(comparisons) == 1 else f"{label(subject)} (with {label(ser)})"
+        name = label(subject) if ser in (None, "ser") else f"{label(subject)} (with {label(ser)})"
         if not others:
             out.append((name, INCONCLUSIVE, "no other learner ran on this task"))
             continue
@@ -498,12 +552,7 @@ def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                             f"{few}; point estimates {'agree' if holds else 'disagree'}: {evidence}"))
             else:
                 out.append((label(subject), REPRODUCED if holds else NOT_REPRODUCED, evidence))
-    return _all_learners(_labels_frame(ev), out)
-
-
-def _labels_frame(ev: pd.DataFrame) -> pd.DataFrame:
-    """The method labels of ``ev`` with their catalogue method, as :func:`_all_learners` reads them."""
-    return ev.assign(base_method=base_of(ev).astype(str))[["method", "base_method"]].drop_duplicates()
+    return _all_learners(ev, out)
 
 
 _RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, "f": _rule_f, "g": _rule_g,
@@ -514,4 +563,5 @@ __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERG
            "COMMON_BUDGET_CLAIMS", "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
            "NOT_REPRODUCED", "ORACLES", "PAPER_DIRECTION", "PAPER_LEARNERS", "PAPER_TABLE_I",
            "PAPER_TABLE_I_SOURCE", "REPRODUCED", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS",
-           "Claim", "common_budget", "convergence_episode", "judge"]
+           "Claim", "OWN_BUDGET_CLAIMS", "budget_cap", "budget_caps", "common_budget", "convergence_episode",
+           "judge"]

@@ -118,7 +118,9 @@ def _ran(table: pd.DataFrame) -> pd.DataFrame:
 def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
     """Every claim the check's runs allow, judged four ways: on all the base's runs (``base_all``),
     on the runs both folders have, in the base (``base_same``) and in the check (``changed_same``),
-    and on all the check's runs (``changed_all``, with its ``evidence``). Rows: the check's, but
+    and on all the check's runs (``changed_all``, with its ``evidence``); the claims on the
+    learners' common budget at each folder's own (:func:`~safectrl.report.claims.budget_caps` of
+    all its runs, whatever subset is judged). Rows: the check's, but
     those of a method the check did not run; a side that did not run a row's methods says "-".
 
     ``survives``: the like-for-like verdicts compared, ``changed_same`` against ``base_same``, or,
@@ -126,12 +128,13 @@ def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
     ``base_all``: "yes" when the same, "no" when not, "untested" when the check's verdict is
     inconclusive (it says nothing either way) or a side is missing."""
     keys = ["claim", "task", "subject"]
+    base_caps, other_caps = _claims.budget_caps(base_df), _claims.budget_caps(other_df)  # each folder's own
     judged = {
-        "base_all": _ran(_claims.judge(base_df)),
-        "base_same": _ran(_claims.judge(same_runs(base_df, other_df))),
-        "changed_same": _ran(_claims.judge(same_runs(other_df, base_df))),
+        "base_all": _ran(_claims.judge(base_df, base_caps)),
+        "base_same": _ran(_claims.judge(same_runs(base_df, other_df), base_caps)),
+        "changed_same": _ran(_claims.judge(same_runs(other_df, base_df), other_caps)),
     }
-    out = _ran(_claims.judge(other_df))[keys + ["statement", "verdict", "evidence"]].rename(
+    out = _ran(_claims.judge(other_df, other_caps))[keys + ["statement", "verdict", "evidence"]].rename(
         columns={"verdict": "changed_all"})
     for name, table in judged.items():
         out = out.merge(table[keys + ["verdict"]].rename(columns={"verdict": name}), on=keys, how="left")

@@ -85,7 +85,7 @@ def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
     metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
     results = recovery.train_batched([lambda m=m: m for m in metrics], cfg, seeds, offlines=offlines)
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].wall_time,
-               "batch_resumed_seconds": results[0].train.resumed_seconds,
+               "batch_resumed_seconds": results[0].train.resumed_seconds,  # SAC's: an earlier Q_risk fit not counted
                "train_seconds": results[0].wall_time / len(specs)}  # its share of the batch
     return [MethodOutput(m.attach(r.records), switched_act(deterministic(r.policy), r.switch),
                          act_unfiltered=policy_act(r.policy), summary=dict(summary),
