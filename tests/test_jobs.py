@@ -27,6 +27,7 @@ from safectrl.experiments.catalogue import batch_time, check_job, estimate_secon
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.runner import run_job
+from scripts_loader import load_script
 
 TINY = Budget(train_steps=300, eval_episodes=2, perturbed_episodes=2, eval_horizon=60, hidden=16, train_horizon=60,
               controller_episodes=1)
@@ -48,13 +49,7 @@ def table(root: Path, seed: int | None = None) -> pd.DataFrame:
 
 def publish_script():
     """``scripts/publish_runs.py`` as a module (it is a script, not part of the package)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "publish_runs.py"
-    spec = importlib.util.spec_from_file_location("publish_runs", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("publish_runs")
 
 
 @pytest.fixture(scope="module")

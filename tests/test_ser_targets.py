@@ -3,19 +3,13 @@ answer is known (each target failed alone by one seed)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
+from scripts_loader import load_script
 
 
 def script():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "ser_targets.py"
-    spec = importlib.util.spec_from_file_location("ser_targets", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("ser_targets")
 
 
 def seed_runs(seed: int, *, violation_at: int | None = None, late_fail: int = 0, eval_success: int = 10,
