@@ -180,7 +180,7 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
         for key, rule in _RULES.items():
             found = rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s)
             if note and key in COMMON_BUDGET_CLAIMS:
-                found = [(subject, verdict, f"{evidence}; {note}") for subject, verdict, evidence in found]
+                found = [(subject, verdict, f"{evidence}; {_short(note)}") for subject, verdict, evidence in found]
             elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
                 at_cap = {subject: (verdict, evidence) for subject, verdict, evidence in rule(common, common_s)}
                 found = [(subject, verdict, evidence + _at_cap(at_cap.get(subject))) for subject, verdict, evidence
@@ -189,6 +189,19 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": subject,
                              "verdict": verdict, "evidence": evidence, "rule": CLAIMS[key].rule})
     return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
+
+
+def budget_notes(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> dict[str, str]:
+    """Per task of ``df``, the note :func:`common_budget` gives (empty where nothing is cut): the
+    cap, the run that set it and every learner's budget, which the claims' evidence names only
+    in short."""
+    return {str(task): common_budget(g, caps[task] if caps is not None and task in caps else _OWN)[1]
+            for task, g in df[df["phase"] != "pretrain"].groupby("task", sort=False)}
+
+
+def _short(note: str) -> str:
+    """The evidence's form of a :func:`common_budget` note: the cap without the budgets."""
+    return note.split(" (", 1)[0] if note.startswith("each run's training cut") else note
 
 
 def _at_cap(row: tuple[str, str] | None) -> str:
@@ -563,5 +576,5 @@ __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERG
            "COMMON_BUDGET_CLAIMS", "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
            "NOT_REPRODUCED", "ORACLES", "PAPER_DIRECTION", "PAPER_LEARNERS", "PAPER_TABLE_I",
            "PAPER_TABLE_I_SOURCE", "REPRODUCED", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS",
-           "Claim", "OWN_BUDGET_CLAIMS", "budget_cap", "budget_caps", "common_budget", "convergence_episode",
+           "Claim", "OWN_BUDGET_CLAIMS", "budget_cap", "budget_caps", "budget_notes", "common_budget", "convergence_episode",
            "judge"]

@@ -214,6 +214,13 @@ def _claims_section(w: _Writer) -> None:
     d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in _claims.VERDICTS) + " (rows: claim, task and subject). "
         f"A comparison needs {_claims.MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
         "that contradicts it.")
+    notes = {t: n for t, n in _claims.budget_notes(w.df).items() if n}
+    if notes:
+        d.p(f"Claims {', '.join(f'({k})' for k in _claims.COMMON_BUDGET_CLAIMS)} compare cumulative training "
+            "numbers between learners, so they are judged on the learners' common budget; claim "
+            f"{', '.join(f'({k})' for k in _claims.OWN_BUDGET_CLAIMS)} on each method's own, with its verdict at the "
+            "common budget beside.")
+        d.items([f"{task}: {note}." for task, note in notes.items()])
     d.items([f"({c.key}) {c.rule} Source: {c.source}." for c in _claims.CLAIMS.values()])
     d.h(2, "Successes against violations over training")
     for task in figs.ordered(w.train["task"].unique(), figs.TASK_ORDER):
