@@ -7,7 +7,8 @@ Reads ``table_summary_train.csv``, ``table_deployment.csv`` and ``table_perturbe
 seeds, training episodes, training success rate, violating training episodes per seed (mean),
 CR (mean of the per-seed mean returns), ``eval`` and ``eval_unfiltered`` success / violation
 (with stalls where there are any) and the violating perturbed episodes. Then the claims table of
-the task from ``table_claims.csv``: claim, subject, verdict, evidence.
+the task from ``table_claims.csv``: claim, subject, verdict, evidence. ``--matrix``: only an
+overview of the claims, a claim per row and a task per column.
 """
 
 from __future__ import annotations
@@ -76,15 +77,35 @@ def claim_rows(folder: Path, task: str) -> list[str]:
     return rows
 
 
+def matrix_rows(folder: Path) -> list[str]:
+    """One row per claim, one column per task: each subject's verdict in short (R reproduced, N not
+    reproduced, I inconclusive), the subjects named, for the results page's overview."""
+    claims = pd.read_csv(folder / "table_claims.csv")
+    tasks = list(dict.fromkeys(claims["task"]))
+    short = {"reproduced": "R", "not reproduced": "N", "inconclusive": "I"}
+    rows = ["| claim | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for key, g in claims.groupby("claim", sort=True):
+        cells = []
+        for task in tasks:
+            t = g[g["task"] == task]
+            cells.append(", ".join(f"{r.subject} {short.get(r.verdict, r.verdict)}" for r in t.itertuples()) or "-")
+        rows.append(f"| ({key}) {g['statement'].iloc[0]} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("folder", type=Path, help="a folder 'safectrl report' wrote its tables into")
     p.add_argument("--task", action="append", help="only this task (repeatable; default: every task)")
+    p.add_argument("--matrix", action="store_true", help="only the claims overview: a claim per row, a task per column")
     a = p.parse_args(argv)
     if not (a.folder / "table_summary_train.csv").is_file():
         print(f"results_table: '{a.folder}' has no table_summary_train.csv; run 'safectrl report {a.folder}' "
               "first", file=sys.stderr)
         return 2
+    if a.matrix:
+        print("\n".join(matrix_rows(a.folder)))
+        return 0
     tasks = a.task or list(dict.fromkeys(pd.read_csv(a.folder / "table_summary_train.csv")["task"]))
     for task in tasks:
         print(f"### {task}\n")
