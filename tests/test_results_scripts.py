@@ -1,5 +1,6 @@
-"""scripts/ser_targets.py: issue 11's targets per seed, on constructed episode tables whose
-answer is known (each target failed alone by one seed)."""
+"""The results page's scripts on constructed tables whose answer is known: scripts/ser_targets.py
+(issue 11's targets per seed, each failed alone by one seed) and scripts/results_table.py's claims
+matrix."""
 
 from __future__ import annotations
 
@@ -49,3 +50,15 @@ def test_each_target_fails_alone() -> None:
     assert (t.loc[5, "unfiltered_success"], t.loc[5, "unfiltered_violation"]) == (0.9, 0.1)
     text = script().markdown(t.reset_index())
     assert "circumnavigation: 2 of 6 seeds met every target" in text
+
+
+def test_the_claims_matrix_reads_the_claims_table(tmp_path) -> None:
+    """scripts/results_table.py --matrix: a claim per row, a task per column, each subject's
+    verdict in short, '-' where a task has no row of that claim."""
+    pd.DataFrame({"claim": ["a", "a", "b"], "statement": ["UN most.", "UN most.", "SER safe."],
+                  "task": ["circumnavigation", "navigation", "circumnavigation"], "subject": ["UN", "UN", "SER"],
+                  "verdict": ["reproduced", "not reproduced", "inconclusive"], "evidence": ["", "", ""]}
+                 ).to_csv(tmp_path / "table_claims.csv", index=False)
+    rows = load_script("results_table").matrix_rows(tmp_path)
+    assert rows == ["| claim | circumnavigation | navigation |", "|---|---|---|",
+                    "| (a) UN most. | UN R | UN N |", "| (b) SER safe. | SER I | - |"]
