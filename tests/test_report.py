@@ -484,3 +484,22 @@ def test_a_report_in_a_repository_does_not_name_a_folder_outside_it(tmp_path: Pa
     md = report.write_report(inside, reps=100).markdown.read_text()
     assert "Results: runs (relative to this report)" in md
 
+
+
+def test_the_common_budget_is_stated_once_per_task_under_the_claims(written: report.ReportPaths,
+                                                                    df: pd.DataFrame) -> None:
+    """The stand-in learners' runs take different numbers of training steps (their episodes end
+    at different lengths): the claims compare them on the common budget, and the report says which
+    under the claims table, per task, in full; the rows' evidence names the cap only."""
+    from safectrl.report import claims
+
+    notes = {t: n for t, n in claims.budget_notes(df).items() if n}
+    assert notes, "the fixture's learners should differ in training steps"
+    md = written.markdown.read_text()
+    head = md.split("## Successes against violations over training")[0]
+    for task, note in notes.items():
+        assert f"- {task}: {note}." in head
+    table = pd.read_csv(written.tables["claims"])
+    cut = table[table["claim"].isin(claims.COMMON_BUDGET_CLAIMS) & table["task"].isin(notes)]
+    assert len(cut) and cut["evidence"].str.contains("common budget, ").all()
+    assert not cut["evidence"].str.contains("median over seeds").any()
