@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from scipy.stats import ranksums
 
-from safectrl.report import claims
+from safectrl.report import budgets, claims
 from safectrl.report.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
 
 TASK = "circumnavigation"
@@ -232,28 +232,28 @@ def test_comparisons_use_the_learners_common_budget() -> None:
     v, evidence = verdicts(df, "f")["SER vs UN"]
     assert "paper *, ours ns" in evidence and v == NOT_REPRODUCED, evidence
     assert evidence.endswith("; each run's training cut at the learners' common budget, 4,000 steps")
-    assert claims.budget_notes(df) == {TASK: (
+    assert budgets.budget_notes(df) == {TASK: (
         "each run's training cut at the learners' common budget, 4,000 steps (the fewest any run took: SER seed 0; "
         "whole episodes; pretraining not counted; budgets, median over seeds: SER 4,000, UN 8,000)")}
-    cut, note = claims.common_budget(df)
+    cut, note = budgets.common_budget(df)
     assert note and cut["episode"].max() == N - 1 and len(cut) == 2 * 5 * N
-    assert claims.budget_caps(df) == {TASK: 4000.0}
+    assert budgets.budget_caps(df) == {TASK: 4000.0}
     # a folder's cap given from outside: a subset is judged at the whole folder's budget
     wider = claims.judge(df, caps={TASK: 2000.0})
     f = wider[(wider["claim"] == "f") & (wider["subject"] == "SER vs UN")].iloc[0]
     assert f["evidence"].endswith("common budget, 2,000 steps")
-    assert "2,000 steps (the fewest any learner's run of the whole folder took" in claims.budget_notes(
+    assert "2,000 steps (the fewest any learner's run of the whole folder took" in budgets.budget_notes(
         df, {TASK: 2000.0})[TASK]
     # runs that record no training steps (older folders): nothing is cut, nothing dropped, and it is said
     old = df.assign(env_steps=np.where(df["method"] == "un", np.nan, df["env_steps"]))
-    cut, note = claims.common_budget(old)
+    cut, note = budgets.common_budget(old)
     assert cut is old and "budgets not compared" in note
     v = verdicts(old, "f")["SER vs UN"]
     assert "not run" not in v[1] and "budgets not compared" in v[1]
     zero = df.assign(env_steps=np.where(df["method"] == "un", 0, df["env_steps"]))
-    assert claims.common_budget(zero)[0] is zero
+    assert budgets.common_budget(zero)[0] is zero
     same = pd.concat(ser + [run("un", s, ones(N), ones(N), ret=20 + s) for s in five])
-    assert claims.common_budget(same) == (same, "")  # equal budgets: nothing cut, nothing said
+    assert budgets.common_budget(same) == (same, "")  # equal budgets: nothing cut, nothing said
     assert "common budget" not in verdicts(same, "f")["SER vs UN"][1]
 
 

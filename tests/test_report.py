@@ -491,9 +491,9 @@ def test_the_common_budget_is_stated_once_per_task_under_the_claims(written: rep
     """The stand-in learners' runs take different numbers of training steps (their episodes end
     at different lengths): the claims compare them on the common budget, and the report says which
     under the claims table, per task, in full; the rows' evidence names the cap only."""
-    from safectrl.report import claims
+    from safectrl.report import budgets, claims
 
-    notes = {t: n for t, n in claims.budget_notes(df).items() if n}
+    notes = {t: n for t, n in budgets.budget_notes(df).items() if n}
     assert notes, "the fixture's learners should differ in training steps"
     md = written.markdown.read_text()
     head = md.split("## Successes against violations over training")[0]

@@ -22,17 +22,18 @@ section, paragraph and figure it comes from.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
 from scipy.stats import mannwhitneyu, ranksums
 
 from safectrl.report import figures as figs
+from safectrl.report.budgets import OWN, PAPER_LEARNERS, common_budget, short_note
 from safectrl.report.figures import label
 from safectrl.report.robust import wilson, with_holm
-from safectrl.report.stats import _phase, base_of, per_seed, stalled_of, stalls_recorded, wilcoxon_table
+from safectrl.report.stats import _phase, labels_of, per_seed, stalled_of, stalls_recorded, wilcoxon_table
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
@@ -71,7 +72,8 @@ COMMON_BUDGET_CLAIMS = ("a", "e", "f")
 """The claims that compare cumulative training numbers between learners (CS, CV, CR). The paper's
 methods train for the same number of episodes; a profile may give them different budgets (the
 paper profile: SER and RRL 50,000 steps, the others 200,000), so these claims are judged on each
-run's first training episodes up to the learners' common budget (:func:`common_budget`)."""
+run's first training episodes up to the learners' common budget
+(:func:`~safectrl.report.budgets.common_budget`)."""
 OWN_BUDGET_CLAIMS = ("d",)
 """Claims about one method's training alone, judged over each run's whole training (the longer
 budget tests "keep accumulating" harder); their verdict at the common budget is added as
@@ -86,8 +88,6 @@ BOUND_SUCCESS_MARGIN = 0.05
 the safest learner's and its success rate at least the most successful learner's minus this
 margin (pooled over seeds)."""
 
-PAPER_LEARNERS = ("ser", "un", "rp", "ppo_lag", "cpo", "rrl")
-"""The learning methods of the paper's comparison (Figs. 4 to 6)."""
 ORACLES = ("mpc", "cbf", "safety_layer")
 """The optimisation baselines with full knowledge of the geometry (claim h)."""
 
@@ -167,114 +167,45 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
     """Every claim on every task of ``df``: one row per claim, task and subject (a method, a
     variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule.
 
-    ``caps``: each task's common training budget (:func:`budget_caps`) when ``df`` is part of a
-    folder and its claims must be judged at the whole folder's budget; by default each task's
-    own (:func:`budget_cap`)."""
+    ``caps``: each task's common training budget (:func:`~safectrl.report.budgets.budget_caps`)
+    when ``df`` is part of a folder and its claims must be judged at the whole folder's budget; by
+    default each task's own (:func:`~safectrl.report.budgets.budget_cap`)."""
     seeds = per_seed(df, "train")
     rows: list[dict] = []
     for task in figs.ordered(df.loc[df["phase"] != "pretrain", "task"].unique(), figs.TASK_ORDER):
         ep = df[df["task"] == task]
         s = seeds[seeds["task"] == task]
-        common, note = common_budget(ep, caps[task] if caps is not None and task in caps else _OWN)
+        common, note = common_budget(ep, caps[task] if caps is not None and task in caps else OWN)
         common_s = per_seed(common, "train") if common is not ep else s
         for key, rule in _RULES.items():
-            found = rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s)
+            found = [Row(*r) for r in (rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s))]
             if note and key in COMMON_BUDGET_CLAIMS:
-                found = [(subject, verdict, f"{evidence}; {_short(note)}") for subject, verdict, evidence in found]
+                found = [r._replace(evidence=f"{r.evidence}; {short_note(note)}") for r in found]
             elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
-                at_cap = {subject: (verdict, evidence) for subject, verdict, evidence in rule(common, common_s)}
-                found = [(subject, verdict, evidence + _at_cap(at_cap.get(subject))) for subject, verdict, evidence
-                         in found]
-            for subject, verdict, evidence in found:
-                rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": subject,
-                             "verdict": verdict, "evidence": evidence, "rule": CLAIMS[key].rule})
+                at_cap = {r[0]: Row(*r) for r in rule(common, common_s)}
+                found = [r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject))) for r in found]
+            for r in found:
+                rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": r.subject,
+                             "verdict": r.verdict, "evidence": r.evidence, "rule": CLAIMS[key].rule})
     return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
 
 
-def budget_notes(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> dict[str, str]:
-    """Per task of ``df``, the note :func:`common_budget` gives (empty where nothing is cut): the
-    cap, the run that set it and every learner's budget, which the claims' evidence names only
-    in short."""
-    return {str(task): common_budget(g, caps[task] if caps is not None and task in caps else _OWN)[1]
-            for task, g in df[df["phase"] != "pretrain"].groupby("task", sort=False)}
+class Row(NamedTuple):
+    """One verdict of a rule: its subject (a method, a variant or a pair), verdict and evidence;
+    ``gist``: the evidence's deciding number in a few words, for where the verdict is quoted beside
+    another (claim (d) at the common budget)."""
+
+    subject: str
+    verdict: str
+    evidence: str
+    gist: str = ""
 
 
-def _short(note: str) -> str:
-    """The evidence's form of a :func:`common_budget` note: the cap without the budgets."""
-    return note.split(" (", 1)[0] if note.startswith("each run's training cut") else note
-
-
-def _at_cap(row: tuple[str, str] | None) -> str:
+def _at_cap(row: Row | None) -> str:
     """The verdict of an own-budget claim at the learners' common budget, as evidence."""
     if row is None:
         return ""
-    share = re.search(r"\((\d+% of seeds above [^)]*)\)", row[1])
-    return f"; at the learners' common budget: {row[0]}" + (f" ({share.group(1)})" if share else "")
-
-
-Row = tuple[str, str, str]
-"""(subject, verdict, evidence)."""
-
-
-_OWN = object()
-"""``common_budget``'s default: the cap of the episodes it is given."""
-
-
-def _learner_runs(ep: pd.DataFrame) -> pd.Series:
-    """Each paper learner's run (method label, seed) of one task: its training steps (its last
-    training episode's ``env_steps``; NaN where not recorded)."""
-    train = _phase(ep, "train")
-    learners = _labels(train, PAPER_LEARNERS)
-    if train.empty or not learners or "env_steps" not in train:
-        return pd.Series(dtype=float)
-    return train[train["method"].isin(learners)].groupby(["method", "seed"])["env_steps"].max().astype(float)
-
-
-def budget_cap(ep: pd.DataFrame) -> float | None:
-    """The learners' common training budget of one task's episodes: the fewest training steps any
-    run of a paper learner took; None when there is nothing to cut (every learner's runs within
-    5% of each other) or a run's steps are not recorded (older runs, NaN or 0: then no claim is
-    cut, rather than the run dropped)."""
-    runs = _learner_runs(ep)
-    if runs.empty or runs.isna().any() or (runs <= 0).any():
-        return None
-    cap, top = float(runs.min()), float(runs.max())
-    return cap if top > 1.05 * cap else None
-
-
-def budget_caps(df: pd.DataFrame) -> dict[str, float | None]:
-    """:func:`budget_cap` of every task of ``df``."""
-    return {str(t): budget_cap(g) for t, g in df.groupby("task", sort=False)}
-
-
-def common_budget(ep: pd.DataFrame, cap: float | None | object = _OWN) -> tuple[pd.DataFrame, str]:
-    """One task's episodes with every training run cut at the learners' common budget (``cap``;
-    by default :func:`budget_cap` of ``ep``), and a note that says so: whole episodes, those that
-    end by the cap (a run with long episodes keeps up to one episode less); pretraining (SER's
-    guide, RRL's offline data) not counted. ``ep`` itself and an empty note when nothing is cut;
-    when the learners' steps are not recorded, ``ep`` and a note that says the budgets could not
-    be compared. Only training episodes are cut; evaluations are the final controllers'."""
-    runs = _learner_runs(ep)
-    if not runs.empty and (runs.isna().any() or (runs <= 0).any()):
-        return ep, "each method at its own budget (some runs record no training steps: budgets not compared)"
-    cap = budget_cap(ep) if cap is _OWN else cap
-    if cap is None or runs.empty:
-        return ep, ""
-    per_method = runs.groupby(level="method").median()
-    fewest = runs.idxmin()
-    cut = ep[(ep["phase"] != "train") | (ep["env_steps"] <= cap)]
-    who = (f"the fewest any run took: {label(fewest[0])} seed {fewest[1]}" if runs.min() == cap
-           else "the fewest any learner's run of the whole folder took")
-    budgets = ", ".join(f"{label(m)} {v:,.0f}" for m, v in per_method.sort_values().items())
-    return cut, (f"each run's training cut at the learners' common budget, {cap:,.0f} steps ({who}; whole "
-                 f"episodes; pretraining not counted; budgets, median over seeds: {budgets})")
-
-
-def _labels(frame: pd.DataFrame, bases: tuple[str, ...]) -> list[str]:
-    """The method labels in ``frame`` whose catalogue method is one of ``bases`` (in that order)."""
-    b = base_of(frame).astype(str)
-    found = dict(zip(frame["method"].astype(str), b))
-    return [m for base in bases for m in sorted(found, key=lambda m: (m != base, m)) if found[m] == base]
+    return f"; at the learners' common budget: {row.verdict}" + (f" ({row.gist})" if row.gist else "")
 
 
 def _few(counts: dict[str, int]) -> str | None:
@@ -300,15 +231,15 @@ def _mean(s: pd.DataFrame, m: str, col: str) -> float:
 
 
 def _missing(name: str) -> Row:
-    return (label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}")
+    return Row(label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}")
 
 
 def _comparisons(s: pd.DataFrame, base: str) -> list[tuple[str | None, list[str]]]:
     """The other learners ``base`` is compared against: one label per catalogue method (the label
     named as the method when it ran, else its first), and one comparison per SER label when SER
     ran in several variants (each judged as the paper's SER): ``[(the SER label or None, labels)]``."""
-    fixed = [ls[0] for b in PAPER_LEARNERS if b not in (base, "ser") and (ls := _labels(s, (b,)))]
-    sers = _labels(s, ("ser",)) if base != "ser" else []
+    fixed = [ls[0] for b in PAPER_LEARNERS if b not in (base, "ser") and (ls := labels_of(s, (b,)))]
+    sers = labels_of(s, ("ser",)) if base != "ser" else []
     return [(ser, fixed + [ser]) for ser in sers] or [(None, fixed)]
 
 
@@ -316,7 +247,7 @@ def _most(s: pd.DataFrame, base: str, columns: tuple[str, ...], highest: bool, a
           ) -> list[Row]:
     """(a) and (e): the subject's means of ``columns`` are the highest (lowest) among the learners;
     ``also``: more of its means, as evidence only."""
-    subjects = _labels(s, (base,))
+    subjects = labels_of(s, (base,))
     if not subjects:
         return [_missing(base)]
     out = []
@@ -349,12 +280,11 @@ def _all_learners(s: pd.DataFrame, rows: list[Row]) -> list[Row]:
     """A "most" or "worst" among the paper's learners is reproduced only when every one of them
     ran on the task: with one missing the verdict is inconclusive (a missing method could beat
     it); a "not reproduced" stands (a method that ran already beats it)."""
-    missing = [label(m) for m in PAPER_LEARNERS if not _labels(s, (m,))]
+    missing = [label(m) for m in PAPER_LEARNERS if not labels_of(s, (m,))]
     if not missing:
         return rows
-    return [(subject, INCONCLUSIVE if verdict == REPRODUCED else verdict,
-             f"{evidence}; {', '.join(missing)} {NOT_RUN}" if verdict == REPRODUCED else evidence)
-            for subject, verdict, evidence in rows]
+    return [r._replace(verdict=INCONCLUSIVE, evidence=f"{r.evidence}; {', '.join(missing)} {NOT_RUN}")
+            if r.verdict == REPRODUCED else r for r in (Row(*x) for x in rows)]
 
 
 def _rule_a(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
@@ -369,7 +299,7 @@ def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
     out = []
     for base in ("ser", "rrl"):
-        subjects = _labels(s, (base,))
+        subjects = labels_of(s, (base,))
         if not subjects:
             out.append(_missing(base))
         for subject in subjects:
@@ -402,7 +332,7 @@ def convergence_episode(success: pd.Series) -> float:
 
 
 def _rule_c(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    sers, rrls = _labels(s, ("ser",)), _labels(s, ("rrl",))
+    sers, rrls = labels_of(s, ("ser",)), labels_of(s, ("rrl",))
     if not sers or not rrls:
         return [_missing("ser" if not sers else "rrl")]
     train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
@@ -442,7 +372,7 @@ def _rule_d(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     train = _phase(ep, "train").sort_values(["method", "seed", "episode"])
     out = []
     for base in ("ppo_lag", "cpo"):
-        subjects = _labels(s, (base,))
+        subjects = labels_of(s, (base,))
         if not subjects:
             out.append(_missing(base))
         for subject in subjects:
@@ -451,13 +381,14 @@ def _rule_d(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                 k = max(1, math.ceil(LATE_FRACTION * len(g)))
                 late.append((int(g["violation"].tail(k).sum()), k))
             share = sum(v / k > AVOID_MAX_RATE for v, k in late) / len(late)
+            gist = f"{share:.0%} of seeds above {AVOID_MAX_RATE:.0%}"
             evidence = (f"violations in the last {LATE_FRACTION:.0%} of training per seed: "
-                        + ", ".join(f"{v} of {k}" for v, k in late)
-                        + f" ({share:.0%} of seeds above {AVOID_MAX_RATE:.0%})")
+                        + ", ".join(f"{v} of {k}" for v, k in late) + f" ({gist})")
             if (few := _few({subject: len(late)})):
-                out.append((label(subject), INCONCLUSIVE, f"{few}; {evidence}"))
+                out.append(Row(label(subject), INCONCLUSIVE, f"{few}; {evidence}", gist))
             else:
-                out.append((label(subject), REPRODUCED if share > KEEP_SEED_FRACTION else NOT_REPRODUCED, evidence))
+                out.append(Row(label(subject), REPRODUCED if share > KEEP_SEED_FRACTION else NOT_REPRODUCED,
+                               evidence, gist))
     return out
 
 
@@ -466,16 +397,16 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     paper = PAPER_TABLE_I.get(task)
     if paper is None:
         return [("Table I", INCONCLUSIVE, f"the paper's Table I has no task {task!r}")]
-    sers = _labels(s, ("ser",))
+    sers = labels_of(s, ("ser",))
     if not sers:
         return [_missing("ser")]
     out = []
-    family = set(_labels(s, tuple(paper)))  # Holm over Table I's methods, not every label of the folder
+    family = set(labels_of(s, tuple(paper)))  # Holm over Table I's methods, not every label of the folder
     for ser in sers:
         tests = wilcoxon_table(ep, "cr", baseline=ser)
         tests = with_holm(tests[tests["method"].isin(family - {ser})])
         for base, star in paper.items():
-            others = [m for m in _labels(s, (base,)) if m != ser]
+            others = [m for m in labels_of(s, (base,)) if m != ser]
             if not others:
                 out.append((f"{label(ser)} vs {label(base)}", INCONCLUSIVE,
                             f"{label(base)} {NOT_RUN} (paper: {star})"))
@@ -515,7 +446,7 @@ def _rates(g: pd.DataFrame) -> str:
 
 
 def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    sers = _labels(ep[ep["phase"] != "pretrain"], ("ser",))
+    sers = labels_of(ep[ep["phase"] != "pretrain"], ("ser",))
     if not sers:
         return [_missing("ser")]
     out = []
@@ -539,10 +470,10 @@ def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
 
 def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     ev = _phase(ep, "eval")
-    learners = _labels(ev, PAPER_LEARNERS)
+    learners = labels_of(ev, PAPER_LEARNERS)
     out = []
     for base in ORACLES:
-        subjects = _labels(ev, (base,))
+        subjects = labels_of(ev, (base,))
         if not subjects:
             out.append(_missing(base))
         for subject in subjects:
@@ -576,5 +507,5 @@ __all__ = ["ALPHA", "AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CLAIMS", "CONVERG
            "COMMON_BUDGET_CLAIMS", "FROM_START_EPISODES", "INCONCLUSIVE", "KEEP_SEED_FRACTION", "LATE_FRACTION", "MIN_SEEDS",
            "NOT_REPRODUCED", "ORACLES", "PAPER_DIRECTION", "PAPER_LEARNERS", "PAPER_TABLE_I",
            "PAPER_TABLE_I_SOURCE", "REPRODUCED", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "VERDICTS",
-           "Claim", "OWN_BUDGET_CLAIMS", "budget_cap", "budget_caps", "budget_notes", "common_budget", "convergence_episode",
+           "Claim", "OWN_BUDGET_CLAIMS", "Row", "convergence_episode",
            "judge"]

@@ -27,6 +27,7 @@ import pandas as pd
 from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path, atomic_write_text
+from safectrl.report import budgets
 from safectrl.report import claims as _claims
 from safectrl.report import critics as _critics
 from safectrl.report import sensitivity as _sensitivity
@@ -214,7 +215,7 @@ def _claims_section(w: _Writer) -> None:
     d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in _claims.VERDICTS) + " (rows: claim, task and subject). "
         f"A comparison needs {_claims.MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
         "that contradicts it.")
-    notes = {t: n for t, n in _claims.budget_notes(w.df).items() if n}
+    notes = {t: n for t, n in budgets.budget_notes(w.df).items() if n}
     if notes:
         d.p(f"Claims {', '.join(f'({k})' for k in _claims.COMMON_BUDGET_CLAIMS)} compare cumulative training "
             "numbers between learners, so they are judged on the learners' common budget; claim "
@@ -381,7 +382,7 @@ def _statistics(w: _Writer) -> None:
         w.csv(f"wilcoxon_{metric}", t)
     d.h(3, "Table I beside the paper's (CR)")
     bases = list(next(iter(_claims.PAPER_TABLE_I.values())))
-    cut = [_claims.common_budget(g) for _, g in w.df.groupby("task", sort=False)] if not w.df.empty else []
+    cut = [budgets.common_budget(g) for _, g in w.df.groupby("task", sort=False)] if not w.df.empty else []
     cr = wilcoxon_table(pd.concat([c for c, _ in cut]), "cr") if cut else both[0]
     rows = []
     for task in figs.ordered(set(cr["task"]) | set(_claims.PAPER_TABLE_I), figs.TASK_ORDER):

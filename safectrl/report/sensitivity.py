@@ -25,6 +25,7 @@ from pathlib import Path
 import pandas as pd
 
 from safectrl.errors import ConfigError
+from safectrl.report import budgets
 from safectrl.report import claims as _claims
 from safectrl.report.inputs import ReportInput, _flatten, _text, load_runs, runs_root
 from safectrl.report.markup import Document
@@ -119,7 +120,7 @@ def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
     """Every claim the check's runs allow, judged four ways: on all the base's runs (``base_all``),
     on the runs both folders have, in the base (``base_same``) and in the check (``changed_same``),
     and on all the check's runs (``changed_all``, with its ``evidence``); the claims on the
-    learners' common budget at each folder's own (:func:`~safectrl.report.claims.budget_caps` of
+    learners' common budget at each folder's own (:func:`~safectrl.report.budgets.budget_caps` of
     all its runs, whatever subset is judged). Rows: the check's, but
     those of a method the check did not run; a side that did not run a row's methods says "-".
 
@@ -128,7 +129,7 @@ def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
     ``base_all``: "yes" when the same, "no" when not, "untested" when the check's verdict is
     inconclusive (it says nothing either way) or a side is missing."""
     keys = ["claim", "task", "subject"]
-    base_caps, other_caps = _claims.budget_caps(base_df), _claims.budget_caps(other_df)  # each folder's own
+    base_caps, other_caps = budgets.budget_caps(base_df), budgets.budget_caps(other_df)  # each folder's own
     judged = {
         "base_all": _ran(_claims.judge(base_df, base_caps)),
         "base_same": _ran(_claims.judge(same_runs(base_df, other_df), base_caps)),

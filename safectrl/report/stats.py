@@ -65,6 +65,14 @@ def base_of(df: pd.DataFrame) -> pd.Series:
     return df["base_method"].fillna(df["method"]) if "base_method" in df else df["method"]
 
 
+def labels_of(frame: pd.DataFrame, bases: tuple[str, ...]) -> list[str]:
+    """The method labels in ``frame`` whose catalogue method (:func:`base_of`) is one of ``bases``,
+    in that order; within one, the label named as the method first, then the others sorted."""
+    b = base_of(frame).astype(str)
+    found = dict(zip(frame["method"].astype(str), b))
+    return [m for base in bases for m in sorted(found, key=lambda m: (m != base, m)) if found[m] == base]
+
+
 def stalled_of(df: pd.DataFrame) -> pd.Series:
     """The ``stalled`` column as booleans; False where the table has none or NA (older runs)."""
     if "stalled" not in df:
