@@ -20,6 +20,11 @@ commit, so that the others' edits in the checkout cannot change the code half-wa
         scripts/ser_study.py --tasks circumnavigation --seeds 0 --root /tmp/ser/runs --out results/ser-study \\
         >> results/ser-study/study.log 2>&1 &
     .venv/bin/python scripts/ser_study.py --table --out results/ser-study   # the table only
+    .venv/bin/python scripts/ser_study.py --report --out results/ser-study  # its report, from these files
+
+``--report`` writes ``<out>/report/`` (the comparison report: claims, tables, figures) from the
+committed episodes and summaries alone, so that it follows the report's current rules without
+the runner's folder.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ from safectrl.experiments.methods.sac_methods import UNSettings
 from safectrl.experiments.methods.ser import SERSettings
 from safectrl.experiments.runner import run_one
 from safectrl.experiments.spec import Budget, RunSpec
+from safectrl.report import write_input
+from safectrl.report.inputs import ReportInput, Run, fill_old_formats
 from safectrl.rl import ser
 
 BUDGET = Budget(train_steps=20_000, guide_steps=80_000, critic_steps=60_000, critic_updates=3_000, eval_episodes=10,
@@ -138,6 +145,27 @@ def table(out: Path) -> str:
             + "\n".join(lines) + "\n")
 
 
+def report_input(out: Path) -> ReportInput:
+    """The study's committed runs as the report reads a comparison folder: each run's episodes
+    (``seed=<k>.parquet``) and, as its config, the summary's method, settings, budget and commit."""
+    runs, frames = [], []
+    for path in sorted(out.glob("*/*/seed=*.json")):
+        s = json.loads(path.read_text())
+        frames.append(pd.read_parquet(path.with_suffix(".parquet")))
+        config = {"method": s["method"], "settings": s["settings"], "budget": s["budget"],
+                  "versions": {"git_commit": s.get("git_commit") or s.get("snapshot")}}
+        runs.append(Run(f"{s['task']}/{s['variant']}/seed={s['seed']}", s["task"], s["variant"], int(s["seed"]),
+                        config))
+    if not runs:
+        raise SystemExit(f"{out}: no study runs (<task>/<variant>/seed=<k>.json)")
+    episodes, notes = fill_old_formats(pd.concat(frames, ignore_index=True))
+    notes.append("Built from the study's committed files (scripts/ser_study.py --report): SER's variants, UN and "
+                 "RRL; the filters over the guide (scripts/filters_over_guide.toml) ran in the runner's folder only, "
+                 "and their numbers are on the results page. The study records no DONE files, so the wall-time "
+                 "table is empty.")
+    return ReportInput(out, episodes, runs, [], notes)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
@@ -146,8 +174,13 @@ def main() -> None:
     parser.add_argument("--root", default="/tmp/ser/runs", help="the runner's folder (large files)")
     parser.add_argument("--out", default="results/ser-study", help="one small JSON per run, table.md")
     parser.add_argument("--table", action="store_true", help="only rewrite the table from the JSONs")
+    parser.add_argument("--report", action="store_true", help="only rewrite <out>/report/ from the committed runs")
     args = parser.parse_args()
     out = Path(args.out)
+    if args.report:
+        paths = write_input(report_input(out), out / "report")
+        print(f"report: {paths.html}")
+        return
     out.mkdir(parents=True, exist_ok=True)
     if not args.table:
         for seed in args.seeds:

@@ -62,3 +62,33 @@ def test_the_claims_matrix_reads_the_claims_table(tmp_path) -> None:
     rows = load_script("results_table").matrix_rows(tmp_path)
     assert rows == ["| claim | circumnavigation | navigation |", "|---|---|---|",
                     "| (a) UN most. | UN R | UN N |", "| (b) SER safe. | SER I | - |"]
+
+
+def test_ser_study_report_input_reads_the_committed_runs(tmp_path) -> None:
+    """scripts/ser_study.py --report reads each committed run (summary JSON + episodes) as the
+    report reads a run folder: its label, catalogue method, settings and budget, and exactly its
+    own episodes; a folder without runs is an error, not an empty report."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    import pytest
+
+    study = load_script("ser_study")
+    src = Path(__file__).resolve().parents[1] / "results" / "ser-study"
+    for rel in ("navigation/policy_init_guide_pull/seed=1", "navigation/rrl/seed=0"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        for ext in (".json", ".parquet"):
+            shutil.copyfile(src / (rel + ext), tmp_path / (rel + ext))
+    inp = study.report_input(tmp_path)
+    got = {(r.task, r.label, r.seed, r.base_method) for r in inp.runs}
+    assert got == {("navigation", "policy_init_guide_pull", 1, "ser"), ("navigation", "rrl", 0, "rrl")}
+    ser_run = next(r for r in inp.runs if r.label == "policy_init_guide_pull")
+    summary = json.loads((tmp_path / "navigation/policy_init_guide_pull/seed=1.json").read_text())
+    assert ser_run.config["settings"] == summary["settings"] and ser_run.config["budget"]["train_steps"] == 20_000
+    per_run = inp.episodes.groupby(["method", "seed"]).size().to_dict()
+    assert per_run == {("policy_init_guide_pull", 1): len(pd.read_parquet(
+        tmp_path / "navigation/policy_init_guide_pull/seed=1.parquet")),
+        ("rrl", 0): len(pd.read_parquet(tmp_path / "navigation/rrl/seed=0.parquet"))}
+    with pytest.raises(SystemExit, match="no study runs"):
+        study.report_input(tmp_path / "empty")

@@ -6,8 +6,8 @@ figures (:mod:`~safectrl.report.figures`), and the HTML / markdown document
 from safectrl.report.document import (
     BASELINE, PAPER_BASELINES, ReportPaths, cumulative_curve, findings, label,
     learning_curve, per_seed, perturbed_table, runs_root, stars, summary_table,
-    wilcoxon_table, write_report,
+    wilcoxon_table, write_input, write_report,
 )
 
 __all__ = ['BASELINE', 'PAPER_BASELINES', 'ReportPaths', 'cumulative_curve', 'findings', 'label', 'learning_curve',
-           'per_seed', 'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_report']
+           'per_seed', 'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_input', 'write_report']

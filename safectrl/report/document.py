@@ -43,7 +43,7 @@ from safectrl.report.stats import (
 )
 
 __all__ = ["BASELINE", "PAPER_BASELINES", "ReportPaths", "cumulative_curve", "findings", "label", "learning_curve",
-           "per_seed", "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_report"]
+           "per_seed", "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_input", "write_report"]
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,15 @@ def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int
         raise ConfigError(f"report --out-dir '{out}' is a file; give a folder (it is created if missing)")
     inp = load_runs(root)
     check = _sensitivity.compare_folders(base, folder, loaded=inp) if base is not None else None
+    return write_input(inp, out, reps=reps, check=check)
+
+
+def write_input(inp: ReportInput, out: str | Path, *, reps: int = robust.REPS,
+                check: _sensitivity.Check | None = None) -> ReportPaths:
+    """:func:`write_report` of runs already read (a :class:`~safectrl.report.inputs.ReportInput`,
+    for a study whose files are not a comparison folder: ``scripts/ser_study.py --report``) into
+    ``out``; ``check``: a sensitivity check's comparison, its section after the claims."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     w = _Writer(inp, out, reps)
     _header(w)
@@ -200,7 +209,7 @@ def _header(w: _Writer) -> None:
     d.p("Reward mode recorded in the run configs: " + "; ".join(
         f"{t}: " + ", ".join(f"{m} ({n} runs)" for m, n in sorted(c.items())) for t, c in sorted(modes.items())) + ".")
     if inp.notes:
-        d.p("Older runs: " + " ".join(inp.notes))
+        d.p("How the runs were read: " + " ".join(inp.notes))
 
 
 def _claims_section(w: _Writer) -> None:
