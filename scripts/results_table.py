@@ -8,7 +8,10 @@ seeds, training episodes, training success rate, violating training episodes per
 CR (mean of the per-seed mean returns), ``eval`` and ``eval_unfiltered`` success / violation
 (with stalls where there are any) and the violating perturbed episodes. Then the claims table of
 the task from ``table_claims.csv``: claim, subject, verdict, evidence. ``--matrix``: only an
-overview of the claims, a claim per row and a task per column.
+overview of the claims, a claim per row and a task per column; with ``--update PAGE``, written
+in place of the page's first table whose header is the matrix's (``| claim | <task> ...``):
+
+    python scripts/results_table.py results/paper --matrix --update docs/results.md
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from pathlib import Path
 import pandas as pd
 
 from safectrl.experiments.catalogue import METHODS
+from safectrl.io import atomic_write_text
 from safectrl.report.figures import label
 
 HEAD = ("| method | seeds | training episodes | success rate | violating episodes per seed (mean) | CR (mean) "
@@ -93,18 +97,46 @@ def matrix_rows(folder: Path) -> list[str]:
     return rows
 
 
+def replace_matrix(page: str, rows: list[str]) -> str:
+    """``page`` with its first claims matrix (a table whose header row starts ``| claim | `` and
+    names no ``subject`` column) replaced by ``rows``; a page without one is a ValueError."""
+    lines = page.split("\n")
+    for i, line in enumerate(lines):
+        if line.startswith("| claim | ") and "| subject |" not in line and i + 1 < len(lines) \
+                and lines[i + 1].startswith("|---"):
+            end = i
+            while end < len(lines) and lines[end].startswith("|"):
+                end += 1
+            return "\n".join(lines[:i] + rows + lines[end:])
+    raise ValueError("no claims matrix (a table headed '| claim | <task> | ...') on the page")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("folder", type=Path, help="a folder 'safectrl report' wrote its tables into")
     p.add_argument("--task", action="append", help="only this task (repeatable; default: every task)")
     p.add_argument("--matrix", action="store_true", help="only the claims overview: a claim per row, a task per column")
+    p.add_argument("--update", type=Path, metavar="PAGE", help="with --matrix: write it in place of PAGE's matrix")
     a = p.parse_args(argv)
+    if a.update is not None and not a.matrix:
+        print("results_table: --update writes the claims matrix; give --matrix with it", file=sys.stderr)
+        return 2
     if not (a.folder / "table_summary_train.csv").is_file():
         print(f"results_table: '{a.folder}' has no table_summary_train.csv; run 'safectrl report {a.folder}' "
               "first", file=sys.stderr)
         return 2
     if a.matrix:
-        print("\n".join(matrix_rows(a.folder)))
+        rows = matrix_rows(a.folder)
+        if a.update is None:
+            print("\n".join(rows))
+            return 0
+        try:
+            page = replace_matrix(a.update.read_text(encoding="utf-8"), rows)
+        except (OSError, ValueError) as e:
+            print(f"results_table: --update '{a.update}': {e}", file=sys.stderr)
+            return 2
+        atomic_write_text(a.update, page)
+        print(f"results_table: the claims matrix of '{a.update}' rewritten from '{a.folder / 'table_claims.csv'}'")
         return 0
     tasks = a.task or list(dict.fromkeys(pd.read_csv(a.folder / "table_summary_train.csv")["task"]))
     for task in tasks:

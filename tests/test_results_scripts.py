@@ -92,3 +92,23 @@ def test_ser_study_report_input_reads_the_committed_runs(tmp_path) -> None:
         ("rrl", 0): len(pd.read_parquet(tmp_path / "navigation/rrl/seed=0.parquet"))}
     with pytest.raises(SystemExit, match="no study runs"):
         study.report_input(tmp_path / "empty")
+
+
+def test_the_matrix_is_written_in_place_of_the_pages(tmp_path) -> None:
+    """--matrix --update: the page's matrix (and only it) is replaced; a per-task claims table
+    ('| claim | subject | ...') is left alone; a page without a matrix is an error, not a no-op."""
+    import pytest
+
+    tool = load_script("results_table")
+    pd.DataFrame({"claim": ["a"], "statement": ["UN has the most."], "task": ["navigation"], "subject": ["UN"],
+                  "verdict": ["reproduced"], "evidence": ["e"]}).to_csv(tmp_path / "table_claims.csv", index=False)
+    pd.DataFrame({"task": ["navigation"]}).to_csv(tmp_path / "table_summary_train.csv", index=False)
+    per_task = "| claim | subject | verdict | evidence |\n|---|---|---|---|\n| (a) x | UN | **reproduced** | e |"
+    page = tmp_path / "results.md"
+    page.write_text(f"# Results\n\n| claim | navigation |\n|---|---|\n| (a) old | UN N |\n\ntext\n\n{per_task}\n")
+    assert tool.main([str(tmp_path), "--matrix", "--update", str(page)]) == 0
+    assert page.read_text() == (f"# Results\n\n| claim | navigation |\n|---|---|\n| (a) UN has the most. | UN R |\n\n"
+                                f"text\n\n{per_task}\n")
+    assert tool.main([str(tmp_path), "--update", str(page)]) == 2  # --update without --matrix
+    with pytest.raises(ValueError, match="no claims matrix"):
+        tool.replace_matrix(f"# Results\n\n{per_task}\n", ["| claim | navigation |"])
