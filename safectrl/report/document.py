@@ -32,7 +32,7 @@ from safectrl.report import claims as _claims
 from safectrl.report import critics as _critics
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
-from safectrl.report.timing import grid_wall, timing_table
+from safectrl.report import timing
 from safectrl.report import provenance, robust
 from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs, runs_root
@@ -324,37 +324,8 @@ def _tables(w: _Writer) -> None:
 
 
 def _timing(w: _Writer) -> None:
-    table = timing_table(w.inp.root)
-    if table.empty:
-        return
-    w.doc.h(2, "Wall time, measured against the estimate")
-    w.doc.table(["task", "method", "runs", "jobs", "measured", "estimated", "measured / estimated"],
-                [[r.task, label(r.method), str(r.runs), str(r.jobs), _clock(r.measured_s), _clock(r.estimated_s),
-                  f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "-"] for r in table.itertuples()])
-    total, est = table["measured_s"].sum(), table["estimated_s"].sum()
-    ratio = f" ({(table['ratio'] * table['estimated_s']).sum() / est:.2f}x over the runs estimated)" if est > 0 else ""
-    missing = int(table["not_estimated"].sum())
-    w.doc.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
-            f"what 'safectrl compare' reckons for the same jobs before it starts, by today's cost model. In all "
-            f"{_clock(total)} of runs and shared stages against {_clock(est)} estimated{ratio}, one worker's time: divide by the "
-            "workers for the wall time. The shared stages are rows of their own (a batch of guides one job). A run's time includes any "
-            "wait for shared stages another job was computing; the estimate runs every controller episode to its "
-            "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
-                          if missing else ""))
-    w.csv("timing", table)
-    wall = grid_wall(w.inp.root)
-    if not wall.empty:
-        w.doc.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
-                "read from its DONE (when it finished, how long it took), so time between sessions is not counted "
-                "and a pause (SIGSTOP) is; on however many workers it ran.")
-        w.doc.table(["task", "jobs", "wall time (busy)", "first start to last finish"],
-                    [[r.task, str(r.jobs), _clock(r.busy_s), _clock(r.last - r.first) if r.jobs else "-"]
-                     for r in wall.itertuples()])
-        skipped = int(wall["no_time"].iloc[-1])
-        if skipped:
-            w.doc.p(f"{skipped} DONE file(s) record no time of their own (no finish time, or resealed from an older "
-                    "format: their finish time is the resealing's) and are not in the wall time.")
-        w.csv("wall", wall)
+    for name, table in timing.write_section(w.doc, w.inp.root, label).items():
+        w.csv(name, table)
 
 
 def _side(row: Any) -> str:
@@ -362,10 +333,6 @@ def _side(row: Any) -> str:
     if not (np.isfinite(row.p_value) and row.p_value <= _claims.ALPHA):
         return str(row.stars)
     return f"{row.stars} ({'above' if row.statistic > 0 else 'below'})"
-
-
-def _clock(seconds: float) -> str:
-    return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
 
 def _statistics(w: _Writer) -> None:

@@ -28,7 +28,10 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 import pandas as pd
 
@@ -36,6 +39,7 @@ from safectrl.errors import SafeCtrlError
 from safectrl.experiments import results
 from safectrl.experiments.catalogue import critic_seconds, guide_seconds, job_seconds, method
 from safectrl.experiments.spec import spec_from_run
+from safectrl.report.markup import Document
 
 COLUMNS = ["task", "method", "runs", "jobs", "measured_s", "estimated_s", "ratio", "not_estimated"]
 
@@ -179,4 +183,48 @@ def _wall_row(task: str, intervals: list[tuple[float, float]], no_time: int) -> 
             "last": end if intervals else float("nan"), "no_time": no_time}
 
 
-__all__ = ["COLUMNS", "WALL_COLUMNS", "grid_wall", "timing_table"]
+def write_section(d: Document, root: str | Path, label: Callable[[str], str] = str) -> dict[str, pd.DataFrame]:
+    """The report's section on wall time: the runs' measured seconds against the estimate per
+    (task, method) (:func:`timing_table`), then the grid's own wall time per task
+    (:func:`grid_wall`); nothing when no run records its time. Returns the tables written, by
+    their CSV name (``timing``, ``wall``)."""
+    table = timing_table(root)
+    if table.empty:
+        return {}
+    out = {"timing": table}
+    d.h(2, "Wall time, measured against the estimate")
+    d.table(["task", "method", "runs", "jobs", "measured", "estimated", "measured / estimated"],
+            [[r.task, label(r.method), str(r.runs), str(r.jobs), clock(r.measured_s), clock(r.estimated_s),
+              f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "-"] for r in table.itertuples()])
+    total, est = table["measured_s"].sum(), table["estimated_s"].sum()
+    ratio = f" ({(table['ratio'] * table['estimated_s']).sum() / est:.2f}x over the runs estimated)" if est > 0 else ""
+    missing = int(table["not_estimated"].sum())
+    d.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
+        f"what 'safectrl compare' reckons for the same jobs before it starts, by today's cost model. In all "
+        f"{clock(total)} of runs and shared stages against {clock(est)} estimated{ratio}, one worker's time: divide by the "
+        "workers for the wall time. The shared stages are rows of their own (a batch of guides one job). A run's time includes any "
+        "wait for shared stages another job was computing; the estimate runs every controller episode to its "
+        "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
+                      if missing else ""))
+    wall = grid_wall(root)
+    if not wall.empty:
+        d.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
+            "read from its DONE (when it finished, how long it took), so time between sessions is not counted "
+            "and a pause (SIGSTOP) is; on however many workers it ran.")
+        d.table(["task", "jobs", "wall time (busy)", "first start to last finish"],
+                [[r.task, str(r.jobs), clock(r.busy_s), clock(r.last - r.first) if r.jobs else "-"]
+                 for r in wall.itertuples()])
+        skipped = int(wall["no_time"].iloc[-1])
+        if skipped:
+            d.p(f"{skipped} DONE file(s) record no time of their own (no finish time, or resealed from an older "
+                "format: their finish time is the resealing's) and are not in the wall time.")
+        out["wall"] = wall
+    return out
+
+
+def clock(seconds: float) -> str:
+    """Seconds as the report writes a duration: hours from an hour, minutes from a minute."""
+    return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+__all__ = ["COLUMNS", "WALL_COLUMNS", "clock", "grid_wall", "timing_table", "write_section"]
