@@ -227,3 +227,27 @@ def test_a_batch_of_guides_resumes_its_checkpoint_to_the_same_guides(tmp_path: P
     with pytest.raises(ConfigError, match="gamma"):
         stages.guiding_run(bad)
     assert not path.exists()
+
+
+def test_a_spec_read_back_from_a_run_finds_the_stages_its_run_used(tmp_path: Path) -> None:
+    """A run's config records the resolved embodiment and reward mode; an experiment that leaves
+    them unset names them None. Both must key the same guide and critic (else loading a finished
+    CBF or SER run's controllers through its recorded spec trains a new guide); a choice other
+    than the task's default keys other stages."""
+    from safectrl import tasks
+
+    task = tasks.load("navigation")
+    budget = Budget(train_steps=10, guide_steps=200, critic_steps=200)
+
+    def keys(**choice: str) -> tuple[str, str]:
+        spec = RunSpec("navigation", "ser", 0, budget, root=str(tmp_path), **choice)
+        return (stages.shared_dir(spec, "guide", stages.guide_payload(spec)).name,
+                stages.shared_dir(spec, "critic", stages.critic_payload(spec, stages.critic_config(spec))).name)
+
+    unset = keys()
+    assert keys(embodiment=task.default_embodiment, reward_mode=task.reward.mode) == unset
+    other_mode = next(m for m in ("sparse", "shaped", "geodesic") if m != task.reward.mode)
+    assert keys(reward_mode=other_mode)[0] != unset[0]
+    other_body = next((e for e in task.embodiments if e != task.default_embodiment), None)
+    if other_body is not None:
+        assert keys(embodiment=other_body)[0] != unset[0] and keys(embodiment=other_body)[1] != unset[1]

@@ -225,12 +225,27 @@ def guide_cap(spec: Any) -> int | None:
     return b.guide_horizon if b.guide_horizon is not None else b.train_horizon
 
 
+def stage_choices(spec: Any) -> tuple[str | None, str | None]:
+    """The run's embodiment and reward mode as the shared stages' keys name them: None for the
+    task's default (how an experiment that does not set them names it), the name otherwise. A
+    run's config records the resolved value (``point``, ``geodesic``); keyed as written, a spec
+    read back from a run (:func:`~safectrl.experiments.spec.spec_from_run`) would miss the stages
+    its run used, and whatever loads its controllers would train them again."""
+    from safectrl import tasks
+
+    task = tasks.load(spec.task)
+    embodiment = None if spec.embodiment in (None, task.default_embodiment) else spec.embodiment
+    reward_mode = None if spec.reward_mode in (None, task.reward.mode) else spec.reward_mode
+    return embodiment, reward_mode
+
+
 def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
     """What the guiding policy depends on (its cache key): the task file's content, embodiment,
-    reward, SAC config and, when the budget caps its training episodes, that cap (the task's
-    own horizon otherwise)."""
-    payload = {"stage": "guide", "task_sha256": task_sha256(spec.task), "embodiment": spec.embodiment,
-               "reward_mode": spec.reward_mode,
+    reward (:func:`stage_choices`), SAC config and, when the budget caps its training episodes,
+    that cap (the task's own horizon otherwise)."""
+    embodiment, reward_mode = stage_choices(spec)
+    payload = {"stage": "guide", "task_sha256": task_sha256(spec.task), "embodiment": embodiment,
+               "reward_mode": reward_mode,
                "config": dataclasses.asdict(cfg if cfg is not None else guide_config(spec))}
     cap = guide_cap(spec)
     if cap is not None:
@@ -411,7 +426,7 @@ def critic_config(spec: Any) -> Any:
 def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
     """What the shared critic depends on (its cache key): the exploration budget, the critic's
     config, and everything the guiding policy that explores depends on."""
-    return {"stage": "critic", "embodiment": spec.embodiment, "steps": spec.budget.critic_steps,
+    return {"stage": "critic", "embodiment": stage_choices(spec)[0], "steps": spec.budget.critic_steps,
             "guide": guide_payload(spec), "config": json.loads(cfg.to_json()),
             "exploration": "seeded"}  # the guide's sampling noise seeded (guide_transitions); before: not
 
