@@ -203,6 +203,7 @@ def test_d_names_its_verdict_at_the_common_budget() -> None:
     v, evidence = verdicts(pd.concat(ppo + ser), "d")["PPO-Lag"]
     assert v == NOT_REPRODUCED and "(0% of seeds above 1%)" in evidence
     assert evidence.endswith("; at the learners' common budget: reproduced (100% of seeds above 1%)"), evidence
+    assert verdicts(pd.concat(ppo + ser), "d")["CPO"] == (INCONCLUSIVE, "CPO was not run on this task")  # no budget
 
 
 def test_h_the_bound() -> None:

@@ -183,7 +183,8 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
                 found = [r._replace(evidence=f"{r.evidence}; {short_note(note)}") for r in found]
             elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
                 at_cap = {r[0]: Row(*r) for r in rule(common, common_s)}
-                found = [r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject))) for r in found]
+                found = [r if NOT_RUN in r.evidence else r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject)))
+                         for r in found]  # a method not run has no verdict at any budget
             for r in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": r.subject,
                              "verdict": r.verdict, "evidence": r.evidence, "rule": CLAIMS[key].rule})
