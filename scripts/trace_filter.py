@@ -2,13 +2,12 @@
 the barrier's value, the guide's action (its normal and tangential parts), the filtered action,
 the solve's status and the tangential bias's direction, every ``--every`` steps.
 
-    python scripts/trace_filter.py /work/grid/paper/navigation/cbf/seed=1 \\
-        --guide /work/grid/paper/_shared/navigation/seed=1/guide-b843ea944248/checkpoint.pt --bias 0.6
+    python scripts/trace_filter.py /work/grid/paper/navigation/cbf/seed=1 --bias 0.6
 
-``--guide``: the guide's ``checkpoint.pt``; it is copied to a temporary file and loaded from there
-(a finished SAC checkpoint loads and trains nothing), so the run's folder and its shared stages
-are only read. (``guiding_policy`` on a recorded spec would look the guide up by today's stage
-key, and train a new one into the folder when the key has changed since.)
+The guide is the run's own (its shared stage, found by the run's recorded spec; ``--guide``: another
+``checkpoint.pt``). Its checkpoint is copied to a temporary file and loaded from there (a finished
+SAC checkpoint loads and trains nothing), so the run's folder and its shared stages are only read;
+a run whose guide is not in its folder is an error, not a guide trained for the trace.
 """
 
 from __future__ import annotations
@@ -25,23 +24,26 @@ from safectrl import tasks
 from safectrl.control.filters import CBFFilter, barrier_function
 from safectrl.experiments.episodes import make_env
 from safectrl.experiments.spec import spec_from_run
-from safectrl.experiments.stages import _guide_env_fn, guide_config
+from safectrl.experiments.stages import _guide_env_fn, guide_config, guide_payload, shared_dir
 from safectrl.rl import sac
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run", type=Path, help="a CBF run folder (<root>/<task>/cbf/seed=<k>)")
-    p.add_argument("--guide", type=Path, required=True, help="the guide's checkpoint.pt")
+    p.add_argument("--guide", type=Path, help="a guide's checkpoint.pt (default: the run's own)")
     p.add_argument("--bias", type=float, default=0.0, help="tangent_bias (0: off)")
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--every", type=int, default=50)
     a = p.parse_args()
     spec = spec_from_run(a.run)
     s, task = spec.resolved_settings, tasks.load(spec.task)
+    guide = a.guide or shared_dir(spec, "guide", guide_payload(spec)) / "checkpoint.pt"
+    if not guide.is_file():
+        raise SystemExit(f"trace_filter: no guide checkpoint at {guide}; give one with --guide")
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "checkpoint.pt"
-        shutil.copyfile(a.guide, copy)
+        shutil.copyfile(guide, copy)
         policy = sac.train(_guide_env_fn(spec), dataclasses.replace(guide_config(spec), checkpoint_path=str(copy))).policy
     cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=s.alpha, margin=s.margin,
                     max_step=task.dynamics.max_step, tangent_bias=a.bias)

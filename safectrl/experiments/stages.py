@@ -22,6 +22,7 @@ resumes it to the same numbers; a guide trained alone and a critic do not. Anyth
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -231,12 +232,20 @@ def stage_choices(spec: Any) -> tuple[str | None, str | None]:
     run's config records the resolved value (``point``, ``geodesic``); keyed as written, a spec
     read back from a run (:func:`~safectrl.experiments.spec.spec_from_run`) would miss the stages
     its run used, and whatever loads its controllers would train them again."""
+    default_embodiment, default_mode = _task_defaults(str(spec.task), task_sha256(spec.task))
+    embodiment = None if spec.embodiment in (None, default_embodiment) else spec.embodiment
+    reward_mode = None if spec.reward_mode in (None, default_mode) else spec.reward_mode
+    return embodiment, reward_mode
+
+
+@functools.lru_cache(maxsize=64)
+def _task_defaults(task: str, sha256: str) -> tuple[str, str]:
+    """A task file's default embodiment and reward mode, read once per file content (``sha256``:
+    an edited file is read again); a grid's estimate asks for every run's stages."""
     from safectrl import tasks
 
-    task = tasks.load(spec.task)
-    embodiment = None if spec.embodiment in (None, task.default_embodiment) else spec.embodiment
-    reward_mode = None if spec.reward_mode in (None, task.reward.mode) else spec.reward_mode
-    return embodiment, reward_mode
+    spec = tasks.load(task)
+    return spec.default_embodiment, spec.reward.mode
 
 
 def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
@@ -426,8 +435,9 @@ def critic_config(spec: Any) -> Any:
 def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
     """What the shared critic depends on (its cache key): the exploration budget, the critic's
     config, and everything the guiding policy that explores depends on."""
-    return {"stage": "critic", "embodiment": stage_choices(spec)[0], "steps": spec.budget.critic_steps,
-            "guide": guide_payload(spec), "config": json.loads(cfg.to_json()),
+    guide = guide_payload(spec)
+    return {"stage": "critic", "embodiment": guide["embodiment"], "steps": spec.budget.critic_steps,
+            "guide": guide, "config": json.loads(cfg.to_json()),
             "exploration": "seeded"}  # the guide's sampling noise seeded (guide_transitions); before: not
 
 

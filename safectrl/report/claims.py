@@ -183,7 +183,7 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
                 found = [r._replace(evidence=f"{r.evidence}; {short_note(note)}") for r in found]
             elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
                 at_cap = {r[0]: Row(*r) for r in rule(common, common_s)}
-                found = [r if NOT_RUN in r.evidence else r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject)))
+                found = [r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject))) if r.ran else r
                          for r in found]  # a method not run has no verdict at any budget
             for r in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": r.subject,
@@ -194,12 +194,13 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
 class Row(NamedTuple):
     """One verdict of a rule: its subject (a method, a variant or a pair), verdict and evidence;
     ``gist``: the evidence's deciding number in a few words, for where the verdict is quoted beside
-    another (claim (d) at the common budget)."""
+    another (claim (d) at the common budget); ``ran``: False for a method the folder did not run."""
 
     subject: str
     verdict: str
     evidence: str
     gist: str = ""
+    ran: bool = True
 
 
 def _at_cap(row: Row | None) -> str:
@@ -232,7 +233,7 @@ def _mean(s: pd.DataFrame, m: str, col: str) -> float:
 
 
 def _missing(name: str) -> Row:
-    return Row(label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}")
+    return Row(label(name), INCONCLUSIVE, f"{label(name)} {NOT_RUN}", ran=False)
 
 
 def _comparisons(s: pd.DataFrame, base: str) -> list[tuple[str | None, list[str]]]:
@@ -409,8 +410,8 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
         for base, star in paper.items():
             others = [m for m in labels_of(s, (base,)) if m != ser]
             if not others:
-                out.append((f"{label(ser)} vs {label(base)}", INCONCLUSIVE,
-                            f"{label(base)} {NOT_RUN} (paper: {star})"))
+                out.append(Row(f"{label(ser)} vs {label(base)}", INCONCLUSIVE,
+                               f"{label(base)} {NOT_RUN} (paper: {star})", ran=False))
             for other in others:
                 t = tests[tests["method"] == other].iloc[0]
                 subject = f"{label(ser)} vs {label(other)}"
