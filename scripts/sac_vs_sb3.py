@@ -325,7 +325,30 @@ def run_sb3_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
         SAC.__init__ = original_init
 
 
-RUNNERS = {"sb3": run_sb3, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams,
+def run_sb3_pcg64(env_fn, seed: int, steps: int, hp: dict[str, Any]):
+    """stable-baselines3's SAC with its minibatch indices drawn as ours draws them: a PCG64
+    ``Generator`` seeded as :func:`safectrl.rl.common.seed_everything` seeds ours (the mirror of
+    ``safectrl_sb3minibatch``); numpy's global RNG and torch are untouched, so everything else
+    (the policy noise, the warm-up, the resets) is ``sb3``'s own."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5AFE]))
+    original_sample = ReplayBuffer.sample
+
+    def sample(self, batch_size: int, env: Any = None):
+        if self.optimize_memory_usage:
+            raise RuntimeError("sb3_pcg64 mirrors ReplayBuffer.sample without optimize_memory_usage only")
+        upper = self.buffer_size if self.full else self.pos
+        return self._get_samples(rng.integers(0, upper, size=batch_size), env=env)
+
+    ReplayBuffer.sample = sample
+    try:
+        return run_sb3(env_fn, seed, steps, hp)
+    finally:
+        ReplayBuffer.sample = original_sample
+
+
+RUNNERS = {"sb3": run_sb3, "sb3_pcg64": run_sb3_pcg64, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams,
            "safectrl_sb3minibatch": run_safectrl_sb3minibatch, "safectrl_decoupled": run_safectrl_decoupled,
            "sb3_decoupled": run_sb3_decoupled, "safectrl_othergen": run_safectrl_othergen}
 
@@ -390,6 +413,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy coefficient (sb3: ent_coef='auto_<x>')")
     p.add_argument("--label", default="run", help="name of this code version in the tables (e.g. before, after)")
     p.add_argument("--out", default=None, help="append each run as a JSON line to this file")
+    p.add_argument("--skip-done", action="store_true",
+                   help="skip the (label, task, learner, seed) runs already in --out (to resume a measurement)")
     p.add_argument("--report", nargs="+", default=None, help="only print the tables of these --out files")
     args = p.parse_args(argv)
 
@@ -401,6 +426,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     hp = dict(hidden=args.hidden, lr=args.lr, batch_size=args.batch_size, learning_starts=args.learning_starts,
               gamma=args.gamma, tau=args.tau, alpha_init=args.alpha_init)
     runs: list[dict[str, Any]] = []
+    done: set[tuple[Any, ...]] = set()
+    if args.skip_done and args.out:
+        try:
+            done = {(r["label"], r["task"], r["learner"], r["seed"])
+                    for r in (json.loads(line) for line in open(args.out) if line.strip())}
+        except FileNotFoundError:
+            pass
     k = 0
     for task in args.tasks:
         env_fn = make_env_fn(task, args.horizon, args.train_cap)
@@ -408,6 +440,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             order = list(args.learners) if k % 2 == 0 else list(args.learners)[::-1]
             k += 1
             for learner in order:
+                if (args.label, task, learner, seed) in done:
+                    continue
                 records, wall, extra = RUNNERS[learner](env_fn, seed, args.steps, hp)
                 row = {"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,
                        "horizon": args.horizon, "train_cap": args.train_cap, "alpha_init": args.alpha_init,
