@@ -261,7 +261,10 @@ def test_comparisons_use_the_learners_common_budget() -> None:
 def test_judge_table_and_a_change_of_set_up() -> None:
     df = grid({"ser": [CLEAN] * 3, "un": [RISKY] * 3})
     t = claims.judge(pd.concat([df, df.assign(task="navigation")]))
-    assert list(t.columns) == ["claim", "statement", "task", "subject", "verdict", "evidence", "rule"]
+    assert list(t.columns) == ["claim", "statement", "task", "subject", "verdict", "evidence", "rule", "ran"]
+    ran = t[t["task"] == TASK].set_index(["claim", "subject"])["ran"]
+    assert ran[("b", "SER")] and ran[("a", "UN")] and not ran[("e", "RP")]  # RP is not in this grid
+    assert t.loc[~t["ran"], "evidence"].str.contains(claims.NOT_RUN, regex=False).all()
     assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(claims.VERDICTS)
     assert list(t["task"].unique()) == ["circumnavigation", "navigation"]
     assert (t["statement"] == t["claim"].map(lambda k: claims.CLAIMS[k].statement)).all()

@@ -165,7 +165,8 @@ CLAIMS = {c.key: c for c in (
 
 def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.DataFrame:
     """Every claim on every task of ``df``: one row per claim, task and subject (a method, a
-    variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule.
+    variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule, and
+    ``ran`` (False on a row of a method the folder did not run on the task).
 
     ``caps``: each task's common training budget (:func:`~safectrl.report.budgets.budget_caps`)
     when ``df`` is part of a folder and its claims must be judged at the whole folder's budget; by
@@ -187,8 +188,12 @@ def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.D
                          for r in found]  # a method not run has no verdict at any budget
             for r in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": r.subject,
-                             "verdict": r.verdict, "evidence": r.evidence, "rule": CLAIMS[key].rule})
-    return pd.DataFrame(rows, columns=["claim", "statement", "task", "subject", "verdict", "evidence", "rule"])
+                             "verdict": r.verdict, "evidence": r.evidence, "rule": CLAIMS[key].rule, "ran": r.ran})
+    return pd.DataFrame(rows, columns=[*TABLE_COLUMNS, "ran"])
+
+
+TABLE_COLUMNS = ("claim", "statement", "task", "subject", "verdict", "evidence", "rule")
+"""The claims table's columns as the report writes them (``table_claims.csv``)."""
 
 
 class Row(NamedTuple):

@@ -215,7 +215,7 @@ def _header(w: _Writer) -> None:
 def _claims_section(w: _Writer) -> None:
     d = w.doc
     table = _claims.judge(w.df)
-    w.csv("claims", table)
+    w.csv("claims", table[list(_claims.TABLE_COLUMNS)])
     d.h(2, "The paper's claims, judged")
     d.table(["claim", "statement", "task", "subject", "verdict", "evidence"],
             [[r.claim, r.statement, r.task, r.subject, r.verdict, r.evidence] for r in table.itertuples()],

@@ -113,7 +113,7 @@ def same_runs(episodes: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
 
 def _ran(table: pd.DataFrame) -> pd.DataFrame:
     """The judge rows of methods the folder ran (the others say 'was not run on this task')."""
-    return table[~table["evidence"].str.contains(_claims.NOT_RUN, regex=False)]
+    return table[table["ran"]]
 
 
 def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
