@@ -125,6 +125,13 @@ def test_stages_left_by_older_versions_or_stopped_midway(tmp_path: Path, capsys:
     (aside,) = (tmp_path / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{guide.name}-*")
     assert (aside / "checkpoint.pt").read_bytes() == b"not a checkpoint"
 
+    (guide / "checkpoint.pt").unlink()  # a published copy, copied back into a grid folder
+    capsys.readouterr()
+    stages.guiding_run(spec)
+    err = capsys.readouterr().err
+    assert "corrupt (checkpoint.pt is missing), as in a published copy" in err and "recomputing it" in err, err
+    assert stages.verify_stage(guide).state == "sealed"
+
 
 def test_a_damaged_rl_checkpoint_is_a_model_error_naming_the_file(tmp_path: Path) -> None:
     cfg = sac.SACConfig(total_steps=10)

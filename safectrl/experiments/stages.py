@@ -147,8 +147,20 @@ def _prepare(folder: Path, resumable: Any = None) -> Verdict | None:
             return None
         _set_aside(folder, "no DONE (stopped while computed)")
     else:
-        _set_aside(folder, f"{verdict.state} ({verdict.reason})")
+        _set_aside(folder, _why(verdict))
     return None
+
+
+PUBLISHED_WITHOUT = ("checkpoint.pt", "transitions.npz")
+"""A stage's large files, which publishing leaves out (``scripts/publish_runs.py``): a published
+copy copied back into a grid folder lacks them, which is no damage, and is named as such."""
+
+
+def _why(verdict: Verdict) -> str:
+    why = f"{verdict.state} ({verdict.reason})"
+    if verdict.state == "corrupt" and verdict.reason in {f"{f} is missing" for f in PUBLISHED_WITHOUT}:
+        return f"{why}, as in a published copy, which keeps a stage's small files only"
+    return why
 
 
 def _seal(folder: Path, summary: dict[str, Any], verdict: Verdict | None = None) -> None:
