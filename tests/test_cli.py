@@ -108,14 +108,20 @@ def test_compare_and_report_a_task_of_your_own(tmp_path: Path, capsys: pytest.Ca
     task_file = tmp_path / "two_tumours.toml"
     task_file.write_text(text)
     out = tmp_path / "runs"
-    assert main(["compare", "--tasks", str(task_file), "--methods", "mpc,cbf", "--seeds", "2",
-                 "--train-steps", "300", "--guide-steps", "300", "--out", str(out), "--quiet"]) == 0
+    argv = ["compare", "--tasks", str(task_file), "--methods", "mpc,cbf", "--seeds", "2",
+            "--train-steps", "300", "--guide-steps", "300", "--out", str(out), "--quiet"]
+    assert main([*argv, "--plan"]) == 0  # the plan: every job and the shared stages, nothing written
+    plan = capsys.readouterr().out
+    assert "two_tumours/mpc seeds 0,1 (2 jobs" in plan and "two_tumours/cbf seeds 0,1" in plan, plan
+    assert "shared stage: two_tumours: guides of seeds 0,1" in plan and not out.exists(), plan
+    assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "4 runs (0 already complete, 4 to do)" in printed and "estimated" in printed
     df = results.load(out)
     assert set(df["task"]) == {"two_tumours"} and set(df["method"]) == {"mpc", "cbf", "guide"}
     mpc_rows = df[df.method == "mpc"]
     assert not mpc_rows[mpc_rows.phase.isin(["train", "eval"])]["violation"].any()  # perturbed runs may violate
+    assert main([*argv, "--plan"]) == 0 and "plan: nothing to do" in capsys.readouterr().out
     assert main(["report", str(out)]) == 0
     assert (out / "report.html").is_file() and (out / "report.md").read_text().count("two_tumours") > 2
     assert main(["compare", "--tasks", "navigaton", "--out", str(out)]) == 2

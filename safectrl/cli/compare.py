@@ -169,6 +169,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
           + (f", as {len(jobs)} job{'s' * (len(jobs) != 1)}: {batched} runs in seed batches" if batched else "")
           + ") on "
           f"{args.workers} {args.executor} worker(s): estimated {eta / 60:.1f} min. Results: {args.out}/")
+    if args.plan:
+        print_plan(specs, args)
+        return 0
     t0 = time.perf_counter()
     results = run_grid(specs, executor=args.executor, workers=args.workers, address=args.address,
                        progress=not args.quiet, batch_seeds=args.batch_seeds)
@@ -181,6 +184,40 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"  FAILED {run_name(r['task'], r['method'], r['seed'])}: {r.get('error', '')} "
               f"(traceback in {run_dir(args.out, r['task'], r['method'], r['seed']) / 'error.txt'})")
     return 1 if failed else 0
+
+
+def print_plan(specs: list[Any], args: argparse.Namespace) -> None:
+    """``--plan``: each job to run with its estimate, longest first, and the shared stages still to
+    compute; nothing is run or written."""
+    from safectrl.experiments.catalogue import plan_jobs
+    from safectrl.experiments.results import task_label
+
+    jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds)
+    if not jobs:
+        print("plan: nothing to do (every run is complete)")
+        return
+    print(f"plan: {len(jobs)} job(s), longest first (estimated, a controller's episodes each to its horizon: an "
+          "upper bound for them; a job stopped before it ends resumes from its last checkpoint, or starts over "
+          "if it has none):")
+    singles: dict[tuple[str, str], list[tuple[int, float]]] = {}  # one-seed jobs, told per (task, label)
+    for job, seconds in jobs:
+        if len(job) == 1:
+            singles.setdefault((task_label(job[0].task), job[0].label), []).append((job[0].seed, seconds))
+    told: set[tuple[str, str]] = set()
+    for job, seconds in jobs:
+        first, task = job[0], task_label(job[0].task)
+        if len(job) > 1:
+            print(f"  {seconds / 60:8.1f} min  {task}/{first.label} seeds {','.join(str(s.seed) for s in job)} "
+                  "(one seed batch)")
+        elif (task, first.label) not in told:
+            told.add((task, first.label))
+            runs = singles[(task, first.label)]
+            each = f"{seconds / 60:.1f} min" if len(runs) == 1 else f"at most {seconds / 60:.1f} min each"
+            print(f"  {seconds / 60:8.1f} min  {task}/{first.label} seed{'s' * (len(runs) > 1)} "
+                  f"{','.join(str(k) for k, _ in sorted(runs))}"
+                  + (f" ({len(runs)} jobs, {each}, {sum(t for _, t in runs) / 60:.1f} min in all)" if len(runs) > 1 else ""))
+    for what, seconds in shared:
+        print(f"  {seconds / 60:8.1f} min  shared stage: {what} (computed by the first job that needs it)")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -254,6 +291,9 @@ def add_parsers(sub: Any) -> None:
                         "(un, rp, rrl: seed-batched SAC, ser: seed-batched SER; about 2x faster for 3 seeds, 3x for 10); each seed keeps its "
                         "own run folder. A seed's numbers depend on this choice, not on the executor or on which "
                         "seeds share its batch (default: on)")
+    p.add_argument("--plan", action="store_true",
+                   help="print the jobs still to run (longest first) and the shared stages still to compute, with "
+                        "their estimated times, and stop: nothing is run or written")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="one run: a method (or a variant) on a task with a seed, into the results folder")

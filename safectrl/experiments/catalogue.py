@@ -357,6 +357,41 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
 
 
+def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True
+              ) -> tuple[list[tuple[list[Any], float]], list[tuple[str, float]]]:
+    """What :func:`estimate_seconds` counts, itemised: the jobs of the incomplete runs of
+    ``specs`` (their specs and estimated seconds, longest first) and the shared stages still to
+    compute (a description and its estimated seconds). For planning runs into sessions of a
+    known length: a job stopped before it ends keeps only its last checkpoint."""
+    from safectrl.experiments.results import task_label
+    from safectrl.experiments.stages import stages_ready
+
+    todo = [s for s in specs if not s.store.complete]
+    jobs = [[todo[k] for k in job] for job in group_jobs(todo, batch=batch, workers=workers)]
+    planned = sorted(((job, job_seconds(job)) for job in jobs), key=lambda j: -j[1])
+    groups: dict[tuple[Any, ...], tuple[Any, str, set[int], set[int]]] = {}
+    for s in todo:
+        stages = method(s.method).stages
+        if stages:
+            _, _, seeds, critics = groups.setdefault(stage_group(s), (s.budget, task_label(s.task), set(), set()))
+            if not stages_ready(s, ("guide",)):
+                seeds.add(int(s.seed))
+            if "critic" in stages and not stages_ready(s, ("critic",)):
+                critics.add(int(s.seed))
+    shared = []
+    for b, task, seeds, critics in groups.values():
+        if seeds:
+            together = "one batch" if b.guide_batched else "one after another"
+            shared.append((f"{task}: guides of seeds {_seed_list(seeds)} ({together})", guide_seconds(b, len(seeds))))
+        if critics:
+            shared.append((f"{task}: critics of seeds {_seed_list(critics)}", critic_seconds(b) * len(critics)))
+    return planned, shared
+
+
+def _seed_list(seeds: set[int] | Sequence[int]) -> str:
+    return ",".join(str(k) for k in sorted(seeds))
+
+
 def guide_seconds(budget: Any, seeds: int) -> float:
     """The estimated seconds of training ``seeds`` guides of ``budget`` (together when its
     ``guide_batched``, else one after another)."""
