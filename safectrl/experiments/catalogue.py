@@ -337,24 +337,9 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     (:func:`group_jobs`): a batched job's training costs :func:`batch_time` one-seed runs, its
     evaluations one per seed. The jobs share the workers (total / workers), but no grid is faster
     than its longest job."""
-    from safectrl.experiments.stages import stages_ready
-
-    todo = [s for s in specs if not s.store.complete]
-    jobs = group_jobs(todo, batch=batch, workers=workers)
-    times = [job_seconds([todo[k] for k in job]) for job in jobs]
-    total = sum(times)
-    groups: dict[tuple[Any, ...], tuple[Any, set[int], set[int]]] = {}  # guides trained together: seeds, critics
-    for s in todo:
-        stages = method(s.method).stages
-        if stages:
-            _, seeds, critics = groups.setdefault(stage_group(s), (s.budget, set(), set()))
-            if not stages_ready(s, ("guide",)):  # a stage computed already costs nothing
-                seeds.add(int(s.seed))
-            if "critic" in stages and not stages_ready(s, ("critic",)):
-                critics.add(int(s.seed))
-    for b, seeds, critics in groups.values():
-        total += (guide_seconds(b, len(seeds)) if seeds else 0.0) + critic_seconds(b) * len(critics)
-    return max(total / max(1, min(workers, len(jobs))), max(times, default=0.0))
+    jobs, shared = plan_jobs(specs, workers, batch=batch)
+    total = sum(t for _, t in jobs) + sum(t for _, t in shared)
+    return max(total / max(1, min(workers, len(jobs))), max((t for _, t in jobs), default=0.0))
 
 
 def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True
