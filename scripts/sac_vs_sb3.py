@@ -326,10 +326,11 @@ def run_sb3_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
 
 
 def run_sb3_pcg64(env_fn, seed: int, steps: int, hp: dict[str, Any]):
-    """stable-baselines3's SAC with its minibatch indices drawn as ours draws them: a PCG64
-    ``Generator`` seeded as :func:`safectrl.rl.common.seed_everything` seeds ours (the mirror of
-    ``safectrl_sb3minibatch``); numpy's global RNG and torch are untouched, so everything else
-    (the policy noise, the warm-up, the resets) is ``sb3``'s own."""
+    """stable-baselines3's SAC with its minibatch indices drawn from the kind of stream ours draws
+    them from: a PCG64 ``Generator`` seeded as :func:`safectrl.rl.common.seed_everything` seeds
+    ours (the mirror of ``safectrl_sb3minibatch``; the same kind of stream, not the same stream:
+    ours draws its warm-up actions from that Generator first). numpy's global RNG and torch are
+    untouched, so everything else (the policy noise, the warm-up, the resets) is ``sb3``'s own."""
     from stable_baselines3.common.buffers import ReplayBuffer
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5AFE]))
@@ -426,13 +427,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     hp = dict(hidden=args.hidden, lr=args.lr, batch_size=args.batch_size, learning_starts=args.learning_starts,
               gamma=args.gamma, tau=args.tau, alpha_init=args.alpha_init)
     runs: list[dict[str, Any]] = []
+    def identity(r: dict[str, Any]) -> tuple[Any, ...]:  # what a row was run with
+        return (r["label"], r["task"], r["learner"], r["seed"], r["steps"], r.get("horizon"), r.get("train_cap"),
+                r.get("alpha_init"), tuple(r.get("hidden") or ()))
+
     done: set[tuple[Any, ...]] = set()
-    if args.skip_done and args.out:
+    if args.skip_done:
+        if not args.out:
+            p.error("--skip-done needs --out (the file of the runs done)")
         try:
-            done = {(r["label"], r["task"], r["learner"], r["seed"])
-                    for r in (json.loads(line) for line in open(args.out) if line.strip())}
+            with open(args.out) as f:
+                lines = f.read().splitlines()
         except FileNotFoundError:
-            pass
+            lines = []
+        for n, line in enumerate(lines, 1):
+            try:
+                done.add(identity(json.loads(line)))
+            except (ValueError, KeyError):
+                if line.strip():
+                    print(f"--skip-done: {args.out} line {n} does not parse (a run cut short?): it is run again")
+        if lines and not open(args.out).read().endswith("\n"):
+            with open(args.out, "a") as f:
+                f.write("\n")  # a cut line stays apart from the next record
     k = 0
     for task in args.tasks:
         env_fn = make_env_fn(task, args.horizon, args.train_cap)
@@ -440,7 +456,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             order = list(args.learners) if k % 2 == 0 else list(args.learners)[::-1]
             k += 1
             for learner in order:
-                if (args.label, task, learner, seed) in done:
+                if identity({"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,
+                             "horizon": args.horizon, "train_cap": args.train_cap, "alpha_init": args.alpha_init,
+                             "hidden": args.hidden}) in done:
                     continue
                 records, wall, extra = RUNNERS[learner](env_fn, seed, args.steps, hp)
                 row = {"label": args.label, "task": task, "learner": learner, "seed": seed, "steps": args.steps,

@@ -122,6 +122,12 @@ def test_compare_and_report_a_task_of_your_own(tmp_path: Path, capsys: pytest.Ca
     mpc_rows = df[df.method == "mpc"]
     assert not mpc_rows[mpc_rows.phase.isin(["train", "eval"])]["violation"].any()  # perturbed runs may violate
     assert main([*argv, "--plan"]) == 0 and "plan: nothing to do" in capsys.readouterr().out
+    three = [*argv[:argv.index("--seeds") + 1], "3", *argv[argv.index("--seeds") + 2:], "--plan"]
+    assert main(three) == 0 and "guides of seeds 2 (one batch)" in capsys.readouterr().out
+    (guide0,) = (out / "_shared" / "two_tumours" / "seed=0").glob("guide-*")
+    (guide0 / "checkpoint.pt").unlink()  # a complete run's guide gone: the batch for seed 2 retrains it too
+    assert main(three) == 0 and "guides of seeds 0,2 (one batch)" in capsys.readouterr().out
+    assert not (out / "two_tumours" / "mpc" / "seed=2").exists() and (guide0 / "DONE").is_file()  # --plan wrote nothing
     assert main(["report", str(out)]) == 0
     assert (out / "report.html").is_file() and (out / "report.md").read_text().count("two_tumours") > 2
     assert main(["compare", "--tasks", "navigaton", "--out", str(out)]) == 2

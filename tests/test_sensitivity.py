@@ -73,6 +73,22 @@ def test_the_change_is_read_from_the_configs(tmp_path: Path, base: Path) -> None
     assert sensitivity.compare_folders(base, tmp_path / "same").changes == []
 
 
+def test_a_row_made_inconclusive_by_a_missing_learner_is_kept_and_untested(tmp_path: Path, base: Path) -> None:
+    """UN ran here, but not every learner (a) compares it with: its row stays (inconclusive,
+    'was not run' naming the others), where a method not run at all has no row."""
+    for root in (base, tmp_path / "other"):
+        for seed in range(3):
+            write(root, "un", seed, ones(N, range(5, N)), ones(N, range(0, 8)),
+                  guide_steps=50_000 if root != base else 100_000)
+    for seed in range(3):
+        write(tmp_path / "other", "ser", seed, *CLEAN, guide_steps=50_000)
+    table = sensitivity.compare_folders(base, tmp_path / "other").table.set_index(["claim", "subject"])
+    row = table.loc[("a", "UN")]
+    assert row["changed_all"] == INCONCLUSIVE and row["survives"] == "untested"
+    assert "RP, PPO-Lag, CPO, RRL was not run" in row["evidence"], row["evidence"]
+    assert ("e", "RP") not in table.index  # RP ran on neither side: no row
+
+
 def test_verdicts_are_compared_like_for_like(tmp_path: Path, base: Path) -> None:
     clean = tmp_path / "clean"
     for seed in range(3):

@@ -58,9 +58,10 @@ def _names(text: str, flag: str) -> list[str]:
     return names
 
 
-def check_out(out: str) -> Path:
+def check_out(out: str, *, probe: bool = True) -> Path:
     """``--out``: a folder that exists or can be made, and can be written (tried with a temporary
-    file in the nearest existing folder, removed at once)."""
+    file in the nearest existing folder, removed at once; not with ``probe=False``, for a command
+    that only reads it)."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"--out {out}: names a file, not a folder; give a folder (new or existing) for the runs")
@@ -70,8 +71,9 @@ def check_out(out: str) -> Path:
     if not parent.is_dir():
         raise ConfigError(f"--out {out}: {parent} is a file, so the folder cannot be made; give another --out")
     try:
-        with tempfile.TemporaryFile(dir=parent):
-            pass
+        if probe:
+            with tempfile.TemporaryFile(dir=parent):
+                pass
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot write in {parent} ({exc.strerror}); give a folder you can write to") from None
     return path
@@ -93,7 +95,7 @@ def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = ""
         _positive(args, name)
     if args.experiment and args.profile:
         raise ConfigError(f"give an experiment file ({args.experiment}) or --profile {args.profile}, not both")
-    check_out(args.out)
+    check_out(args.out, probe=not getattr(args, "plan", False))
     if getattr(args, "executor", "local") == "ray":
         import importlib.util
 
@@ -138,6 +140,10 @@ def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
     changed = [s for s in states if s.status == "changed"]
     if changed and not args.redo_changed:
         raise ConfigError(describe_changes(states, limit=SHOWN_CHANGES))
+    if changed and getattr(args, "plan", False):  # --plan moves nothing: it says what the run would
+        print(f"--redo-changed: {len(changed)} run(s) made with other settings would be redone (their old folders "
+              f"moved to {Path(args.out) / REPLACED}/): counted below as to do")
+        return states
     for state in changed:
         set_aside(state.spec)
     if changed:
@@ -170,7 +176,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
           + ") on "
           f"{args.workers} {args.executor} worker(s): estimated {eta / 60:.1f} min. Results: {args.out}/")
     if args.plan:
-        print_plan(specs, args)
+        print_plan(specs, todo, args)
         return 0
     t0 = time.perf_counter()
     results = run_grid(specs, executor=args.executor, workers=args.workers, address=args.address,
@@ -186,13 +192,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def print_plan(specs: list[Any], args: argparse.Namespace) -> None:
+def print_plan(specs: list[Any], todo: list[Any], args: argparse.Namespace) -> None:
     """``--plan``: each job to run with its estimate, longest first, and the shared stages still to
     compute; nothing is run or written."""
     from safectrl.experiments.catalogue import plan_jobs
     from safectrl.experiments.results import task_label
 
-    jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds)
+    jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds, todo=todo)
     if not jobs:
         print("plan: nothing to do (every run is complete)")
         return

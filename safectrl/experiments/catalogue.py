@@ -342,25 +342,33 @@ def estimate_seconds(specs: list[Any], workers: int, *, batch: bool = True) -> f
     return max(total / max(1, min(workers, len(jobs))), max((t for _, t in jobs), default=0.0))
 
 
-def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True
+def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True, todo: Sequence[Any] | None = None
               ) -> tuple[list[tuple[list[Any], float]], list[tuple[str, float]]]:
     """What :func:`estimate_seconds` counts, itemised: the jobs of the incomplete runs of
-    ``specs`` (their specs and estimated seconds, longest first) and the shared stages still to
-    compute (a description and its estimated seconds). For planning runs into sessions of a
-    known length: a job stopped before it ends keeps only its last checkpoint."""
+    ``specs`` (or of ``todo``, the runs to do when some complete ones will be redone; their specs
+    and estimated seconds, longest first) and the shared stages still to compute (a description
+    and its estimated seconds). A batch of guides trains every missing guide of the grid's seeds
+    (``stage_seeds``), not only those of the runs to do, and is counted so. For planning runs
+    into sessions of a known length: a job stopped before it ends keeps only its last checkpoint."""
     from safectrl.experiments.results import task_label
     from safectrl.experiments.stages import stages_ready
 
-    todo = [s for s in specs if not s.store.complete]
+    todo = [s for s in specs if not s.store.complete] if todo is None else list(todo)
     jobs = [[todo[k] for k in job] for job in group_jobs(todo, batch=batch, workers=workers)]
     planned = sorted(((job, job_seconds(job)) for job in jobs), key=lambda j: -j[1])
     groups: dict[tuple[Any, ...], tuple[Any, str, set[int], set[int]]] = {}
+    asked: set[tuple[Any, ...]] = set()  # (stage group, seed) whose guide was looked at
     for s in todo:
         stages = method(s.method).stages
         if stages:
-            _, _, seeds, critics = groups.setdefault(stage_group(s), (s.budget, task_label(s.task), set(), set()))
-            if not stages_ready(s, ("guide",)):
-                seeds.add(int(s.seed))
+            group = stage_group(s)
+            _, _, seeds, critics = groups.setdefault(group, (s.budget, task_label(s.task), set(), set()))
+            batch_seeds = s.stage_seeds if s.budget.guide_batched else ()
+            for k in {int(s.seed), *(int(k) for k in batch_seeds)}:
+                if (group, k) not in asked:
+                    asked.add((group, k))
+                    if not stages_ready(s if k == int(s.seed) else dataclasses.replace(s, seed=k), ("guide",)):
+                        seeds.add(k)
             if "critic" in stages and not stages_ready(s, ("critic",)):
                 critics.add(int(s.seed))
     shared = []

@@ -112,8 +112,9 @@ def same_runs(episodes: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
 
 
 def _ran(table: pd.DataFrame) -> pd.DataFrame:
-    """The judge rows of methods the folder ran (the others say 'was not run on this task')."""
-    return table[table["ran"]]
+    """The judge rows of methods the folder ran (``ran``), including a row made inconclusive because
+    another learner it is compared with was not run (its evidence names them)."""
+    return table[table["ran"].astype(bool)]
 
 
 def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
