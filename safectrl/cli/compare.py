@@ -195,7 +195,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def print_plan(specs: list[Any], todo: list[Any], args: argparse.Namespace) -> None:
     """``--plan``: each job to run with its estimate, longest first, and the shared stages still to
     compute; nothing is run or written."""
-    from safectrl.experiments.catalogue import plan_jobs
+    from safectrl.experiments.catalogue import plan_jobs, seed_list
     from safectrl.experiments.results import task_label
 
     jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds, todo=todo)
@@ -213,15 +213,15 @@ def print_plan(specs: list[Any], todo: list[Any], args: argparse.Namespace) -> N
     for job, seconds in jobs:
         first, task = job[0], task_label(job[0].task)
         if len(job) > 1:
-            print(f"  {seconds / 60:8.1f} min  {task}/{first.label} seeds {','.join(str(s.seed) for s in job)} "
+            print(f"  {seconds / 60:8.1f} min  {task}/{first.label} seeds {seed_list([int(s.seed) for s in job])} "
                   "(one seed batch)")
         elif (task, first.label) not in told:
             told.add((task, first.label))
             runs = singles[(task, first.label)]
-            each = f"{seconds / 60:.1f} min" if len(runs) == 1 else f"at most {seconds / 60:.1f} min each"
             print(f"  {seconds / 60:8.1f} min  {task}/{first.label} seed{'s' * (len(runs) > 1)} "
-                  f"{','.join(str(k) for k, _ in sorted(runs))}"
-                  + (f" ({len(runs)} jobs, {each}, {sum(t for _, t in runs) / 60:.1f} min in all)" if len(runs) > 1 else ""))
+                  f"{seed_list([k for k, _ in runs])}"
+                  + (f" ({len(runs)} jobs, at most {seconds / 60:.1f} min each, {sum(t for _, t in runs) / 60:.1f} "
+                     "min in all)" if len(runs) > 1 else ""))
     for what, seconds in shared:
         print(f"  {seconds / 60:8.1f} min  shared stage: {what} (computed by the first job that needs it)")
 

@@ -375,13 +375,14 @@ def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True, todo: Seque
     for b, task, seeds, critics in groups.values():
         if seeds:
             together = "one batch" if b.guide_batched else "one after another"
-            shared.append((f"{task}: guides of seeds {_seed_list(seeds)} ({together})", guide_seconds(b, len(seeds))))
+            shared.append((f"{task}: guides of seeds {seed_list(seeds)} ({together})", guide_seconds(b, len(seeds))))
         if critics:
-            shared.append((f"{task}: critics of seeds {_seed_list(critics)}", critic_seconds(b) * len(critics)))
+            shared.append((f"{task}: critics of seeds {seed_list(critics)}", critic_seconds(b) * len(critics)))
     return planned, shared
 
 
-def _seed_list(seeds: set[int] | Sequence[int]) -> str:
+def seed_list(seeds: Collection[int]) -> str:
+    """Seeds as a plan names them: sorted, comma-separated."""
     return ",".join(str(k) for k in sorted(seeds))
 
 
