@@ -410,6 +410,38 @@ def test_the_critics_gaps_are_ranked_against_the_violations_of_their_seeds(tmp_p
     assert "circumnavigation, SER: Spearman" not in md  # SER's stand-in never violates: nothing to rank
 
 
+def test_the_gaps_are_also_ranked_over_every_task_pooled(tmp_path: Path, folder: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+    from scipy.stats import spearmanr
+
+    from safectrl.report import critics
+    from safectrl.report.inputs import load_runs
+    from safectrl.report.markup import Document
+
+    root = tmp_path / "runs"
+    shutil.copytree(folder / "runs", root)
+    for task, biases in (("circumnavigation", (20.0, 0.0)), ("navigation", (-20.0, 3.0))):
+        env = SafeCtrlEnv(task)
+        for seed, bias in enumerate(biases):
+            critic = _critic.make_critic(task, _critic.CriticConfig(hidden=(8,)))
+            with torch.no_grad():
+                critic.linears()[-1].bias.add_(bias)
+            _critic.save_critic(critic, root / f"_shared/{task}/seed={seed}/critic-abc/critic.pt")
+            recs = run_episodes(env, Policy("un", env, seed), "train", 5 + 3 * seed, np.random.default_rng([seed, 9]))
+            write_run(root, task, "rrl", "rrl", seed, recs)
+        env.close()
+    monkeypatch.setattr(critics, "MIN_SEEDS", 3)  # two seeds a task: only the pooled line has enough
+    d = Document()
+    table = critics.write_section(d, load_runs(root))
+    assert set(table["task"]) == {"circumnavigation", "navigation"} and len(table) == 4
+    assert table["rrl"].nunique() > 1 and table["gap"].nunique() > 1
+    rho, p = spearmanr(table["gap"], table["rrl"])
+    md = d.markdown()
+    assert f"all tasks, RRL: Spearman's rho between gap and violating episodes {rho:.2f} over 4 task-seeds (p = {p:.2g}" in md
+    assert "circumnavigation, RRL: Spearman" not in md and "navigation, RRL: Spearman" not in md
+
+
 def test_fig3_is_drawn_at_the_xi_the_ser_run_used(written: report.ReportPaths) -> None:
     md = written.markdown.read_text()
     assert SER_XI != FILTER_XI

@@ -103,20 +103,32 @@ def write_section(d: Document, inp: ReportInput) -> pd.DataFrame | None:
             [[r["task"], str(r["seed"]), f"{r['xi']:g}", num(r["iou"], 3), num(r["miss"], 3), num(r["gap"], 3),
               *("-" if not np.isfinite(r[m]) else str(int(r[m])) for m in labels)] for _, r in table.iterrows()])
     lines = []
-    for task, g in table.groupby("task", sort=False):
+    groups = list(table.groupby("task", sort=False))
+    if len(groups) > 1:  # pooled: a gap that is large on every seed of a task is flat within it
+        groups.append(("all tasks", table))
+    for where, g in groups:
         for m in labels:
-            known = g[np.isfinite(g[m])]
-            if len(known) < MIN_SEEDS or known["gap"].nunique() < 2 or known[m].nunique() < 2:
-                continue
-            rho, p = spearmanr(known["gap"], known[m])
-            worst = known.sort_values("gap", ascending=False).head(3)
-            lines.append(f"{task}, {label(m)}: Spearman's rho between gap and violating episodes {rho:.2f} over "
-                         f"{len(known)} seeds (p = {p:.2g}); the three largest gaps (seeds "
-                         + ", ".join(str(int(k)) for k in worst["seed"]) + ") had "
-                         + ", ".join(str(int(v)) for v in worst[m]) + " violating episodes.")
+            line = _rank_line(where, g, m)
+            if line:
+                lines.append(line)
     if lines:
         d.items(lines)
     return table
+
+
+def _rank_line(where: str, g: pd.DataFrame, m: str) -> str | None:
+    """Spearman's rho between gap and ``m``'s violating episodes over the rows of ``g`` (None: too
+    few seeds, or nothing to rank)."""
+    known = g[np.isfinite(g[m])]
+    if len(known) < MIN_SEEDS or known["gap"].nunique() < 2 or known[m].nunique() < 2:
+        return None
+    rho, p = spearmanr(known["gap"], known[m])
+    worst = known.sort_values("gap", ascending=False).head(3)
+    seeds = ", ".join(f"{t} {int(k)}" if where == "all tasks" else str(int(k)) for t, k in zip(worst["task"], worst["seed"]))
+    unit = "task-seeds" if where == "all tasks" else "seeds"
+    return (f"{where}, {label(m)}: Spearman's rho between gap and violating episodes {rho:.2f} over {len(known)} "
+            f"{unit} (p = {p:.2g}; gaps {known['gap'].min():.3f}-{known['gap'].max():.3f}); the three largest gaps "
+            f"(seeds {seeds}) had " + ", ".join(str(int(v)) for v in worst[m]) + " violating episodes.")
 
 
 __all__ = ["BASE", "MIN_SEEDS", "critic_table", "users", "write_section"]
