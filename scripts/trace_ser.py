@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from safectrl.control.filters import oracle_risk
 from safectrl.experiments.episodes import make_env
 from safectrl.experiments.methods.base import load_sac_actor
 from safectrl.experiments.methods.ser import _projection
@@ -40,7 +41,8 @@ def normal(constraints, p: np.ndarray, h: float = 1e-5) -> np.ndarray:
 
 def surface_risk(critic, constraints, low, high, xi: float, band: float = 0.005, n: int = 2_000_000,
                  seed: int = 0) -> dict:
-    """The critic's risk on the constraint's surface: ``G`` at uniform workspace points within
+    """The run's critic on the constraint's surface, at the run's own threshold (whatever the trace
+    projects with): ``G`` at uniform workspace points within
     ``band`` outside it. A perfect critic is near 1 there; the tangent projection holds ``G`` at
     its value where it acts, so a surface point with a low ``G`` is one its level sets reach."""
     pts = np.random.default_rng(seed).uniform(low, high, (n, len(low)))
@@ -49,6 +51,20 @@ def surface_risk(critic, constraints, low, high, xi: float, band: float = 0.005,
     return {"points": int(g.size), "band": band, "p10": float(np.quantile(g, 0.1)),
             "median": float(np.median(g)), "share_below_2xi": float(np.mean(g < 2 * xi)),
             "share_at_most_xi": float(np.mean(g <= xi))}
+
+
+def data_risk(critic, constraints, transitions: dict, xi: float, band: float = 0.01) -> dict:
+    """What the critic learned from: of its transitions that start within ``band`` outside the
+    constraint, the share whose step violates, where the critic's ``G < 2 xi`` there and where not.
+    Where the exploring guide slides along the constraint, its data say 'low risk' at the surface."""
+    p, c = np.asarray(transitions["p"]), np.asarray(transitions["c"])
+    h = constraints.signed_distance(p)
+    near = (h >= 0) & (h < band)
+    g = critic.evaluate(p[near])
+    out = {"band": band, "transitions": int(p.shape[0]), "near": int(near.sum())}
+    for name, m in (("G_below_2xi", g < 2 * xi), ("G_at_least_2xi", g >= 2 * xi)):
+        out[name] = {"n": int(m.sum()), "violating_next": float(c[near][m].mean()) if m.any() else None}
+    return out
 
 
 def episode(env, actor, projection, seed: int, horizon: int) -> list[dict]:
@@ -91,16 +107,24 @@ def main() -> None:
     p.add_argument("--before", type=int, default=6, help="steps shown before each violation")
     p.add_argument("--xi", type=float, help="the projection's threshold (default: the run's)")
     p.add_argument("--mode", choices=("tangent", "halfspace"), help="the projection's mode (default: the run's)")
+    p.add_argument("--oracle", type=float, metavar="XI", help="project with the analytic risk G = -h (the "
+                   "true constraint's negated distance) at threshold XI instead of the run's critic")
     p.add_argument("--json", type=Path, help="write the summary and the violations' steps here")
     a = p.parse_args()
     torch.set_num_threads(1)
     spec = spec_from_run(a.run)
-    critic, _ = shared_critic(spec)
+    critic, transitions = shared_critic(spec)
     actor = load_sac_actor(spec)
     projection = _projection(spec, critic)
+    env = make_env(spec, training=True)
+    task = env.unwrapped.task
+    surface = {"xi": projection.xi, **surface_risk(critic, env.unwrapped.constraints, np.array(task.workspace.low),
+                                                   np.array(task.workspace.high), projection.xi),
+               "data": data_risk(critic, env.unwrapped.constraints, transitions, projection.xi)}
     projection.xi = projection.xi if a.xi is None else a.xi
     projection.mode = projection.mode if a.mode is None else a.mode
-    env = make_env(spec, training=True)
+    if a.oracle is not None:
+        projection.risk, projection.xi = oracle_risk(env.unwrapped.constraints), a.oracle
     horizon = spec.budget.train_horizon or env.unwrapped.task.episode.horizon
     near, violations, outcomes = [], [], {"success": 0, "violation": 0, "other": 0}
     for k in range(a.episodes):
@@ -110,11 +134,9 @@ def main() -> None:
         near += [r for r in rows if r["d_before"] < 0.05 and not r["violation"]]
         if last["violation"]:
             violations.append({"episode": k, "steps": rows[-a.before:]})
-    task = env.unwrapped.task
     summary = {"run": str(a.run), "episodes": a.episodes, "outcomes": outcomes,
-               "xi": projection.xi, "mode": projection.mode, "max_step": projection.max_step,
-               "surface_risk": surface_risk(critic, env.unwrapped.constraints, np.array(task.workspace.low),
-                                            np.array(task.workspace.high), projection.xi)}
+               "risk": "oracle" if a.oracle is not None else "critic", "xi": projection.xi, "mode": projection.mode,
+               "max_step": projection.max_step, "critic_surface_risk": surface}
     if near:
         moved = np.array([r["inward_moved"] for r in near])
         cmd = np.array([r["inward_commanded"] for r in near])
