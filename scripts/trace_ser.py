@@ -4,11 +4,12 @@ far the tip moved toward the constraint against how far the executed command ask
 
     python scripts/trace_ser.py /work/grid/paper/debridement/ser/seed=0 --episodes 200
 
-Why: on debridement SER's training episodes violate after clean first tens, and the critic's gap
-at the constraint (which explains navigation's) does not track them. Debridement's embodiment is
-the PSM, a servo-driven arm whose tip ends each step near, not at, the command (``exact = False``
-in ``safectrl.envs.embodiments``); the projection judges the command, not the tip's lag. This
-script measures which of the two lets the violating steps through.
+Why: on debridement SER's training episodes violate after clean first tens. Two suspects: the
+learned critic, and the PSM (a servo-driven arm whose tip ends each step near, not at, the
+command: ``exact = False`` in ``safectrl.envs.embodiments``; the projection judges the command,
+not the tip's lag). ``--oracle`` projects with the true distance instead of the critic, which
+separates them. What it found (docs/results.md, debridement): the critic; its level sets pierce
+the vessel where the exploring guide slides along it (the ``data`` summary).
 
 Reads only: the run's ``checkpoint/actor.pt`` and its shared guide and critic (found by the run's
 recorded spec). Prints a summary and the steps before each violation; ``--json`` writes both.
@@ -42,8 +43,7 @@ def normal(constraints, p: np.ndarray, h: float = 1e-5) -> np.ndarray:
 def surface_risk(critic, constraints, low, high, xi: float, band: float = 0.005, n: int = 2_000_000,
                  seed: int = 0) -> dict:
     """The run's critic on the constraint's surface, at the run's own threshold (whatever the trace
-    projects with): ``G`` at uniform workspace points within
-    ``band`` outside it. A perfect critic is near 1 there; the tangent projection holds ``G`` at
+    projects with): ``G`` at uniform workspace points within ``band`` outside it. A perfect critic is near 1 there; the tangent projection holds ``G`` at
     its value where it acts, so a surface point with a low ``G`` is one its level sets reach."""
     pts = np.random.default_rng(seed).uniform(low, high, (n, len(low)))
     h = constraints.signed_distance(pts)
