@@ -258,3 +258,42 @@ def test_a_spec_read_back_from_a_run_finds_the_stages_its_run_used(tmp_path: Pat
     other_body = next((e for e in task.embodiments if e != task.default_embodiment), None)
     if other_body is not None:
         assert keys(embodiment=other_body)[0] != unset[0] and keys(embodiment=other_body)[1] != unset[1]
+
+
+def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it(tmp_path: Path) -> None:
+    """``budget.critic_explorer = "random_walk"``: the critic stage learns from the random walk's
+    transitions (the same as :func:`~safectrl.critic.model.explore` gives for the seed), trains no
+    guide, keys another critic than the guide-explored one, and enters the identity of the methods
+    that read the critic only; the default keeps the keys of runs recorded before the field."""
+    import dataclasses
+
+    import numpy as np
+
+    from safectrl.critic.model import explore
+    from safectrl.experiments.catalogue import stage_key
+    from safectrl.experiments.run_record import identity
+
+    budget = dataclasses.replace(TINY, critic_steps=1500, critic_updates=100)
+    walk = dataclasses.replace(budget, critic_explorer="random_walk")
+    ser = RunSpec("circumnavigation", "ser", 1, walk, embodiment="point", root=str(tmp_path))
+    critic, data = stages.shared_critic(ser)
+    assert not list(tmp_path.glob("_shared/*/*/guide-*")), "no guide was trained for a random-walk critic"
+    (folder,) = tmp_path.glob("_shared/circumnavigation/seed=1/critic-*")
+    assert stages.verify_stage(folder).state == "sealed"
+    reference = explore("circumnavigation", 1500, 1, embodiment="point")
+    for key in stages.TRANSITION_KEYS:
+        assert np.array_equal(data[key], getattr(reference, key)), key
+    assert np.array_equal(stages.shared_critic(ser)[1]["p"], data["p"]), "read back, not retrained"
+
+    guided = RunSpec("circumnavigation", "ser", 1, budget, embodiment="point", root=str(tmp_path))
+    other_seed = dataclasses.replace(ser, seed=2)
+    names = {stages.shared_dir(s, "critic", stages.critic_payload(s, stages.critic_config(s))).name
+             for s in (ser, guided, other_seed)}
+    assert len(names) == 3, "explorer and seed each key their own critic"
+    assert stage_key(ser) != stage_key(guided) and "guide" in json.loads(stage_key(ser)[3])
+    assert identity(ser)["budget"]["critic_explorer"] == "random_walk"
+    assert "critic_explorer" not in identity(guided)["budget"], "the default leaves recorded identities as they were"
+    un = RunSpec("circumnavigation", "un", 1, budget, embodiment="point", root=str(tmp_path))
+    assert identity(dataclasses.replace(un, budget=walk)) == identity(un), "UN reads no critic"
+    with pytest.raises(ConfigError, match="critic_explorer"):
+        Budget(critic_explorer="walk")  # type: ignore[arg-type]

@@ -418,8 +418,11 @@ def job_seconds(specs: Sequence[Any]) -> float:
 def stage_key(spec: Any) -> tuple[Any, ...]:
     """What the shared stages of a run depend on besides the method: its root, task and seed and
     the critic's cache key (:func:`~safectrl.experiments.stages.critic_payload`, which holds the
-    guide's), so runs with equal keys share their guide and critic."""
+    guide's unless a random walk explores, then the guide's is added), so runs with equal keys
+    share their guide and critic."""
     payload = critic_payload(spec, critic_config(spec))
+    if "guide" not in payload:
+        payload = {**payload, "guide": guide_payload(spec)}
     return (str(spec.root), spec.task, int(spec.seed), json.dumps(payload, sort_keys=True))
 
 

@@ -49,6 +49,8 @@ def _budget_keys(entry: Method, budget: Any) -> list[str]:
             keys.add("train_horizon")  # the guide's episode cap falls back to it
     if "critic" in entry.stages:
         keys |= {"critic_steps", "critic_updates"}
+        if budget.critic_explorer != "guide":  # absent from the runs recorded before the field
+            keys.add("critic_explorer")
     return [f.name for f in dataclasses.fields(budget) if f.name in keys]
 
 

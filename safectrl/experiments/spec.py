@@ -17,7 +17,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS, method
@@ -73,6 +73,16 @@ class Budget:
     one process, about 2x faster for 3 seeds): the same learner as one seed's SAC, not the same
     numbers, so it is part of the guide's identity. A seed's guide does not depend on which seeds
     share its batch. Runs recorded before this field existed used ``false``."""
+
+    critic_explorer: Literal["guide", "random_walk"] = "guide"
+    """Whose exploration the shared constraint critic learns from (and the safety layer and
+    Recovery RL log): ``"guide"``, the guiding policy's noisy rollouts to random targets (the
+    paper, Sec. I: "as opposed to random exploration"); ``"random_walk"``,
+    :class:`~safectrl.critic.model.RandomWalkExplorer` (no guide needed). Part of the critic's
+    and its readers' identity only when not ``"guide"``, so runs recorded before the field
+    existed keep theirs. Measured on debridement (seeds 0-2): the guide's rollouts leave the
+    critic a gap at the vessel (0.13-0.34) through which SER violates; the random walk's does
+    not (0.000); see ``docs/results.md``."""
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -433,6 +433,20 @@ def guide_transitions(spec: Any, policy: Any) -> Any:
         return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
 
 
+def critic_transitions(spec: Any, policy: Any = None) -> Any:
+    """The exploration the shared critic learns from, by ``budget.critic_explorer``: the guiding
+    policy's (:func:`guide_transitions`; ``policy``, or the run's guide when None) or
+    :class:`~safectrl.critic.model.RandomWalkExplorer`'s (seeded by the run's seed),
+    ``budget.critic_steps`` transitions in the run's embodiment."""
+    if spec.budget.critic_explorer == "guide":
+        return guide_transitions(spec, guiding_policy(spec) if policy is None else policy)
+    from safectrl import tasks
+    from safectrl.critic.model import explore
+
+    embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
+    return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment)
+
+
 # ---------------------------------------------------------------------------------------------
 # The critic
 
@@ -447,6 +461,10 @@ def critic_config(spec: Any) -> Any:
 def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
     """What the shared critic depends on (its cache key): the exploration budget, the critic's
     config, and everything the guiding policy that explores depends on."""
+    if spec.budget.critic_explorer != "guide":  # no guide explores: the key leaves it out
+        return {"stage": "critic", "task_sha256": task_sha256(spec.task), "embodiment": stage_choices(spec)[0],
+                "seed": int(spec.seed), "steps": spec.budget.critic_steps, "explorer": spec.budget.critic_explorer,
+                "config": json.loads(cfg.to_json())}
     guide = guide_payload(spec)
     return {"stage": "critic", "embodiment": guide["embodiment"], "steps": spec.budget.critic_steps,
             "guide": guide, "config": json.loads(cfg.to_json()),
@@ -470,7 +488,8 @@ def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
     transitions (the safety layer's and Recovery RL's logged data)."""
     from safectrl.critic.model import load_critic, save_critic, train_critic
 
-    policy = guiding_policy(spec)
+    # the guide stage is read (and verified) first, as before the random walk existed
+    policy = guiding_policy(spec) if spec.budget.critic_explorer == "guide" else None
     cfg = critic_config(spec)
     folder = shared_dir(spec, "critic", critic_payload(spec, cfg))
     with _locked(folder):
@@ -486,7 +505,7 @@ def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
                 _seal(folder, {}, verdict)
                 return critic, data
         t0 = time.perf_counter()
-        transitions = guide_transitions(spec, policy)
+        transitions = critic_transitions(spec, policy)
         critic, _ = train_critic(transitions, spec.task, cfg)
         save_critic(critic, path)
         data = {k: getattr(transitions, k) for k in TRANSITION_KEYS}
@@ -510,5 +529,6 @@ STAGES = ("guide", "critic")
 """The shared stages a catalogue entry may need."""
 
 __all__ = ["STAGES", "STAGE_FILES", "critic_config", "critic_payload", "guide_cap", "guide_config", "guide_payload",
-           "guide_transitions", "guiding_policy", "guiding_run", "scan_stages", "shared_critic", "shared_dir",
+           "critic_transitions", "guide_transitions", "guiding_policy", "guiding_run", "scan_stages", "shared_critic",
+           "shared_dir",
            "stage_name", "stages_ready", "task_sha256", "verify_stage"]
