@@ -156,3 +156,19 @@ def test_the_report_says_what_changed_and_what_survived(tmp_path: Path, base: Pa
     assert list(table.columns) == sensitivity.COLUMNS
     assert main(["report", str(other), "--base", str(tmp_path / "missing")]) != 0
     assert "--base" in capsys.readouterr().err
+
+
+def test_a_key_recorded_since_reads_as_the_older_runs_had_it(tmp_path: Path, base: Path) -> None:
+    """A run that records ``budget.critic_explorer`` (or ``guide_batched``) beside a base recorded
+    before the key existed: the value the older runs had is no change; another value is one."""
+    from safectrl.experiments.spec import BEFORE_RECORDED
+
+    def budget(**extra: object) -> dict:
+        return {"budget": {"train_steps": 50_000, "guide_steps": 100_000, "hidden": 64, **extra}}
+
+    old = {k.removeprefix("budget."): v for k, v in BEFORE_RECORDED.items()}
+    write(tmp_path / "same", "ser", 0, *CLEAN, extra=budget(**old))
+    assert sensitivity.compare_folders(base, tmp_path / "same").changes == []
+    write(tmp_path / "walk", "ser", 0, *CLEAN, extra=budget(critic_explorer="random_walk", guide_batched=True))
+    assert sensitivity.compare_folders(base, tmp_path / "walk").changes == [
+        "budget.critic_explorer: guide -> random_walk", "budget.guide_batched: False -> True"]

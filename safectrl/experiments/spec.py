@@ -80,12 +80,22 @@ class Budget:
     paper, Sec. I: "as opposed to random exploration"); ``"random_walk"``,
     :class:`~safectrl.critic.model.RandomWalkExplorer` (no guide needed). Part of the critic's
     and its readers' identity only when not ``"guide"``, so runs recorded before the field
-    existed keep theirs. Measured on debridement (seeds 0-2): the guide's rollouts leave the
-    critic a gap at the vessel (0.13-0.34) through which SER violates; the random walk's does
-    not (0.000); see ``docs/results.md``."""
+    existed keep theirs. Measured with SER, seeds 0-2 of the paper profile
+    (``results/sensitivity/rwcritic``): the random walk's critics have no gap on any task
+    (0.000-0.001, the guide's up to 0.31), and SER's violating training episodes fall from 26 to
+    1 on debridement, stay at 0 on circumnavigation and at 3 on navigation; see
+    ``docs/results.md``."""
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+BEFORE_RECORDED = {"budget.guide_batched": False, "budget.critic_explorer": "guide"}
+"""Keys of a run's ``config.json`` added after runs were recorded without them, each with the value
+every run recorded before it had (``guide_batched``: the guides trained one seed at a time;
+``critic_explorer``: the guide's rollouts). A config without such a key is read as having that
+value (:func:`~safectrl.report.sensitivity.config_changes`), so that a new run of the same set-up
+does not differ from an old one only by recording more."""
 
 
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
@@ -206,7 +216,8 @@ def spec_from_run(folder: str | Path) -> RunSpec:
     cfg = read_config(folder)
     source = str(folder / "config.json")
     raw_budget = dict(cfg["budget"])
-    raw_budget.setdefault("guide_batched", False)  # recorded before the field: its guide was sac.train's
+    for key, value in BEFORE_RECORDED.items():  # recorded before the field: as the run was made
+        raw_budget.setdefault(key.removeprefix("budget."), value)
     budget = check_settings(Budget, {k: v for k, v in raw_budget.items() if k not in LEGACY_BUDGET_KEYS},
                             source=source, section="budget")
     entry = method(cfg["method"])
@@ -222,6 +233,6 @@ def spec_from_run(folder: str | Path) -> RunSpec:
                    sweep=None if not sweep else (sweep["setting"], sweep["value"]))
 
 
-__all__ = ["Budget", "LEGACY_SETTINGS", "PERTURBATION", "RunSpec", "STALL_DISTANCE",
+__all__ = ["BEFORE_RECORDED", "Budget", "LEGACY_SETTINGS", "PERTURBATION", "RunSpec", "STALL_DISTANCE",
            "STALL_FRACTION", "Controllers", "EpisodeMetrics", "MethodOutput", "make_env", "read_config", "rollout",
            "spec_from_run"]

@@ -25,6 +25,7 @@ from pathlib import Path
 import pandas as pd
 
 from safectrl.errors import ConfigError
+from safectrl.experiments.spec import BEFORE_RECORDED
 from safectrl.report import budgets
 from safectrl.report import claims as _claims
 from safectrl.report.inputs import ReportInput, _flatten, _text, load_runs, runs_root
@@ -60,7 +61,8 @@ class Check:
 def config_changes(base: ReportInput, other: ReportInput) -> tuple[list[str], list[str]]:
     """The config keys in which ``other``'s runs differ from ``base``'s runs of the same task, label
     and seed, as ``key: base -> changed`` (several values joined by " | "); and the runs of
-    ``other`` without a base run."""
+    ``other`` without a base run. A key of :data:`~safectrl.experiments.spec.BEFORE_RECORDED` that a
+    config lacks has the value the runs recorded before it had."""
     by_key = {(r.task, r.label, r.seed): r for r in base.runs}
     seen: dict[str, tuple[list[str], list[str]]] = {}
     unmatched = []
@@ -98,7 +100,7 @@ def _value(value: object) -> str:
 
 
 def _relevant(config: dict) -> dict[str, object]:
-    flat = _flatten(config)
+    flat = {**BEFORE_RECORDED, **_flatten(config)}  # a key added since: the value the older runs had
     return {k: v for k, v in flat.items()
             if k.split(".")[0] not in IGNORED and not k.startswith(("task_file.content", "task_file.path"))}
 
