@@ -400,7 +400,8 @@ class _NoFilter:
         return FilterResult(np.clip(action, -1, 1), False, 0.0, "pass", 0.0)
 
 
-@pytest.mark.parametrize("task", ["circumnavigation", "navigation"])
+# navigation's takes 75 s of one core (circumnavigation's 13 s): the heaviest of `make test`, so slow
+@pytest.mark.parametrize("task", ["circumnavigation", pytest.param("navigation", marks=pytest.mark.slow)])
 def test_learned_critic_projection_reports_its_violations(task: str, capsys: pytest.CaptureFixture[str]) -> None:
     """The same 100,000-step test with the learned critic in place of the oracle.
 
