@@ -80,11 +80,11 @@ class Budget:
     paper, Sec. I: "as opposed to random exploration"); ``"random_walk"``,
     :class:`~safectrl.critic.model.RandomWalkExplorer` (no guide needed). Part of the critic's
     and its readers' identity only when not ``"guide"``, so runs recorded before the field
-    existed keep theirs. Measured with SER, seeds 0-2 of the paper profile
-    (``results/sensitivity/rwcritic``): the random walk's critics have no gap on any task
-    (0.000-0.001, the guide's up to 0.31), and SER's violating training episodes fall from 26 to
-    1 on debridement, stay at 0 on circumnavigation and at 3 on navigation; see
-    ``docs/results.md``."""
+    existed keep theirs. Measured with SER on the paper profile (``results/sensitivity/rwcritic``):
+    the random walk's critics have no gap on any task (0.000-0.001, the guide's up to 0.34), and
+    SER's violating training episodes fall from 102 to 7 on debridement (ten seeds), stay at 0 on
+    circumnavigation and at 3 on navigation (seeds 0-2); but its sharper boundary violates more
+    under perturbation (debridement: 62 of 200 episodes against 12); see ``docs/results.md``."""
 
     def __post_init__(self) -> None:
         check_fields(self)
