@@ -297,3 +297,22 @@ def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it
     assert identity(dataclasses.replace(un, budget=walk)) == identity(un), "UN reads no critic"
     with pytest.raises(ConfigError, match="critic_explorer"):
         Budget(critic_explorer="walk")  # type: ignore[arg-type]
+
+
+def test_a_temporary_file_left_by_a_killed_writer_is_removed(tmp_path: Path) -> None:
+    """A process killed between an atomic write's temporary file and its rename (SIGKILL cannot be
+    handled) leaves ``.<name>.<random>.tmp`` in the stage folder; the next process to take the
+    stage's lock removes it, whether it reuses the stage or resumes computing it."""
+    spec = RunSpec("circumnavigation", "safety_layer", 0, TINY, root=str(tmp_path))
+    stages.shared_critic(spec)
+    guide, critic = stage_folder(tmp_path, "guide"), stage_folder(tmp_path, "critic")
+    for folder in (guide, critic):
+        (folder / ".episodes.parquet.k1ll3d.tmp").write_bytes(b"")
+    stages.shared_critic(spec)  # both reused
+    assert not list(tmp_path.rglob("*.tmp"))
+    assert [s.state for s in stages.scan_stages(tmp_path)] == ["complete", "complete"]
+
+    (guide / "DONE").unlink()  # the guide stopped while computed, with a write in flight
+    (guide / ".episodes.parquet.k1ll3d.tmp").write_bytes(b"")
+    stages.guiding_policy(spec)
+    assert stages.verify_stage(guide).state == "sealed" and not list(guide.glob("*.tmp"))

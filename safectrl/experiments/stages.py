@@ -132,8 +132,10 @@ def _prepare(folder: Path, resumable: Any = None) -> Verdict | None:
     whose files are all there and read back), else None with the folder ready to compute into:
     empty (what was there set aside), or holding a checkpoint to resume when ``resumable()`` says
     it loads (no ``DONE``: the computation was stopped)."""
-    for link in folder.glob(".*.reuse-*"):  # left by a process killed while it reused the stage
-        link.unlink(missing_ok=True)
+    # left by a process killed while it reused the stage or wrote a file of it (an atomic write's
+    # temporary, safectrl.io): every writer holds this lock, so none is alive
+    for stale in [*folder.glob(".*.reuse-*"), *folder.glob(".*.tmp")]:
+        stale.unlink(missing_ok=True)
     forget(folder)
     verdict = verify_stage(folder)
     if verdict.state == "sealed" or (verdict.state == "unverified"
