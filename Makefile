@@ -27,7 +27,7 @@ demo: $(STAMP)
 scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
-## make test: the test suite, slow tests excluded (measured 11:41 on 2 cores on 2026-12-23, before its heaviest case, 75 s, was marked slow)
+## make test: the test suite, slow tests excluded (measured 8:12 and 6:18 on 2 cores on 2026-12-24)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
 
