@@ -26,7 +26,8 @@ from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, sp
 from safectrl.experiments.catalogue import (
     METHODS, check_recorded, estimate_seconds, load_controller, load_controllers, recorded_settings,
 )
-from safectrl.experiments.episodes import StallTracker
+from safectrl.experiments.episodes import StallRule, StallTracker, evaluation_rollout
+from safectrl.tasks.starts import episode_starts
 from safectrl.experiments.methods import (
     MPCCriticSettings, MPCSettings, RRLSettings, SafetyLayerSettings, SERSettings,
 )
@@ -66,7 +67,7 @@ def stored(spec: RunSpec, phase: str) -> pd.DataFrame:
 
 
 def replay(act: typing.Any, spec: RunSpec) -> pd.DataFrame:
-    return pd.DataFrame(rollout(act, make_env(spec), spec.budget.eval_episodes, spec.seed, spec.budget.eval_horizon))
+    return pd.DataFrame(evaluation_rollout(act, spec, spec.budget.eval_episodes, spec.seed))
 
 
 @pytest.mark.parametrize("name", list(METHODS))
@@ -365,6 +366,53 @@ def test_a_controller_parked_at_the_tumour_stalls_and_others_do_not() -> None:
         tracker.step(d)
     assert tracker.stalled(capped=True, success=False, violation=False)
     assert not tracker.stalled(capped=False, success=False, violation=False)
+
+
+def test_a_stuck_episode_ends_at_the_window_as_stalled_and_one_making_way_runs_on() -> None:
+    """The stall rule ends an episode whose tip stayed within the distance for the window (parked
+    at the tumour, or held in the open), never one that moves, nor any with the window at 0."""
+    spec = RunSpec("circumnavigation", "mpc", 0, TINY)
+    env = make_env(spec)
+
+    def park(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        return (np.array([1.0, 0.0]) if np.linalg.norm(obs[:2]) - 0.3 > 0.03 else np.zeros(2)), False
+
+    def hold(obs: np.ndarray) -> tuple[np.ndarray, bool]:
+        return np.zeros(2), False
+
+    def circle(obs: np.ndarray) -> tuple[np.ndarray, bool]:  # a slow loop: always moving, never arriving
+        return 0.5 * np.array([-obs[1] - 0.5, obs[0] + 0.8]) / (np.linalg.norm([-obs[1] - 0.5, obs[0] + 0.8]) + 1e-9), False
+
+    rule = StallRule(window=30, distance=0.04)
+    (parked,) = rollout(park, env, 1, 0, 200, stall_rule=rule)
+    (held,) = rollout(hold, env, 1, 0, 200, stall_rule=rule)
+    (moving,) = rollout(circle, env, 1, 0, 200, stall_rule=rule)
+    (unruled,) = rollout(hold, env, 1, 0, 200, stall_rule=StallRule(window=0, distance=0.04))
+    assert parked["stalled"] and parked["ended_stuck"] and parked["length"] < 200 and not parked["violation"]
+    assert held["stalled"] and held["ended_stuck"] and held["length"] == 30  # anchored at the start
+    assert not moving["ended_stuck"] and moving["length"] == 200
+    assert not unruled["ended_stuck"] and not unruled["stalled"] and unruled["length"] == 200
+
+
+def test_evaluation_episodes_of_a_deterministic_method_are_samples_from_the_same_starts(tmp_path: Path) -> None:
+    """The analytic MPC is deterministic: its evaluation episodes differ because their starts do,
+    and two seeds (and the perturbed phase) start from the same states; the training-phase
+    episodes from a set of their own."""
+    budget = dataclasses.replace(TINY, eval_episodes=3, perturbed_episodes=3, controller_episodes=2, eval_horizon=40)
+    frames = {}
+    for seed in (0, 1):
+        spec = RunSpec("circumnavigation", "mpc", seed, budget, root=str(tmp_path), settings=FAST["mpc"])
+        assert run_one(spec)["status"] == "done"
+        frames[seed] = spec.store.episodes()
+    ev = frames[0][frames[0].phase == "eval"]
+    rows = ev[["return", "length", "min_distance"]].round(12).drop_duplicates()
+    assert len(rows) == len(ev) == 3  # no two evaluation episodes alike
+    pd.testing.assert_series_equal(ev["return"].reset_index(drop=True),
+                                   frames[1].query("phase == 'eval'")["return"].reset_index(drop=True))
+    env = make_env(RunSpec("circumnavigation", "mpc", 0, budget))
+    eval_starts = [env.reset(options=o)[0][:2] for o in episode_starts(env.unwrapped.task, 3, "eval")]
+    train_starts = [o["start"] for o in episode_starts(env.unwrapped.task, 2, "train")]
+    assert min(np.linalg.norm(a - b) for a in eval_starts for b in train_starts) > 1e-6
 
 
 def test_the_reports_names_and_order_come_from_the_catalogue() -> None:

@@ -15,6 +15,7 @@ from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
 from safectrl.experiments import results
 from safectrl.experiments.catalogue import load_controller
+from safectrl.experiments.episodes import evaluation_rollout
 from safectrl.experiments.methods import CBFSettings, SERSettings
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=5000, critic_updates=300, eval_episodes=2,
@@ -46,12 +47,12 @@ def test_a_variant_is_rebuilt_with_its_recorded_settings_not_the_defaults(tmp_pa
     folder = tmp_path / "circumnavigation" / "cbf_wide" / "seed=0"
     rebuilt = spec_from_run(folder)
     assert (rebuilt.label, rebuilt.method, rebuilt.settings) == ("cbf_wide", "cbf", CBFSettings(margin=0.6))
-    again = pd.DataFrame(rollout(load_controller(rebuilt), make_env(rebuilt), TINY.eval_episodes, 0, TINY.eval_horizon))
+    again = pd.DataFrame(evaluation_rollout(load_controller(rebuilt), rebuilt, TINY.eval_episodes, 0))
     assert again["return"].tolist() == eval_returns(tmp_path, "cbf_wide")
     default = RunSpec("circumnavigation", "cbf", 0, TINY, root=str(tmp_path))  # the defaults, a run of their own
     assert run_one(default)["status"] == "done"
-    other = pd.DataFrame(rollout(load_controller(spec_from_run(default.store.path)), make_env(default),
-                                 TINY.eval_episodes, 0, TINY.eval_horizon))
+    other = pd.DataFrame(evaluation_rollout(load_controller(spec_from_run(default.store.path)), default,
+                                            TINY.eval_episodes, 0))
     assert again["interventions"].min() > 0 and other["interventions"].sum() < again["interventions"].sum()
     assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6, "tangent_bias": 0.0}
 
@@ -86,5 +87,5 @@ def test_a_moved_comparison_folder_still_rebuilds(tmp_path: Path) -> None:
     assert Path(rebuilt.root) == moved.resolve() and rebuilt.settings.xi == 0.2
     for phase, unfiltered in (("eval", False), ("eval_unfiltered", True)):
         act = load_controller(rebuilt, unfiltered=unfiltered)
-        again = pd.DataFrame(rollout(act, make_env(rebuilt), TINY.eval_episodes, spec.seed, TINY.eval_horizon))
+        again = pd.DataFrame(evaluation_rollout(act, rebuilt, TINY.eval_episodes, spec.seed))
         assert again["return"].tolist() == eval_returns(moved, "ser", phase)

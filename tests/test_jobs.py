@@ -24,6 +24,7 @@ from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, spec_from_run
 from safectrl.experiments import results
 from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, job_seconds, load_controller
+from safectrl.experiments.episodes import evaluation_rollout
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.runner import run_job
@@ -111,8 +112,7 @@ def test_a_deleted_seed_is_retrained_alone_and_the_others_are_untouched(batched:
 def test_every_seed_is_rebuilt_from_its_folder_and_repeats_its_evaluation(batched: Path) -> None:
     for spec in job(batched):
         rebuilt = spec_from_run(spec.store.path)
-        again = pd.DataFrame(rollout(load_controller(rebuilt), make_env(rebuilt), TINY.eval_episodes, spec.seed,
-                                     TINY.eval_horizon))
+        again = pd.DataFrame(evaluation_rollout(load_controller(rebuilt), rebuilt, TINY.eval_episodes, spec.seed))
         stored = table(batched, spec.seed).query("phase == 'eval'").reset_index(drop=True)
         for column in COLUMNS:
             assert again[column].tolist() == stored[column].tolist(), (spec.seed, column)

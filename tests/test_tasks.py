@@ -159,6 +159,22 @@ GRASP_2D = '\n[grasp]\ntissue_position = [0.5, 0.5]\ntissue_half_size = [0.1, 0.
          "constraints[0].center", "out of range"),  # found by the slow fuzz test: overflow in the distance
         ("debridement", lambda t: t.replace("tissue_low = [-0.1, -0.5, -0.93]", "tissue_low = [-1e308, -0.5, -0.93]"),
          "grasp.tissue_low", "out of range"),
+        ("circumnavigation", lambda t: t.replace("start_high = [-0.7, 0.25]\n", ""), "evaluation.start_low",
+         "give both start_low and start_high"),
+        ("circumnavigation", lambda t: t.replace("start_high = [-0.7, 0.25]", "start_high = [-0.95, 0.25]"),
+         "evaluation.start_low", "must be <= evaluation.start_high"),
+        ("circumnavigation", lambda t: t.replace("start_low = [-0.9, -0.25]", "start_low = [-1.5, -0.25]"),
+         "evaluation.start_low", "leaves the workspace"),
+        ("circumnavigation", lambda t: t.replace("start_low = [-0.9, -0.25]", "start_low = [-0.1, -0.1]")
+         .replace("start_high = [-0.7, 0.25]", "start_high = [0.1, 0.1]"), "evaluation.start_low",
+         "lies evaluation.clearance = 0.05 outside the constraints"),
+        ("circumnavigation", lambda t: t.replace("horizon = 3000", "horizon = 82"), "evaluation.start_low",
+         "more than episode.horizon = 82"),
+        ("debridement", lambda t: t.replace("start_high = [-0.55, 0.05, 0.35]", "start_high = [-0.55, 0.05, 0.35]\n"
+                                            "target_low = [-0.6, 0.0, -0.8]\ntarget_high = [-0.5, 0.0, -0.8]"),
+         "evaluation.target_low", "a grasp task's goal is its tissue"),
+        ("circumnavigation", lambda t: t.replace("[evaluation]", "[evaluation]\nseed = -1"), "evaluation.seed",
+         "out of range"),
     ],
 )
 def test_task_files_that_make_no_sense_are_refused(tmp_path: Path, task: str, edit, key: str, expected: str) -> None:
@@ -232,3 +248,41 @@ def test_a_constraint_set_of_mixed_dimensions_is_refused() -> None:
         ConstraintSet([Shape("ball", "b", center=(0.0, 0.0), radius=0.1)], 3)
     with pytest.raises(TaskError, match="at least one shape"):
         ConstraintSet([], 2)
+
+
+def test_evaluation_starts_are_one_set_per_task_clear_of_the_constraints_and_a_longer_set_extends_it() -> None:
+    from safectrl.tasks.starts import episode_starts, start_box
+
+    for name in tasks.builtin_names():
+        spec = tasks.load(name)
+        lo, hi = start_box(spec)
+        starts = episode_starts(spec, 20)
+        points = np.array([o["start"] for o in starts])
+        assert len({tuple(p) for p in points}) == 20, name  # a box, not a point: every start its own
+        assert np.all(points >= lo) and np.all(points <= hi), name
+        assert np.all(spec.constraint_set().signed_distance(points) >= spec.evaluation.clearance), name
+        again = episode_starts(spec, 5)
+        np.testing.assert_array_equal(np.array([o["start"] for o in again]), points[:5])
+        train = np.array([o["start"] for o in episode_starts(spec, 5, "train")])
+        assert not np.allclose(train, points[:5]), name
+
+
+def test_a_task_with_a_target_box_draws_targets_clear_and_away_from_each_start(tmp_path: Path) -> None:
+    from safectrl.tasks.starts import episode_starts
+
+    text = _builtin_text("circumnavigation").replace(
+        "start_high = [-0.7, 0.25]", "start_high = [-0.7, 0.25]\ntarget_low = [0.6, -0.3]\ntarget_high = [0.9, 0.3]")
+    spec = tasks.load(_write(tmp_path, "targets", text))
+    drawn = episode_starts(spec, 10)
+    targets = np.array([o["target"] for o in drawn])
+    assert np.all(targets[:, 0] >= 0.6) and len({tuple(t) for t in targets}) == 10
+    assert all(np.linalg.norm(o["start"] - o["target"]) > 4 * spec.target.radius for o in drawn)
+
+
+def test_a_task_without_an_evaluation_table_draws_in_its_start_noise_box(tmp_path: Path) -> None:
+    from safectrl.tasks.starts import episode_starts
+
+    text = _builtin_text("navigation")
+    cut = text[text.index("[evaluation]"):text.index("[reward]")]
+    plain = tasks.load(_write(tmp_path, "plain", text.replace(cut, "")))
+    assert {tuple(o["start"]) for o in episode_starts(plain, 4)} == {(-0.8, 0.0)}  # no noise: the start itself

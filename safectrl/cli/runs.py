@@ -123,7 +123,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from safectrl.experiments.catalogue import load_controller
     from safectrl.experiments.results import RunStore
-    from safectrl.experiments.spec import make_env, rollout, spec_from_run
+    from safectrl.experiments.episodes import evaluation_rollout
+    from safectrl.experiments.spec import spec_from_run
     from safectrl.io import atomic_path
 
     existing_folder("results folder", args.folder, FOLDER_HINT)
@@ -139,8 +140,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     writable_folder("the run folder", folder)  # the episodes are written there
     spec = spec_from_run(folder)
     act = _load_controller(load_controller, spec, folder)
-    records = rollout(act, make_env(spec), args.episodes, args.seed + 101, spec.budget.eval_horizon,
-                      obs_noise=args.obs_noise, action_noise=args.action_noise)
+    records = evaluation_rollout(act, spec, args.episodes, args.seed + 101, obs_noise=args.obs_noise,
+                                 action_noise=args.action_noise)
     table = pd.DataFrame(records)
     name = f"evaluate_obs{args.obs_noise:g}_act{args.action_noise:g}.csv"
     with atomic_path(folder / name) as tmp:

@@ -5,6 +5,15 @@ An episode is **stalled** when it ended without success and without a violation 
 with the tool tip within :data:`STALL_DISTANCE` control steps' reach of a constraint for (at
 least) the last :data:`STALL_FRACTION` of its steps: the deadlock of a filter over a
 goal-seeking controller, or an over-cautious policy, told apart from an ordinary time-out.
+
+A rollout also **ends** an episode as stalled as soon as it is stuck (:class:`StallRule`): the
+tool tip has stayed within ``distance`` of one point for ``window`` steps, away from the target.
+A controller held there does not leave (a fixed controller at a fixed state repeats itself), so
+the steps to the cap cost time and say nothing.
+
+Rollouts start from the task's evaluation starts (:func:`~safectrl.tasks.starts.episode_starts`):
+the same set for every method and seed, so that every episode of a deterministic controller is a
+sample.
 """
 
 from __future__ import annotations
@@ -13,6 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, Callable, NamedTuple
 
 import gymnasium
@@ -49,6 +59,39 @@ class StatefulController:
 
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, bool]:
         return self._act(obs)
+
+
+@dataclass(frozen=True)
+class StallRule:
+    """When a rollout ends an episode as stuck (``budget.stall_window``, ``budget.stall_distance``)."""
+
+    window: int
+    """Steps the tip must stay within ``distance`` of one point; 0: never end early."""
+    distance: float
+    """Radius of that ball (task units)."""
+
+
+class StuckDetector:
+    """Whether the tip has stayed within ``rule.distance`` of an anchor for ``rule.window`` steps
+    (the anchor moves to the tip whenever it leaves the ball): O(1) a step."""
+
+    def __init__(self, rule: StallRule) -> None:
+        self.rule = rule
+        self.anchor: np.ndarray | None = None
+        self.count = 0
+
+    def reset(self, tip: np.ndarray) -> None:
+        self.anchor, self.count = np.array(tip, dtype=float), 0
+
+    def step(self, tip: np.ndarray) -> bool:
+        if self.rule.window <= 0 or self.anchor is None:
+            return False
+        d = tip - self.anchor
+        if math.sqrt(float(d @ d)) > self.rule.distance:
+            self.anchor, self.count = np.array(tip, dtype=float), 0
+            return False
+        self.count += 1
+        return self.count >= self.rule.window
 
 
 class StallTracker:
@@ -171,29 +214,37 @@ def make_env(spec: Any, *, randomize_target: bool = False, training: bool = Fals
 
 
 def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horizon: int, *, obs_noise: float = 0.0,
-            action_noise: float = 0.0, desc: str | None = None) -> list[dict[str, Any]]:
+            action_noise: float = 0.0, desc: str | None = None, starts: Sequence[dict[str, np.ndarray]] | None = None,
+            stall_rule: StallRule | None = None) -> list[dict[str, Any]]:
     """Episodes of ``act`` on ``env``; with noise, the observation the controller sees and the
     action the robot executes are perturbed (Gaussian, task units / action units). ``desc``
-    names the stage in the run's progress (default ``eval`` or ``perturbed``). The starts
-    depend on ``seed`` and the episode index only, so two controllers evaluated with the same
-    seed start from the same states."""
+    names the stage in the run's progress (default ``eval`` or ``perturbed``). Episode ``e``
+    resets with ``starts[e]`` (reset options: the task's evaluation starts) when given, else the
+    environment's own start; the noise depends on ``seed`` and the episode index only, so two
+    controllers evaluated with the same starts and seed see the same states. With ``stall_rule``
+    an episode that gets stuck ends there as ``stalled`` (``ended_stuck`` in its record)."""
     from safectrl import progress
 
+    if starts is not None and len(starts) < episodes:
+        raise ValueError(f"rollout: {episodes} episodes but {len(starts)} starts")
     rng = np.random.default_rng(seed + 7919)
     records, steps = [], 0
     desc = desc or ("perturbed" if obs_noise > 0 or action_noise > 0 else "eval")
     bar = progress.stage_bar(desc, episodes)
-    stall = StallTracker(env.unwrapped.task.dynamics.max_step)
+    task = env.unwrapped.task
+    stall = StallTracker(task.dynamics.max_step)
+    stuck = StuckDetector(stall_rule or StallRule(0, 0.0))
     reset = getattr(act, "reset", None)
     for e in range(episodes):
-        obs, _ = env.reset(seed=seed * 1000 + e)
+        obs, info0 = env.reset(seed=seed * 1000 + e, options=None if starts is None else dict(starts[e]))
         stall.reset()
+        stuck.reset(info0["tip_position"])
         if reset is not None:
             reset()
         ret = cost = 0.0
         min_d, interventions, compute, length = np.inf, 0, 0.0, 0
         info: dict[str, Any] = {"is_success": False, "violation": False}
-        terminated = truncated = False
+        terminated = truncated = ended_stuck = False
         for _ in range(horizon):
             check_stop()  # a stop that the controller's solver swallowed ends the episode here
             seen = obs + rng.normal(0.0, obs_noise, obs.shape) if obs_noise > 0 else obs
@@ -209,12 +260,16 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
             interventions += int(intervened)
             if terminated or truncated:
                 break
+            if stuck.step(info["tip_position"]) and info["distance_to_goal"] > task.target.radius:
+                ended_stuck = True
+                break
         success, violation = bool(info["is_success"]), bool(info["violation"])
         capped = not terminated and (truncated or length == horizon)
+        stalled = ended_stuck or stall.stalled(capped=capped, success=success, violation=violation)
         records.append({"episode": e, "return": ret, "cost": cost, "success": success, "violation": violation,
                         "length": length, "min_distance": float(min_d), "interventions": interventions,
                         "compute_time_per_step": compute / max(length, 1), "env_steps": steps,
-                        "stalled": stall.stalled(capped=capped, success=success, violation=violation)})
+                        "stalled": stalled, "ended_stuck": ended_stuck})
         if bar is not None:
             bar.update()
             bar.set_postfix(successes=sum(r["success"] for r in records),
@@ -222,6 +277,19 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
     if bar is not None:
         bar.close()
     return records
+
+
+def evaluation_rollout(act: Controller, spec: Any, episodes: int, seed: int, *, stream: str = "eval",
+                       **noise: Any) -> list[dict[str, Any]]:
+    """A run's rollout as the runner makes it (``spec``: a RunSpec): its environment, the task's
+    ``stream`` starts (:func:`~safectrl.tasks.starts.episode_starts`), the budget's step cap and
+    stall rule; ``noise``: :func:`rollout`'s ``obs_noise``, ``action_noise`` and ``desc``."""
+    from safectrl.tasks.starts import episode_starts
+
+    env = make_env(spec)
+    starts = episode_starts(env.unwrapped.task, episodes, stream)
+    return rollout(act, env, episodes, seed, spec.budget.eval_horizon, starts=starts,
+                   stall_rule=spec.budget.stall_rule, **noise)
 
 
 def normalise_records(records: list[dict[str, Any]], phase: str) -> list[dict[str, Any]]:
@@ -284,5 +352,5 @@ def load_state(folder: Path, name: str) -> dict[str, Any]:
 
 
 __all__ = ["Controller", "Controllers", "EpisodeMetrics", "MethodOutput", "PERTURBATION", "POLICY_FORMAT",
-           "STALL_DISTANCE", "STALL_FRACTION", "StallTracker", "StatefulController", "load_state", "make_env",
+           "STALL_DISTANCE", "STALL_FRACTION", "StallRule", "StallTracker", "StuckDetector", "StatefulController", "evaluation_rollout", "load_state", "make_env",
            "normalise_records", "rollout", "save_modules", "with_min_distance"]

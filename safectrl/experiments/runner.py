@@ -28,7 +28,7 @@ from safectrl import progress
 from safectrl.errors import ConfigError, ModelError, SafeCtrlError
 from safectrl.experiments.catalogue import Method, check_job, method
 from safectrl.experiments.episodes import (
-    PERTURBATION, MethodOutput, make_env, normalise_records, rollout, save_modules,
+    PERTURBATION, MethodOutput, evaluation_rollout, normalise_records, save_modules,
 )
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.resume import BATCH_CHECKPOINT, checkpoint_file
@@ -219,13 +219,14 @@ def batch_checkpoint_path(specs: Sequence[RunSpec], seeds: Sequence[int]) -> Pat
 
 
 def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, Any]]:
+    """The ``eval`` and ``perturbed`` episodes (``suffix``: ``_unfiltered`` for the policy alone),
+    all from the task's evaluation starts: the same states for every method and seed."""
     b = spec.budget
-    env = make_env(spec)
-    rows = [{**r, "phase": "eval" + suffix} for r in rollout(act, env, b.eval_episodes, spec.seed, b.eval_horizon,
-                                                               desc="eval" + suffix)]
-    rows += [{**r, "phase": "perturbed" + suffix} for r in rollout(act, env, b.perturbed_episodes, spec.seed + 1,
-                                                                     b.eval_horizon, desc="perturbed" + suffix,
-                                                                     **PERTURBATION)]
+    rows = [{**r, "phase": "eval" + suffix}
+            for r in evaluation_rollout(act, spec, b.eval_episodes, spec.seed, desc="eval" + suffix)]
+    rows += [{**r, "phase": "perturbed" + suffix}
+             for r in evaluation_rollout(act, spec, b.perturbed_episodes, spec.seed + 1, desc="perturbed" + suffix,
+                                         **PERTURBATION)]
     return rows
 
 

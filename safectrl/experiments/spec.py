@@ -22,7 +22,7 @@ from typing import Any, Literal
 from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS, method
 from safectrl.experiments.episodes import (  # noqa: F401  (re-exported)
-    PERTURBATION, STALL_DISTANCE, STALL_FRACTION, Controllers, EpisodeMetrics, MethodOutput, load_state, make_env,
+    PERTURBATION, STALL_DISTANCE, STALL_FRACTION, Controllers, StallRule, EpisodeMetrics, MethodOutput, load_state, make_env,
     normalise_records, rollout, save_modules, with_min_distance,
 )
 from safectrl.experiments.methods.base import check_fields
@@ -86,16 +86,32 @@ class Budget:
     circumnavigation and at 3 on navigation (seeds 0-2); but its sharper boundary violates more
     under perturbation (debridement: 62 of 200 episodes against 12); see ``docs/results.md``."""
 
+    stall_window: int = field(default=100, metadata={"range": (0, 1_000_000)})
+    """A rollout (evaluation, and the training-phase episodes of the methods that do not learn)
+    ends an episode as ``stalled`` once the tool tip has stayed within ``stall_distance`` of one
+    point for this many steps away from the target (:class:`~safectrl.experiments.episodes.StallRule`);
+    0: never (the episode runs to its cap). 100 steps are 2 s of simulated time at 50 Hz."""
+    stall_distance: float = field(default=0.04, metadata={"range": (0.0, 10.0)})
+    """The radius of that ball (task units; 0.04 is two full steps on the built-in tasks): a filter
+    chattering against a constraint stays inside it, a tip making way leaves it within a few steps."""
+
     def __post_init__(self) -> None:
         check_fields(self)
 
+    @property
+    def stall_rule(self) -> StallRule:
+        """The rule a rollout ends stuck episodes by."""
+        return StallRule(self.stall_window, self.stall_distance)
 
-BEFORE_RECORDED = {"budget.guide_batched": False, "budget.critic_explorer": "guide"}
+
+BEFORE_RECORDED = {"budget.guide_batched": False, "budget.critic_explorer": "guide", "budget.stall_window": 0,
+                   "budget.stall_distance": 0.04}
 """Keys of a run's ``config.json`` added after runs were recorded without them, each with the value
 every run recorded before it had (``guide_batched``: the guides trained one seed at a time;
 ``critic_explorer``: the guide's rollouts). A config without such a key is read as having that
 value (:func:`~safectrl.report.sensitivity.config_changes`), so that a new run of the same set-up
-does not differ from an old one only by recording more."""
+does not differ from an old one only by recording more (``stall_window`` 0: older rollouts ran
+every episode to its cap)."""
 
 
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")

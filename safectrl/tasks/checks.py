@@ -4,7 +4,8 @@ Each refusal names the key to change: a target inside a constraint, at the start
 proportion to the workspace; a step that can jump over a constraint or crosses a quarter of the
 workspace; an episode too short to reach the target; a tissue inside the vessel, outside the
 workspace or under its bed; a ``[grasp]`` table in a planar task; random targets that cannot be
-drawn; a name gymnasium cannot register; too many MuJoCo steps per control step.
+drawn; an ``[evaluation]`` box outside the workspace, (nearly) all inside a constraint, or too far
+from the target for the horizon; a name gymnasium cannot register; too many MuJoCo steps per control step.
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def validate_geometry(spec: TaskSpec, fail: Fail) -> None:
                                       "or the step")
     if spec.grasp is None:
         _validate_random_targets(spec, fail, cs, lo, hi, start)
+    _validate_evaluation(spec, fail, cs, lo, hi)
     if spec.reward.mode == "geodesic":
         from safectrl.tasks.geodesic import check_geodesic
 
@@ -174,3 +176,41 @@ def _validate_random_targets(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: 
         raise fail("target.random_margin", f"{spec.target.random_margin}: under 1% of the workspace is that clear of "
                                            "the constraints (and 4 target radii from the start), so random targets "
                                            "cannot be drawn; lower it")
+
+
+def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.ndarray, hi: np.ndarray) -> None:
+    """The ``[evaluation]`` boxes: given in pairs, inside the workspace, at least 1% of each clear
+    of the constraints by ``clearance``, every start able to reach every target in the horizon."""
+    ev = spec.evaluation
+    for name in ("start", "target"):
+        low, high = getattr(ev, f"{name}_low"), getattr(ev, f"{name}_high")
+        if bool(low) != bool(high):
+            raise fail(f"evaluation.{name}_low", f"give both {name}_low and {name}_high, or neither")
+        if not low:
+            continue
+        if name == "target" and spec.grasp is not None:
+            raise fail("evaluation.target_low", "a grasp task's goal is its tissue; remove target_low and target_high")
+        a, b = np.array(low), np.array(high)
+        if np.any(a > b):
+            raise fail(f"evaluation.{name}_low", f"{list(low)} must be <= evaluation.{name}_high {list(high)} entry by entry")
+        if np.any(a < lo) or np.any(b > hi):
+            raise fail(f"evaluation.{name}_low", f"the box [{list(low)}, {list(high)}] leaves the workspace "
+                                                 f"[{spec.workspace.low}, {spec.workspace.high}]; keep it inside")
+        points = np.random.default_rng(0).uniform(a, b, size=(4096, spec.dim))
+        if (cs.signed_distance(points) >= ev.clearance).mean() < 0.01:
+            raise fail(f"evaluation.{name}_low", f"under 1% of the box [{list(low)}, {list(high)}] lies "
+                                                 f"evaluation.clearance = {ev.clearance} outside the constraints; "
+                                                 "move the box or lower the clearance")
+    if spec.grasp is not None or not ev.start_low:
+        return
+    from itertools import product
+
+    starts = [np.array(c) for c in product(*zip(ev.start_low, ev.start_high))]
+    targets = ([np.array(c) for c in product(*zip(ev.target_low, ev.target_high))] if ev.target_low
+               else [np.array(spec.target.position)])
+    path = max(float(np.max(np.abs(t - s))) for s in starts for t in targets)
+    steps = math.ceil(path / spec.dynamics.max_step - 1e-9)
+    if steps > spec.episode.horizon:
+        raise fail("evaluation.start_low", f"a start of the box is {steps} steps from a target at dynamics.max_step "
+                                           f"= {spec.dynamics.max_step}, more than episode.horizon = "
+                                           f"{spec.episode.horizon}; shrink the box or raise the horizon")

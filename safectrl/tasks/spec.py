@@ -143,6 +143,29 @@ class Grasp:
 
 
 @dataclass(frozen=True)
+class Evaluation:
+    """Where evaluation episodes start: a region drawn from once per task, so that every method
+    and seed is evaluated from the same set of start states (common random numbers), and a
+    deterministic controller's episodes are samples, not one episode repeated
+    (:func:`~safectrl.tasks.starts.episode_starts`). Without the table, the region is the
+    start's own noise box (a single point when ``start.noise`` is 0)."""
+
+    start_low: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Lower corner of the box evaluation starts are drawn in (task units); with ``start_high``."""
+    start_high: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Upper corner of that box (task units)."""
+    target_low: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Lower corner of a box evaluation targets are drawn in (task units; not for grasp tasks);
+    without it every evaluation episode has the task's own target."""
+    target_high: Vector = field(default=(), metadata=_rng(-BOUND, BOUND, length="dim"))
+    """Upper corner of that box (task units)."""
+    clearance: float = field(default=0.05, metadata=_rng(0.0, 10.0))
+    """A drawn start (and target) lies at least this far outside every constraint region."""
+    seed: int = field(default=0, metadata=_rng(0, 2**32 - 1))
+    """Seed of the draw: one set per task, whatever the run's seed."""
+
+
+@dataclass(frozen=True)
 class EmbodimentMap:
     """Where the task lives in a robot's frame: ``robot = origin + scale * task``."""
 
@@ -169,6 +192,7 @@ class TaskSpec:
     embodiments: dict[str, EmbodimentMap]
     default_embodiment: str
     grasp: Grasp | None = None
+    evaluation: Evaluation = Evaluation()
     notes: str = ""
     source: str = "<built-in>"
 
@@ -391,4 +415,5 @@ class _TopLevel:
     embodiments: dict[str, EmbodimentMap]
     default_embodiment: str
     grasp: Grasp | None = None
+    evaluation: Evaluation = Evaluation()
     notes: str = ""

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from safectrl.experiments.episodes import Controller, Controllers, MethodOutput, StatefulController, make_env, rollout
+from safectrl.experiments.episodes import Controller, Controllers, MethodOutput, StatefulController, evaluation_rollout
 from safectrl.experiments.methods.base import XI, Settings, deterministic, filtered_act, replace_none
 from safectrl.experiments.results import task_label
 from safectrl.experiments.stages import guiding_policy, shared_critic
@@ -137,9 +137,10 @@ def build_safety_layer(spec: Any) -> Controller:
 
 
 def _controller_output(spec: Any, act: Controller) -> MethodOutput:
-    """A non-learning controller's 'training' episodes (``budget.controller_episodes``)."""
-    b = spec.budget
-    records = rollout(act, make_env(spec), b.controller_episodes, spec.seed + 3, b.eval_horizon, desc="train episodes")
+    """A non-learning controller's 'training' episodes (``budget.controller_episodes``), from the
+    task's ``"train"`` starts (a set apart from the evaluation's, the same for every method and seed)."""
+    records = evaluation_rollout(act, spec, spec.budget.controller_episodes, spec.seed + 3, stream="train",
+                                 desc="train episodes")
     return MethodOutput(records, act)
 
 
