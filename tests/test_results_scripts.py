@@ -112,3 +112,28 @@ def test_the_matrix_is_written_in_place_of_the_pages(tmp_path) -> None:
     assert tool.main([str(tmp_path), "--update", str(page)]) == 2  # --update without --matrix
     with pytest.raises(ValueError, match="no claims matrix"):
         tool.replace_matrix(f"# Results\n\n{per_task}\n", ["| claim | navigation |"])
+
+
+def test_the_preregistered_sac_verdicts_count_learned_runs_and_wait_for_every_seed(tmp_path) -> None:
+    """scripts/sac_prereg_verdict.py: 'learned' is late success >= 0.5; Fisher's two-sided test on
+    the counts; incomplete while a seed is missing; other labels and steps are not read."""
+    import json
+
+    verdict = load_script("sac_prereg_verdict")
+    lines = []
+    for seed in range(100, 120):
+        for learner, late in (("safectrl", 0.0 if seed < 116 else 1.0), ("safectrl_decoupled", 0.6),
+                              ("sb3", 1.0 if seed < 118 else 0.49), ("sb3_pcg64", 0.5)):
+            lines.append({"label": "prereg15", "task": "circumnavigation", "steps": 30_000, "learner": learner,
+                          "seed": seed, "late_success": late})
+    lines.append({**lines[0], "label": "other"})  # not the registered runs
+    path = tmp_path / "runs.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in lines))
+    rows = {(r["a"], r["b"]): r for r in verdict.verdicts(verdict.read_runs([path]))}
+    ours = rows[("safectrl", "safectrl_decoupled")]
+    assert (ours["learned_a"], ours["learned_b"], ours["complete"]) == (4, 20, True)
+    assert ours["differs"] and ours["p"] < 1e-5
+    theirs = rows[("sb3", "sb3_pcg64")]
+    assert (theirs["learned_a"], theirs["learned_b"], theirs["differs"]) == (18, 20, False)
+    path.write_text("\n".join(json.dumps(r) for r in lines[4:]))  # seed 100 missing
+    assert not verdict.verdicts(verdict.read_runs([path]))[0]["complete"]
