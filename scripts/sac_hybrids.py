@@ -122,22 +122,72 @@ class SB3Learner:
         return {"alpha": self.alpha}
 
 
+class AsBatchOfOne:
+    """A one-seed learner (``actor.sample(obs)``, ``update(batch)``, ``alpha``, ``diagnostics()``,
+    ``qf``, ``qf_target``) with the interface the training loop
+    (:func:`safectrl.rl.batched_sac.train_batched`) uses of its learner, for a batch of one seed:
+    the loop then runs around another library's learner. The loop's noise is not used (the
+    learner draws its own)."""
+
+    def __init__(self, learner: Any, act_dim: int) -> None:
+        self.inner, self.S = learner, 1
+        inner = learner
+
+        class Actor:
+            act_dim = 0
+
+            def sample(self, obs: torch.Tensor, noise: torch.Tensor):
+                a, log_prob = inner.actor.sample(obs[0])
+                return a[None], log_prob.reshape(1, -1)
+
+            def member(self, i: int):
+                return inner.actor
+
+        class Member:
+            def __init__(self, module: Any) -> None:
+                self.module = module
+
+            def member(self, i: int):
+                return self.module
+
+        self.actor = Actor()
+        self.actor.act_dim = act_dim
+        self.qf, self.qf_target = Member(learner.qf), Member(learner.qf_target)
+
+    def noise(self, batch: int) -> torch.Tensor:
+        return torch.zeros(1, batch, self.actor.act_dim)
+
+    def alphas(self) -> np.ndarray:
+        return np.array([self.inner.alpha])
+
+    def update(self, rows: torch.Tensor, dims: tuple[int, int], actor_extra: Any = None) -> None:
+        from safectrl.rl.buffers import ReplayBatch
+
+        o, a = dims
+        r = rows[0]
+        self.inner.update(ReplayBatch(r[:, :o], r[:, o:o + a], r[:, o + a], r[:, o + a + 1], r[:, o + a + 2:2 * o + a + 2],
+                                      r[:, 2 * o + a + 2], r[:, 2 * o + a + 3]))
+
+    def diagnostics(self) -> list[dict[str, float]]:
+        return [self.inner.diagnostics()]
+
+
 def run_oursloop_sb3(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLog):
     """Our loop; sb3's policy acts and sb3's train() learns from our minibatches."""
-    from safectrl.rl import sac
+    from safectrl.rl import batched_sac, sac
 
     holder: dict[str, Any] = {}
 
-    def factory(obs_dim, act_dim, low, high, cfg):
+    def factory(obs_dim, act_dim, low, high, cfg, seeds, learners=None):
         holder["l"] = SB3Learner(env_fn, seed, steps, hidden, log)
-        return holder["l"]
+        return AsBatchOfOne(holder["l"], act_dim)
 
-    original = sac.SACLearner
-    sac.SACLearner = factory  # type: ignore[misc,assignment]
+    original = batched_sac.BatchedSACLearner
+    batched_sac.BatchedSACLearner = factory  # type: ignore[misc,assignment]
     try:
         result = sac.train(env_fn, hp_cfg(seed, steps, hidden))
     finally:
-        sac.SACLearner = original  # type: ignore[misc]
+        batched_sac.BatchedSACLearner = original  # type: ignore[misc]
     return result.records, holder["l"].alpha
 
 

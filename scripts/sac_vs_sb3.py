@@ -113,9 +113,9 @@ def probe_row(step: int, mean: Any, log_std: Any, q: Any, where: Any) -> list[fl
 def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dict[str, Any]], float, dict]:
     import torch
 
-    from safectrl.rl import sac
+    from safectrl.rl import batched_sac
 
-    start = torch.as_tensor(start_observation(env_fn)).unsqueeze(0)
+    start = torch.as_tensor(start_observation(env_fn)).reshape(1, 1, -1)
     envs: list[LastObs] = []
 
     def wrapped():
@@ -123,23 +123,23 @@ def run_safectrl(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[lis
         return envs[-1]
 
     probe: list[list[float]] = []
-    original, updates = sac.SACLearner.update, [0]
+    original, updates = batched_sac.BatchedSACLearner.update, [0]
 
-    def update(self, batch):  # the k-th update is made at step learning_starts + k - 1 (train_freq 1)
-        original(self, batch)
+    def update(self, rows, dims, actor_extra=None):  # the k-th update is made at step learning_starts + k - 1
+        original(self, rows, dims, actor_extra)
         updates[0] += 1
         step = hp["learning_starts"] + updates[0] - 1
         if step % TRACE_EVERY == 0 and step <= TRACE_UNTIL:
             with torch.no_grad():
                 mu, log_std = self.actor(start)
                 a = torch.tanh(mu)
-                probe.append(probe_row(step, a[0], log_std, self.qf(start, a).min(0).values[0], envs[-1].last))
+                probe.append(probe_row(step, a[0, 0], log_std, self.qf(start, a).min(1).values[0, 0], envs[-1].last))
 
-    sac.SACLearner.update = update
+    batched_sac.BatchedSACLearner.update = update
     try:
         records, wall, extra = _run_safectrl(wrapped, seed, steps, hp)
     finally:
-        sac.SACLearner.update = original
+        batched_sac.BatchedSACLearner.update = original
     extra["start_probe"] = probe
     return records, wall, extra
 
@@ -218,20 +218,14 @@ class SB3LikeStreams:
 
 def run_safectrl_sb3streams(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """Our loop and learner with sb3's random streams and resets (seeded first reset only)."""
-    from safectrl.rl import sac
+    from safectrl.rl import batched_sac
 
-    original_seed, original_episode_seed = sac.seed_everything, sac.episode_seed
-
-    def seed_everything(seed: int, env: Any = None) -> SB3LikeStreams:
-        original_seed(seed, env)
-        return SB3LikeStreams(env)
-
-    sac.seed_everything = seed_everything
-    sac.episode_seed = lambda seed, episode: seed if episode == 0 else None
+    original_episode_seed = batched_sac.episode_seed
+    batched_sac.episode_seed = lambda seed, episode: seed if episode == 0 else None
     try:
-        return run_safectrl(env_fn, seed, steps, hp)
+        return run_with_streams(lambda rng, s, env: SB3LikeStreams(env), env_fn, seed, steps, hp)
     finally:
-        sac.seed_everything, sac.episode_seed = original_seed, original_episode_seed
+        batched_sac.episode_seed = original_episode_seed
 
 
 class SB3LikeMinibatches:
@@ -250,21 +244,27 @@ class SB3LikeMinibatches:
 
 
 def run_with_streams(streams, env_fn, seed: int, steps: int, hp: dict[str, Any]):
-    """Our loop and learner, our warm-up and reset seeds, with the run's Generator wrapped by
-    ``streams(rng, seed)`` (an object with ``uniform`` and ``integers``): the minibatch variants."""
-    from safectrl.rl import sac
+    """Our loop and learner, our warm-up and reset seeds, with the seed's Generator (the loop's
+    warm-up and minibatch stream, :func:`safectrl.rl.batching.seeded_envs`) wrapped by
+    ``streams(rng, seed, env)`` (an object with ``uniform`` and ``integers``): the minibatch variants."""
+    from safectrl.rl import batched_sac
 
-    original_seed = sac.seed_everything
-    sac.seed_everything = lambda s, env=None: streams(original_seed(s, env), s)
+    original = batched_sac.seeded_envs
+
+    def seeded(env_fns, seeds):
+        envs, rngs, box = original(env_fns, seeds)
+        return envs, [streams(r, s, e) for r, s, e in zip(rngs, seeds, envs)], box
+
+    batched_sac.seeded_envs = seeded
     try:
         return run_safectrl(env_fn, seed, steps, hp)
     finally:
-        sac.seed_everything = original_seed
+        batched_sac.seeded_envs = original
 
 
 def run_safectrl_sb3minibatch(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """Only the minibatch indices as sb3's (numpy's global randint)."""
-    return run_with_streams(lambda rng, s: SB3LikeMinibatches(rng), env_fn, seed, steps, hp)
+    return run_with_streams(lambda rng, s, env: SB3LikeMinibatches(rng), env_fn, seed, steps, hp)
 
 
 def decoupled_seed(seed: int) -> int:
@@ -287,7 +287,7 @@ class DecoupledMinibatches(SB3LikeMinibatches):
 
 def run_safectrl_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """As ``safectrl_sb3minibatch``, with the indices' Mersenne Twister seeded apart from torch's."""
-    return run_with_streams(DecoupledMinibatches, env_fn, seed, steps, hp)
+    return run_with_streams(lambda rng, s, env: DecoupledMinibatches(rng, s), env_fn, seed, steps, hp)
 
 
 class OtherGenerator(SB3LikeMinibatches):
@@ -304,7 +304,7 @@ class OtherGenerator(SB3LikeMinibatches):
 
 def run_safectrl_othergen(env_fn, seed: int, steps: int, hp: dict[str, Any]):
     """Ours with the minibatch indices from another PCG64 Generator than the warm-up's."""
-    return run_with_streams(OtherGenerator, env_fn, seed, steps, hp)
+    return run_with_streams(lambda rng, s, env: OtherGenerator(rng, s), env_fn, seed, steps, hp)
 
 
 def run_sb3_decoupled(env_fn, seed: int, steps: int, hp: dict[str, Any]):

@@ -101,6 +101,16 @@ def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
         assert batches[1][3].updates[-1]["qf_loss"] != batches[1][4].updates[-1]["qf_loss"], "each seed logs its own"
 
 
+def test_one_seed_trained_alone_is_the_same_seed_in_a_batch() -> None:
+    """``sac.train`` is the loop's batch of one: seed 4 alone through it, and in the middle of a
+    batch of three, gives the same episodes, losses and weights, bit for bit."""
+    cfg = SACConfig(total_steps=600, learning_starts=100, hidden_sizes=(64, 64), batch_size=64, log_every=100)
+    alone = train(_pendulum, dataclasses.replace(cfg, seed=4))
+    batch = dict(zip([3, 4, 5], train_batched([_pendulum] * 3, cfg, seeds=[3, 4, 5])))
+    _same_seed([alone, batch[4]])
+    assert alone.records[0]["return"] != batch[3].records[0]["return"]
+
+
 def _same_seed(runs: list) -> None:
     for other in runs[1:]:
         assert other.updates == runs[0].updates, "per-seed losses, entropy and alpha, as alone"

@@ -26,7 +26,7 @@ from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, ModelError
 from safectrl.rl import ALGORITHMS, EPISODE_FIELDS, cpo, ppo, ppo_lag, sac
-from safectrl.rl.buffers import ReplayBuffer, RolloutBuffer, compute_gae
+from safectrl.rl.buffers import ReplayBatch, ReplayBuffer, RolloutBuffer, compute_gae
 from safectrl.rl.common import evaluate, load_checkpoint, save_checkpoint, seed_everything
 
 COST_LIMIT = 3.0
@@ -134,7 +134,7 @@ def test_soft_td_target_bootstraps_on_truncation_only() -> None:
     actor = sac.SquashedGaussianActor(3, 1, (16,), np.array([-1.0]), np.array([1.0]))
     qf = sac.TwinQ(3, 1, (16,))
     obs = torch.randn(2, 3)
-    batch = sac.ReplayBatch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), torch.zeros(2), obs,
+    batch = ReplayBatch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), torch.zeros(2), obs,
                             terminated=torch.tensor([1.0, 0.0]), truncated=torch.tensor([0.0, 1.0]))
     y = sac.soft_td_target(batch, actor, qf, 0.1, 0.99)
     assert y[0] == 1.0 and y[1] != 1.0
@@ -149,7 +149,7 @@ def test_sac_stores_true_final_obs_and_time_limits_as_truncation() -> None:
     assert torch.equal(b.next_observations[:199], b.observations[1:200])
     assert not torch.allclose(b.next_observations[199], b.observations[200])
     assert [r["length"] for r in result.records] == [200, 200]
-    assert set(EPISODE_FIELDS) | {"alpha"} == set(result.records[0])
+    assert set(EPISODE_FIELDS) | {"alpha", "seed"} == set(result.records[0])
 
 
 # ---------------------------------------------------------------------------------------------

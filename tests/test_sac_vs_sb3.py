@@ -101,7 +101,7 @@ def test_sac_update_equals_stable_baselines3() -> None:
     act = torch.as_tensor(g.uniform(-1, 1, (n, 2)), dtype=torch.float32)
     rew = torch.as_tensor(g.normal(size=n), dtype=torch.float32)
     term = torch.as_tensor(g.uniform(size=n) < 0.2, dtype=torch.float32)
-    batch = sac.ReplayBatch(obs, act, rew, torch.zeros(n), obs + 0.05, term, 1.0 - term)
+    batch = ReplayBatch(obs, act, rew, torch.zeros(n), obs + 0.05, term, 1.0 - term)
     ref.replay_buffer.sample = lambda *args, **kwargs: ReplayBufferSamples(obs, act, obs + 0.05, term[:, None],
                                                                            rew[:, None])
     before = [mine.clone() for _, mine in parameter_pairs(ref, ours)]
@@ -186,23 +186,30 @@ def first_divergence(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
 
 
 def test_sac_loop_stores_what_stable_baselines3_stores(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Our loop around sb3's learner, fed sb3's random numbers, stores sb3's transitions: the same
-    warm-up, action, observation copies, reward, final observation at a truncation, and the
-    terminated/truncated split, step for step (float32 rounding aside)."""
+    """Our loop (the seed-batched one, for a batch of one seed) around sb3's learner, fed sb3's
+    random numbers, stores sb3's transitions: the same warm-up, action, observation copies,
+    reward, final observation at a truncation, and the terminated/truncated split, step for step
+    (float32 rounding aside)."""
+    from scripts_loader import SCRIPTS, load_script
+
+    from safectrl.rl import batched_sac
+
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    as_batch_of_one = load_script("sac_hybrids").AsBatchOfOne
     ref, _ = reference_run(seed=1)
     holder: dict[str, Any] = {}
-    original_seed = sac.seed_everything
+    original_envs = batched_sac.seeded_envs
 
-    def seed_everything(seed: int, env: Any = None) -> SB3Streams:
-        original_seed(seed, env)
-        return SB3Streams(holder)
+    def seeded_envs(env_fns: Any, seeds: Any) -> Any:
+        envs, _, box = original_envs(env_fns, seeds)
+        return envs, [SB3Streams(holder)], box
 
-    def learner(*args: Any) -> SB3Learner:
+    def learner(obs_dim: int, act_dim: int, *args: Any, **kwargs: Any) -> Any:
         holder["learner"] = SB3Learner(seed=1)
-        return holder["learner"]
+        return as_batch_of_one(holder["learner"], act_dim)
 
-    monkeypatch.setattr(sac, "seed_everything", seed_everything)
-    monkeypatch.setattr(sac, "SACLearner", learner)
+    monkeypatch.setattr(batched_sac, "seeded_envs", seeded_envs)
+    monkeypatch.setattr(batched_sac, "BatchedSACLearner", learner)
     result = sac.train(make_env, sac.SACConfig(seed=1, total_steps=STEPS, buffer_size=STEPS, batch_size=64,
                                                learning_starts=LEARNING_STARTS, hidden_sizes=HIDDEN))
     b = result.replay_buffer.all()

@@ -273,7 +273,7 @@ def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
     cap = guide_cap(spec)
     if cap is not None:
         payload["train_horizon"] = cap
-    if spec.budget.guide_batched:  # train_batched: the same learner, other numbers than sac.train's
+    if spec.budget.guide_batched:  # the key guides trained in batches have had since they were
         payload["trainer"] = "batched-3"  # 3: StackedAdam (a seed's numbers the same in any batch)
     return payload
 
@@ -318,16 +318,16 @@ def _write_guide_episodes(folder: Path, spec: Any, result: Any) -> None:
 
 def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
     """Under ``spec``'s stage lock, its guide missing: train it together with the guides of the
-    other seeds of its grid (``spec.stage_seeds``) that are missing too and that no other process
-    holds (taken without waiting), one :func:`~safectrl.rl.batched_sac.train_batched` batch, and
-    write each. A seed's guide does not depend on its batch-mates, so who computes which changes
+    other seeds of its grid (``spec.stage_seeds``, with ``budget.guide_batched``) that are missing
+    too and that no other process holds (taken without waiting), one
+    :func:`~safectrl.rl.batched_sac.train_batched` batch (of one without them), and write each. A seed's guide does not depend on its batch-mates, so who computes which changes
     no number."""
     from safectrl.experiments.resume import CHECKPOINT_EVERY
     from safectrl.rl.batched_sac import train_batched
 
     members = [(spec, folder)]
     with ExitStack() as held:
-        for seed in spec.stage_seeds:
+        for seed in spec.stage_seeds if spec.budget.guide_batched else ():
             if int(seed) == int(spec.seed):
                 continue
             other = dataclasses.replace(spec, seed=int(seed))
@@ -370,43 +370,63 @@ def guiding_run(spec: Any) -> Any:
     critics), cached per task and seed.
 
     The stage's own episodes (phase ``pretrain``, method ``guide``) and its wall time are written
-    to its shared folder, whichever run computed it; every run that uses it gets the same networks."""
-    from safectrl.rl import sac
-    from safectrl.rl.common import load_checkpoint
-
+    to its shared folder, whichever run computed it; every run that uses it gets the same networks.
+    It is trained in one :func:`~safectrl.rl.batched_sac.train_batched` batch with the missing
+    guides of its grid's other seeds (``budget.guide_batched``), or alone (a batch of one: the same
+    numbers), and kept as a finished one-seed SAC checkpoint."""
     cfg = guide_config(spec)
     folder = shared_dir(spec, "guide", guide_payload(spec, cfg))
     checkpoint = folder / "checkpoint.pt"
 
-    def train(path: Path) -> Any:
-        with progress.stage("guide"):
-            return sac.train(_guide_env_fn(spec), dataclasses.replace(cfg, checkpoint_path=str(path)))
-
-    def resumable() -> bool:
+    def loads() -> bool:
         try:
-            load_checkpoint(checkpoint, "sac", cfg)
+            finished_guide(spec, cfg, checkpoint)
         except (ModelError, ConfigError):
             return False
         return True
 
     with _locked(folder):
-        verdict = _prepare(folder, resumable if checkpoint.is_file() else None)
-        if verdict is None and spec.budget.guide_batched and not checkpoint.is_file():
-            _train_guides_together(spec, cfg, folder)
-            verdict = verify_stage(folder)
+        verdict = _prepare(folder, loads if checkpoint.is_file() else None)
         if verdict is not None:
             try:
                 with _reading_link(checkpoint) as link:  # a finished run: loads, trains nothing
-                    result = train(link)
+                    result = finished_guide(spec, cfg, link)
             except (ModelError, ConfigError) as exc:
                 _set_aside(folder, f"its checkpoint does not load ({exc})")
             else:
                 _seal(folder, {}, verdict)
                 return result
-        result = train(checkpoint)
-        _write_guide_episodes(folder, spec, result)
-        _seal(folder, {"episodes": len(result.records), "seconds": result.wall_time})
-    return result
+        if checkpoint.is_file():  # finished, stopped before its seal: sealed now
+            result = finished_guide(spec, cfg, checkpoint)
+            _write_guide_episodes(folder, spec, result)
+            _seal(folder, {"episodes": len(result.records), "seconds": result.wall_time})
+            return result
+        _train_guides_together(spec, cfg, folder)
+        return finished_guide(spec, cfg, checkpoint)
+
+
+def finished_guide(spec: Any, cfg: Any, path: Path) -> Any:
+    """The finished guide kept in ``path`` (a one-seed SAC checkpoint of ``cfg``) as a
+    :class:`~safectrl.rl.common.TrainResult`; a checkpoint of other settings is a ConfigError, one
+    that does not read or that stopped before ``cfg.total_steps`` a ModelError."""
+    from safectrl.rl.buffers import ReplayBuffer
+    from safectrl.rl.common import TrainResult, action_bounds, flat_obs_dim, load_checkpoint
+    from safectrl.rl.sac import SACLearner
+
+    _, state = load_checkpoint(path, "sac", cfg)
+    if int(state["step"]) < cfg.total_steps:
+        raise ModelError(f"{path}: a guide stopped at step {int(state['step'])} of {cfg.total_steps}")
+    env = _guide_env_fn(spec)()
+    low, high = action_bounds(env.action_space)
+    obs_dim, act_dim = flat_obs_dim(env.observation_space), len(low)
+    env.close()
+    learner = SACLearner(obs_dim, act_dim, low, high, cfg)
+    learner.load_state_dict(state["learner"])
+    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_steps), obs_dim, act_dim)
+    buffer.load_state_dict(state["buffer"])
+    return TrainResult(policy=learner.actor, records=list(state["records"]), wall_time=float(state["wall_time"]),
+                       total_steps=int(state["step"]), updates=list(state["updates"]), replay_buffer=buffer,
+                       modules={"actor": learner.actor, "qf": learner.qf, "qf_target": learner.qf_target})
 
 
 def guiding_policy(spec: Any) -> Any:

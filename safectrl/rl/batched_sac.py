@@ -1,24 +1,25 @@
-"""Soft actor-critic for several seeds at once: one process, one set of stacked networks.
+"""Soft actor-critic's training loop, for one seed or several at once: one process, one set of
+stacked networks. :func:`safectrl.rl.sac.train` is this loop for a batch of one seed.
 
 Each seed keeps everything of its own: its environment, replay buffer, entropy temperature,
-random streams (warm-up actions, minibatch indices and reset seeds drawn exactly as
-:func:`safectrl.rl.sac.train` draws them for that seed; policy noise from a per-seed torch
-generator) and its initial weights (built by :class:`~safectrl.rl.sac.SACLearner` under
-``torch.manual_seed(seed)``, as a one-seed run builds them). What is shared is the arithmetic:
-the networks carry a leading seed axis and every layer is one batched matrix product
-(``torch.baddbmm``) over all seeds, and one Adam step updates all seeds (Adam is elementwise, and
-the loss is the *sum* of the per-seed losses, so each seed's gradient is its own).
+random streams (warm-up actions, minibatch indices and reset seeds from its own numpy generator,
+:func:`~safectrl.rl.batching.seeded_envs`; policy noise from its own torch generator) and its
+initial weights (built by :class:`~safectrl.rl.sac_core.SACLearner` under
+``torch.manual_seed(seed)``). What is shared is the arithmetic: the networks carry a leading seed
+axis and every layer is one batched matrix product (``torch.baddbmm``) over all seeds, and one
+Adam step updates all seeds (Adam is elementwise, and the loss is the *sum* of the per-seed
+losses, so each seed's gradient is its own).
 
     >>> results = train_batched([lambda: SafeCtrlEnv("circumnavigation")] * 4, SACConfig(total_steps=30_000),
     ...                         seeds=[0, 1, 2, 3])
     >>> results[2].policy.act(obs)          # seed 2's actor, a plain SquashedGaussianActor
 
-A seed's numbers are not bit-identical to its one-seed run (batched and unbatched matrix products
-round differently, and the policy noise comes from another stream), but they are statistically
-the same learner: ``tests/test_batched_sac.py`` checks the final returns on Pendulum-v1 against
-the one-seed runs' spread. A seed's numbers do not depend on the other seeds of its batch (alone,
-second of two or third of three: bit for bit, tested; see :class:`StackedAdam`), so the same seed gives the same numbers whichever job composition, worker count or
-executor trains it.
+A seed's numbers do not depend on the other seeds of its batch (alone, second of two or third of
+three: bit for bit, tested; see :class:`StackedAdam`), so the same seed gives the same numbers
+whichever job composition, worker count or executor trains it, and a batch of one is the seed
+alone. (Until the loops were one, :func:`~safectrl.rl.sac.train` had a loop of its own with
+unbatched products and the global torch stream: the same learner, other numbers; see
+``CHANGELOG.md``.)
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from safectrl.rl.common import (
     save_checkpoint,
     set_torch_threads,
 )
-from safectrl.rl.sac import (
+from safectrl.rl.sac_core import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     SACConfig,
@@ -62,7 +63,8 @@ from safectrl.rl.sac import (
 )
 
 BatchCallback = Callable[[int, dict[str, Any]], Any]
-"""``callback(seed_index, record)`` after each finished episode of any seed."""
+"""``callback(seed_index, record)`` after each finished episode of any seed; returning ``False``
+stops the whole batch at the end of that step (its updates done, a checkpoint written)."""
 
 
 BLOCK = 64
@@ -416,7 +418,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     bar = progress_bar(progress, cfg.total_steps, step, f"sac x{S}")
     next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
     obs = np.stack([start(i) for i in range(S)])
-    while step < cfg.total_steps:
+    stop = False
+    while step < cfg.total_steps and not stop:
         if step < cfg.learning_starts:
             a_all = np.stack([r.uniform(-1.0, 1.0, act_dim) for r in rngs])
         else:
@@ -440,8 +443,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
                 current[i] = []
                 record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], seed=seeds[i])
                 records[i].append(record)
-                if callback is not None:
-                    callback(i, record)
+                if callback is not None and callback(i, record) is False:
+                    stop = True
                 obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
         step += 1
         if step >= cfg.learning_starts and step % cfg.train_freq == 0:
