@@ -38,9 +38,11 @@ def _same(a: ser.SERResult, b: ser.SERResult) -> None:
 
 
 @pytest.mark.parametrize("fields", VARIANTS, ids=lambda f: "-".join(f"{k}={v}" for k, v in f.items()))
-def test_each_variant_is_deterministic_and_a_seed_does_not_depend_on_its_batch(fields: dict) -> None:
+def test_each_variant_is_deterministic_and_a_seed_is_the_same_alone_and_in_any_batch(fields: dict) -> None:
     guide = cloned_guide()
     alone = _batched([4], fields, guide)[0]
+    one_seed = ser.train(env_fn, short_config(seed=4, steps=300, **fields), guide=guide, risk=RISK)
+    _same(one_seed, alone)  # ser.train is the loop's batch of one
     pair = _batched([3, 4], fields, guide)
     again = _batched([3, 4], fields, guide)
     _same(pair[0], again[0])

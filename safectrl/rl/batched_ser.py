@@ -1,21 +1,20 @@
-"""SER for several seeds at once: :func:`safectrl.rl.ser.train`'s loop, one process, stacked networks.
+"""SER's training loop, for one seed or several at once: one process, stacked networks.
+:func:`safectrl.rl.ser.train` is this loop for a batch of one seed; :mod:`safectrl.rl.ser`
+describes the algorithm and its variants.
 
-The loop is :mod:`safectrl.rl.ser`'s, step for step (its docstring describes the variants); what
-differs is that every seed's safe policy lives in one :class:`~safectrl.rl.batched_sac.BatchedSACLearner`
-(a leading seed axis, one Adam step for all seeds) and that the behaviour actions of all seeds are
-drawn in one batched forward pass. Each seed keeps everything of its own: its environment, its
-guide, its critic's projection, replay buffer and reshaped flags, entropy temperature, random
-streams and evaluations. The projection (a CasADi QP per risky step) and the environment step stay
-one seed at a time.
+Every seed's safe policy lives in one :class:`~safectrl.rl.batched_sac.BatchedSACLearner` (a
+leading seed axis, one Adam step for all seeds) and the behaviour actions of all seeds are drawn
+in one batched forward pass. Each seed keeps everything of its own: its environment, its guide,
+its critic's projection, replay buffer and reshaped flags, entropy temperature, random streams
+(the guide's noise and the policy's from per-seed generators) and evaluations. The projection (a
+CasADi QP per risky step) and the environment step stay one seed at a time.
 
     >>> results = train_batched([make_env] * 3, SERConfig(...), seeds=[0, 1, 2],
     ...                         guides=[guide0, guide1, guide2], risks=[risk0, risk1, risk2])
     >>> results[1].policy                     # seed 1's safe policy, a plain SquashedGaussianActor
 
-As for batched SAC, a seed's numbers are not bit-identical to its one-seed :func:`ser.train` (the
-matrix products round differently and the policy and guide noise come from per-seed generators)
-but they do not depend on which other seeds share the batch: ``tests/test_batched_ser.py`` checks
-both that and that the two learn the same on a small real task.
+A seed's numbers do not depend on which other seeds share the batch, so a batch of one is the
+seed alone (``tests/test_batched_ser.py``).
 
 With ``cfg.sac.checkpoint_path`` set, the batch writes its whole state there every
 ``cfg.sac.checkpoint_every`` steps and at its end, and a rerun resumes from it to the numbers an
@@ -52,8 +51,8 @@ from safectrl.rl.common import (
     save_checkpoint,
     set_torch_threads,
 )
-from safectrl.rl.sac import SACLearner, SquashedGaussianActor
-from safectrl.rl.ser import (
+from safectrl.rl.sac_core import SACLearner, SquashedGaussianActor
+from safectrl.rl.ser_core import (
     SERConfig,
     SERResult,
     evaluate_alone,
@@ -110,7 +109,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     :func:`safectrl.rl.ser.train` takes them), ``cfg.sac.total_steps`` steps each (``cfg.sac.seed``
     is not used). Returns one :class:`~safectrl.rl.ser.SERResult` per seed, in order; each one's
     ``wall_time`` is the whole batch's. ``callback(i, record)`` after each finished behaviour
-    episode of seed ``i`` (its return value is ignored: a batch does not stop one seed early)."""
+    episode of seed ``i``; returning ``False`` stops the whole batch at the end of that step (a
+    batch does not stop one seed early)."""
     seeds = [int(s) for s in seeds]
     S = len(seeds)
     if not seeds or len(set(seeds)) != S or not (len(env_fns) == len(guides) == len(risks) == S):
@@ -192,7 +192,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
     bar = progress_bar(progress, sc.total_steps, step, f"ser x{S}")
     next_checkpoint = step + sc.checkpoint_every if sc.checkpoint_every else None
     obs = np.stack([start(i) for i in range(S)])
-    while step < sc.total_steps:
+    stop = False
+    while step < sc.total_steps and not stop:
         # 1. The behaviour actions: the guide's, or the safe policy's own (random while warming up).
         who = [guide_acts(i, step) for i in range(S)]
         policy_a = None  # drawn for every seed whenever the policy may act: a seed's noise stream
@@ -223,8 +224,8 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
                 record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], guide_steps=guide_steps[i])
                 records[i].append(record)
                 guide_steps[i] = 0
-                if callback is not None:
-                    callback(i, record)
+                if callback is not None and callback(i, record) is False:
+                    stop = True
                 obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
         step += 1
 
