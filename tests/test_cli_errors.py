@@ -1,5 +1,5 @@
 """Every bad command is one clear line on stderr and a non-zero exit, checked before any work
-starts, with no traceback unless ``--debug`` (issue 14, point 7).
+starts, with no traceback unless ``--debug``.
 
 In-process through :func:`safectrl.cli.main.main` (capsys), except what needs a real process: a
 closed pipe (``safectrl tasks | head -1``) and Ctrl-C.

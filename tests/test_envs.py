@@ -237,7 +237,7 @@ def test_rgb_array_rendering_headless(task: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Hostile actions and resets (issue 14, point 5)
+# Hostile actions and resets
 
 
 def _frozen(env: SafeCtrlEnv) -> tuple:

@@ -347,7 +347,7 @@ OLD_PROFILES = {  # safectrl/experiments.py before the profiles became files (gi
 PAPER = dict(train_steps=200_000, guide_steps=100_000, critic_steps=200_000, critic_updates=10_000,
              eval_episodes=20, perturbed_episodes=20, eval_horizon=1000, hidden=64, guide_horizon=600,
              controller_episodes=20, guide_batched=True)
-"""The paper profile since the seventh session: its budgets set by measurement (the file says from
+"""The paper profile: its budgets set by measurement (the file says from
 which); SER and RRL (and SER's literal variant) train 50,000 steps in 600-step episodes."""
 
 

@@ -99,7 +99,7 @@ def test_the_geodesic_reward_is_refused_where_it_is_not_defined() -> None:
 def test_no_constraint_face_lies_on_the_workspace_edge(name: str) -> None:
     """A point on a constraint's face is not a violation (signed distance 0): where a face lay on
     the workspace's edge, a tip pushed against the edge slid through the constraint (navigation's
-    wall, until the seventh session). So no point of the workspace's boundary may be on a face."""
+    wall once did). So no point of the workspace's boundary may be on a face."""
     spec = tasks.load(name)
     lo, hi = np.array(spec.workspace.low), np.array(spec.workspace.high)
     cs, eps, m = spec.constraint_set(), 1e-3, 201 if spec.dim == 2 else 61

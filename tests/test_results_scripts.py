@@ -1,5 +1,5 @@
 """The results page's scripts on constructed tables whose answer is known: scripts/ser_targets.py
-(issue 11's targets per seed, each failed alone by one seed) and scripts/results_table.py's claims
+(SER's targets per seed, each failed alone by one seed) and scripts/results_table.py's claims
 matrix."""
 
 from __future__ import annotations

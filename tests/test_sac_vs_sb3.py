@@ -1,4 +1,4 @@
-"""safectrl's SAC against stable-baselines3's, piece by piece (issue 12, point 0).
+"""safectrl's SAC against stable-baselines3's, piece by piece.
 
 The two halves of an off-policy learner are checked separately against the reference, each in
 lockstep: the same initial weights and the same random numbers, so that any difference in what is

@@ -1,4 +1,4 @@
-"""Sensitivity checks (issue 13 point 6): what changed is read from the runs' configs, the verdicts
+"""Sensitivity checks: what changed is read from the runs' configs, the verdicts
 are compared like for like (the base judged again on the check's runs), and the report says it."""
 
 from __future__ import annotations

@@ -94,7 +94,7 @@ def test_user_task_with_a_second_obstacle(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Task files that are valid key by key but make no sense as a whole (issue 14, point 6)
+# Task files that are valid key by key but make no sense as a whole
 
 GRASP_2D = '\n[grasp]\ntissue_position = [0.5, 0.5]\ntissue_half_size = [0.1, 0.1]\ngrasp_radius = 0.1\n'
 

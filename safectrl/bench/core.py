@@ -361,7 +361,7 @@ def bench_mpc(task: str | Any, horizon: int = 20, steps: int = 500, solvers: tup
 
 
 # ---------------------------------------------------------------------------------------------
-# bench ser: SER against UN on circumnavigation (issue 4: SER learns safely)
+# bench ser: SER against UN on circumnavigation (SER learns safely)
 
 SER_CHECK_BUDGET = dict(train_steps=20_000, guide_steps=80_000, critic_steps=60_000, critic_updates=3_000,
                         eval_episodes=10, perturbed_episodes=10, eval_horizon=600, hidden=64, train_horizon=600,

@@ -42,7 +42,7 @@ class CostModel:
     steps of a controller (all its episodes counted at their cap, ``eval_horizon``: an upper bound,
     since a controller that reaches the target stops early).
 
-    Fitted to circumnavigation's paper grid (eighth session, 64 wide, the grid's two workers on
+    Fitted to circumnavigation's paper grid (64 wide, the grid's two workers on
     the two cores; ``scripts/fit_costs.py results/paper`` repeats the fit): a learner's constant is
     its measured training seconds per 1,000 steps of a seed in its batch of ten, times
     ``10 / batch_time(10)``; a controller's its seconds per 1,000 control steps it ran. The
@@ -297,7 +297,7 @@ def group_jobs(specs: Sequence[Any], *, batch: bool = True, workers: int = 1,
 GUIDE_SECONDS_PER_1K = 5.5
 """The guiding policy's SAC, per 1,000 steps of one seed at 64 wide (scaled with the width as SAC,
 a batch of guides as :func:`batch_time`): circumnavigation's paper grid, ten guides of 100,000
-steps trained together in 1,872 s (navigation's, tenth session: 1,790 s)."""
+steps trained together in 1,872 s (navigation's: 1,790 s)."""
 CRITIC_SECONDS_PER_1K = 0.4
 """The critic stage of one seed (the guide's rollouts, the critic's training at the paper
 profile's 10,000 updates), per 1,000 of its transitions (``critic_steps``): circumnavigation's
@@ -309,10 +309,8 @@ EVAL_SECONDS_PER_STEP = 3e-4
 BATCH_SPEEDUP = 2.92
 """How much faster 10 seeds of SAC train batched than one after another, measured on this machine
 by ``python -m safectrl.bench.rl --algos batched --seeds 0 1 2 3 4 5 6 7 8 9`` (10 seeds x 3,000
-steps, Pendulum-v1, 64 wide, batch 256, one thread, :class:`~safectrl.rl.batched_sac.StackedAdam`;
-2026-12-16, sixth session, the other core busy: 102.6 s one after another, 35.1 s batched; with
-foreach Adam 2.51x and 2.40x, with plain fused Adam (not exact per seed) 3.18x in an earlier
-session under load)."""
+steps, Pendulum-v1, 64 wide, batch 256, one thread, :class:`~safectrl.rl.batched_sac.StackedAdam`:
+102.6 s one after another, 35.1 s batched; ``docs/benchmarks.md``, "Seed-batched SAC")."""
 BATCH_SPEEDUP_SEEDS = 10
 """The number of seeds :data:`BATCH_SPEEDUP` was measured at."""
 
@@ -349,7 +347,7 @@ def plan_jobs(specs: list[Any], workers: int, *, batch: bool = True, todo: Seque
     and estimated seconds, longest first) and the shared stages still to compute (a description
     and its estimated seconds). A batch of guides trains every missing guide of the grid's seeds
     (``stage_seeds``), not only those of the runs to do, and is counted so. For planning runs
-    into sessions of a known length: a job stopped before it ends keeps only its last checkpoint."""
+    into stretches of a known length: a job stopped before it ends keeps only its last checkpoint."""
     from safectrl.experiments.results import task_label
     from safectrl.experiments.stages import stages_ready
 

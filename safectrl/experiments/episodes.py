@@ -328,7 +328,7 @@ def save_modules(folder: Path, modules: dict[str, Any]) -> None:
 def load_state(folder: Path, name: str) -> dict[str, Any]:
     """The weights a run saved as ``folder/<name>.pt``. A missing, truncated, empty or foreign file,
     one that ``weights_only`` refuses, or one whose weights are not tensors, is a ModelError
-    naming the file and the fix (edited by the input-hardening engineer, issue 14)."""
+    naming the file and the fix."""
     import torch
 
     path = folder / f"{name}.pt"

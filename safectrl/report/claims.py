@@ -50,7 +50,7 @@ ALPHA = 0.05
 """Significance level of every test a rule makes (the paper's "*" boundary)."""
 FROM_START_EPISODES = 10
 """(b) "From the start": no violating episode among a seed's first this many training episodes
-(issue 11's target for SER: none after the first ten; here not even in them)."""
+(the toolkit's own target for SER is none after the first ten; here not even in them)."""
 AVOID_MAX_RATE = 0.01
 """(b) ... and at most this fraction of all its training episodes violating (one in a hundred):
 avoiding violations means the cumulative-violation curve stays flat, not merely starts flat."""
@@ -80,7 +80,7 @@ budget tests "keep accumulating" harder); their verdict at the common budget is 
 evidence."""
 UNFILTERED_MIN_SUCCESS = 0.9
 """(g) Every seed's safe policy alone (phase ``eval_unfiltered``) succeeds in at least this
-fraction of its evaluation episodes (issue 11's target)..."""
+fraction of its evaluation episodes (the toolkit's target for SER)..."""
 UNFILTERED_MAX_VIOLATION = 0.05
 """(g) ... and violates in at most this fraction."""
 BOUND_SUCCESS_MARGIN = 0.05
@@ -148,7 +148,7 @@ CLAIMS = {c.key: c for c in (
           "star is not 'ns', and then on the paper's side (SER below UN, above the safe-RL methods: Sec. V-D), "
           "on the learners' common budget; the star levels (Holm over Table I's five) are evidence."),
     Claim("g", "SER's safe policy is safe and successful without the filter.",
-          "the toolkit's claim (issue 11; Sec. IV-C: the agent learns the corrected behaviour)",
+          "the toolkit's claim (Sec. IV-C: the agent learns the corrected behaviour)",
           f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
           f"<= {UNFILTERED_MAX_VIOLATION:.0%}."),
     Claim("h", "MPC, CBF and the safety layer, knowing the geometry, bound the learners.",

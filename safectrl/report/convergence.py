@@ -1,5 +1,4 @@
-"""When a learner converges, in environment steps: the measurement the budgets are chosen from
-(issue 12, point 1).
+"""When a learner converges, in environment steps: the measurement the budgets are chosen from.
 
 A seed has converged at the end of the first window of :data:`WINDOW` consecutive training
 episodes with a success rate of at least :data:`RATE`; its convergence step is the cumulative

@@ -18,8 +18,8 @@ them.
 The wall time of the grid itself, per task, is the union of its jobs' intervals: each run's and
 each shared stage's ``DONE`` records when it finished and how long it took (a seed of a batched job
 its share, so the job took its seeds' sum), so the intervals are read from the sealed files alone
-(a published copy has new file times, the same DONE files). Time between sessions, when nothing
-ran, is not counted; a grid paused with SIGSTOP is.
+(a published copy has new file times, the same DONE files). Time between two invocations of the
+grid, when nothing ran, is not counted; a grid paused with SIGSTOP is.
 """
 
 from __future__ import annotations
@@ -137,8 +137,8 @@ def grid_wall(root: str | Path) -> pd.DataFrame:
 
     A job's interval ends at its last seed's finish; it starts that long before as its seeds'
     seconds add up to (a batched run's seconds are its share of the job), or, for the guides trained
-    together, as one guide's seconds say (each records the batch's). A stage resumed in a later
-    session records its time summed over the sessions, so its interval reaches back across the gap."""
+    together, as one guide's seconds say (each records the batch's). A stage resumed by a later
+    invocation records its time summed over the invocations, so its interval reaches back across the gap."""
     root = Path(root)
     jobs: dict[tuple[object, ...], list[float]] = {}  # key -> [last finish, seconds]
     no_time: dict[str, int] = {}
@@ -209,7 +209,7 @@ def write_section(d: Document, root: str | Path, label: Callable[[str], str] = s
     wall = grid_wall(root)
     if not wall.empty:
         d.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
-            "read from its DONE (when it finished, how long it took), so time between sessions is not counted "
+            "read from its DONE (when it finished, how long it took), so time between invocations, when nothing ran, is not counted "
             "and a pause (SIGSTOP) is; on however many workers it ran.")
         d.table(["task", "jobs", "wall time (busy)", "first start to last finish"],
                 [[r.task, str(r.jobs), clock(r.busy_s), clock(r.last - r.first) if r.jobs else "-"]
