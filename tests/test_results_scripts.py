@@ -129,11 +129,11 @@ def test_the_preregistered_sac_verdicts_count_learned_runs_and_wait_for_every_se
     lines.append({**lines[0], "label": "other"})  # not the registered runs
     path = tmp_path / "runs.jsonl"
     path.write_text("\n".join(json.dumps(r) for r in lines))
-    rows = {(r["a"], r["b"]): r for r in verdict.verdicts(verdict.read_runs([path]))}
+    rows = {(r["a"], r["b"]): r for r in verdict.verdicts(verdict.read_runs([path], "prereg15"), "prereg15")}
     ours = rows[("safectrl", "safectrl_decoupled")]
     assert (ours["learned_a"], ours["learned_b"], ours["complete"]) == (4, 20, True)
     assert ours["differs"] and ours["p"] < 1e-5
     theirs = rows[("sb3", "sb3_pcg64")]
     assert (theirs["learned_a"], theirs["learned_b"], theirs["differs"]) == (18, 20, False)
     path.write_text("\n".join(json.dumps(r) for r in lines[4:]))  # seed 100 missing
-    assert not verdict.verdicts(verdict.read_runs([path]))[0]["complete"]
+    assert not verdict.verdicts(verdict.read_runs([path], "prereg15"), "prereg15")[0]["complete"]
