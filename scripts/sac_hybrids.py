@@ -201,19 +201,24 @@ def run_safectrl(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: Al
 
 
 def run_safectrl_eps(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLog):
-    """Ours with sb3's log-density of the squashed Gaussian, ``log(1 - tanh(u)^2 + 1e-6)``."""
-    from safectrl.rl import sac
+    """Ours with sb3's log-density of the squashed Gaussian, ``log(1 - tanh(u)^2 + 1e-6)``, in the
+    loop's stacked actor (the one that acts and learns)."""
+    from safectrl.rl import batched_sac
 
-    def sample(self, obs: torch.Tensor):
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor):
         mu, log_std = self(obs)
         std = log_std.exp()
-        u = mu + std * torch.randn_like(mu)
+        u = mu + std * noise
         a = torch.tanh(u)
         lp = torch.distributions.Normal(mu, std).log_prob(u).sum(-1) - torch.log(1 - a.square() + 1e-6).sum(-1)
         return a, lp
 
-    sac.SquashedGaussianActor.sample = sample
-    return run_safectrl(env_fn, seed, steps, hidden, log)
+    original = batched_sac.StackedActor.sample
+    batched_sac.StackedActor.sample = sample
+    try:
+        return run_safectrl(env_fn, seed, steps, hidden, log)
+    finally:
+        batched_sac.StackedActor.sample = original
 
 
 def run_sb3(env_fn, seed: int, steps: int, hidden: tuple[int, ...], log: AlphaLog):

@@ -200,9 +200,10 @@ def run_sb3(env_fn, seed: int, steps: int, hp: dict[str, Any]) -> tuple[list[dic
 
 
 class SB3LikeStreams:
-    """Where our loop draws its own random numbers, draw them as sb3 does: warm-up actions from
-    the environment's action space (seeded with the run's seed), minibatch indices from numpy's
-    global RNG (``randint``, then sb3's draw of env indices)."""
+    """Where our loop draws its own warm-up and minibatch numbers, draw them as sb3 does: warm-up
+    actions from the environment's action space (seeded with the run's seed), minibatch indices
+    from numpy's global RNG (``randint``, then sb3's draw of env indices). The policy noise stays
+    the loop's own (a per-seed torch generator, where sb3 draws from torch's global one)."""
 
     def __init__(self, env: Any) -> None:
         self.env = env

@@ -21,7 +21,7 @@ import pytest
 from safectrl import progress
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
-from safectrl.experiments import Budget, RunSpec, make_env, rollout, spec_from_run
+from safectrl.experiments import Budget, RunSpec, make_env, spec_from_run
 from safectrl.experiments import results
 from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, job_seconds, load_controller
 from safectrl.experiments.episodes import evaluation_rollout

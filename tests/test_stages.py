@@ -112,7 +112,7 @@ def test_stages_left_by_older_versions_or_stopped_midway(tmp_path: Path, capsys:
     (guide / "DONE").unlink()  # stopped after its checkpoint, before its DONE: resumed, then sealed
     capsys.readouterr()
     stages.guiding_run(spec)
-    assert "no DONE (stopped while computed): resuming from its checkpoint" in capsys.readouterr().err
+    assert "no DONE (stopped before its seal): its checkpoint is finished, kept and sealed" in capsys.readouterr().err
     assert stages.verify_stage(guide).state == "sealed"
 
     (guide / "DONE").unlink()  # stopped, and its checkpoint garbage: set aside, computed afresh

@@ -7,9 +7,10 @@ least) the last :data:`STALL_FRACTION` of its steps: the deadlock of a filter ov
 goal-seeking controller, or an over-cautious policy, told apart from an ordinary time-out.
 
 A rollout also **ends** an episode as stalled as soon as it is stuck (:class:`StallRule`): the
-tool tip has stayed within ``distance`` of one point for ``window`` steps, away from the target.
-A controller held there does not leave (a fixed controller at a fixed state repeats itself), so
-the steps to the cap cost time and say nothing.
+tool tip has stayed within ``distance`` of one point for ``window`` steps, away from the target
+and outside the constraints. A deterministic controller held at a state seldom leaves it (at a
+fixed point it repeats itself), so the steps to the cap cost time and say little; a tip slower
+than ``distance / window`` a step is counted stuck too.
 
 Rollouts start from the task's evaluation starts (:func:`~safectrl.tasks.starts.episode_starts`):
 the same set for every method and seed, so that every episode of a deterministic controller is a
@@ -260,7 +261,8 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
             interventions += int(intervened)
             if terminated or truncated:
                 break
-            if stuck.step(info["tip_position"]) and info["distance_to_goal"] > task.target.radius:
+            if (stuck.step(info["tip_position"]) and info["distance_to_goal"] > task.target.radius
+                    and not info["violation"]):
                 ended_stuck = True
                 break
         success, violation = bool(info["is_success"]), bool(info["violation"])

@@ -39,6 +39,8 @@ def _budget_keys(entry: Method, budget: Any) -> list[str]:
     """The budget fields a method's runs depend on (the others are left out of its identity, so
     that, say, more guide steps do not mark UN's runs as changed)."""
     keys = {"eval_episodes", "perturbed_episodes", "eval_horizon"}
+    if budget.stall_window:  # absent from the runs recorded before the rule (which never ended early)
+        keys |= {"stall_window", "stall_distance"}
     if entry.learns:
         keys |= {"train_steps", "train_horizon", "hidden"}
     else:
@@ -90,8 +92,8 @@ def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, A
     seed, embodiment, reward_mode, budget, settings, task_file{path, sha256, content}, variant{label,
     method, sweep}, batch, versions{...}, machine{cores, processor}``. ``batch``: the seeds it was
     trained with in one batch (``{"seeds": [...]}``; ``null``: trained alone, by :func:`run_one`);
-    not part of its identity (a seed's numbers do not depend on its batch-mates, but do on whether
-    it was batched: see :mod:`safectrl.experiments.methods.sac_methods`)."""
+    not part of its identity (a seed's numbers do not depend on its batch-mates: a batch of one
+    is the seed alone)."""
     from safectrl import tasks
 
     ident = identity(spec)

@@ -70,9 +70,10 @@ class Budget:
 
     guide_batched: bool = True
     """Train the guiding policies of a grid's seeds together (:func:`~safectrl.rl.batched_sac.train_batched`,
-    one process, about 2x faster for 3 seeds): the same learner as one seed's SAC, not the same
-    numbers, so it is part of the guide's identity. A seed's guide does not depend on which seeds
-    share its batch. Runs recorded before this field existed used ``false``."""
+    one process, about 2x faster for 3 seeds); ``false``: each alone (a batch of one). A seed's
+    guide does not depend on which seeds share its batch, so both give the same numbers; the field
+    stays in the guide's identity because guides recorded with ``false`` were made by an earlier
+    one-seed loop of other numbers. Runs recorded before this field existed used ``false``."""
 
     critic_explorer: Literal["guide", "random_walk"] = "guide"
     """Whose exploration the shared constraint critic learns from (and the safety layer and

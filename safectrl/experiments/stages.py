@@ -145,7 +145,7 @@ def _prepare(folder: Path, resumable: Any = None) -> Verdict | None:
         if not _content(folder):
             return None
         if resumable is not None and resumable():
-            _say(f"shared stage {stage_name(folder)}: no DONE (stopped while computed): resuming from its checkpoint")
+            _say(f"shared stage {stage_name(folder)}: no DONE (stopped before its seal): its checkpoint is finished, kept and sealed")
             return None
         _set_aside(folder, "no DONE (stopped while computed)")
     else:

@@ -291,7 +291,8 @@ def _tables(w: _Writer) -> None:
     d.items([f"{label(r.method)} was over-cautious on {r.task} ({r.phase}): no violations and no successes in "
              f"{r.episodes} episodes" + (f", {int(r.stalled)} stalled." if np.isfinite(r.stalled) else ".")
              for r in cautious.itertuples()] or ["No method was over-cautious (no violations and no successes)."])
-    d.p("Stalled: ended at the step cap without success or violation, the tip near a constraint for its last part; "
+    d.p("Stalled: ended without success or violation either stuck (the tip held within budget.stall_distance of one "
+        "point for budget.stall_window steps) or at the step cap with the tip near a constraint for its last part; "
         "timeouts count every episode that ended neither in success nor violation.")
 
     d.h(2, "Settings of every method compared")

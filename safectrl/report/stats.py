@@ -196,7 +196,7 @@ that can act without its filter), with what they measure."""
 
 def outcome_table(df: pd.DataFrame, phases: tuple[str, ...] = ("train", "eval", "eval_unfiltered")) -> pd.DataFrame:
     """How the episodes ended, per task, method and phase (those present), pooled over seeds:
-    episodes, successes, violations, stalled (ended at the step cap near a constraint), timeouts
+    episodes, successes, violations, stalled (ended stuck, or at the step cap near a constraint), timeouts
     (ended neither in success nor violation, stalled or not), and ``over_cautious``: no violation
     and no success in any episode of the phase (the paper's CS/CV plateau). ``stalled`` is NaN
     where the runs do not record stalls."""

@@ -221,7 +221,7 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SERConfig, seeds: Sequence[int]
             current[i].append((np.array(action, dtype=np.float64), bool(intervened)))
             if terminated or truncated:
                 current[i] = []
-                record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], guide_steps=guide_steps[i])
+                record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], guide_steps=guide_steps[i], seed=seeds[i])
                 records[i].append(record)
                 guide_steps[i] = 0
                 if callback is not None and callback(i, record) is False:

@@ -15,14 +15,12 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import gymnasium
-import numpy as np
 import torch
 
 from safectrl.control.filters import SERProjection
 from safectrl.defaults import FILTER_XI
 from safectrl.envs.env import SafeCtrlEnv
 from safectrl.errors import ConfigError
-from safectrl.rl.buffers import ReplayBatch, ReplayBuffer
 from safectrl.rl.common import EnvFn, TrainResult, evaluate
 from safectrl.rl.sac_core import SACConfig, SACLearner
 
@@ -197,13 +195,6 @@ class PulledActorOptimizer:
         return getattr(self.inner, name)
 
 
-def sample(buffer: ReplayBuffer, reshaped: np.ndarray, batch_size: int,
-           rng: np.random.Generator) -> tuple[ReplayBatch, torch.Tensor]:
-    """A minibatch drawn as ``ReplayBuffer.sample`` draws it, and its rows' reshaped flags."""
-    idx = rng.integers(0, len(buffer), size=batch_size)
-    return buffer._batch(torch.from_numpy(buffer._data[idx])), torch.from_numpy(reshaped[idx])
-
-
 def twin_env_fn(env: gymnasium.Env, horizon: int | None) -> EnvFn:
     """A fresh copy of ``env``'s task environment (fixed target), capped at ``horizon``: the
     evaluation's own environment, so that evaluating never disturbs a training episode."""
@@ -228,9 +219,5 @@ def evaluate_alone(policy: Any, env_fn: EnvFn, cfg: SERConfig, step: int) -> dic
             "length": sum(r["length"] for r in records) / n}
 
 
-# ---------------------------------------------------------------------------------------------
-# The loop
-
-
 __all__ = ["BEHAVIOURS", "INITS", "MODES", "PulledActorOptimizer", "SERConfig", "SERResult", "VARIANTS", "evaluate_alone",
-           "guide_actor", "make_filter", "sample", "start_from_guide", "twin_env_fn", "variant"]
+           "guide_actor", "make_filter", "start_from_guide", "twin_env_fn", "variant"]

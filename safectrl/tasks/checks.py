@@ -182,6 +182,12 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
     """The ``[evaluation]`` boxes: given in pairs, inside the workspace, at least 1% of each clear
     of the constraints by ``clearance``, every start able to reach every target in the horizon."""
     ev = spec.evaluation
+    from safectrl.tasks.starts import episode_starts
+
+    try:  # the box a task without the table draws in too (its start's noise box): one start must exist
+        episode_starts(spec, 1)
+    except TaskError as exc:
+        raise fail("evaluation.start_low", f"no evaluation start can be drawn ({str(exc).split(': key ')[-1]})") from None
     for name in ("start", "target"):
         low, high = getattr(ev, f"{name}_low"), getattr(ev, f"{name}_high")
         if bool(low) != bool(high):

@@ -31,7 +31,7 @@ STREAMS = {"eval": 0, "train": 1}
 
 MAX_TRIES = 10_000
 """Draws tried for one point before the region is declared too crowded (the task check refuses a
-region that is under 1% clear, so this is never reached on a task that loaded)."""
+region that is under 1% clear, and one from which no start can be drawn)."""
 
 
 def start_box(spec: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -5,9 +5,9 @@ policy derive theirs from :class:`SACSettings`).
 Both have a one-seed runner (``run_un``, ``run_rp``: :func:`safectrl.rl.sac.train`) and a
 batched one (``run_un_batched``, ``run_rp_batched``: the seeds of one job trained together by
 :func:`safectrl.rl.batched_sac.train_batched`, with the same settings mapping and the same
-per-seed environment wrapper). The two are the same learner, not the same numbers: a seed trained
-batched draws its policy noise from its own stream (see :mod:`safectrl.rl.batched_sac`), and its
-numbers do not depend on which other seeds share its batch."""
+per-seed environment wrapper). Both run SAC's one loop (the one-seed runner a batch of one), and
+a seed's numbers do not depend on which other seeds share its batch, so they are the same numbers
+(see :mod:`safectrl.rl.batched_sac`)."""
 
 from __future__ import annotations
 
