@@ -394,6 +394,18 @@ def test_a_stuck_episode_ends_at_the_window_as_stalled_and_one_making_way_runs_o
     assert not unruled["ended_stuck"] and not unruled["stalled"] and unruled["length"] == 200
 
 
+def test_the_stall_rule_is_part_of_a_runs_identity_when_it_is_on() -> None:
+    """A run evaluated with the stall rule is not reused for one without it, nor for another
+    window; with the rule off the keys are left out, so runs recorded before the rule match."""
+    on = RunSpec("circumnavigation", "mpc", 0, TINY)
+    other = dataclasses.replace(on, budget=dataclasses.replace(TINY, stall_window=50))
+    off = dataclasses.replace(on, budget=dataclasses.replace(TINY, stall_window=0))
+    assert [k for k, _, _ in identity_diff(identity(on), identity(other))] == ["budget.stall_window"]
+    assert {k for k, _, _ in identity_diff(identity(off), identity(on))} == {"budget.stall_window",
+                                                                              "budget.stall_distance"}
+    assert "stall_window" not in identity(off)["budget"]
+
+
 def test_evaluation_episodes_of_a_deterministic_method_are_samples_from_the_same_starts(tmp_path: Path) -> None:
     """The analytic MPC is deterministic: its evaluation episodes differ because their starts do,
     and two seeds (and the perturbed phase) start from the same states; the training-phase

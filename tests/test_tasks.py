@@ -286,3 +286,13 @@ def test_a_task_without_an_evaluation_table_draws_in_its_start_noise_box(tmp_pat
     cut = text[text.index("[evaluation]"):text.index("[reward]")]
     plain = tasks.load(_write(tmp_path, "plain", text.replace(cut, "")))
     assert {tuple(o["start"]) for o in episode_starts(plain, 4)} == {(-0.8, 0.0)}  # no noise: the start itself
+
+
+def test_a_start_too_near_a_constraint_to_draw_an_evaluation_start_is_refused(tmp_path: Path) -> None:
+    """Without an [evaluation] table the box is the start itself; 0.03 from the tumour is inside
+    the clearance (0.05), so no evaluation could start: refused when the file loads."""
+    text = _builtin_text("circumnavigation")
+    cut = text[text.index("[evaluation]"):text.index("[reward]")]
+    path = _write(tmp_path, "close", text.replace(cut, "").replace("position = [-0.8, 0.0]", "position = [-0.33, 0.0]"))
+    with pytest.raises(TaskError, match="key 'evaluation.start_low': no evaluation start can be drawn"):
+        tasks.load(path)

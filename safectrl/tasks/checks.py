@@ -182,12 +182,6 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
     """The ``[evaluation]`` boxes: given in pairs, inside the workspace, at least 1% of each clear
     of the constraints by ``clearance``, every start able to reach every target in the horizon."""
     ev = spec.evaluation
-    from safectrl.tasks.starts import episode_starts
-
-    try:  # the box a task without the table draws in too (its start's noise box): one start must exist
-        episode_starts(spec, 1)
-    except TaskError as exc:
-        raise fail("evaluation.start_low", f"no evaluation start can be drawn ({str(exc).split(': key ')[-1]})") from None
     for name in ("start", "target"):
         low, high = getattr(ev, f"{name}_low"), getattr(ev, f"{name}_high")
         if bool(low) != bool(high):
@@ -207,6 +201,12 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
             raise fail(f"evaluation.{name}_low", f"under 1% of the box [{list(low)}, {list(high)}] lies "
                                                  f"evaluation.clearance = {ev.clearance} outside the constraints; "
                                                  "move the box or lower the clearance")
+    from safectrl.tasks.starts import episode_starts
+
+    try:  # the box a task without the table draws in too (its start's noise box): one start must exist
+        episode_starts(spec, 1)
+    except TaskError as exc:
+        raise fail("evaluation.start_low", f"no evaluation start can be drawn ({str(exc).split(': key ')[-1]})") from None
     if spec.grasp is not None or not ev.start_low:
         return
     from itertools import product
