@@ -392,6 +392,8 @@ def test_a_stuck_episode_ends_at_the_window_as_stalled_and_one_making_way_runs_o
     assert held["stalled"] and held["ended_stuck"] and held["length"] == 30  # anchored at the start
     assert not moving["ended_stuck"] and moving["length"] == 200
     assert not unruled["ended_stuck"] and not unruled["stalled"] and unruled["length"] == 200
+    (perturbed,) = rollout(hold, env, 1, 0, 200, stall_rule=rule, action_noise=1e-9)  # noise: the rule is off
+    assert not perturbed["ended_stuck"] and perturbed["length"] == 200
 
 
 def test_the_stall_rule_is_part_of_a_runs_identity_when_it_is_on() -> None:

@@ -8,9 +8,12 @@ goal-seeking controller, or an over-cautious policy, told apart from an ordinary
 
 A rollout also **ends** an episode as stalled as soon as it is stuck (:class:`StallRule`): the
 tool tip has stayed within ``distance`` of one point for ``window`` steps, away from the target
-and outside the constraints. A deterministic controller held at a state seldom leaves it (at a
-fixed point it repeats itself), so the steps to the cap cost time and say little; a tip slower
-than ``distance / window`` a step is counted stuck too.
+and outside the constraints, in a rollout without noise. A deterministic controller held at a
+state does not leave it (at a fixed point it repeats itself), so the steps to the cap cost time
+and say nothing; a tip slower than ``distance / window`` a step is counted stuck too. Under
+observation noise or action perturbation the rule is off: measured on navigation (the MPC over
+the learned critic, seed 2), a perturbed episode held at the wall for 100 steps was later pushed
+into it, a violation the rule would have cut off as a stall.
 
 Rollouts start from the task's evaluation starts (:func:`~safectrl.tasks.starts.episode_starts`):
 the same set for every method and seed, so that every episode of a deterministic controller is a
@@ -223,7 +226,8 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
     resets with ``starts[e]`` (reset options: the task's evaluation starts) when given, else the
     environment's own start; the noise depends on ``seed`` and the episode index only, so two
     controllers evaluated with the same starts and seed see the same states. With ``stall_rule``
-    an episode that gets stuck ends there as ``stalled`` (``ended_stuck`` in its record)."""
+    an episode that gets stuck ends there as ``stalled`` (``ended_stuck`` in its record), unless
+    the rollout has noise (then every episode runs to its end)."""
     from safectrl import progress
 
     if starts is not None and len(starts) < episodes:
@@ -234,7 +238,8 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
     bar = progress.stage_bar(desc, episodes)
     task = env.unwrapped.task
     stall = StallTracker(task.dynamics.max_step)
-    stuck = StuckDetector(stall_rule or StallRule(0, 0.0))
+    noisy = obs_noise > 0 or action_noise > 0  # perturbed: a tip held a while may still be pushed in
+    stuck = StuckDetector(stall_rule if stall_rule is not None and not noisy else StallRule(0, 0.0))
     reset = getattr(act, "reset", None)
     for e in range(episodes):
         obs, info0 = env.reset(seed=seed * 1000 + e, options=None if starts is None else dict(starts[e]))

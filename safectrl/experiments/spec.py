@@ -88,8 +88,8 @@ class Budget:
     under perturbation (debridement: 62 of 200 episodes against 12); see ``docs/results.md``."""
 
     stall_window: int = field(default=100, metadata={"range": (0, 1_000_000)})
-    """A rollout (evaluation, and the training-phase episodes of the methods that do not learn)
-    ends an episode as ``stalled`` once the tool tip has stayed within ``stall_distance`` of one
+    """A rollout without noise (evaluation, and the training-phase episodes of the methods that
+    do not learn; not the perturbed evaluation) ends an episode as ``stalled`` once the tool tip has stayed within ``stall_distance`` of one
     point for this many steps away from the target (:class:`~safectrl.experiments.episodes.StallRule`);
     0: never (the episode runs to its cap). 100 steps are 2 s of simulated time at 50 Hz."""
     stall_distance: float = field(default=0.04, metadata={"range": (0.0, 10.0)})
