@@ -27,7 +27,7 @@ demo: $(STAMP)
 scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
-## make test: the test suite, slow tests excluded (measured 8:12 and 6:18 on 2 cores on 2026-12-24)
+## make test: the test suite, slow tests excluded (measured 6:18-8:12 on 2 free cores, 18:59 beside two training processes)
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q
 
