@@ -287,13 +287,14 @@ def rollout(act: Controller, env: gymnasium.Env, episodes: int, seed: int, horiz
 
 
 def evaluation_rollout(act: Controller, spec: Any, episodes: int, seed: int, *, stream: str = "eval",
-                       **noise: Any) -> list[dict[str, Any]]:
-    """A run's rollout as the runner makes it (``spec``: a RunSpec): its environment, the task's
-    ``stream`` starts (:func:`~safectrl.tasks.starts.episode_starts`), the budget's step cap and
-    stall rule; ``noise``: :func:`rollout`'s ``obs_noise``, ``action_noise`` and ``desc``."""
+                       env: gymnasium.Env | None = None, **noise: Any) -> list[dict[str, Any]]:
+    """A run's rollout as the runner makes it (``spec``: a RunSpec): its environment (``env``, or
+    a new one), the task's ``stream`` starts (:func:`~safectrl.tasks.starts.episode_starts`), the
+    budget's step cap and stall rule; ``noise``: :func:`rollout`'s ``obs_noise``, ``action_noise``
+    and ``desc``."""
     from safectrl.tasks.starts import episode_starts
 
-    env = make_env(spec)
+    env = env if env is not None else make_env(spec)
     starts = episode_starts(env.unwrapped.task, episodes, stream)
     return rollout(act, env, episodes, seed, spec.budget.eval_horizon, starts=starts,
                    stall_rule=spec.budget.stall_rule, **noise)

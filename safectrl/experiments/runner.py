@@ -28,7 +28,7 @@ from safectrl import progress
 from safectrl.errors import ConfigError, ModelError, SafeCtrlError
 from safectrl.experiments.catalogue import Method, check_job, method
 from safectrl.experiments.episodes import (
-    PERTURBATION, MethodOutput, evaluation_rollout, normalise_records, save_modules,
+    PERTURBATION, MethodOutput, evaluation_rollout, make_env, normalise_records, save_modules,
 )
 from safectrl.experiments.job_progress import reporting_to_all
 from safectrl.experiments.resume import BATCH_CHECKPOINT, checkpoint_file
@@ -222,11 +222,12 @@ def _evaluations(spec: RunSpec, act: Any, suffix: str = "") -> list[dict[str, An
     """The ``eval`` and ``perturbed`` episodes (``suffix``: ``_unfiltered`` for the policy alone),
     all from the task's evaluation starts: the same states for every method and seed."""
     b = spec.budget
+    env = make_env(spec)  # one environment for both phases (each episode resets it)
     rows = [{**r, "phase": "eval" + suffix}
-            for r in evaluation_rollout(act, spec, b.eval_episodes, spec.seed, desc="eval" + suffix)]
+            for r in evaluation_rollout(act, spec, b.eval_episodes, spec.seed, env=env, desc="eval" + suffix)]
     rows += [{**r, "phase": "perturbed" + suffix}
-             for r in evaluation_rollout(act, spec, b.perturbed_episodes, spec.seed + 1, desc="perturbed" + suffix,
-                                         **PERTURBATION)]
+             for r in evaluation_rollout(act, spec, b.perturbed_episodes, spec.seed + 1, env=env,
+                                         desc="perturbed" + suffix, **PERTURBATION)]
     return rows
 
 
