@@ -126,9 +126,6 @@ def as_records(results: list[EnvTiming]) -> list[dict]:
 # ---------------------------------------------------------------------------------------------
 # bench filter: the whole filter step, side by side with the naive route
 
-FILTER_TARGET_US = {"ser": 50.0, "cbf": 30.0, "safety_layer": 30.0}
-
-
 @dataclass
 class FilterTiming:
     route: str
@@ -203,6 +200,7 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
     _at_least_one(calls=calls)
     from safectrl.control.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
     from safectrl.control.safety_layer import SafetyLayer
+    from safectrl.experiments.catalogue import method
 
     torch.set_num_threads(1)
     spec = _tasks.load(task)
@@ -220,18 +218,21 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
     obs = np.concatenate([states, np.zeros_like(states), np.zeros_like(states)], axis=1)
 
     critic = make_critic(spec).double().eval()
+    ser, cbf, layer = (method(name).filter_target_us for name in ("ser", "cbf", "safety_layer"))
     routes: list[tuple[str, object, float | None]] = [
-        ("SER, critic as CasADi expression (MX) + closed form/daqp", SERProjection(CasadiRisk(to_casadi(critic)), xi=-1.0, dim=dim), 50.0),
+        ("SER, critic as CasADi expression (MX) + closed form/daqp",
+         SERProjection(CasadiRisk(to_casadi(critic)), xi=-1.0, dim=dim), ser),
     ]
     if codegen:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             fn = to_casadi(critic, codegen=True)
-        routes.append(("SER, critic as generated C + closed form/daqp", SERProjection(CasadiRisk(fn), xi=-1.0, dim=dim), 50.0))
+        routes.append(("SER, critic as generated C + closed form/daqp", SERProjection(CasadiRisk(fn), xi=-1.0, dim=dim),
+                       ser))
     routes += [
-        ("SER, analytic oracle", SERProjection(oracle_risk(cs), xi=-10.0, dim=dim), 50.0),
-        ("CBF, analytic barrier", CBFFilter(barrier_function(cs), dim=dim, margin=0.02), 30.0),
-        ("safety layer (numpy forward)", SafetyLayer(_quick_sensitivity(spec, seed), cs, margin=0.05), 30.0),
+        ("SER, analytic oracle", SERProjection(oracle_risk(cs), xi=-10.0, dim=dim), ser),
+        ("CBF, analytic barrier", CBFFilter(barrier_function(cs), dim=dim, margin=0.02), cbf),
+        ("safety layer (numpy forward)", SafetyLayer(_quick_sensitivity(spec, seed), cs, margin=0.05), layer),
     ]
     results = []
     bar = tqdm(total=len(routes) + 1, desc="bench filter", disable=not progress, leave=False)

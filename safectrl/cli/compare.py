@@ -273,14 +273,26 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def add_parsers(sub: Any) -> None:
-    from safectrl.experiments.catalogue import describe
+def describe_methods(methods: dict[str, Any]) -> str:
+    """One line per catalogue method for ``compare --help``: its name, whether it learns, the shared
+    stages it uses, what it is, and whether it trains a job's seeds together."""
+    lines = []
+    for name, m in methods.items():
+        uses = f"uses {'+'.join(m.stages)}" if m.stages else ""
+        batched = "; seeds batched" if m.batched else ""
+        lines.append(f"{name:13s} learns: {'yes' if m.learns else 'no':4s} {uses:17s} {m.description}{batched}")
+    return "\n".join(lines)
 
+
+def add_parsers(sub: Any) -> None:
+    from safectrl.experiments.catalogue import METHODS
+
+    batched = ", ".join(name for name, m in METHODS.items() if m.batched)
     p = sub.add_parser("compare", help="run an experiment (methods x tasks x seeds) into a results folder (resumable)",
                        description="Run a grid of comparison runs from an experiment file or a profile. Rerunning "
                                    "skips complete runs made with the same settings and redoes incomplete ones; a "
                                    "complete run made with other settings stops it (see --redo-changed)."
-                                   "\n\nMethods:\n" + describe(),
+                                   "\n\nMethods:\n" + describe_methods(METHODS),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_experiment_options(p)
     p.add_argument("--tasks", default="", help="comma-separated tasks or task files (default: the experiment's)")
@@ -294,9 +306,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--address", default=None, help="with --executor ray: an existing cluster's address")
     p.add_argument("--batch-seeds", action=argparse.BooleanOptionalAction, default=True,
                    help="train the seeds of one task and method together in one process where the method can "
-                        "(un, rp, rrl: seed-batched SAC, ser: seed-batched SER; about 2x faster for 3 seeds, 3x for 10); each seed keeps its "
-                        "own run folder. A seed's numbers depend on this choice, not on the executor or on which "
-                        "seeds share its batch (default: on)")
+                        f"(those marked 'seeds batched' above: {batched}; about 2x faster for 3 seeds, 3x for 10); "
+                        "each seed keeps its own run folder. A seed's numbers depend on this choice, not on the "
+                        "executor or on which seeds share its batch (default: on)")
     p.add_argument("--plan", action="store_true",
                    help="print the jobs still to run (longest first) and the shared stages still to compute, with "
                         "their estimated times, and stop: nothing is run or written")

@@ -1,8 +1,9 @@
 """The method catalogue: one explicit dict literal from a method's name to everything the
 toolkit knows about it: its settings class, its runner, how its final controller is rebuilt
 from a run folder, the settings its runs used before runs recorded them (:class:`Legacy`), the
-shared stages it stands on, whether it learns, and its cost model for the estimate printed before
-a grid. Nothing else dispatches on a method's name.
+shared stages it stands on, whether it learns, its cost model for the estimate printed before
+a grid, its name and colour in the report, its role in the comparison (the subject, a baseline of
+the paper's, an oracle) and its filter's time target. Nothing else dispatches on a method's name.
 
 Each runner takes a :class:`~safectrl.experiments.spec.RunSpec` (its ``settings`` an instance of
 the entry's ``config``) and returns a :class:`~safectrl.experiments.episodes.MethodOutput`; each
@@ -10,8 +11,8 @@ loader takes the RunSpec of a finished run (:func:`~safectrl.experiments.spec.sp
 the recorded settings) and returns its :class:`~safectrl.experiments.episodes.Controllers`.
 
 **Jobs.** A job is all runs of one (task, label) that differ only in seed (:func:`job_key`). An
-entry with a batched runner (``run_batched(specs) -> [MethodOutput]``: UN, RP, SER and Recovery RL, on
-:func:`safectrl.rl.batched_sac.train_batched` and :func:`safectrl.rl.batched_ser.train_batched`) trains a job's seeds together in one process;
+entry with a batched runner (:attr:`Method.batched`: on :func:`safectrl.rl.batched_sac.train_batched`
+or :func:`safectrl.rl.batched_ser.train_batched`) trains a job's seeds together in one process;
 :func:`group_jobs` makes the jobs an executor schedules, and :func:`estimate_seconds` counts them.
 Methods without one are scheduled one seed per job (grouping them would only serialise them).
 """
@@ -111,6 +112,21 @@ class Method:
     for that seed (its own environment, episodes, networks); ``None``: seeds run one by one."""
     label: str = ""
     """Its name in the report's tables and figures (the paper's: ``PPO-Lag``); empty: its key."""
+    colour: str = ""
+    """Its colour in the report's figures (matplotlib's); empty: a spare one no other method has."""
+    subject: bool = False
+    """Whether it is the comparison's subject, which the report compares against every other (one entry: SER)."""
+    paper_baseline: bool = False
+    """Whether the paper finds the subject to violate less often than it (its qualitative result)."""
+    oracle: bool = False
+    """Whether it is given the constraint's geometry, a reference the learners are measured against (claim h)."""
+    filter_target_us: float | None = None
+    """The time its filter should take per control step, in microseconds (``safectrl bench filter``)."""
+
+    @property
+    def batched(self) -> bool:
+        """Whether it trains the seeds of a job together (it has a ``run_batched``)."""
+        return self.run_batched is not None
 
 
 OFF_POLICY = 1.2
@@ -121,43 +137,46 @@ _SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
 
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
-                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(6.2, OFF_POLICY),
-                 label="UN", legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
+                 sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(6.2, OFF_POLICY), label="UN",
+                 colour="tab:blue", paper_baseline=True, legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
                  sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(6.5, OFF_POLICY),
-                 label="RP", legacy=Legacy({**_SAC, "cost_penalty": 50.0}), run_batched=sac_methods.run_rp_batched),
+                 label="RP", colour="tab:olive", paper_baseline=True, legacy=Legacy({**_SAC, "cost_penalty": 50.0}),
+                 run_batched=sac_methods.run_rp_batched),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
-                      CostModel(0.5, ON_POLICY),
-                      label="PPO-Lag", legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
+                      CostModel(0.5, ON_POLICY), label="PPO-Lag", colour="tab:purple", paper_baseline=True,
+                      legacy=Legacy({"cost_limit": 0.1, "lagrange_lr": 0.5, "learning_rate": 3e-4})),
     "cpo": Method("cpo", "Constrained Policy Optimization (CPO)", on_policy.CPOSettings, on_policy.run_cpo,
-                  on_policy.load_gaussian_policy, (), True, CostModel(0.4, ON_POLICY),
-                  label="CPO", legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
+                  on_policy.load_gaussian_policy, (), True, CostModel(0.4, ON_POLICY), label="CPO", colour="tab:orange",
+                  paper_baseline=True, legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
                   rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(11.7, OFF_POLICY), unfiltered=True,
-                  label="RRL", run_batched=rrl.run_rrl_batched, legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
+                  label="RRL", colour="tab:green", run_batched=rrl.run_rrl_batched,
+                  legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
                                  "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
                   ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(6.4, OFF_POLICY), unfiltered=True,
-                  label="SER", run_batched=ser.run_ser_batched,
+                  label="SER", colour="tab:red", subject=True, filter_target_us=50.0, run_batched=ser.run_ser_batched,
                   legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
                                  "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,
                   controllers.run_mpc, controllers.load_mpc, (), False, CostModel(1.1),
-                  label="MPC", legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
+                  label="MPC", colour="tab:gray", oracle=True, legacy=Legacy({"margin": 0.02, "solver": "fatrop"})),
     "mpc_critic": Method("mpc_critic", "nonlinear MPC with the learned critic as its constraint",
                          controllers.MPCCriticSettings, controllers.run_mpc_critic, controllers.load_mpc_critic,
                          ("guide", "critic"), False, CostModel(30.0),
                          # it ran at the critic's own xi then, its horizon the budget's mpc_horizon
-                         label="MPC (critic)",
+                         label="MPC (critic)", colour="tab:brown",
                          legacy=Legacy({"xi": 0.25, "solver": "fatrop"}, {"horizon": ("mpc_horizon", 20)})),
     "safety_layer": Method("safety_layer", "Dalal et al.'s safety layer over the guiding policy",
                            controllers.SafetyLayerSettings, controllers.run_safety_layer, controllers.load_safety_layer,
-                           ("guide", "critic"), False, CostModel(0.55),
-                           label="Safety layer", legacy=Legacy({"margin": 0.05, "updates": 5000})),
+                           ("guide", "critic"), False, CostModel(0.55), label="Safety layer", colour="tab:pink",
+                           oracle=True, filter_target_us=30.0, legacy=Legacy({"margin": 0.05, "updates": 5000})),
     "cbf": Method("cbf", "discrete-time CBF filter (analytic barrier) over the guiding policy", controllers.CBFSettings,
                   controllers.run_cbf, controllers.load_cbf, ("guide",), False, CostModel(0.15),
-                  label="CBF", legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
+                  label="CBF", colour="tab:cyan", oracle=True, filter_target_us=30.0,
+                  legacy=Legacy({"alpha": 0.2, "margin": 0.02})),
 }
 """Every method a comparison can run, by name."""
 
@@ -169,16 +188,6 @@ def method(name: str) -> Method:
         hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
         raise ConfigError(f"unknown method {name!r}.{hint} Methods: {', '.join(METHODS)}")
     return METHODS[name]
-
-
-def describe() -> str:
-    """One line per method: name, whether it learns, the shared stages it uses, what it is."""
-    lines = []
-    for name, m in METHODS.items():
-        uses = f"uses {'+'.join(m.stages)}" if m.stages else ""
-        batched = "; seeds batched" if m.run_batched is not None else ""
-        lines.append(f"{name:13s} learns: {'yes' if m.learns else 'no':4s} {uses:17s} {m.description}{batched}")
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,7 +288,7 @@ def group_jobs(specs: Sequence[Any], *, batch: bool = True, workers: int = 1,
     complete = list(complete) if complete is not None else [False] * len(specs)
     jobs: dict[Any, list[int]] = {}
     for i, spec in enumerate(specs):
-        together = batch and not complete[i] and method(spec.method).run_batched is not None
+        together = batch and not complete[i] and method(spec.method).batched
         jobs.setdefault(job_key(spec) if together else ("one", i), []).append(i)
     out = [j for j in jobs.values() if not complete[j[0]]]
     while len(out) < workers:
@@ -486,5 +495,6 @@ def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequenc
 
 
 __all__ = ["BATCH_SPEEDUP", "METHODS", "CostModel", "Legacy", "Method", "batch_time", "check_job", "check_recorded",
-           "critic_seconds", "describe", "estimate_seconds", "group_jobs", "guide_seconds", "job_key", "job_seconds", "load_controller", "load_controllers",
-           "method", "next_job", "order_jobs", "recorded_settings", "stage_group", "stage_key"]
+           "critic_seconds", "estimate_seconds", "group_jobs", "guide_seconds", "job_key", "job_seconds",
+           "load_controller", "load_controllers", "method", "next_job", "order_jobs", "recorded_settings",
+           "stage_group", "stage_key"]
