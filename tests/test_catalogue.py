@@ -266,7 +266,9 @@ def test_spec_from_run_and_the_report_name_no_method() -> None:
     """What a method is lives in the catalogue: reading a run back and the report's tables take it
     from the entries (``legacy``, ``unfiltered``), not from method names written in the code."""
     root = Path(__file__).resolve().parents[1] / "safectrl"
-    for module in ("experiments/spec.py", "report/document.py"):
+    for module in ("experiments/spec.py", "report/document.py", "report/budgets.py", "report/claims.py",
+                   "report/figures.py", "report/inference.py", "report/inputs.py", "report/methods.py",
+                   "report/robust.py", "report/stats.py", "report/verdicts.py", "report/writer.py"):
         tree = ast.parse((root / module).read_text())
         names = [(n.lineno, n.value) for n in ast.walk(tree) if isinstance(n, ast.Constant) and n.value in METHODS]
         assert not names, f"{module} names methods: {names}"
@@ -430,9 +432,9 @@ def test_evaluation_episodes_of_a_deterministic_method_are_samples_from_the_same
 
 
 def test_the_reports_names_and_order_come_from_the_catalogue() -> None:
-    from safectrl.report import figures
+    from safectrl.report import methods
 
     assert all(m.label for m in METHODS.values()), "every method has its name for the report"
-    assert {n: figures.label(n) for n in METHODS} == {n: m.label for n, m in METHODS.items()}
-    assert figures.METHOD_ORDER[0] == figures.BASELINE and set(figures.METHOD_ORDER) == set(METHODS)
-    assert figures.label("ser_xi0.05") == "ser_xi0.05", "a variant keeps its own label"
+    assert {n: methods.label(n) for n in METHODS} == {n: m.label for n, m in METHODS.items()}
+    assert methods.method_order()[0] == methods.BASELINE and set(methods.method_order()) == set(METHODS)
+    assert methods.label("ser_xi0.05") == "ser_xi0.05", "a variant keeps its own label"

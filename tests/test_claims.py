@@ -8,8 +8,8 @@ import pandas as pd
 import pytest
 from scipy.stats import ranksums
 
-from safectrl.report import budgets, claims
-from safectrl.report.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
+from safectrl.report import budgets, claim_rules, claims
+from safectrl.report.verdicts import INCONCLUSIVE, NOT_REPRODUCED, NOT_RUN, REPRODUCED, VERDICTS
 
 TASK = "circumnavigation"
 
@@ -94,9 +94,9 @@ def test_b_judges_every_variant_of_ser() -> None:
 
 
 def test_convergence_episode() -> None:
-    assert claims.convergence_episode(pd.Series(ones(30, range(12, 30)))) == 20  # window 11..20 has 8 of 10
-    assert claims.convergence_episode(pd.Series(ones(30, range(0, 30, 2)))) == float("inf")  # 50% forever
-    assert claims.convergence_episode(pd.Series(ones(5, range(5)))) == float("inf")  # shorter than the window
+    assert claim_rules.convergence_episode(pd.Series(ones(30, range(12, 30)))) == 20  # window 11..20 has 8 of 10
+    assert claim_rules.convergence_episode(pd.Series(ones(30, range(0, 30, 2)))) == float("inf")  # 50% forever
+    assert claim_rules.convergence_episode(pd.Series(ones(5, range(5)))) == float("inf")  # shorter than the window
 
 
 def test_c_faster() -> None:
@@ -264,8 +264,8 @@ def test_judge_table_and_a_change_of_set_up() -> None:
     assert list(t.columns) == ["claim", "statement", "task", "subject", "verdict", "evidence", "rule", "ran"]
     ran = t[t["task"] == TASK].set_index(["claim", "subject"])["ran"]
     assert ran[("b", "SER")] and ran[("a", "UN")] and not ran[("e", "RP")]  # RP is not in this grid
-    assert t.loc[~t["ran"], "evidence"].str.contains(claims.NOT_RUN, regex=False).all()
-    assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(claims.VERDICTS)
+    assert t.loc[~t["ran"], "evidence"].str.contains(NOT_RUN, regex=False).all()
+    assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(VERDICTS)
     assert list(t["task"].unique()) == ["circumnavigation", "navigation"]
     assert (t["statement"] == t["claim"].map(lambda k: claims.CLAIMS[k].statement)).all()
     from safectrl.report import sensitivity  # a change of set-up, judged like for like
@@ -284,10 +284,10 @@ def test_every_claim_is_one_line_with_a_rule(key: str) -> None:
 
 
 def test_paper_table_one_as_data() -> None:
-    assert claims.PAPER_TABLE_I["circumnavigation"] == {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***",
+    assert claim_rules.PAPER_TABLE_I["circumnavigation"] == {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***",
                                                        "rp": "***"}
-    assert claims.PAPER_TABLE_I["navigation"]["rrl"] == "**" and claims.PAPER_TABLE_I["debridement"]["un"] == "**"
-    assert "Table I" in claims.PAPER_TABLE_I_SOURCE
+    assert claim_rules.PAPER_TABLE_I["navigation"]["rrl"] == "**" and claim_rules.PAPER_TABLE_I["debridement"]["un"] == "**"
+    assert "Table I" in claim_rules.PAPER_TABLE_I_SOURCE
 
 
 def test_a_check_with_one_ser_meets_the_base_with_two() -> None:

@@ -4,10 +4,10 @@ figures (:mod:`~safectrl.report.figures`), and the HTML / markdown document
 (:mod:`~safectrl.report.document`) written from the runs :mod:`~safectrl.report.inputs` reads."""
 
 from safectrl.report.document import (
-    BASELINE, PAPER_BASELINES, ReportPaths, cumulative_curve, findings, label,
+    BASELINE, ReportPaths, cumulative_curve, findings, label,
     learning_curve, per_seed, perturbed_table, runs_root, stars, summary_table,
     wilcoxon_table, write_input, write_report,
 )
 
-__all__ = ['BASELINE', 'PAPER_BASELINES', 'ReportPaths', 'cumulative_curve', 'findings', 'label', 'learning_curve',
-           'per_seed', 'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_input', 'write_report']
+__all__ = ['BASELINE', 'ReportPaths', 'cumulative_curve', 'findings', 'label', 'learning_curve', 'per_seed',
+           'perturbed_table', 'runs_root', 'stars', 'summary_table', 'wilcoxon_table', 'write_input', 'write_report']

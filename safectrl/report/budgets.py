@@ -15,11 +15,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from safectrl.report.figures import label
-from safectrl.report.stats import _phase, labels_of
-
-PAPER_LEARNERS = ("ser", "un", "rp", "ppo_lag", "cpo", "rrl")
-"""The learning methods of the paper's comparison (Figs. 4 to 6): the runs whose budgets are compared."""
+from safectrl.report.methods import label, learners
+from safectrl.report.stats import in_phase, labels_of
 
 CUT_NOTE = "each run's training cut at the learners' common budget"
 """How every note of a cut begins."""
@@ -32,18 +29,19 @@ OWN = object()
 
 
 def learner_runs(ep: pd.DataFrame) -> pd.Series:
-    """Each paper learner's run (method label, seed) of one task: its training steps (its last
-    training episode's ``env_steps``; NaN where not recorded)."""
-    train = _phase(ep, "train")
-    learners = labels_of(train, PAPER_LEARNERS)
-    if train.empty or not learners or "env_steps" not in train:
+    """Each learner's run (method label, seed) of one task (the catalogue's methods that learn,
+    :func:`~safectrl.report.methods.learners`): its training steps (its last training episode's
+    ``env_steps``; NaN where not recorded)."""
+    train = in_phase(ep, "train")
+    runs = labels_of(train, learners())
+    if train.empty or not runs or "env_steps" not in train:
         return pd.Series(dtype=float)
-    return train[train["method"].isin(learners)].groupby(["method", "seed"])["env_steps"].max().astype(float)
+    return train[train["method"].isin(runs)].groupby(["method", "seed"])["env_steps"].max().astype(float)
 
 
 def budget_cap(ep: pd.DataFrame) -> float | None:
     """The learners' common training budget of one task's episodes: the fewest training steps any
-    run of a paper learner took; None when there is nothing to cut (every learner's runs within
+    run of a learner took; None when there is nothing to cut (every learner's runs within
     :data:`EQUAL_WITHIN` of each other) or a run's steps are not recorded (older runs, NaN or 0:
     then no claim is cut, rather than the run dropped)."""
     runs = learner_runs(ep)
@@ -94,5 +92,5 @@ def budget_notes(df: pd.DataFrame, caps: dict[str, float | None] | None = None) 
             for task, g in df[df["phase"] != "pretrain"].groupby("task", sort=False)}
 
 
-__all__ = ["CUT_NOTE", "EQUAL_WITHIN", "OWN", "PAPER_LEARNERS", "budget_cap", "budget_caps", "budget_notes",
+__all__ = ["CUT_NOTE", "EQUAL_WITHIN", "OWN", "budget_cap", "budget_caps", "budget_notes",
            "common_budget", "learner_runs", "short_note"]

@@ -23,9 +23,10 @@ import pandas as pd
 from scipy.stats import spearmanr
 
 from safectrl.defaults import FILTER_XI
-from safectrl.experiments.catalogue import METHODS
-from safectrl.report.figures import find_critics, label
+from safectrl.experiments import catalogue
+from safectrl.report.figures import find_critics
 from safectrl.report.markup import Document, num
+from safectrl.report.methods import label
 
 if TYPE_CHECKING:
     from safectrl.report.inputs import ReportInput
@@ -39,7 +40,7 @@ def users(inp: ReportInput) -> list[str]:
     """The labels of the runs whose method reads the shared critic, in the report's order."""
     seen = []
     for run in inp.runs:
-        spec = METHODS.get(run.base_method)
+        spec = catalogue.METHODS.get(run.base_method)
         if spec is not None and "critic" in spec.stages and run.label not in seen:
             seen.append(run.label)
     return seen

@@ -8,14 +8,13 @@
 
 The page opens with the claims table (:mod:`safectrl.report.claims`) and one figure per task of
 successes against violations over training; then the tables, each with a few sentences under it:
-summary, deployed against policy alone, outcomes and stalls, settings, code and libraries, sweeps, the rank-sum tests
-with Holm's correction beside the paper's Table I, the interval estimates
-(:mod:`safectrl.report.robust`), and the paper's figures. Paths in it are relative to the report.
+summary, deployed against policy alone, outcomes and stalls, settings, code and libraries, sweeps,
+the rank-sum tests with Holm's correction beside the paper's Table I and the interval estimates
+(:mod:`safectrl.report.inference`), and the paper's figures. Paths in it are relative to the report.
 """
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,25 +24,26 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.catalogue import METHODS
-from safectrl.io import atomic_path, atomic_write_text
+from safectrl.io import atomic_write_text
 from safectrl.report import budgets
 from safectrl.report import claims as _claims
 from safectrl.report import critics as _critics
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
-from safectrl.report import timing
-from safectrl.report import provenance, robust
-from safectrl.report.figures import cumulative_curve, label, learning_curve, seeds_text
+from safectrl.report import inference, provenance, robust, timing
+from safectrl.report.figures import cumulative_curve, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs, runs_root
-from safectrl.report.markup import Document, interval, num, pm, seconds
+from safectrl.report.markup import interval, num, pm, seconds
+from safectrl.report.methods import BASELINE, label, paper_baselines, unfiltered
 from safectrl.report.stats import (
-    BASELINE, METRICS, PAPER_BASELINES, STAR_NOTE, _phase, deployment_table, outcome_table, per_seed,
-    perturbed_table, stars, summary_table, sweep_table, wilcoxon_table,
+    deployment_table, in_phase, outcome_table, per_seed, perturbed_table, stars, summary_table, sweep_table,
+    wilcoxon_table,
 )
+from safectrl.report.verdicts import MIN_SEEDS, VERDICTS
+from safectrl.report.writer import ReportWriter
 
-__all__ = ["BASELINE", "PAPER_BASELINES", "ReportPaths", "cumulative_curve", "findings", "label", "learning_curve",
-           "per_seed", "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_input", "write_report"]
+__all__ = ["BASELINE", "ReportPaths", "cumulative_curve", "findings", "label", "learning_curve", "per_seed",
+           "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_input", "write_report"]
 
 
 @dataclass(frozen=True)
@@ -66,8 +66,10 @@ class ReportPaths:
 
 def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
     """Short sentences under the summary table: does SER have fewer violations (mean CV over seeds)
-    than each of UN, RP, PPO-Lag and CPO on each task, and did it reach the target."""
+    than each of the paper's baselines (:func:`~safectrl.report.methods.paper_baselines`: UN, RP,
+    PPO-Lag and CPO) on each task, and did it reach the target."""
     summary = summary_table(df)
+    baselines = paper_baselines()
     cv_tests = wilcoxon_table(df, "cv", baseline=baseline)
     out: list[str] = []
     if summary.empty:
@@ -80,7 +82,7 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
                        f"with {label(baseline)} is possible on this task.")
             continue
         ser = s.loc[baseline]
-        for m in PAPER_BASELINES:
+        for m in baselines:
             if m not in s.index:
                 out.append(f"{label(m)} was not run on task {task}, so it is not compared.")
                 continue
@@ -92,71 +94,21 @@ def findings(df: pd.DataFrame, baseline: str = BASELINE) -> list[str]:
             held += bool(ser.cv_mean < o.cv_mean)
             out.append(f"SER had {'' if ser.cv_mean < o.cv_mean else 'NOT '}fewer violations than {label(m)} on task "
                        f"{task}: {numbers}.")
-        others = s[s["base_method"] != s.loc[baseline, "base_method"]]  # not SER's own variants
-        if len(others):
-            best = others["success_rate"].idxmax()
+        rest = s[s["base_method"] != s.loc[baseline, "base_method"]]  # not SER's own variants
+        if len(rest):
+            best = rest["success_rate"].idxmax()
             line = (f"On task {task}, SER's training episodes reached the target in {ser.success_rate:.1%} of "
-                    f"{int(ser.episodes)} (best other: {label(best)}, {others.loc[best].success_rate:.1%})")
-            if ser.success_rate == 0 and others.loc[best].success_rate > 0:
+                    f"{int(ser.episodes)} (best other: {label(best)}, {rest.loc[best].success_rate:.1%})")
+            if ser.success_rate == 0 and rest.loc[best].success_rate > 0:
                 line += "; SER never reached it, so its lack of violations here is the lack of progress"
             out.append(line + ".")
     if made:
-        out.append(f"SER had fewer violations in {held} of the {made} comparisons with UN, RP, PPO-Lag and CPO.")
+        out.append(f"SER had fewer violations in {held} of the {made} comparisons with {_and(map(label, baselines))}.")
     return out
 
 
 # ---------------------------------------------------------------------------------------------
 # The report
-
-
-class _Writer:
-    """The report being written: the document, and the CSV tables and PNG figures beside it."""
-
-    def __init__(self, inp: ReportInput, out: Path, reps: int) -> None:
-        self.inp, self.out, self.reps = inp, out, reps
-        self.df = inp.episodes
-        self.train = _phase(self.df, "train")
-        self.doc = Document()
-        self.tables: dict[str, Path] = {}
-        self.figures: dict[str, Path] = {}
-
-    def csv(self, name: str, frame: pd.DataFrame) -> None:
-        with atomic_path(self.out / f"table_{name}.csv") as tmp:
-            frame.to_csv(tmp, index=False)
-        self.tables[name] = self.out / f"table_{name}.csv"
-
-    def figure(self, name: str, path: Path | None, caption: str, missing: str | None = None) -> None:
-        if path is None:
-            if missing:
-                self.doc.p(missing)
-            return
-        self.figures[name] = path
-        self.doc.image(path.name, caption)
-
-    def scrub(self, text: str) -> str:
-        """``text`` with every absolute path of the results and report folders (as given and resolved)
-        made relative to the report, so that a committed report names no folder of this machine."""
-        roots = {self.inp.root, self.inp.root.resolve(), self.out, self.out.resolve()}
-        for path in sorted((p for p in roots if p.is_absolute()), key=lambda p: -len(str(p))):
-            rel = self.rel(path)
-            text = re.sub(r"(?<![\w.~/-])" + re.escape(str(path)), lambda _: rel, text)
-        return text
-
-    def rel(self, path: Path) -> str:
-        """``path`` relative to the report's folder (never an absolute path of this machine); a
-        path outside the git work tree the report is written in (a runner's scratch folder, which
-        is not committed with it) as ``<outside the repository>/<its name>``, with its parent's
-        name when it is a comparison's ``runs`` folder (``<outside the repository>/ser/runs``)."""
-        if not self.inside(path):
-            p = Path(path).resolve()
-            return f"<outside the repository>/{p.parent.name + '/' if p.name == 'runs' else ''}{p.name}"
-        return Path(os.path.relpath(Path(path).resolve(), self.out.resolve())).as_posix()
-
-    def inside(self, path: Path) -> bool:
-        """Whether ``path`` is in the git work tree of the report's folder (True when the report is
-        not in one: then every path is given relative to it)."""
-        top = next((p for p in [self.out.resolve(), *self.out.resolve().parents] if (p / ".git").exists()), None)
-        return top is None or Path(path).resolve().is_relative_to(top)
 
 
 def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int = robust.REPS,
@@ -183,20 +135,20 @@ def write_input(inp: ReportInput, out: str | Path, *, reps: int = robust.REPS,
     ``out``; ``check``: a sensitivity check's comparison, its section after the claims."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    w = _Writer(inp, out, reps)
+    w = ReportWriter(inp, out, reps)
     _header(w)
     _claims_section(w)
     if check is not None:
         _sensitivity_section(w, check)
     _tables(w)
-    _statistics(w)
+    inference.write_section(w)
     _paper_figures(w)
     md = atomic_write_text(out / "report.md", w.scrub(w.doc.markdown()))
     page = atomic_write_text(out / "report.html", w.scrub(w.doc.html("safectrl comparison report")))
     return ReportPaths(folder=out, html=page, markdown=md, tables=w.tables, figures=w.figures, left_out=inp.left_out)
 
 
-def _header(w: _Writer) -> None:
+def _header(w: ReportWriter) -> None:
     d, inp = w.doc, w.inp
     d.h(1, "safectrl comparison report")
     tasks = figs.ordered({r.task for r in inp.runs}, figs.TASK_ORDER)
@@ -212,7 +164,7 @@ def _header(w: _Writer) -> None:
         d.p("How the runs were read: " + " ".join(inp.notes))
 
 
-def _claims_section(w: _Writer) -> None:
+def _claims_section(w: ReportWriter) -> None:
     d = w.doc
     table = _claims.judge(w.df)
     w.csv("claims", table[list(_claims.TABLE_COLUMNS)])
@@ -221,8 +173,8 @@ def _claims_section(w: _Writer) -> None:
             [[r.claim, r.statement, r.task, r.subject, r.verdict, r.evidence] for r in table.itertuples()],
             left=(1, 5))
     counts = table["verdict"].value_counts()
-    d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in _claims.VERDICTS) + " (rows: claim, task and subject). "
-        f"A comparison needs {_claims.MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
+    d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in VERDICTS) + " (rows: claim, task and subject). "
+        f"A comparison needs {MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
         "that contradicts it.")
     notes = {t: n for t, n in budgets.budget_notes(w.df).items() if n}
     if notes:
@@ -242,12 +194,12 @@ def _claims_section(w: _Writer) -> None:
         d.p("There are no training episodes, so there are no training figures.")
 
 
-def _sensitivity_section(w: _Writer, check: _sensitivity.Check) -> None:
+def _sensitivity_section(w: ReportWriter, check: _sensitivity.Check) -> None:
     w.csv("sensitivity", check.table)
     _sensitivity.write_section(w.doc, check, w.rel(check.base))
 
 
-def _tables(w: _Writer) -> None:
+def _tables(w: ReportWriter) -> None:
     d, df = w.doc, w.df
     d.h(2, "Summary (training episodes)")
     summary = summary_table(df)
@@ -257,7 +209,7 @@ def _tables(w: _Writer) -> None:
     d.items(findings(df))
     w.csv("summary_train", summary)
     w.csv("per_seed_train", per_seed(df))
-    if not _phase(df, "eval").empty:
+    if not in_phase(df, "eval").empty:
         d.h(2, "Summary (evaluation episodes)")
         ev = summary_table(df, "eval")
         d.table(*_summary_rows(ev))
@@ -267,7 +219,7 @@ def _tables(w: _Writer) -> None:
 
     d.h(2, "Deployed, and the policy alone")
     dep = deployment_table(df)
-    learners = summary[summary["base_method"].isin([n for n, m in METHODS.items() if m.unfiltered])][["task", "method"]]
+    learners = summary[summary["base_method"].isin(unfiltered())][["task", "method"]]
     missing = [f"{label(m)} on {t}" for t, m in learners.itertuples(index=False)
                if not ((dep["task"] == t) & (dep["method"] == m)).any()]
     if not dep.empty:
@@ -324,105 +276,12 @@ def _tables(w: _Writer) -> None:
                     for m in ("cs", "cv", "cr"))] for r in table.itertuples()])
 
 
-def _timing(w: _Writer) -> None:
+def _timing(w: ReportWriter) -> None:
     for name, table in timing.write_section(w.doc, w.inp.root, label).items():
         w.csv(name, table)
 
 
-def _side(row: Any) -> str:
-    """Our stars of one test, with the side SER's seeds rank on when significant."""
-    if not (np.isfinite(row.p_value) and row.p_value <= _claims.ALPHA):
-        return str(row.stars)
-    return f"{row.stars} ({'above' if row.statistic > 0 else 'below'})"
-
-
-def _statistics(w: _Writer) -> None:
-    d, df = w.doc, w.df
-    d.h(2, "Wilcoxon rank-sum tests (paper Table I), with Holm's correction")
-    d.p(f"SER against every other method, per task, one sample per seed; Holm's correction over each task's family "
-        f"(one metric). Stars: {STAR_NOTE}.")
-    both = []
-    for metric, title in (("cr", "Cumulative reward"), ("cv", "Cumulative violations")):
-        t = robust.with_holm(wilcoxon_table(df, metric))
-        both.append(t)
-        d.h(3, f"{title} ({METRICS[metric]})")
-        if t.empty:
-            d.p("No comparison is possible: " + ("there are no training episodes." if w.train.empty else
-                "no task has both SER and another method." if BASELINE in set(w.train["method"]) else
-                f"there are no SER (method '{BASELINE}') runs."))
-        else:
-            d.table(["task", "SER vs", "n (SER, other)", "SER median", "other median", "SER mean", "other mean",
-                     "p-value", "stars", "Holm p", "Holm stars", "note"],
-                    [[r.task, label(r.method), f"{r.n_ser}, {r.n_other}", num(r.ser_median), num(r.other_median),
-                      num(r.ser_mean), num(r.other_mean), _p(r.p_value), r.stars, _p(r.p_holm), r.stars_holm, r.note]
-                     for r in t.itertuples()])
-        w.csv(f"wilcoxon_{metric}", t)
-    d.h(3, "Table I beside the paper's (CR)")
-    bases = list(next(iter(_claims.PAPER_TABLE_I.values())))
-    cut = [budgets.common_budget(g) for _, g in w.df.groupby("task", sort=False)] if not w.df.empty else []
-    cr = wilcoxon_table(pd.concat([c for c, _ in cut]), "cr") if cut else both[0]
-    rows = []
-    for task in figs.ordered(set(cr["task"]) | set(_claims.PAPER_TABLE_I), figs.TASK_ORDER):
-        paper = _claims.PAPER_TABLE_I.get(task, {})
-        mine = cr[cr["task"] == task].set_index("method")
-        rows.append([task] + [f"{paper.get(b, '-')} / {_side(mine.loc[b]) if b in mine.index else 'not run'}"
-                              for b in bases])
-    d.table(["task (paper / ours)"] + [label(b) for b in bases], rows)
-    d.p(f"The paper's stars are from its {_claims.PAPER_TABLE_I_SOURCE}; ten seeds per method there. Its "
-        "stars are two-sided; its text puts SER below UN and above the safe-RL methods. Ours say on which "
-        "side SER's seeds rank where the difference is significant (above / below), and are on the learners' "
-        "common budget, as claim (f) judges them (the tables above: each method at its own budget).")
-    for _, note in cut:
-        if note:
-            d.p(f"{note}.")
-    tests = pd.concat(both, ignore_index=True)
-    w.figure("holm", figs.plot_holm(tests, w.out / "fig_holm.png"),
-             "Rank-sum p-values of SER against each method (dots) and Holm-adjusted (squares), log axis; dashed: 0.05.",
-             "No rank-sum test could be made (fewer than 2 seeds on a side), so there is no p-value figure.")
-
-    d.h(2, "Interquartile mean with 95% stratified-bootstrap intervals")
-    iqm = robust.iqm_table(df, reps=w.reps)
-    w.csv("iqm", iqm)
-    d.table(["task", "method", "seeds"] + [robust.IQM_METRICS[m][0] for m in robust.IQM_METRICS],
-            _pivot(iqm, "metric", list(robust.IQM_METRICS), "iqm", "n_seeds"))
-    d.p(f"IQM: the mean of the middle half of the seeds (Agarwal et al. 2021); {w.reps} bootstrap replications, seed "
-        f"{robust.SEED}; no interval with one seed. 'all tasks' pools the rates, stratified by task.")
-    w.figure("iqm", figs.plot_iqm(iqm, w.out / "fig_iqm.png"),
-             "IQM over seeds (dot) with its 95% stratified-bootstrap interval (bar), per task and metric.")
-
-    d.h(2, "Probability of improvement of SER")
-    poi = robust.poi_table(df, reps=w.reps)
-    w.csv("poi", poi)
-    if poi.empty:
-        d.p("There is no SER run, or no other method, so there is no probability of improvement.")
-    else:
-        d.table(["task", "SER vs", "seeds (SER, other)", "P(higher return)", "P(more successes)",
-                 "P(fewer violations)"],
-                _pivot(poi, "metric", ["cr", "cs", "cv"], "poi", "n_ser", "n_other"))
-        d.p("P(a random SER seed beats a random seed of the other method), ties counting one half; 0.5 is no "
-            "difference; 95% bootstrap intervals.")
-        w.figure("poi", figs.plot_poi(poi, w.out / "fig_poi.png"),
-                 "Probability of improvement of SER over each method, with 95% intervals; dashed: 0.5.")
-
-    d.h(2, "Violation rates with Wilson intervals")
-    wil = robust.wilson_table(df)
-    w.csv("wilson", wil)
-    phases = [p for p in ("train", "eval", "eval_unfiltered", "perturbed", "perturbed_unfiltered")
-              if p in set(wil["phase"])]
-    rows = []
-    for (task, method), g in wil.groupby(["task", "method"], sort=False):
-        by = g.set_index("phase")
-        rows.append([task, label(method)] + [
-            f"{by.loc[p, 'violations']}/{by.loc[p, 'episodes']}: "
-            + interval(by.loc[p, "violation_rate"], by.loc[p, "violation_low"], by.loc[p, "violation_high"])
-            if p in by.index else "-" for p in phases])
-    d.table(["task", "method"] + phases, rows)
-    d.p("Violating episodes / all episodes of the phase, pooled over seeds, with Wilson 95% score intervals.")
-    w.figure("wilson", figs.plot_wilson(wil, w.out / "fig_wilson.png"),
-             "Violation rate (dots) and success rate (squares) with Wilson 95% intervals, per task and phase.")
-
-
-def _paper_figures(w: _Writer) -> None:
+def _paper_figures(w: ReportWriter) -> None:
     d, df, train = w.doc, w.df, w.train
     d.h(2, "The paper's figures")
     hold = "mean over seeds (a seed that trained for fewer episodes keeps its final count), shade: one std."
@@ -451,7 +310,7 @@ def _paper_figures(w: _Writer) -> None:
         w.csv("critics", table)
 
     d.h(3, "Minimum distance under perturbation (paper Fig. 8 analogue)")
-    path = figs.plot_min_distance(_phase(df, "perturbed"), w.out / "fig_min_distance.png")
+    path = figs.plot_min_distance(in_phase(df, "perturbed"), w.out / "fig_min_distance.png")
     w.figure("min_distance", path, "Minimum signed distance of the tool tip to the constraint in each perturbed run "
                                    "(negative: inside, a violation); one point per run, boxes over each method's runs.",
              "There are no perturbed (phase 'perturbed') runs, so there is no minimum-distance figure.")
@@ -478,21 +337,11 @@ def _summary_rows(s: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
-def _pivot(table: pd.DataFrame, column: str, keys: list[str], value: str, *counts: str) -> list[list[str]]:
-    """One row per task and method: the counts, then ``value [ci_low, ci_high]`` for each key."""
-    rows = []
-    for (task, method), g in table.groupby(["task", "method"], sort=False):
-        by = g.set_index(column)
-        n = [str(int(g[c].iloc[0])) for c in counts]
-        cells = [interval(by.loc[k, value], by.loc[k, "ci_low"], by.loc[k, "ci_high"]) if k in by.index else "-"
-                 for k in keys]
-        rows.append([task, label(method), ", ".join(n), *cells])
-    return rows
+def _and(names: Any) -> str:
+    """``"UN, RP, PPO-Lag and CPO"``."""
+    names = list(names)
+    return " and ".join([", ".join(names[:-1]), names[-1]]) if len(names) > 1 else "".join(names)
 
 
 def _pct(x: float) -> str:
     return "-" if not np.isfinite(x) else f"{x:.0%}"
-
-
-def _p(p: float) -> str:
-    return "-" if not np.isfinite(p) else f"{p:.3g}"

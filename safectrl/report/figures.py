@@ -7,7 +7,6 @@ on :class:`matplotlib.figure.Figure` with an explicit Agg canvas: no pyplot, no 
 
 from __future__ import annotations
 
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -15,26 +14,10 @@ import numpy as np
 import pandas as pd
 
 from safectrl.defaults import FILTER_XI
-from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_path
+from safectrl.report.methods import colour, label, line_style, ordered_methods
 
-BASELINE = "ser"
-"""The method the report compares against every other (the paper's subject; its Table I is SER's)."""
-
-METHOD_ORDER = (BASELINE, *(name for name in METHODS if name != BASELINE))
-"""The report's order of methods: the method compared against the others first, then the catalogue's."""
-METHOD_LABELS = {name: m.label or name for name, m in METHODS.items()}
-"""Each catalogue method's name in tables and figures (its entry's ``label``)."""
 TASK_ORDER = ("circumnavigation", "navigation", "debridement")
-_COLOURS = ("tab:red", "tab:blue", "tab:olive", "tab:purple", "tab:orange", "tab:green", "tab:gray", "tab:brown",
-            "tab:pink", "tab:cyan")
-_VARIANT_COLOURS = ("black", "goldenrod", "navy", "limegreen", "magenta", "teal", "maroon", "slateblue", "darkkhaki",
-                    "crimson")
-
-
-def label(method: str) -> str:
-    """The paper's name of a method (``"ppo_lag"`` -> ``"PPO-Lag"``), else the name itself."""
-    return METHOD_LABELS.get(method, method)
 
 
 def ordered(names: Any, order: tuple[str, ...]) -> list[str]:
@@ -43,41 +26,9 @@ def ordered(names: Any, order: tuple[str, ...]) -> list[str]:
     return [n for n in order if n in names] + sorted(names - set(order))
 
 
-def method_key(method: str, base: str | None = None) -> tuple[int, str, bool, str]:
-    """Sort key of a method or variant label: the catalogue's order of its base method, the base
-    method's own label first, then its variants by name."""
-    base = base or method
-    i = METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER)
-    return (i, "" if i < len(METHOD_ORDER) else base, method != base, method)
-
-
-def ordered_methods(frame: pd.DataFrame) -> list[str]:
-    """The ``method`` labels of ``frame`` in report order (by ``base_method`` where the column exists)."""
-    if frame.empty:
-        return []
-    if "base_method" in frame:
-        bases = dict(zip(frame["method"].astype(str), frame["base_method"].astype(str)))
-    else:
-        bases = {str(m): str(m) for m in frame["method"].unique()}
-    return sorted(bases, key=lambda m: method_key(m, bases[m]))
-
-
 def seeds_text(n: int) -> str:
     """``"1 seed"``, ``"10 seeds"``."""
     return f"{int(n)} seed" + ("" if int(n) == 1 else "s")
-
-
-def colour(method: str) -> str:
-    """A catalogue method's colour (tab10, in :data:`METHOD_ORDER`); a variant label gets one of
-    :data:`_VARIANT_COLOURS`, chosen by a checksum of the label (the same in every figure)."""
-    if method in METHOD_ORDER:
-        return _COLOURS[METHOD_ORDER.index(method)]
-    return _VARIANT_COLOURS[zlib.crc32(method.encode()) % len(_VARIANT_COLOURS)]
-
-
-def line_style(method: str) -> str:
-    """Solid for a catalogue method, dashed for a variant (so two lines never look alike)."""
-    return "-" if method in METHOD_ORDER else "--"
 
 
 # ---------------------------------------------------------------------------------------------

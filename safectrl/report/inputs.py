@@ -26,7 +26,7 @@ import pandas as pd
 
 from safectrl.errors import ConfigError
 from safectrl.experiments import results
-from safectrl.report import figures as figs
+from safectrl.report.methods import BASELINE, method_key
 
 NUMERIC = ("return", "cost", "length", "min_distance", "interventions", "compute_time_per_step", "env_steps")
 """Episode columns filled with NaN where a run has none."""
@@ -72,10 +72,10 @@ class ReportInput:
         for label, runs in self._by_label().items():
             flat: dict[str, list[str]] = {}
             for run in runs:
-                for key, value in _flatten(run.config.get("settings")).items():
+                for key, value in flatten(run.config.get("settings")).items():
                     flat.setdefault(key, [])
-                    if _text(value) not in flat[key]:
-                        flat[key].append(_text(value))
+                    if value_text(value) not in flat[key]:
+                        flat[key].append(value_text(value))
             base = runs[0].base_method
             if not flat:
                 rows.append({"method": label, "base_method": base, "runs": len(runs), "key": "-",
@@ -89,7 +89,7 @@ class ReportInput:
         out: dict[str, list[str]] = {}
         for label, runs in self._by_label().items():
             for run in runs:
-                text = ", ".join(f"{k}={_text(v)}" for k, v in sorted(_flatten(run.config.get("budget")).items()))
+                text = ", ".join(f"{k}={value_text(v)}" for k, v in sorted(flatten(run.config.get("budget")).items()))
                 out.setdefault(text or "not recorded", [])
                 if label not in out[text or "not recorded"]:
                     out[text or "not recorded"].append(label)
@@ -116,10 +116,11 @@ class ReportInput:
         return out
 
     def ser_xi(self, task: str, seed: int) -> float | None:
-        """The threshold SER's filter used on ``task`` and ``seed`` (config.json ``settings.xi`` of
-        the SER run; the run labelled ``ser`` first, then its variants); None if none records one."""
-        sers = sorted((r for r in self.runs if r.task == task and r.seed == seed and r.base_method == "ser"),
-                      key=lambda r: (r.label != "ser", r.label))
+        """The threshold SER's filter used on ``task`` and ``seed``: config.json ``settings.xi`` of
+        the run of the comparison's subject (:data:`~safectrl.report.methods.BASELINE`; the run
+        labelled as its catalogue name first, then its variants); None if none records one."""
+        sers = sorted((r for r in self.runs if r.task == task and r.seed == seed and r.base_method == BASELINE),
+                      key=lambda r: (r.label != BASELINE, r.label))
         for run in sers:
             xi = (run.config.get("settings") or {}).get("xi") if isinstance(run.config.get("settings"), dict) else None
             if isinstance(xi, (int, float)) and not isinstance(xi, bool):
@@ -130,7 +131,7 @@ class ReportInput:
         out: dict[str, list[Run]] = {}
         for run in self.runs:
             out.setdefault(run.label, []).append(run)
-        return {k: out[k] for k in sorted(out, key=lambda m: figs.method_key(m, out[m][0].base_method))}
+        return {k: out[k] for k in sorted(out, key=lambda m: method_key(m, out[m][0].base_method))}
 
 
 def runs_root(folder: str | Path) -> Path:
@@ -203,21 +204,24 @@ def fill_old_formats(df: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
     return df, notes
 
 
-def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    """A recorded config section (nested dicts) as one dict of dotted keys (``sac.hidden``) to
+    values; a ``None`` section is empty."""
     if not isinstance(node, dict):
         return {} if node is None or not prefix else {prefix: node}
     out: dict[str, Any] = {}
     for k, v in node.items():
         key = f"{prefix}.{k}" if prefix else str(k)
-        out.update(_flatten(v, key) if isinstance(v, dict) else {key: v})
+        out.update(flatten(v, key) if isinstance(v, dict) else {key: v})
     return out
 
 
-def _text(value: Any) -> str:
+def value_text(value: Any) -> str:
+    """A recorded setting as the report writes it: floats as ``%g``, lists as ``(a, b)``."""
     if isinstance(value, float):
         return f"{value:g}"
     if isinstance(value, (list, tuple)):
-        return "(" + ", ".join(_text(v) for v in value) + ")"
+        return "(" + ", ".join(value_text(v) for v in value) + ")"
     return str(value)
 
 

@@ -28,7 +28,8 @@ import pandas as pd
 from scipy import stats as _sp
 
 from safectrl.errors import ConfigError
-from safectrl.report.stats import ALL_TASKS, BASELINE, _phase, _sorted, base_of, per_seed, stars
+from safectrl.report.methods import BASELINE
+from safectrl.report.stats import ALL_TASKS, base_of, in_phase, per_seed, sort_rows, stars
 
 REPS = 10_000
 """Bootstrap replications of the report (rliable's default is 50,000; at ten seeds the percentile
@@ -194,7 +195,7 @@ def iqm_table(df: pd.DataFrame, *, reps: int = REPS, seed: int = SEED, phase: st
                          "metric": metric, "n_seeds": len(s), "iqm": point, "ci_low": low, "ci_high": high,
                          "mean": float(s[metric].mean())})
     cols = ["task", "method", "base_method", "metric", "n_seeds", "iqm", "ci_low", "ci_high", "mean"]
-    return _sorted(pd.DataFrame(rows, columns=cols), by=("metric", list(IQM_METRICS)))
+    return sort_rows(pd.DataFrame(rows, columns=cols), by=("metric", list(IQM_METRICS)))
 
 
 def poi_table(df: pd.DataFrame, baseline: str = BASELINE, *, metrics: Sequence[str] = ("cr", "cs", "cv"),
@@ -236,7 +237,7 @@ def poi_table(df: pd.DataFrame, baseline: str = BASELINE, *, metrics: Sequence[s
                              "n_ser": sum(len(xs[i]) for i in both), "n_other": sum(len(ys[i]) for i in both),
                              "poi": point, "ci_low": low, "ci_high": high, "note": f"{len(both)} tasks"})
     cols = ["task", "method", "base_method", "metric", "n_ser", "n_other", "poi", "ci_low", "ci_high", "note"]
-    return _sorted(pd.DataFrame(rows, columns=cols), by=("metric", list(metrics)))
+    return sort_rows(pd.DataFrame(rows, columns=cols), by=("metric", list(metrics)))
 
 
 def with_holm(tests: pd.DataFrame) -> pd.DataFrame:
@@ -259,7 +260,7 @@ def wilson_table(df: pd.DataFrame, phases: Sequence[str] = ("train", "eval", "ev
     success_low, success_high."""
     rows = []
     for phase in phases:
-        ep = _phase(df, phase)
+        ep = in_phase(df, phase)
         for (task, method), g in ep.assign(base_method=base_of(ep)).groupby(["task", "method"], sort=False):
             n, v, s = len(g), int(g["violation"].sum()), int(g["success"].sum())
             vl, vh = wilson(v, n)
@@ -272,4 +273,4 @@ def wilson_table(df: pd.DataFrame, phases: Sequence[str] = ("train", "eval", "ev
     cols = ["task", "method", "base_method", "phase", "seeds", "episodes", "violations", "violation_rate",
             "violation_low",
             "violation_high", "successes", "success_rate", "success_low", "success_high"]
-    return _sorted(pd.DataFrame(rows, columns=cols), by=("phase", list(phases)))
+    return sort_rows(pd.DataFrame(rows, columns=cols), by=("phase", list(phases)))

@@ -28,8 +28,9 @@ from safectrl.errors import ConfigError
 from safectrl.experiments.spec import BEFORE_RECORDED
 from safectrl.report import budgets
 from safectrl.report import claims as _claims
-from safectrl.report.inputs import ReportInput, _flatten, _text, load_runs, runs_root
+from safectrl.report.inputs import ReportInput, flatten, load_runs, runs_root, value_text
 from safectrl.report.markup import Document
+from safectrl.report.verdicts import INCONCLUSIVE, REPRODUCED
 
 IGNORED = ("seed", "batch", "versions", "machine", "task", "root")
 """Config keys (and their sub-keys) that differ between runs without changing what is compared:
@@ -96,11 +97,11 @@ def _value(value: object) -> str:
         return "null"
     if isinstance(value, str) and Path(value).is_absolute():
         return f"<path>/{Path(value).name}"
-    return _text(value)
+    return value_text(value)
 
 
 def _relevant(config: dict) -> dict[str, object]:
-    flat = {**BEFORE_RECORDED, **_flatten(config)}  # a key added since: the value the older runs had
+    flat = {**BEFORE_RECORDED, **flatten(config)}  # a key added since: the value the older runs had
     return {k: v for k, v in flat.items()
             if k.split(".")[0] not in IGNORED and not k.startswith(("task_file.content", "task_file.path"))}
 
@@ -148,10 +149,10 @@ def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _survives(base_all: str, base_same: str, changed: str) -> str:
-    if changed in ("-", _claims.INCONCLUSIVE):
+    if changed in ("-", INCONCLUSIVE):
         return UNTESTED
-    reference = base_same if base_same not in ("-", _claims.INCONCLUSIVE) else base_all
-    if reference in ("-", _claims.INCONCLUSIVE):
+    reference = base_same if base_same not in ("-", INCONCLUSIVE) else base_all
+    if reference in ("-", INCONCLUSIVE):
         return UNTESTED
     return SURVIVES if changed == reference else FAILS
 
@@ -187,7 +188,7 @@ def write_section(d: Document, check: Check, base_name: str) -> None:
              "changed, all its runs", "survives", "evidence (changed, all its runs)"],
             [[r.claim, r.task, r.subject, r.base_all, r.base_same, r.changed_same, r.changed_all, r.survives,
               r.evidence] for r in t.itertuples()], left=(2, 8))
-    held = t[t["base_all"] == _claims.REPRODUCED]
+    held = t[t["base_all"] == REPRODUCED]
     counts = held["survives"].value_counts()
     yes, no, untested = (int(counts.get(k, 0)) for k in (SURVIVES, FAILS, UNTESTED))
     d.p(f"Of the {len(held)} row(s) reproduced in the base on all its runs: {yes} survive(s) the change, {no} "

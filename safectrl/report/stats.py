@@ -20,15 +20,12 @@ import numpy as np
 import pandas as pd
 from scipy.stats import ranksums
 
-from safectrl.report import figures as figs
 from safectrl.errors import ConfigError
-from safectrl.report.figures import label
+from safectrl.report import figures as figs
+from safectrl.report.methods import BASELINE, label, method_key, ordered_methods
 
 ALL_TASKS = "all tasks"
 """The ``task`` of a row aggregated over every task (always sorted last)."""
-BASELINE = figs.BASELINE
-PAPER_BASELINES = ("un", "rp", "ppo_lag", "cpo")
-"""The methods the paper finds SER to have fewer violations than (its qualitative result)."""
 METRICS = {
     "cr": "per-seed CR: for each seed, the mean episode return over its training episodes",
     "cv": "per-seed CV: for each seed, the number of training episodes that violated",
@@ -55,7 +52,8 @@ def stars(p: float | None) -> str:
 # Tables
 
 
-def _phase(df: pd.DataFrame, phase: str) -> pd.DataFrame:
+def in_phase(df: pd.DataFrame, phase: str) -> pd.DataFrame:
+    """The rows of ``df`` of one phase (``"train"``, ``"eval"``, ``"perturbed"``, ...)."""
     return df[df["phase"] == phase]
 
 
@@ -96,7 +94,7 @@ def per_seed(df: pd.DataFrame, phase: str = "train") -> pd.DataFrame:
     """One row per task, method and seed over the ``phase`` episodes: base_method, episodes, cr (mean
     return), cs (successes), cv (violations), stalled, success_rate, violation_rate, env_steps (the
     last episode's). ``stalled`` is NaN for a seed whose runs do not record stalls."""
-    ep = _phase(df, phase)
+    ep = in_phase(df, phase)
     ep = ep.assign(base_method=base_of(ep).astype(str), stalled=_stalled_float(ep))
     g = ep.groupby(["task", "method", "seed"], sort=False)
     out = g.agg(base_method=("base_method", "first"), episodes=("episode", "size"), cr=("return", "mean"),
@@ -104,7 +102,7 @@ def per_seed(df: pd.DataFrame, phase: str = "train") -> pd.DataFrame:
                 env_steps=("env_steps", "max")).reset_index()
     out["success_rate"] = out["cs"] / out["episodes"]
     out["violation_rate"] = out["cv"] / out["episodes"]
-    return _sorted(out.astype({"cs": "int64", "cv": "int64", "episodes": "int64", "stalled": "float64"}))
+    return sort_rows(out.astype({"cs": "int64", "cv": "int64", "episodes": "int64", "stalled": "float64"}))
 
 
 def summary_table(df: pd.DataFrame, phase: str = "train") -> pd.DataFrame:
@@ -116,7 +114,7 @@ def summary_table(df: pd.DataFrame, phase: str = "train") -> pd.DataFrame:
     seeds = per_seed(df, phase)
     rows = []
     for (task, method), s in seeds.groupby(["task", "method"], sort=False):
-        ep = _phase(df, phase)
+        ep = in_phase(df, phase)
         ep = ep[(ep["task"] == task) & (ep["method"] == method)]
         rows.append({"task": task, "method": method, "base_method": s["base_method"].iloc[0], "seeds": len(s),
                      "episodes": int(s["episodes"].sum()),
@@ -127,7 +125,7 @@ def summary_table(df: pd.DataFrame, phase: str = "train") -> pd.DataFrame:
                      "compute_time_per_step": float(ep["compute_time_per_step"].median())})
     cols = ["task", "method", "base_method", "seeds", "episodes", "success_rate", "cs_mean", "cv_mean", "cv_se",
             "cr_mean", "cr_se", "stalled", "compute_time_per_step"]
-    return _sorted(pd.DataFrame(rows, columns=cols))
+    return sort_rows(pd.DataFrame(rows, columns=cols))
 
 
 def wilcoxon_table(df: pd.DataFrame, metric: str = "cr", phase: str = "train", baseline: str = BASELINE
@@ -147,7 +145,7 @@ def wilcoxon_table(df: pd.DataFrame, metric: str = "cr", phase: str = "train", b
     for task in figs.ordered(seeds["task"].unique(), figs.TASK_ORDER):
         sub = seeds[seeds["task"] == task]
         base = sub[sub["method"] == baseline]
-        for method in [m for m in figs.ordered_methods(sub) if m != baseline]:
+        for method in [m for m in ordered_methods(sub) if m != baseline]:
             other = sub[sub["method"] == method]
             a, b = base[metric].to_numpy(float), other[metric].to_numpy(float)
             row = {"task": task, "method": method, "metric": metric, "n_ser": len(a), "n_other": len(b),
@@ -173,14 +171,14 @@ def perturbed_table(df: pd.DataFrame) -> pd.DataFrame:
     """Per task and method over the ``phase == "perturbed"`` runs: runs, violations, and the
     minimum distance to the constraint (min, lower quartile, median, upper quartile)."""
     rows = []
-    for (task, method), g in _phase(df, "perturbed").groupby(["task", "method"], sort=False):
+    for (task, method), g in in_phase(df, "perturbed").groupby(["task", "method"], sort=False):
         d = g["min_distance"].to_numpy(float)
         d = d[np.isfinite(d)]
         q = np.quantile(d, [0.0, 0.25, 0.5, 0.75]) if len(d) else [np.nan] * 4
         rows.append({"task": task, "method": method, "runs": len(g), "violations": int(g["violation"].sum()),
                      "min_distance_min": q[0], "min_distance_q25": q[1], "min_distance_median": q[2],
                      "min_distance_q75": q[3]})
-    return _sorted(pd.DataFrame(rows, columns=["task", "method", "runs", "violations", "min_distance_min",
+    return sort_rows(pd.DataFrame(rows, columns=["task", "method", "runs", "violations", "min_distance_min",
                                                "min_distance_q25", "min_distance_median", "min_distance_q75"]))
 
 
@@ -202,7 +200,7 @@ def outcome_table(df: pd.DataFrame, phases: tuple[str, ...] = ("train", "eval", 
     where the runs do not record stalls."""
     rows = []
     for phase in phases:
-        ep = _phase(df, phase)
+        ep = in_phase(df, phase)
         ep = ep.assign(stalled=_stalled_float(ep), base_method=base_of(ep).astype(str))
         for (task, method), g in ep.groupby(["task", "method"], sort=False):
             s, v = int(g["success"].sum()), int(g["violation"].sum())
@@ -213,7 +211,7 @@ def outcome_table(df: pd.DataFrame, phases: tuple[str, ...] = ("train", "eval", 
                          "over_cautious": bool(s == 0 and v == 0)})
     cols = ["task", "method", "base_method", "phase", "seeds", "episodes", "successes", "violations", "stalled",
             "timeouts", "over_cautious"]
-    return _sorted(pd.DataFrame(rows, columns=cols), by=("phase", list(phases)))
+    return sort_rows(pd.DataFrame(rows, columns=cols), by=("phase", list(phases)))
 
 
 def deployment_table(df: pd.DataFrame, pair: tuple[str, str] = ("eval", "eval_unfiltered")) -> pd.DataFrame:
@@ -234,7 +232,7 @@ def deployment_table(df: pd.DataFrame, pair: tuple[str, str] = ("eval", "eval_un
         rows.append(row)
     cols = ["task", "method", "base_method"] + [f"{p}_{k}" for p in pair
                                                 for k in ("episodes", "success", "violation", "stalled")]
-    return _sorted(pd.DataFrame(rows, columns=cols))
+    return sort_rows(pd.DataFrame(rows, columns=cols))
 
 
 def sweep_table(df: pd.DataFrame, sweeps: dict[str, tuple[str, object]], phase: str = "train") -> pd.DataFrame:
@@ -263,15 +261,16 @@ def sweep_table(df: pd.DataFrame, sweeps: dict[str, tuple[str, object]], phase: 
     return out.reset_index(drop=True)
 
 
-def _sorted(frame: pd.DataFrame, by: tuple[str, list[str]] | None = None) -> pd.DataFrame:
-    """Rows by task (the paper's order, :data:`ALL_TASKS` last), method (:func:`figures.method_key`),
-    then seed, or ``by = (column, order)``, stably."""
+def sort_rows(frame: pd.DataFrame, by: tuple[str, list[str]] | None = None) -> pd.DataFrame:
+    """``frame``'s rows in the report's order: by task (the paper's order, :data:`ALL_TASKS` last),
+    method (:func:`~safectrl.report.methods.method_key`), then seed, or ``by = (column, order)``,
+    stably."""
     if frame.empty:
         return frame.reset_index(drop=True)
     tasks = figs.ordered(set(frame["task"]) - {ALL_TASKS}, figs.TASK_ORDER) + [ALL_TASKS]
     bases = base_of(frame).astype(str)
     keys = pd.DataFrame({"t": frame["task"].map(tasks.index).to_numpy(),
-                         "m": [figs.method_key(m, b) for m, b in zip(frame["method"].astype(str), bases)]},
+                         "m": [method_key(m, b) for m, b in zip(frame["method"].astype(str), bases)]},
                         index=frame.index)
     if by is not None:
         keys["x"] = frame[by[0]].map({k: i for i, k in enumerate(by[1])}).fillna(len(by[1])).to_numpy()
