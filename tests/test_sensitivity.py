@@ -13,7 +13,7 @@ from safectrl.cli.main import main
 from safectrl.errors import ConfigError
 from safectrl.experiments import results
 from safectrl.report import sensitivity
-from safectrl.report.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
+from safectrl.report.verdicts import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
 
 TASK = "circumnavigation"
 N = 40
