@@ -137,3 +137,27 @@ def test_the_preregistered_sac_verdicts_count_learned_runs_and_wait_for_every_se
     assert (theirs["learned_a"], theirs["learned_b"], theirs["differs"]) == (18, 20, False)
     path.write_text("\n".join(json.dumps(r) for r in lines[4:]))  # seed 100 missing
     assert not verdict.verdicts(verdict.read_runs([path], "prereg15"), "prereg15")[0]["complete"]
+
+
+def test_same_episodes_finds_a_changed_a_missing_and_an_equal_run(tmp_path) -> None:
+    import shutil
+    from pathlib import Path
+
+    check = load_script("same_episodes")
+    committed = Path(__file__).resolve().parents[1] / "results" / "demo" / "circumnavigation"
+    runs = [committed / m / "seed=0" for m in ("cbf", "mpc")]
+    for side in ("before", "after"):
+        for run in runs:
+            shutil.copytree(run, tmp_path / side / "circumnavigation" / run.parent.name / "seed=0")
+    before, after = tmp_path / "before", tmp_path / "after"
+    timed = after / "circumnavigation" / "cbf" / "seed=0" / "episodes.parquet"
+    frame = pd.read_parquet(timed)
+    frame["compute_time_per_step"] = frame["compute_time_per_step"] * 2  # measured time: not compared
+    frame.to_parquet(timed)
+    assert check.differences(before, after) == [] and check.main([str(before), str(after)]) == 0
+    frame["return"] = frame["return"] + 1.0
+    frame.to_parquet(timed)
+    assert check.differences(before, after) == ["circumnavigation/cbf/seed=0: episodes differ in return"]
+    shutil.rmtree(after / "circumnavigation" / "mpc")
+    assert check.main([str(before), str(after)]) == 1
+    assert "circumnavigation/mpc/seed=0: missing from" in check.differences(before, after)[0]
