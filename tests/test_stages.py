@@ -15,7 +15,11 @@ import torch
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError, ModelError
-from safectrl.experiments import Budget, RunSpec, results, stages
+from safectrl.experiments import Budget, RunSpec, guide_stage, results
+from safectrl.experiments.critic_stage import TRANSITION_KEYS, critic_config, critic_payload, shared_critic
+from safectrl.experiments.guide_stage import guide_config, guide_env_fn, guide_payload, guiding_policy, guiding_run
+from safectrl.experiments.stage_store import STAGE_FILES, scan_stages, shared_dir, stage_name, verify_stage
+from safectrl.experiments.stages import stages_ready
 from safectrl.experiments.sealing import DONE_FORMAT
 from safectrl.rl import sac
 from safectrl.rl.common import load_checkpoint, save_checkpoint
@@ -52,16 +56,16 @@ def test_a_damaged_shared_critic_is_named_by_status_then_recomputed_by_compare(
     for folder, files in ((guide, {"checkpoint.pt", "episodes.parquet"}), (critic, {"critic.pt", "transitions.npz"})):
         done = json.loads((folder / "DONE").read_text())
         assert done["format"] == DONE_FORMAT and set(done["files"]) == files, done
-        assert done["run"] == stages.stage_name(folder) and stages.verify_stage(folder).state == "sealed"
+        assert done["run"] == stage_name(folder) and verify_stage(folder).state == "sealed"
     guide_files = {p.name: (sha(p), p.stat().st_mtime_ns) for p in guide.iterdir() if not p.name.startswith(".")}
 
     run = out / "circumnavigation" / "safety_layer" / "seed=0"
     _truncate(critic / "critic.pt")  # a damaged copy of the shared critic ...
     (run / "DONE").unlink()  # ... and a run that needs it (stopped, or failed against it)
     lines = {line.split()[0]: line for line in status_lines(out)[:-1]}
-    name = stages.stage_name(critic)
+    name = stage_name(critic)
     assert " corrupt " in lines[name] and "critic.pt is" in lines[name] and "recomputes it" in lines[name], lines
-    assert lines[stages.stage_name(guide)].split()[1] == "complete"
+    assert lines[stage_name(guide)].split()[1] == "complete"
     assert status_lines(out)[-1].endswith("shared stages: 1 complete, 1 corrupt")
 
     capsys.readouterr()
@@ -70,30 +74,30 @@ def test_a_damaged_shared_critic_is_named_by_status_then_recomputed_by_compare(
     said = [line for line in err.splitlines() if f"shared stage {name}: corrupt (critic.pt is" in line]
     assert len(said) == 1 and "set aside to" in said[0] and "recomputing it" in said[0], err
     assert results.RunStore(out, "circumnavigation", "safety_layer", 0).verify().state == "sealed"
-    assert stages.verify_stage(critic).state == "sealed"
+    assert verify_stage(critic).state == "sealed"
     (aside,) = (out / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{critic.name}-*")
     assert (aside / "critic.pt").stat().st_size < (critic / "critic.pt").stat().st_size, "the damaged file kept"
     assert {p.name: (sha(p), p.stat().st_mtime_ns) for p in guide.iterdir() if not p.name.startswith(".")} == \
         guide_files, "the sound guide stage was reused untouched (its seal still holds)"
-    assert [s.state for s in stages.scan_stages(out)] == ["complete", "complete"]
+    assert [s.state for s in scan_stages(out)] == ["complete", "complete"]
 
 
 def test_stages_left_by_older_versions_or_stopped_midway(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = RunSpec("circumnavigation", "safety_layer", 0, TINY, root=str(tmp_path))
-    stages.shared_critic(spec)
+    shared_critic(spec)
     guide, critic = stage_folder(tmp_path, "guide"), stage_folder(tmp_path, "critic")
     sealed = {f: sha(f / "DONE") for f in (guide, critic)}
     checkpoint = sha(guide / "checkpoint.pt")
 
-    stages.shared_critic(spec)  # reused: nothing rewritten, not even the guide's checkpoint
+    shared_critic(spec)  # reused: nothing rewritten, not even the guide's checkpoint
     assert {f: sha(f / "DONE") for f in (guide, critic)} == sealed and sha(guide / "checkpoint.pt") == checkpoint
     assert not list(guide.glob(".*.reuse-*")), "the reading link is gone"
 
     for folder in (guide, critic):  # DONE as older versions wrote it: a bare summary
         (folder / "DONE").write_text('{"seconds": 3.0}')
-    assert [s.state for s in stages.scan_stages(tmp_path)] == ["unverified", "unverified"]
+    assert [s.state for s in scan_stages(tmp_path)] == ["unverified", "unverified"]
     capsys.readouterr()
-    stages.shared_critic(spec)
+    shared_critic(spec)
     err = capsys.readouterr().err
     assert err.count("an old DONE without checksums, its files load: reused and sealed now") == 2, err
     for folder in (guide, critic):
@@ -104,33 +108,33 @@ def test_stages_left_by_older_versions_or_stopped_midway(tmp_path: Path, capsys:
     (critic / "DONE").write_text('{"seconds": 3.0}')  # an old stage only partly kept (as committed results are)
     (critic / "transitions.npz").unlink()
     capsys.readouterr()
-    _, data = stages.shared_critic(spec)
+    _, data = shared_critic(spec)
     err = capsys.readouterr().err
     assert "without transitions.npz" in err and "set aside to" in err, err
-    assert stages.verify_stage(critic).state == "sealed" and set(data) == set(stages.TRANSITION_KEYS)
+    assert verify_stage(critic).state == "sealed" and set(data) == set(TRANSITION_KEYS)
 
     (guide / "DONE").unlink()  # stopped after its checkpoint, before its DONE: resumed, then sealed
     capsys.readouterr()
-    stages.guiding_run(spec)
+    guiding_run(spec)
     assert "no DONE (stopped before its seal): its checkpoint is finished, kept and sealed" in capsys.readouterr().err
-    assert stages.verify_stage(guide).state == "sealed"
+    assert verify_stage(guide).state == "sealed"
 
     (guide / "DONE").unlink()  # stopped, and its checkpoint garbage: set aside, computed afresh
     (guide / "checkpoint.pt").write_bytes(b"not a checkpoint")
     capsys.readouterr()
-    result = stages.guiding_run(spec)
+    result = guiding_run(spec)
     err = capsys.readouterr().err
     assert "no DONE (stopped while computed): set aside to" in err, err
-    assert stages.verify_stage(guide).state == "sealed" and result.total_steps == TINY.guide_steps
+    assert verify_stage(guide).state == "sealed" and result.total_steps == TINY.guide_steps
     (aside,) = (tmp_path / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{guide.name}-*")
     assert (aside / "checkpoint.pt").read_bytes() == b"not a checkpoint"
 
     (guide / "checkpoint.pt").unlink()  # a published copy, copied back into a grid folder
     capsys.readouterr()
-    stages.guiding_run(spec)
+    guiding_run(spec)
     err = capsys.readouterr().err
     assert "corrupt (checkpoint.pt is missing), as in a published copy" in err and "recomputing it" in err, err
-    assert stages.verify_stage(guide).state == "sealed"
+    assert verify_stage(guide).state == "sealed"
 
 
 def test_a_damaged_rl_checkpoint_is_a_model_error_naming_the_file(tmp_path: Path) -> None:
@@ -155,15 +159,15 @@ def test_guides_trained_together_are_each_the_guide_trained_alone(tmp_path: Path
     budget = dataclasses.replace(TINY, hidden=16)
     grid = RunSpec("circumnavigation", "cbf", 0, budget, embodiment="point", root=str(tmp_path / "grid"),
                    stage_seeds=(0, 1, 2))
-    stages.guiding_run(grid)  # seed 0's run trains the three seeds' guides in one batch
+    guiding_run(grid)  # seed 0's run trains the three seeds' guides in one batch
     dones = sorted((tmp_path / "grid").glob("_shared/circumnavigation/seed=*/guide-*/DONE"))
     assert len(dones) == 3
     for done in dones:
         assert json.loads(done.read_text())["summary"]["batch_seeds"] == [0, 1, 2]
-        assert stages.verify_stage(done.parent).state == "sealed"
-    together = stages.guiding_run(dataclasses.replace(grid, seed=2))  # read back, nothing trained
-    alone = stages.guiding_run(RunSpec("circumnavigation", "cbf", 2, budget, embodiment="point",
-                                       root=str(tmp_path / "alone")))
+        assert verify_stage(done.parent).state == "sealed"
+    together = guiding_run(dataclasses.replace(grid, seed=2))  # read back, nothing trained
+    alone = guiding_run(RunSpec("circumnavigation", "cbf", 2, budget, embodiment="point",
+                                root=str(tmp_path / "alone")))
     for name in ("actor", "qf", "qf_target"):
         a, b = together.modules[name].state_dict(), alone.modules[name].state_dict()
         assert all(torch.equal(a[k], b[k]) for k in a), name
@@ -173,8 +177,7 @@ def test_guides_trained_together_are_each_the_guide_trained_alone(tmp_path: Path
     # field existed is rebuilt with it
     single = dataclasses.replace(budget, guide_batched=False)
     one = RunSpec("circumnavigation", "cbf", 2, single, embodiment="point", root=str(tmp_path / "alone"))
-    assert stages.shared_dir(one, "guide", stages.guide_payload(one)) != \
-        stages.shared_dir(grid, "guide", stages.guide_payload(grid))
+    assert shared_dir(one, "guide", guide_payload(one)) != shared_dir(grid, "guide", guide_payload(grid))
     folder = tmp_path / "old" / "circumnavigation" / "cbf" / "seed=0"
     folder.mkdir(parents=True)
     config = {"task": "circumnavigation", "method": "cbf", "seed": 0, "budget": {
@@ -187,17 +190,17 @@ def test_a_stage_without_the_files_a_run_reads_is_not_ready(tmp_path: Path) -> N
     """A published copy of a stage (its DONE and episodes, not its checkpoint) is not counted as
     computed by the scheduler's cheap look, so the job that computes the stages still goes first."""
     spec = RunSpec("circumnavigation", "ser", 0, Budget(train_steps=10), root=str(tmp_path))
-    folders = {stage: stages.shared_dir(spec, stage, payload) for stage, payload in (
-        ("guide", stages.guide_payload(spec)), ("critic", stages.critic_payload(spec, stages.critic_config(spec))))}
+    folders = {stage: shared_dir(spec, stage, payload) for stage, payload in (
+        ("guide", guide_payload(spec)), ("critic", critic_payload(spec, critic_config(spec))))}
     for stage, folder in folders.items():
         folder.mkdir(parents=True)
         (folder / "DONE").write_text("{}")
         (folder / ("episodes.parquet" if stage == "guide" else "critic.pt")).write_bytes(b"x")
-    assert not stages.stages_ready(spec) and not stages.stages_ready(spec, ("guide",))
+    assert not stages_ready(spec) and not stages_ready(spec, ("guide",))
     for stage, folder in folders.items():
-        for name in stages.STAGE_FILES[stage]:
+        for name in STAGE_FILES[stage]:
             (folder / name).write_bytes(b"x")
-    assert stages.stages_ready(spec)
+    assert stages_ready(spec)
 
 
 def test_a_batch_of_guides_resumes_its_checkpoint_to_the_same_guides(tmp_path: Path) -> None:
@@ -213,26 +216,27 @@ def test_a_batch_of_guides_resumes_its_checkpoint_to_the_same_guides(tmp_path: P
     def grid(root: Path, seed: int = 0) -> RunSpec:
         return RunSpec("circumnavigation", "cbf", seed, budget, embodiment="point", root=str(root), stage_seeds=(0, 1))
 
-    whole = stages.guiding_run(grid(tmp_path / "whole"))
-    spec, cfg = grid(tmp_path / "resumed"), stages.guide_config(grid(tmp_path / "resumed"))
-    path = stages._guides_checkpoint(spec, cfg, [0, 1])
+    whole = guiding_run(grid(tmp_path / "whole"))
+    spec, cfg = grid(tmp_path / "resumed"), guide_config(grid(tmp_path / "resumed"))
+    path = guide_stage._guides_checkpoint(spec, cfg, [0, 1])
     part = dataclasses.replace(cfg, total_steps=350, checkpoint_path=str(path))
-    train_batched([stages._guide_env_fn(grid(tmp_path / "resumed", s)) for s in (0, 1)], part, [0, 1])
-    resumed = stages.guiding_run(spec)
+    train_batched([guide_env_fn(grid(tmp_path / "resumed", s)) for s in (0, 1)], part, [0, 1])
+    resumed = guiding_run(spec)
     assert not path.exists()
     for name in ("actor", "qf"):
         a, b = whole.modules[name].state_dict(), resumed.modules[name].state_dict()
         assert all(torch.equal(a[k], b[k]) for k in a), name
     assert [r["return"] for r in whole.records] == [r["return"] for r in resumed.records]
-    other = stages.guiding_run(grid(tmp_path / "resumed", 1))  # seed 1's, from the same batch
-    assert [r["return"] for r in other.records] == [r["return"] for r in stages.guiding_run(grid(tmp_path / "whole", 1)).records]
+    other = guiding_run(grid(tmp_path / "resumed", 1))  # seed 1's, from the same batch
+    whole_other = guiding_run(grid(tmp_path / "whole", 1))
+    assert [r["return"] for r in other.records] == [r["return"] for r in whole_other.records]
     # the batch reads the checkpoint at its key: one made with other settings is refused and removed
     bad = grid(tmp_path / "bad")
-    path = stages._guides_checkpoint(bad, cfg, [0, 1])
-    train_batched([stages._guide_env_fn(grid(tmp_path / "bad", s)) for s in (0, 1)],
+    path = guide_stage._guides_checkpoint(bad, cfg, [0, 1])
+    train_batched([guide_env_fn(grid(tmp_path / "bad", s)) for s in (0, 1)],
                   dataclasses.replace(cfg, total_steps=50, gamma=0.5, checkpoint_path=str(path)), [0, 1])
     with pytest.raises(ConfigError, match="gamma"):
-        stages.guiding_run(bad)
+        guiding_run(bad)
     assert not path.exists()
 
 
@@ -248,8 +252,8 @@ def test_a_spec_read_back_from_a_run_finds_the_stages_its_run_used(tmp_path: Pat
 
     def keys(**choice: str) -> tuple[str, str]:
         spec = RunSpec("navigation", "ser", 0, budget, root=str(tmp_path), **choice)
-        return (stages.shared_dir(spec, "guide", stages.guide_payload(spec)).name,
-                stages.shared_dir(spec, "critic", stages.critic_payload(spec, stages.critic_config(spec))).name)
+        return (shared_dir(spec, "guide", guide_payload(spec)).name,
+                shared_dir(spec, "critic", critic_payload(spec, critic_config(spec))).name)
 
     unset = keys()
     assert keys(embodiment=task.default_embodiment, reward_mode=task.reward.mode) == unset
@@ -276,18 +280,18 @@ def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it
     budget = dataclasses.replace(TINY, critic_steps=1500, critic_updates=100)
     walk = dataclasses.replace(budget, critic_explorer="random_walk")
     ser = RunSpec("circumnavigation", "ser", 1, walk, embodiment="point", root=str(tmp_path))
-    critic, data = stages.shared_critic(ser)
+    critic, data = shared_critic(ser)
     assert not list(tmp_path.glob("_shared/*/*/guide-*")), "no guide was trained for a random-walk critic"
     (folder,) = tmp_path.glob("_shared/circumnavigation/seed=1/critic-*")
-    assert stages.verify_stage(folder).state == "sealed"
+    assert verify_stage(folder).state == "sealed"
     reference = explore("circumnavigation", 1500, 1, embodiment="point")
-    for key in stages.TRANSITION_KEYS:
+    for key in TRANSITION_KEYS:
         assert np.array_equal(data[key], getattr(reference, key)), key
-    assert np.array_equal(stages.shared_critic(ser)[1]["p"], data["p"]), "read back, not retrained"
+    assert np.array_equal(shared_critic(ser)[1]["p"], data["p"]), "read back, not retrained"
 
     guided = RunSpec("circumnavigation", "ser", 1, budget, embodiment="point", root=str(tmp_path))
     other_seed = dataclasses.replace(ser, seed=2)
-    names = {stages.shared_dir(s, "critic", stages.critic_payload(s, stages.critic_config(s))).name
+    names = {shared_dir(s, "critic", critic_payload(s, critic_config(s))).name
              for s in (ser, guided, other_seed)}
     assert len(names) == 3, "explorer and seed each key their own critic"
     assert stage_key(ser) != stage_key(guided) and "guide" in json.loads(stage_key(ser)[3])
@@ -304,15 +308,15 @@ def test_a_temporary_file_left_by_a_killed_writer_is_removed(tmp_path: Path) -> 
     handled) leaves ``.<name>.<random>.tmp`` in the stage folder; the next process to take the
     stage's lock removes it, whether it reuses the stage or resumes computing it."""
     spec = RunSpec("circumnavigation", "safety_layer", 0, TINY, root=str(tmp_path))
-    stages.shared_critic(spec)
+    shared_critic(spec)
     guide, critic = stage_folder(tmp_path, "guide"), stage_folder(tmp_path, "critic")
     for folder in (guide, critic):
         (folder / ".episodes.parquet.k1ll3d.tmp").write_bytes(b"")
-    stages.shared_critic(spec)  # both reused
+    shared_critic(spec)  # both reused
     assert not list(tmp_path.rglob("*.tmp"))
-    assert [s.state for s in stages.scan_stages(tmp_path)] == ["complete", "complete"]
+    assert [s.state for s in scan_stages(tmp_path)] == ["complete", "complete"]
 
     (guide / "DONE").unlink()  # the guide stopped while computed, with a write in flight
     (guide / ".episodes.parquet.k1ll3d.tmp").write_bytes(b"")
-    stages.guiding_policy(spec)
-    assert stages.verify_stage(guide).state == "sealed" and not list(guide.glob("*.tmp"))
+    guiding_policy(spec)
+    assert verify_stage(guide).state == "sealed" and not list(guide.glob("*.tmp"))
