@@ -367,42 +367,22 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
     out = file if file is not None else sys.stderr
     if run_bars is None:
         run_bars = progress and hasattr(out, "isatty") and out.isatty()
-    counts: dict[str, int] = {}
     results: dict[int, dict[str, Any]] = {}
-    unverified: list[str] = []
     t0 = time.perf_counter()
     before = [s.store.complete for s in specs]
 
     with stop_on_signals():
         bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress, dynamic_ncols=True, file=out)
         per_run = RunBars({s.name: s.store.path / FILENAME for s in specs}, since=time.time(), file=out)
-
-        def say(text: str) -> None:
-            tqdm.write(text, file=out)
-
-        def on_result(result: dict[str, Any]) -> None:
-            name = run_name(result["task"], result["method"], result["seed"])
-            if result["status"] == "held":
-                say(f"{name}: held by {describe_owner(result.get('holder'))}: left to it, waited for at the end")
-                return
-            if result.get("redone"):
-                say(f"{name}: was corrupt ({result['redone']}): redone")
-            if result.get("took_over"):
-                say(f"{name}: took over the lock left by {describe_owner(result['took_over'])} (no longer running)")
-            if result.get("unverified"):
-                unverified.append(name)
-            counts[result["status"]] = counts.get(result["status"], 0) + 1
-            per_run.finish(name)
-            bar.set_postfix_str(f"last {name} {result['status']}; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-            bar.update()
+        notices = _GridNotices(bar, per_run, out)
 
         def execute(indices: list[int]) -> None:
             batch = [specs[i] for i in indices]
             try:
                 if executor == "local":
-                    got = run_local(batch, workers, on_result, batch_seeds=batch_seeds)
+                    got = run_local(batch, workers, notices.on_result, batch_seeds=batch_seeds)
                 else:
-                    got = run_ray(batch, workers, address, on_result, batch_seeds=batch_seeds)
+                    got = run_ray(batch, workers, address, notices.on_result, batch_seeds=batch_seeds)
             except GridStop as stop:
                 stop.in_flight = [indices[k] for k in stop.in_flight]
                 raise
@@ -412,22 +392,7 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
         try:
             if run_bars:
                 per_run.start()
-            todo, waiting = list(range(len(specs))), []
-            while todo or waiting:
-                if todo:
-                    execute(todo)
-                    newly = [i for i in todo if results[i]["status"] == "held"]
-                    if newly:
-                        say(f"waiting for {len(newly)} run(s) held by other processes: "
-                            + ", ".join(specs[i].name for i in newly[:5]) + (", ..." if len(newly) > 5 else ""))
-                    waiting += newly
-                todo = []
-                while waiting and not todo:
-                    todo = [i for i in waiting if specs[i].store.holder() is None]
-                    waiting = [i for i in waiting if i not in todo]
-                    if not todo:
-                        time.sleep(HELD_POLL)
-                        check_stop()
+            _run_waiting_for_held(specs, execute, results, notices.say)
         except GridStop as stop:
             per_run.close()
             bar.close()
@@ -435,12 +400,73 @@ def run_grid(specs: Iterable[RunSpec], executor: str = "local", workers: int = 2
         finally:
             per_run.close()
             bar.close()
-        if unverified:
-            roots = sorted({str(s.root) for s in specs})
-            say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
-                f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
-                + " and ".join(f"'python -m safectrl.experiments.results seal {r}'" for r in roots))
+        notices.say_unverified(specs)
     final = [results[i] for i in range(len(specs))]
     for r in final:
         r.setdefault("grid_seconds", time.perf_counter() - t0)
     return final
+
+
+def _run_waiting_for_held(specs: list[RunSpec], execute: Callable[[list[int]], None],
+                          results: dict[int, dict[str, Any]], say: Callable[[str], None]) -> None:
+    """``execute`` every run (by index; it fills ``results``); the runs another process held,
+    again once it has let go of them (a run it completed is then skipped by the run itself),
+    looking every :data:`HELD_POLL` seconds."""
+    todo, waiting = list(range(len(specs))), []
+    while todo or waiting:
+        if todo:
+            execute(todo)
+            newly = [i for i in todo if results[i]["status"] == "held"]
+            if newly:
+                say(f"waiting for {len(newly)} run(s) held by other processes: "
+                    + ", ".join(specs[i].name for i in newly[:5]) + (", ..." if len(newly) > 5 else ""))
+            waiting += newly
+        todo = []
+        while waiting and not todo:
+            todo = [i for i in waiting if specs[i].store.holder() is None]
+            waiting = [i for i in waiting if i not in todo]
+            if not todo:
+                time.sleep(HELD_POLL)
+                check_stop()
+
+
+class _GridNotices:
+    """What a grid says as its runs end: the bar over runs (the last run, the count of each
+    status), a line for a run held by another process, redone or taken over, and at the end the
+    complete runs reused unverified, with the command that seals them."""
+
+    def __init__(self, bar: Any, per_run: Any, out: Any) -> None:
+        self.bar, self.per_run, self.out = bar, per_run, out
+        self.counts: dict[str, int] = {}
+        self.unverified: list[str] = []
+
+    def say(self, text: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=self.out)
+
+    def on_result(self, result: dict[str, Any]) -> None:
+        name = run_name(result["task"], result["method"], result["seed"])
+        if result["status"] == "held":
+            self.say(f"{name}: held by {describe_owner(result.get('holder'))}: left to it, waited for at the end")
+            return
+        if result.get("redone"):
+            self.say(f"{name}: was corrupt ({result['redone']}): redone")
+        if result.get("took_over"):
+            self.say(f"{name}: took over the lock left by {describe_owner(result['took_over'])} (no longer running)")
+        if result.get("unverified"):
+            self.unverified.append(name)
+        counts = self.counts
+        counts[result["status"]] = counts.get(result["status"], 0) + 1
+        self.per_run.finish(name)
+        self.bar.set_postfix_str(f"last {name} {result['status']}; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        self.bar.update()
+
+    def say_unverified(self, specs: list[RunSpec]) -> None:
+        if not self.unverified:
+            return
+        unverified = self.unverified
+        roots = sorted({str(s.root) for s in specs})
+        self.say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
+                 f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
+                 + " and ".join(f"'python -m safectrl.experiments.results seal {r}'" for r in roots))
