@@ -43,13 +43,12 @@ from gymnasium import spaces
 from safectrl import tasks as _tasks
 from safectrl.envs.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
 from safectrl.errors import ActionError, ConfigError, TaskError
+from safectrl.envs.inputs import check_reset_options, real_vector, short
 from safectrl.envs.scene import Frame, build_scene
 from safectrl.tasks.geodesic import GeodesicField
 from safectrl.tasks.spec import REWARD_MODES, TaskSpec
 
 REWARD_TERMS = ("reward_success", "reward_shaping", "reward_distance", "reward_reach")
-RESET_OPTIONS = ("start", "target")
-"""The keys ``reset(options=...)`` accepts (task units)."""
 REACH_TOLERANCE = 0.25
 """A robot must put the tool tip within this fraction of ``dynamics.max_step`` of the start at reset."""
 
@@ -57,9 +56,25 @@ MAX_FRAME = 1280
 """Largest rendered frame side in pixels (the scene's offscreen buffer, :mod:`safectrl.envs.scene`)."""
 
 _F64 = np.dtype(np.float64)
-_KINDS = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "Python objects",
-          "M": "datetimes", "m": "time spans", "V": "raw records"}
 
+
+def _check_arguments(spec: TaskSpec, embodiment: str, reward_mode: str | None, render_mode: str | None, width: Any,
+                     height: Any) -> None:
+    """Refuse an embodiment the task does not declare, an unknown reward or render mode, and a
+    frame size that is not a whole number of pixels in ``1..MAX_FRAME``."""
+    if embodiment not in spec.embodiments:
+        raise TaskError(
+            f"task {spec.name!r} does not declare embodiment {embodiment!r}; "
+            f"it declares: {', '.join(spec.embodiments)} (add an [embodiments.{embodiment}] table to its file)"
+        )
+    if reward_mode not in (None, *REWARD_MODES):
+        raise TaskError(f"reward_mode {reward_mode!r} is not one of {', '.join(map(repr, REWARD_MODES))}")
+    if render_mode not in (None, "rgb_array"):
+        raise TaskError(f"render_mode {render_mode!r} is not supported; use None or 'rgb_array'")
+    for name, size in (("width", width), ("height", height)):
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= MAX_FRAME:
+            raise ConfigError(f"{name}={size!r}: the rendered frame's {name} must be an integer in 1..{MAX_FRAME} "
+                              "pixels")
 
 class SafeCtrlEnv(gymnasium.Env):
     """One task on one embodiment. See the module docstring for spaces, reward and ``info``.
@@ -92,18 +107,7 @@ class SafeCtrlEnv(gymnasium.Env):
         self.task = task if isinstance(task, TaskSpec) else _tasks.load(task)
         spec = self.task
         self.embodiment_name = embodiment or spec.default_embodiment
-        if self.embodiment_name not in spec.embodiments:
-            raise TaskError(
-                f"task {spec.name!r} does not declare embodiment {self.embodiment_name!r}; "
-                f"it declares: {', '.join(spec.embodiments)} (add an [embodiments.{self.embodiment_name}] table to its file)"
-            )
-        if reward_mode not in (None, *REWARD_MODES):
-            raise TaskError(f"reward_mode {reward_mode!r} is not one of {', '.join(map(repr, REWARD_MODES))}")
-        if render_mode not in (None, "rgb_array"):
-            raise TaskError(f"render_mode {render_mode!r} is not supported; use None or 'rgb_array'")
-        for name, size in (("width", width), ("height", height)):
-            if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= MAX_FRAME:
-                raise ConfigError(f"{name}={size!r}: the rendered frame's {name} must be an integer in 1..{MAX_FRAME} pixels")
+        _check_arguments(spec, self.embodiment_name, reward_mode, render_mode, width, height)
         self.reward_mode = reward_mode or spec.reward.mode
         self._geodesic = GeodesicField(spec) if self.reward_mode == "geodesic" else None
         self.randomize_target = bool(randomize_target)
@@ -116,32 +120,10 @@ class SafeCtrlEnv(gymnasium.Env):
         planar_point = self.embodiment_name == "point" and spec.grasp is None
         substeps = 1 if planar_point else max(1, int(round(spec.dynamics.control_dt / spec.dynamics.sim_dt)))
         self.body = make_embodiment(self.embodiment_name, self.frame, substeps)
-        scene = build_scene(spec, self.frame, self.body.base_spec(), top_view=self.embodiment_name == "point")
-        self.body.add_to(scene, radius=0.03 * self.frame.scale)
-        if spec.grasp is not None:
-            weld = scene.add_equality(name="grasp", type=mujoco.mjtEq.mjEQ_WELD, name1=self.body.tip_body, name2="tissue")
-            weld.objtype = mujoco.mjtObj.mjOBJ_BODY
-            weld.active = False
-        try:
-            self.model = scene.compile()
-        except ValueError as exc:  # MuJoCo refuses the geometry (sizes or masses too small, ...)
-            raise TaskError(f"{spec.source}: MuJoCo cannot build the scene of task {spec.name!r} on embodiment "
-                            f"{self.embodiment_name!r} ({str(exc).strip()}); check the sizes in the task file and "
-                            f"[embodiments.{self.embodiment_name}] scale") from None
-        self.model.opt.timestep = spec.dynamics.control_dt / substeps
-        if spec.grasp is not None:
-            # Island sleeping: the tissue at rest on its bed is not simulated until something
-            # touches it or the grasp weld wakes it (measured: the same motion, 20% faster).
-            self.model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+        self.model = self._build_model(substeps)
         self.data = mujoco.MjData(self.model)
         self.body.bind(self.model, self.data)
-        self._target_mocap = self.model.body_mocapid[self.model.body("target").id]
-        if spec.grasp is not None:
-            self._tissue_qpos = int(self.model.jnt_qposadr[self.model.joint("tissue_free").id])
-            self._tissue_dof = int(self.model.jnt_dofadr[self.model.joint("tissue_free").id])
-            self._weld = self.model.equality("grasp").id
-            self._tip_body_id = self.model.body(self.body.tip_body).id
-            self._tissue_body_id = self.model.body("tissue").id
+        self._find_ids()
 
         self.constraints = spec.constraint_set()
         self._low = np.array(spec.workspace.low)
@@ -164,6 +146,42 @@ class SafeCtrlEnv(gymnasium.Env):
         self._d_prev = 0.0
         self._tissue = np.zeros(0)
         self._needs_reset = True
+
+    def _build_model(self, substeps: int) -> mujoco.MjModel:
+        """The task's scene with the embodiment in it (and for a grasp task the weld that holds a
+        grasped tissue to the tip), compiled, ``substeps`` MuJoCo steps a control step; a geometry
+        MuJoCo refuses is a TaskError naming the task file."""
+        spec = self.task
+        scene = build_scene(spec, self.frame, self.body.base_spec(), top_view=self.embodiment_name == "point")
+        self.body.add_to(scene, radius=0.03 * self.frame.scale)
+        if spec.grasp is not None:
+            weld = scene.add_equality(name="grasp", type=mujoco.mjtEq.mjEQ_WELD, name1=self.body.tip_body,
+                                      name2="tissue")
+            weld.objtype = mujoco.mjtObj.mjOBJ_BODY
+            weld.active = False
+        try:
+            model = scene.compile()
+        except ValueError as exc:  # MuJoCo refuses the geometry (sizes or masses too small, ...)
+            raise TaskError(f"{spec.source}: MuJoCo cannot build the scene of task {spec.name!r} on embodiment "
+                            f"{self.embodiment_name!r} ({str(exc).strip()}); check the sizes in the task file and "
+                            f"[embodiments.{self.embodiment_name}] scale") from None
+        model.opt.timestep = spec.dynamics.control_dt / substeps
+        if spec.grasp is not None:
+            # Island sleeping: the tissue at rest on its bed is not simulated until something
+            # touches it or the grasp weld wakes it (measured: the same motion, 20% faster).
+            model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+        return model
+
+    def _find_ids(self) -> None:
+        """The model's ids an episode reads and writes: the target's mocap body and, for a grasp
+        task, the tissue's free joint, the grasp weld, the tip's and the tissue's bodies."""
+        self._target_mocap = self.model.body_mocapid[self.model.body("target").id]
+        if self.task.grasp is not None:
+            self._tissue_qpos = int(self.model.jnt_qposadr[self.model.joint("tissue_free").id])
+            self._tissue_dof = int(self.model.jnt_dofadr[self.model.joint("tissue_free").id])
+            self._weld = self.model.equality("grasp").id
+            self._tip_body_id = self.model.body(self.body.tip_body).id
+            self._tissue_body_id = self.model.body("tissue").id
 
     def _observation_box(self, obs_dim: int) -> spaces.Box:
         """Positions within the workspace plus a margin, velocities within +-2 of full speed (robots:
@@ -190,9 +208,9 @@ class SafeCtrlEnv(gymnasium.Env):
         """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set
         them; each is checked (see the module docstring) before anything is simulated."""
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ConfigError(f"reset seed {_short(seed)}: expected an integer >= 0 or None")
+            raise ConfigError(f"reset seed {short(seed)}: expected an integer >= 0 or None")
         super().reset(seed=seed)
-        chosen = self._reset_options(options)
+        chosen = check_reset_options(options, self.task, self.constraints, self._low, self._high)
         spec = self.task
         start = chosen.get("start")
         if start is None:
@@ -238,34 +256,6 @@ class SafeCtrlEnv(gymnasium.Env):
         self._needs_reset = False
         return self._obs(), self._info(False, False, dict.fromkeys(REWARD_TERMS, 0.0))
 
-    def _reset_options(self, options: Any) -> dict[str, np.ndarray]:
-        """The validated ``reset`` options: each given point as a float64 array (nothing simulated yet)."""
-        if options is None:
-            return {}
-        if not isinstance(options, dict):
-            raise ConfigError(f"reset options must be a dict with keys {' and/or '.join(map(repr, RESET_OPTIONS))} "
-                              f"(task units), got {type(options).__name__} {_short(options)}")
-        unknown = [k for k in options if k not in RESET_OPTIONS]
-        if unknown:
-            raise ConfigError(f"reset option {unknown[0]!r} is unknown; valid options: "
-                              f"{', '.join(map(repr, RESET_OPTIONS))} (task units)")
-        out = {}
-        for name in RESET_OPTIONS:
-            if options.get(name) is None:
-                continue
-            p = _real_vector(options[name], self.dim, lambda problem, n=name: TaskError(
-                f"reset option {n!r} {problem}; give {self.dim} finite numbers inside the workspace"))
-            if np.any(p < self._low) or np.any(p > self._high):
-                raise TaskError(f"reset option {name!r} {p.tolist()} lies outside the workspace "
-                                f"[{self.task.workspace.low}, {self.task.workspace.high}]; give a point inside it")
-            inside = [c.name for c, shape in zip(self.task.constraints, self.constraints.shapes)
-                      if shape.point_distance(p) < 0.0]
-            if inside:
-                raise TaskError(f"reset option {name!r} {p.tolist()} lies inside the constraint {inside[0]!r}; "
-                                f"give a {'safe start' if name == 'start' else 'reachable target'} outside it")
-            out[name] = p
-        return out
-
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Advance one control step; returns ``(obs, reward, terminated, truncated, info)``.
 
@@ -277,11 +267,11 @@ class SafeCtrlEnv(gymnasium.Env):
                               "simulated. Call env.reset(seed=...) first.")
         a = action
         if type(a) is not np.ndarray or a.dtype != _F64 or a.shape != self._action_shape:
-            a = _real_vector(action, self.dim, lambda problem: ActionError(
+            a = real_vector(action, self.dim, lambda problem: ActionError(
                 f"action {problem}; the simulation was not stepped. Give {self.dim} finite numbers in [-1, 1] "
                 "(the tool-tip velocity)"))
         elif not all(map(math.isfinite, a.tolist())):  # one cheap test, no arithmetic that could overflow
-            _real_vector(a, self.dim, lambda problem: ActionError(
+            real_vector(a, self.dim, lambda problem: ActionError(
                 f"action {problem}; the simulation was not stepped. Give finite values in [-1, 1]."))
         p_des = np.minimum(np.maximum(a, -1.0), 1.0)
         p_des *= self._max_step
@@ -431,36 +421,6 @@ def _centre(c: _tasks.ConstraintSpec) -> np.ndarray:
     if c.kind == "capsule":
         return (np.array(c.a) + np.array(c.b)) / 2
     return np.array(c.center)
-
-
-def _real_vector(value: Any, dim: int, error: Any) -> np.ndarray:
-    """``value`` as ``dim`` finite float64 numbers, else ``error(problem)`` is raised. Floats wider
-    than float64 are clipped to +-1e300 before conversion (finite stays finite)."""
-    try:
-        a = np.asarray(value)
-    except (ValueError, TypeError, RuntimeError, OverflowError) as exc:  # ragged lists, tensors with grad, ...
-        raise error(f"{_short(value)} is not an array of numbers ({type(exc).__name__}: {_short(exc)})") from None
-    kind = a.dtype.kind
-    if kind not in "fiu":
-        raise error(f"{_short(value)} holds {_KINDS.get(kind, 'values')} (dtype {a.dtype}), not real numbers")
-    if a.shape != (dim,):
-        raise error(f"has shape {a.shape}; expected ({dim},)")
-    if kind == "f":
-        bad = np.flatnonzero(~np.isfinite(a)).tolist()
-        if bad:
-            raise error(f"{a.tolist()} has non-finite entries at {bad}")
-        if a.dtype.itemsize > 8:
-            a = np.clip(a, -1e300, 1e300)
-    return a.astype(np.float64)
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    """``repr(value)``, cut to ``limit`` characters for an error message."""
-    try:
-        text = repr(value) if not isinstance(value, BaseException) else str(value)
-    except Exception:  # noqa: BLE001  (a repr that fails: an int too long to print, ...)
-        text = f"<{type(value).__name__}>"
-    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 class SafetyGymnasiumAdapter(gymnasium.Wrapper):
