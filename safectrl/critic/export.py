@@ -24,7 +24,7 @@ from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
 
 if TYPE_CHECKING:
-    from safectrl.critic.model import ConstraintCritic
+    from safectrl.critic.network import ConstraintCritic
 
 FORMAT = "safectrl.critic/1"
 

@@ -62,7 +62,7 @@ def critic_transitions(spec: Any, policy: Any = None) -> Any:
 
 def critic_config(spec: Any) -> Any:
     """The critic's training config: the library's defaults, the run's seed and update budget."""
-    from safectrl.critic.model import CriticConfig
+    from safectrl.critic.network import CriticConfig
 
     return CriticConfig(seed=spec.seed, updates=spec.budget.critic_updates)
 
