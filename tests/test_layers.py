@@ -1,6 +1,8 @@
 """The package's layers: each module imports only from its own layer or the layers below, and no
 import circle exists, function-level imports included (an import hidden in a function is still
-an edge). Imports under ``if TYPE_CHECKING:`` are for annotations only and are not counted."""
+an edge). Imports under ``if TYPE_CHECKING:`` are for annotations only and are not counted there;
+inside one subpackage they are: two modules of a subpackage that each need the other's names,
+if only for annotations, are one idea split in two or a piece to move down."""
 
 from __future__ import annotations
 
@@ -42,17 +44,19 @@ def _type_checking_lines(tree: ast.AST) -> set[int]:
     return lines
 
 
-def imports_of(path: Path, modules: set[str], me: str | None = None) -> set[str]:
-    """The safectrl modules ``path`` imports (resolved to a module file where the name is one)."""
+def imports_of(path: Path, modules: set[str], me: str | None = None, *, annotations: bool = False) -> set[str]:
+    """The safectrl modules ``path`` imports (resolved to a module file where the name is one);
+    with ``annotations``, those imported under ``if TYPE_CHECKING:`` too."""
     tree = ast.parse(path.read_text(), str(path))
-    skip = _type_checking_lines(tree)
+    skip = set() if annotations else _type_checking_lines(tree)
     out: set[str] = set()
     for node in ast.walk(tree):
         if getattr(node, "lineno", None) in skip:
             continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.startswith("safectrl")}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("safectrl") and node.level == 0:
+        elif (isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("safectrl")
+              and node.level == 0):
             for alias in node.names:
                 candidate = f"{node.module}.{alias.name}"
                 out.add(candidate if candidate in modules else node.module)
@@ -60,9 +64,39 @@ def imports_of(path: Path, modules: set[str], me: str | None = None) -> set[str]
     return {m for m in out if m in modules and m != me}
 
 
-def graph() -> dict[str, set[str]]:
+def graph(*, annotations: bool = False) -> dict[str, set[str]]:
     files = {module_name(p): p for p in PACKAGE.rglob("*.py") if "_data" not in p.parts}
-    return {name: imports_of(path, set(files)) for name, path in files.items()}
+    return {name: imports_of(path, set(files), annotations=annotations) for name, path in files.items()}
+
+
+def circles(edges: dict[str, set[str]]) -> list[str]:
+    """Every circle a depth-first walk of ``edges`` closes, as ``a -> b -> a``."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        stack.append(node)
+        for dep in sorted(edges.get(node, ())):
+            if state.get(dep) == 1:
+                found.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+            elif dep not in state:
+                visit(dep)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node)
+    return found
+
+
+def _canonical(circle: str) -> str:
+    """A circle written from its first module in sorted order (the same whichever the walk met first)."""
+    nodes = circle.split(" -> ")[:-1]
+    k = nodes.index(min(nodes))
+    return " -> ".join(nodes[k:] + nodes[:k] + [nodes[k]])
 
 
 def test_every_module_belongs_to_a_known_layer() -> None:
@@ -80,27 +114,29 @@ def test_no_module_imports_from_a_layer_above_its_own() -> None:
 
 
 def test_no_import_circle() -> None:
-    g = graph()
     # the package's own __init__ imports the errors for its public names only
-    state: dict[str, int] = {}
-    stack: list[str] = []
-    circles: list[str] = []
+    found = circles(graph())
+    assert not found, "import circles:\n" + "\n".join(found)
 
-    def visit(node: str) -> None:
-        state[node] = 1
-        stack.append(node)
-        for dep in sorted(g[node]):
-            if state.get(dep) == 1:
-                circles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
-            elif dep not in state:
-                visit(dep)
-        stack.pop()
-        state[node] = 2
 
-    for node in sorted(g):
-        if node not in state:
-            visit(node)
-    assert not circles, "import circles:\n" + "\n".join(circles)
+KNOWN_CIRCLES_INSIDE: dict[str, set[str]] = {
+    # being broken apart where rl/ is refactored; then remove the entry (the test says when)
+    "rl": {"safectrl.rl.recovery -> safectrl.rl.safety_critic -> safectrl.rl.recovery"},
+}
+"""The circles inside a subpackage still to be broken, by subpackage: the only exceptions."""
+
+
+@pytest.mark.parametrize("subpackage", LAYERS[1:])
+def test_no_import_circle_inside_a_subpackage(subpackage: str) -> None:
+    """Among one subpackage's modules (its ``__init__`` and nested packages included), no circle,
+    annotation-only imports counted."""
+    prefix = f"safectrl.{subpackage}"
+    inside = {m: deps for m, deps in graph(annotations=True).items() if m == prefix or m.startswith(prefix + ".")}
+    found = {_canonical(c) for c in circles({m: {d for d in deps if d in inside} for m, deps in inside.items()})}
+    known = KNOWN_CIRCLES_INSIDE.get(subpackage, set())
+    assert not found - known, f"import circles inside {prefix}:\n" + "\n".join(sorted(found - known))
+    assert not known - found, (f"{', '.join(sorted(known - found))}: no longer a circle; remove it from "
+                               "KNOWN_CIRCLES_INSIDE")
 
 
 def _circle_detected(edges: dict[str, set[str]]) -> bool:
@@ -122,9 +158,12 @@ def test_the_walker_sees_function_level_imports(tmp_path: Path) -> None:
     src = tmp_path / "m.py"
     src.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from safectrl.cli.main import main\n"
                    "def f():\n    from safectrl.experiments.spec import Budget\n")
-    found = imports_of(src, {"safectrl.experiments.spec", "safectrl.cli.main"}, me="safectrl.m")
+    modules = {"safectrl.experiments.spec", "safectrl.cli.main"}
+    found = imports_of(src, modules, me="safectrl.m")
     assert found == {"safectrl.experiments.spec"}
+    assert imports_of(src, modules, me="safectrl.m", annotations=True) == modules, "inside a subpackage: counted"
     assert _circle_detected({"a": {"b"}, "b": {"a"}}) and not _circle_detected({"a": {"b"}, "b": set()})
+    assert [_canonical(c) for c in circles({"b": {"a"}, "a": {"c"}, "c": {"b"}})] == ["a -> c -> b -> a"]
 
 
 @pytest.mark.parametrize("layer", LAYERS[1:])
