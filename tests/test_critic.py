@@ -134,7 +134,7 @@ def test_training_is_deterministic_per_seed(small_data: C.Transitions) -> None:
     a, la = C.train_critic(small_data, "circumnavigation", config)
     b, lb = C.train_critic(small_data, "circumnavigation", config)
     other, _ = C.train_critic(small_data, "circumnavigation", C.CriticConfig(updates=150, batch_size=256, seed=6))
-    for (name, x), y, z in zip(a.state_dict().items(), b.state_dict().values(), other.state_dict().values()):
+    for (name, x), y, _z in zip(a.state_dict().items(), b.state_dict().values(), other.state_dict().values()):
         assert torch.equal(x, y), name
     np.testing.assert_array_equal(la, lb)
     assert any(not torch.equal(x, z) for x, z in zip(a.parameters(), other.parameters()))

@@ -65,7 +65,7 @@ def test_straight_into_the_tumour_is_a_violation_that_terminates() -> None:
     env = SafeCtrlEnv("circumnavigation")
     env.reset(seed=0)
     distances = []
-    for t in range(100):
+    for t in range(100):  # noqa: B007  (t, the last step, is read after the loop)
         obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
         distances.append(info["constraint_distance"])
         if terminated:
@@ -384,7 +384,8 @@ def test_observations_stay_in_the_observation_space(task: str, embodiment: str) 
 @pytest.mark.parametrize(("kwargs", "expected"), [
     ({"width": 0}, "width=0"), ({"height": 5000}, "height=5000"), ({"width": 2.5}, "width=2.5"),
     ({"reward_mode": "generous"}, "reward_mode 'generous'"), ({"render_mode": "human"}, "render_mode 'human'"),
-    ({"task": "circumnav"}, "Did you mean 'circumnavigation'"), ({"embodiment": "kuka"}, "does not declare embodiment 'kuka'"),
+    ({"task": "circumnav"}, "Did you mean 'circumnavigation'"),
+    ({"embodiment": "kuka"}, "does not declare embodiment 'kuka'"),
 ])
 def test_bad_constructor_arguments_are_refused(kwargs: dict, expected: str) -> None:
     with pytest.raises((TaskError, ConfigError), match=expected.replace("(", r"\(")):

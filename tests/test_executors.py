@@ -71,7 +71,8 @@ def test_a_failing_run_is_recorded_and_does_not_stop_the_grid(tmp_path: Path) ->
 def test_sigkill_mid_grid_then_resume(local_tables: pd.DataFrame, tmp_path: Path) -> None:
     """Kill the whole comparison with SIGKILL once some runs are complete, start it again."""
     script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-              "from test_executors import grid\nfrom safectrl.experiments.executors import run_grid\nfrom pathlib import Path\n"
+              "from test_executors import grid\nfrom safectrl.experiments.executors import run_grid\n"
+              "from pathlib import Path\n"
               f"run_grid(grid(Path({str(tmp_path)!r})), executor='local', workers=2, progress=False)\n")
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, start_new_session=True)

@@ -321,7 +321,8 @@ def test_a_task_file_is_relative_to_the_experiment_file(tmp_path: Path) -> None:
 
 
 def test_select_by_label_or_method(tmp_path: Path) -> None:
-    text = HEAD + "[methods.un]\n[methods.ser]\nxi = [0.05, 0.1]\n[variants.ser_pol]\nmethod = 'ser'\nbehaviour = 'policy'\n"
+    text = (HEAD + "[methods.un]\n[methods.ser]\nxi = [0.05, 0.1]\n"
+            "[variants.ser_pol]\nmethod = 'ser'\nbehaviour = 'policy'\n")
     assert load(text, tmp_path, select=["ser_pol"]).labels == ["ser_pol"]
     assert load(text, tmp_path, select=["ser"]).labels == ["ser_xi0.05", "ser_xi0.1", "ser_pol"]
     assert load(text, tmp_path, select=["rp", "un"]).labels == ["rp", "un"]

@@ -238,7 +238,8 @@ def train_critic(data: Transitions, task: str | TaskSpec, config: CriticConfig |
     spec = _spec(task)
     config = config or (critic.config if critic is not None else CriticConfig())
     if len(data) == 0 or data.p.shape[1] != spec.dim:
-        raise ConfigError(f"{len(data)} transitions of {data.p.shape[1]}-D positions: need some, {spec.dim}-D for {spec.name!r}")
+        raise ConfigError(f"{len(data)} transitions of {data.p.shape[1]}-D positions: need some, {spec.dim}-D for "
+                          f"{spec.name!r}")
     G = make_critic(spec, config) if critic is None else critic
     G_target = copy.deepcopy(G).requires_grad_(False)
     dtype = G.center.dtype
@@ -253,7 +254,8 @@ def train_critic(data: Transitions, task: str | TaskSpec, config: CriticConfig |
     for k in range(config.updates):
         if bar is not None and k % 100 == 0:
             bar.update(k - bar.n)
-        opt.param_groups[0]["lr"] = config.lr_end + 0.5 * (config.lr - config.lr_end) * (1 + math.cos(math.pi * k / config.updates))
+        opt.param_groups[0]["lr"] = (config.lr_end
+                                     + 0.5 * (config.lr - config.lr_end) * (1 + math.cos(math.pi * k / config.updates)))
         idx = torch.from_numpy(rng.integers(0, len(data), size=config.batch_size))
         with torch.no_grad():
             y = bellman_target(G_target, p_next[idx], c[idx], done[idx], gamma)
@@ -313,7 +315,8 @@ def load_critic(path: str | os.PathLike[str]) -> ConstraintCritic:
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelError(f"critic file '{path}': bad config or header ({type(exc).__name__}: {exc})") from None
     expected = {k: tuple(v.shape) for k, v in critic.state_dict().items()}
-    got = {k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)} if isinstance(state, dict) else {}
+    got = ({k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)} if isinstance(state, dict)
+           else {})
     if got != expected:
         bad = sorted(k for k in set(got) | set(expected) if got.get(k) != expected.get(k))[0]
         raise ModelError(f"critic file '{path}': weight {bad!r} has shape {got.get(bad, 'missing')}, but the config "
@@ -373,6 +376,7 @@ def train_for_task(task: str | TaskSpec, *, steps: int = DEFAULT_STEPS, config: 
 
 
 __all__ = ["CriticConfig", "ConstraintCritic", "Transitions", "RandomWalkExplorer", "GeometryScore",
-           "TrainReport", "CompilerWarning", "make_critic", "explore", "bellman_target", "train_critic", "geometry_score",
-           "workspace_grid", "to_casadi", "casadi_expression", "critic_hash", "find_compiler", "default_cache_dir",
-           "save_critic", "load_critic", "train_for_task", "plot_heatmap", "plot_point_cloud", "DEFAULT_STEPS"]
+           "TrainReport", "CompilerWarning", "make_critic", "explore", "bellman_target", "train_critic",
+           "geometry_score", "workspace_grid", "to_casadi", "casadi_expression", "critic_hash", "find_compiler",
+           "default_cache_dir", "save_critic", "load_critic", "train_for_task", "plot_heatmap", "plot_point_cloud",
+           "DEFAULT_STEPS"]

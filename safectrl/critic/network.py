@@ -108,7 +108,8 @@ class ConstraintCritic(torch.nn.Module):
         self.dim = int(dim)
         low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
         if low.shape != (self.dim,) or high.shape != (self.dim,) or not bool(torch.all(high > low)):
-            raise ConfigError(f"workspace box low={low.tolist()}, high={high.tolist()} must be {dim} numbers each, low < high")
+            raise ConfigError(f"workspace box low={low.tolist()}, high={high.tolist()} must be {dim} numbers each, "
+                              "low < high")
         self.register_buffer("center", (high + low) / 2)
         self.register_buffer("inv_half", 2.0 * self.config.input_scale / (high - low))
         layers: list[torch.nn.Module] = []

@@ -127,7 +127,8 @@ class RobotEmbodiment:
             act.set_to_position(kp=1.0, kv=0.0)  # gains set in bind(), from the compiled inertia
         tip = spec.body(self.tip_body)
         if tip is None:
-            raise ModelError(f"the {self.name} model has no body {self.tip_body!r} in MuJoCo; keep fixed links (fusestatic=false)")
+            raise ModelError(f"the {self.name} model has no body {self.tip_body!r} in MuJoCo; keep fixed links "
+                             "(fusestatic=false)")
         marker = tip.add_geom(name="tool_tip", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[radius, 0, 0],
                               rgba=[0.1, 0.3, 0.9, 1.0], mass=0.0)
         marker.contype = 0

@@ -204,7 +204,8 @@ class SafeCtrlEnv(gymnasium.Env):
         return box
 
     # ------------------------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode. ``options`` may hold ``"start"`` and ``"target"`` (task units) to set
         them; each is checked (see the module docstring) before anything is simulated."""
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
@@ -311,7 +312,8 @@ class SafeCtrlEnv(gymnasium.Env):
             self._g_prev = g_now
         self._d_prev = d_goal
         reward = sum(terms.values())
-        terminated = (violation and spec.episode.terminate_on_violation) or (success and spec.episode.terminate_on_success)
+        terminated = ((violation and spec.episode.terminate_on_violation)
+                      or (success and spec.episode.terminate_on_success))
         truncated = (not terminated) and self._t >= spec.episode.horizon
         info = self._info(violation, success, terms, distance, d_goal)
         return self._obs(), reward, terminated, truncated, info

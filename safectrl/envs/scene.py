@@ -88,9 +88,11 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None,
         if c.kind == "ball":
             pos = frame.to_robot(c.center)
             if dim == 2:
-                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=pos, size=[s * c.radius, thin, 0], rgba=RED)
+                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=pos, size=[s * c.radius, thin, 0],
+                        rgba=RED)
             else:
-                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=pos, size=[s * c.radius, 0, 0], rgba=RED)
+                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=pos, size=[s * c.radius, 0, 0],
+                        rgba=RED)
         elif c.kind == "box":
             size = [s * h for h in c.half_extents] + ([thin] if dim == 2 else [])
             _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=frame.to_robot(c.center), size=size, rgba=RED)
@@ -101,9 +103,11 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None,
 
     target = world.add_body(name="target", mocap=True, pos=frame.to_robot(task.target.position))
     if dim == 2:
-        _visual(target, name="target", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[s * task.target.radius, thin, 0], rgba=GREEN)
+        _visual(target, name="target", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[s * task.target.radius, thin, 0],
+                rgba=GREEN)
     else:
-        _visual(target, name="target", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[s * task.target.radius, 0, 0], rgba=GREEN)
+        _visual(target, name="target", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[s * task.target.radius, 0, 0],
+                rgba=GREEN)
 
     if task.grasp is not None:
         g = task.grasp
@@ -119,7 +123,8 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None,
         geom.friction = [1.0, 0.005, 0.0001]
 
     extent = float(np.max(half)) * 2.2
-    world.add_light(name="top", pos=[centre[0], centre[1], centre[2] + 3 * extent], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
+    world.add_light(name="top", pos=[centre[0], centre[1], centre[2] + 3 * extent], dir=[0, 0, -1],
+                    diffuse=[0.8, 0.8, 0.8])
     if dim == 2 and top_view:
         world.add_camera(name="view", pos=[centre[0], centre[1], centre[2] + 1.9 * extent], quat=[1, 0, 0, 0], fovy=45)
     else:  # oblique, so that a robot above the task plane does not hide it

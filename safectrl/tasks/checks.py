@@ -151,7 +151,8 @@ def _validate_grasp(spec: TaskSpec, fail: Fail, lo: np.ndarray, hi: np.ndarray, 
     if g.tissue_low:
         low, high = np.array(g.tissue_low), np.array(g.tissue_high)
         if np.any(low > high):
-            raise fail("grasp.tissue_low", f"{g.tissue_low} must be <= grasp.tissue_high {g.tissue_high} entry by entry")
+            raise fail("grasp.tissue_low",
+                       f"{g.tissue_low} must be <= grasp.tissue_high {g.tissue_high} entry by entry")
         grid = np.stack(np.meshgrid(*[np.linspace(a, b, 5) for a, b in zip(low, high)]), -1).reshape(-1, 3)
         points += [("grasp.tissue_low", low), ("grasp.tissue_high", high)] + [("grasp.tissue_low", p) for p in grid]
     for key, p in points:
@@ -192,7 +193,8 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
             raise fail("evaluation.target_low", "a grasp task's goal is its tissue; remove target_low and target_high")
         a, b = np.array(low), np.array(high)
         if np.any(a > b):
-            raise fail(f"evaluation.{name}_low", f"{list(low)} must be <= evaluation.{name}_high {list(high)} entry by entry")
+            raise fail(f"evaluation.{name}_low",
+                       f"{list(low)} must be <= evaluation.{name}_high {list(high)} entry by entry")
         if np.any(a < lo) or np.any(b > hi):
             raise fail(f"evaluation.{name}_low", f"the box [{list(low)}, {list(high)}] leaves the workspace "
                                                  f"[{spec.workspace.low}, {spec.workspace.high}]; keep it inside")
@@ -206,7 +208,8 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
     try:  # the box a task without the table draws in too (its start's noise box): one start must exist
         episode_starts(spec, 1)
     except TaskError as exc:
-        raise fail("evaluation.start_low", f"no evaluation start can be drawn ({str(exc).split(': key ')[-1]})") from None
+        raise fail("evaluation.start_low",
+                   f"no evaluation start can be drawn ({str(exc).split(': key ')[-1]})") from None
     if spec.grasp is not None or not ev.start_low:
         return
     from itertools import product

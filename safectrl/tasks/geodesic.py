@@ -50,7 +50,8 @@ class FreeGrid:
         self.is_free = np.asarray(safe(self.points, self.spacing), dtype=bool)
         self.free = np.flatnonzero(self.is_free)
         idx = np.arange(n**dim).reshape((n,) * dim)
-        cut = {-1: (slice(1, None), slice(None, -1)), 0: (slice(None), slice(None)), 1: (slice(None, -1), slice(1, None))}
+        cut = {-1: (slice(1, None), slice(None, -1)), 0: (slice(None), slice(None)),
+               1: (slice(None, -1), slice(1, None))}
         rows, cols, weights = [], [], []
         for off in itertools.product((-1, 0, 1), repeat=dim):
             if off <= (0,) * dim:  # each undirected edge once
@@ -154,12 +155,13 @@ class GeodesicField:
     """The geodesic distance to a target around ``spec``'s constraints: :meth:`set_target`, then
     call with a point. On the grid (``n`` nodes per axis, default :func:`grid_size`; free: the
     node's signed distance to every constraint at least 0) it is Dijkstra's distance from the free
-    corners of the target's cell, each plus its straight distance to the target; between nodes, multilinear interpolation of the
-    ``2^dim`` corners of the point's cell, and within two cells of the target (when no constraint
-    is that close to it) the straight distance where that is shorter. A node inside a constraint takes its nearest free
-    neighbour's value plus the step between them (a point outside a constraint may have such a
-    corner); a free node that no path connects to the target takes the largest connected value
-    plus the workspace's diagonal, so the potential never rewards moving into a sealed pocket.
+    corners of the target's cell, each plus its straight distance to the target; between nodes,
+    multilinear interpolation of the ``2^dim`` corners of the point's cell, and within two cells
+    of the target (when no constraint is that close to it) the straight distance where that is
+    shorter. A node inside a constraint takes its nearest free neighbour's value plus the step
+    between them (a point outside a constraint may have such a corner); a free node that no path
+    connects to the target takes the largest connected value plus the workspace's diagonal, so the
+    potential never rewards moving into a sealed pocket.
     Two-dimensional tasks only (a grasp task's goal moves with the tissue)."""
 
     def __init__(self, spec: TaskSpec, n: int | None = None) -> None:
@@ -234,5 +236,5 @@ class GeodesicField:
         return value
 
 
-__all__ = ["FreeGrid", "GeodesicField", "MAX_GRID", "MIN_CELLS_ACROSS", "Predicate", "check_geodesic", "check_tasks", "grid_size",
-           "thinnest"]
+__all__ = ["FreeGrid", "GeodesicField", "MAX_GRID", "MIN_CELLS_ACROSS", "Predicate", "check_geodesic", "check_tasks",
+           "grid_size", "thinnest"]

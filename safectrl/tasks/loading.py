@@ -91,7 +91,8 @@ class _Loader:
             self.check_range(self.number(raw, key), key, meta)
             return tp(raw)
         if origin is tuple:
-            if not isinstance(raw, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw):
+            if not isinstance(raw, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                    for x in raw):
                 raise self.fail(key, f"expected a list of numbers, got {short(raw)}")
             want = self.dim if (meta or {}).get("length") == "dim" else None
             args = typing.get_args(tp)
@@ -169,14 +170,16 @@ def resolve(name_or_path: str | Path) -> Path:
     if text.endswith(".toml") or "/" in text or "\\" in text:
         path = Path(text)
         if not path.is_file():
-            raise TaskError(f"task file '{path}' does not exist; give a path to a .toml file or one of: {', '.join(builtin_names())}")
+            raise TaskError(f"task file '{path}' does not exist; give a path to a .toml file or one of: "
+                            f"{', '.join(builtin_names())}")
         return path
     path = tasks_dir() / f"{text}.toml"
     if not path.is_file():
         names = builtin_names()
         close = difflib.get_close_matches(text, names, n=3)
         hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-        raise TaskError(f"unknown task {text!r}.{hint} Valid tasks: {', '.join(names)}; or give a path to a .toml file.")
+        raise TaskError(f"unknown task {text!r}.{hint} Valid tasks: {', '.join(names)}; "
+                        "or give a path to a .toml file.")
     return path
 
 

@@ -35,8 +35,8 @@ def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float
     ax.plot(spec.start.position[i], spec.start.position[j], "k^", ms=6)
     if spec.grasp is not None:
         g = spec.grasp
-        ax.add_patch(mpatches.Rectangle((g.tissue_position[i] - g.tissue_half_size[i], g.tissue_position[j] - g.tissue_half_size[j]),
-                                        2 * g.tissue_half_size[i], 2 * g.tissue_half_size[j], fc="saddlebrown"))
+        corner = (g.tissue_position[i] - g.tissue_half_size[i], g.tissue_position[j] - g.tissue_half_size[j])
+        ax.add_patch(mpatches.Rectangle(corner, 2 * g.tissue_half_size[i], 2 * g.tissue_half_size[j], fc="saddlebrown"))
         ax.axhline(g.floor, color="0.6", lw=1)
     margin = 0.05 * (hi - lo)
     ax.set_xlim(lo[i] - margin[i], hi[i] + margin[i])

@@ -57,7 +57,8 @@ def episode_starts(spec: Any, count: int, stream: str = "eval") -> list[dict[str
     rng = np.random.default_rng([int(ev.seed), STREAMS[stream]])
     cs = spec.constraint_set()
     lo, hi = start_box(spec)
-    target_box = (np.array(ev.target_low, dtype=float), np.array(ev.target_high, dtype=float)) if ev.target_low else None
+    target_box = ((np.array(ev.target_low, dtype=float), np.array(ev.target_high, dtype=float)) if ev.target_low
+                  else None)
     fixed_target = np.array(spec.target.position, dtype=float)
     near = spec.target.radius + spec.dynamics.max_step
     out: list[dict[str, np.ndarray]] = []
@@ -66,9 +67,12 @@ def episode_starts(spec: Any, count: int, stream: str = "eval") -> list[dict[str
         if target_box is not None:
             target = _draw(rng, *target_box, lambda t: float(cs.signed_distance(t)) >= ev.clearance,
                            spec, "evaluation.target_low")
-        far = (lambda s, t=target: np.linalg.norm(s - t) > (4 * spec.target.radius if target_box is not None else near))
-        if spec.grasp is not None:  # the goal is the tissue first: the start only has to be safe
-            far = (lambda s: True)
+
+        def far(s: np.ndarray, t: np.ndarray = target) -> bool:
+            if spec.grasp is not None:  # the goal is the tissue first: the start only has to be safe
+                return True
+            return np.linalg.norm(s - t) > (4 * spec.target.radius if target_box is not None else near)
+
         start = _draw(rng, lo, hi, lambda s, f=far: float(cs.signed_distance(s)) >= ev.clearance and f(s),
                       spec, "evaluation.start_low")
         out.append({"start": start, "target": target} if target_box is not None else {"start": start})
