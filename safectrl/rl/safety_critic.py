@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,9 +26,7 @@ from safectrl import tasks
 from safectrl.critic.model import Transitions
 from safectrl.errors import ConfigError
 from safectrl.rl.common import generator_state, mlp, set_generator_state
-
-if TYPE_CHECKING:
-    from safectrl.rl.recovery import RecoveryConfig
+from safectrl.rl.recovery_config import RecoveryConfig
 
 class SafetyCritic(nn.Module):
     """``Q_risk(p, a)`` in ``[0, 1]``: ``critic(p, a)`` maps ``(N, dim)``, ``(N, dim)`` to ``(N,)``."""
