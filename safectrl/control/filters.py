@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 import time
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -67,12 +68,16 @@ from safectrl.control.qp import (
 from safectrl.errors import ConfigError, SolverError
 
 __all__ = ["FALLBACKS", "INTERVENTION_TOL", "MODES", "QP_OPTIONS", "CBFFilter", "CasadiRisk", "CriticBarrier",
-           "FilterResult", "JointSpaceSERProjection", "Projection", "QPFilter", "SERProjection", "SafetyFilter",
-           "barrier_function", "fallback_action", "installed_qp_solvers", "linear_problem", "oracle_risk",
-           "tangent_direction"]
+           "Fallback", "FilterResult", "JointSpaceSERProjection", "Projection", "ProjectionMode", "QPFilter",
+           "SERProjection", "SafetyFilter", "barrier_function", "fallback_action", "installed_qp_solvers",
+           "linear_problem", "oracle_risk", "tangent_direction"]
 
-FALLBACKS = ("brake", "raise")
-MODES = ("tangent", "halfspace")
+Fallback = Literal["brake", "raise"]
+"""What a filter or controller does when its solver fails: the zero action, or raise."""
+FALLBACKS: tuple[str, ...] = typing.get_args(Fallback)
+ProjectionMode = Literal["tangent", "halfspace"]
+"""The SER projection's constraint: motion along the risk's level set, or back toward ``G = xi``."""
+MODES: tuple[str, ...] = typing.get_args(ProjectionMode)
 INTERVENTION_TOL = 1e-9
 """A filter intervened when its action differs from the nominal by more than this (any component)."""
 

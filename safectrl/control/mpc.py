@@ -34,85 +34,75 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import dataclass, replace
-from typing import Any
+import typing
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 
 from safectrl import tasks as _tasks
+from safectrl.control.filters import Fallback
 from safectrl.defaults import FILTER_XI
 from safectrl.errors import ConfigError, SolverError
 from safectrl.stopping import check_stop
 from safectrl.tasks.geodesic import FreeGrid
 from safectrl.tasks.spec import TaskSpec
+from safectrl.validation import POSITIVE, Checked, in_range
 
-SOLVERS = ("fatrop", "ipopt")
-FALLBACKS = ("brake", "raise")
-GUESSES = ("geodesic", "line", "hold")
+Solver = Literal["fatrop", "ipopt"]
+"""The MPC's NLP solvers: fatrop (structure-exploiting interior point) or IPOPT (the reference)."""
+SOLVERS: tuple[str, ...] = typing.get_args(Solver)
+InitialGuess = Literal["geodesic", "line", "hold"]
+"""The guess of a cold solve (:attr:`MPCConfig.initial_guess`)."""
+GUESSES: tuple[str, ...] = typing.get_args(InitialGuess)
 
 
 @dataclass(frozen=True)
-class MPCConfig:
+class MPCConfig(Checked):
     """Settings of one MPC controller, frozen once the solver is built."""
 
-    horizon: int = 20
+    horizon: int = field(default=20, metadata=in_range(1))
     """N: control steps planned ahead (the safety constraint holds at stages 1..N)."""
-    solver: str = "fatrop"
+    solver: Solver = "fatrop"
     """``"fatrop"`` (structure-exploiting interior point) or ``"ipopt"`` (the reference)."""
     margin: float = 0.02
     """``mpc``: required clearance ``h(p_k) >= margin`` (task units; 0.02 is one full step)."""
     xi: float = FILTER_XI
     """``mpc_critic``: risk threshold, ``G(p_k) <= xi`` (default: :data:`safectrl.defaults.FILTER_XI`)."""
-    stage_weight: float = 1.0
+    stage_weight: float = field(default=1.0, metadata=in_range(0.0))
     """Weight of the squared distance to the target at stages 1..N-1."""
-    terminal_weight: float = 10.0
+    terminal_weight: float = field(default=10.0, metadata=in_range(0.0))
     """Weight of the squared distance to the target at stage N."""
-    input_weight: float = 1e-3
+    input_weight: float = field(default=1e-3, metadata=in_range(0.0))
     """Weight of ``|a_k|^2`` (a small penalty: it picks the smallest of equally good inputs)."""
-    max_iter: int = 100
+    max_iter: int = field(default=100, metadata=in_range(1))
     """Iteration limit of the solver; reaching it is a failure."""
-    tol: float = 1e-6
+    tol: float = field(default=1e-6, metadata=POSITIVE)
     """Convergence tolerance (optimality error) of the solver. Tighter (1e-8) makes IPOPT cycle
     now and then where the plan wraps round a box corner (the signed distance is only C^1 there)."""
-    constr_viol_tol: float = 1e-6
+    constr_viol_tol: float = field(default=1e-6, metadata=POSITIVE)
     """Largest constraint violation accepted at convergence (task units; well inside ``margin``)."""
     warm_start: bool = True
     """Start each solve from the previous solution shifted by one step (else from ``initial_guess``)."""
-    initial_guess: str = "geodesic"
+    initial_guess: InitialGuess = "geodesic"
     """The guess of a cold solve (first step, after a failure, without warm start): ``"geodesic"``,
     the shortest path on a grid through the safe set the MPC constrains to (the analytic one for
     ``mpc``, the critic's for ``mpc_critic``), which picks a way round the obstacle; ``"line"``,
     a straight line to the target at full speed; ``"hold"``, stay at ``p_0`` (feasible, but the
     solver then finds the nearest local optimum, which can be stuck on an obstacle)."""
-    guess_grid: int = 41
+    guess_grid: int = field(default=41, metadata=in_range(3))
     """``"geodesic"``: grid points per axis over the workspace (41: 0.05 task units apart)."""
-    mu_init: float = 1e-3
+    mu_init: float = field(default=1e-3, metadata=POSITIVE)
     """Initial barrier parameter of both interior-point solvers (default 0.1 in both; smaller
     suits warm starts, which begin near the solution)."""
     ipopt_warm_start_init_point: bool = True
     """IPOPT: use the shifted multipliers too (``warm_start_init_point``) when warm-starting."""
     workspace_bounds: bool = True
     """Keep the planned states inside the task's workspace box (the env clips the tip to it)."""
-    fallback: str = "brake"
+    fallback: Fallback = "brake"
     """On a solver failure: ``"brake"`` returns the zero action (the tip holds still), ``"raise"``
     raises :class:`~safectrl.errors.SolverError` with the solver's status."""
-
-    def __post_init__(self) -> None:
-        choices = {"solver": SOLVERS, "fallback": FALLBACKS, "initial_guess": GUESSES}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ConfigError(f"MPCConfig.{name} {getattr(self, name)!r} is not one of {', '.join(allowed)}")
-        for name, low in (("horizon", 1), ("max_iter", 1), ("guess_grid", 3)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ConfigError(f"MPCConfig.{name} must be an integer >= {low}, got {value!r}")
-        for name in ("tol", "constr_viol_tol", "mu_init", "stage_weight", "terminal_weight", "input_weight"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and (value > 0 or (value == 0 and name.endswith("weight")))):
-                raise ConfigError(f"MPCConfig.{name} must be finite and {'>= 0' if 'weight' in name else '> 0'}, got {value!r}")
-        if not (np.isfinite(self.margin) and np.isfinite(self.xi)):
-            raise ConfigError(f"MPCConfig.margin and .xi must be finite, got {self.margin!r}, {self.xi!r}")
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -39,20 +39,21 @@ import torch
 from safectrl.control.filters import FilterResult, QPFilter
 from safectrl.control.qp import Problem
 from safectrl.errors import ConfigError
+from safectrl.validation import POSITIVE, Checked, in_range
 
 
 @dataclass(frozen=True)
-class SafetyLayerConfig:
+class SafetyLayerConfig(Checked):
     """Training of the constraint-sensitivity network."""
 
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of g(s)."""
-    lr: float = 1e-3
+    hidden: tuple[int, ...] = field(default=(64, 64), metadata=in_range(1))
+    """Hidden layer sizes of g(s) (none: a linear model)."""
+    lr: float = field(default=1e-3, metadata=POSITIVE)
     """Adam learning rate."""
-    updates: int = 5000
+    updates: int = field(default=5000, metadata=in_range(0))
     """Gradient steps (on circumnavigation, held-out R^2 of the linear model: 0.92 after 2000,
     0.98 after 5000; the exact linearisation reaches 0.99)."""
-    batch_size: int = 256
+    batch_size: int = field(default=256, metadata=in_range(1))
     """Transitions per gradient step."""
     seed: int = 0
     """Seed of the initialisation and of the batches."""

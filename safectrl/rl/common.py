@@ -223,13 +223,6 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return data
 
 
-def check_config(cfg: Any, checks: Mapping[str, bool]) -> None:
-    """Raise :class:`ConfigError` naming the first field whose check failed."""
-    for name, ok in checks.items():
-        if not ok:
-            raise ConfigError(f"{type(cfg).__name__}.{name} = {getattr(cfg, name)!r} is out of range")
-
-
 def generator_state(rng: np.random.Generator) -> str:
     """A numpy Generator's state as JSON text (its big integers do not fit a tensor)."""
     return json.dumps(rng.bit_generator.state)

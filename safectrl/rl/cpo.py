@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,75 +33,63 @@ from torch.nn.utils import parameters_to_vector
 
 from safectrl.rl.buffers import RolloutBatch, RolloutBuffer
 from safectrl.rl.common import (
-    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, progress_bar,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, flat_obs_dim, progress_bar,
     seed_everything, set_torch_threads,
 )
 from safectrl.rl.ppo import GaussianActor, RolloutCollector, ValueNet, build_nets
+from safectrl.validation import POSITIVE, Checked, in_range
 
 EPS = 1e-8
 
 
 @dataclass(frozen=True)
-class CPOConfig:
+class CPOConfig(Checked):
     """CPO hyperparameters (defaults after the authors' code and OmniSafe)."""
 
     seed: int = 0
     """Seeds python, numpy, torch and the environment's resets."""
-    total_steps: int = 1_000_000
+    total_steps: int = field(default=1_000_000, metadata=in_range(1))
     """Environment steps (rounded up to whole rollouts)."""
-    n_steps: int = 2048
+    n_steps: int = field(default=2048, metadata=in_range(2))
     """Steps per rollout (one policy update per rollout)."""
-    cost_limit: float = 25.0
+    cost_limit: float = field(default=25.0, metadata=in_range(0.0))
     """``d``: the limit on the expected episode cost (sum of ``info["cost"]``)."""
-    gamma: float = 0.99
+    gamma: float = field(default=0.99, metadata=in_range(0.0, 1.0))
     """Discount factor of the reward."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = field(default=0.95, metadata=in_range(0.0, 1.0))
     """GAE lambda of the reward advantages."""
-    cost_gamma: float = 0.99
+    cost_gamma: float = field(default=0.99, metadata=in_range(0.0, 1.0))
     """Discount factor of the cost."""
-    cost_gae_lambda: float = 0.95
+    cost_gae_lambda: float = field(default=0.95, metadata=in_range(0.0, 1.0))
     """GAE lambda of the cost advantages."""
-    target_kl: float = 0.01
+    target_kl: float = field(default=0.01, metadata=POSITIVE)
     """``delta``: the trust region's bound on the mean KL divergence per update."""
-    cg_iters: int = 10
+    cg_iters: int = field(default=10, metadata=in_range(1))
     """Conjugate-gradient iterations for ``H^-1 g`` and ``H^-1 b``."""
-    cg_damping: float = 0.1
+    cg_damping: float = field(default=0.1, metadata=in_range(0.0))
     """Added to the Fisher matrix's diagonal (``H + damping I``)."""
-    backtrack_iters: int = 15
+    backtrack_iters: int = field(default=15, metadata=in_range(1))
     """Line-search trials; with none accepted, the policy is left unchanged."""
-    backtrack_coef: float = 0.8
+    backtrack_coef: float = field(default=0.8, metadata=in_range(0.0, 1.0, open_lo=True, open_hi=True))
     """Step shrink factor per line-search trial."""
-    value_lr: float = 1e-3
+    value_lr: float = field(default=1e-3, metadata=POSITIVE)
     """Adam step size of the reward and cost value heads."""
-    value_epochs: int = 10
+    value_epochs: int = field(default=10, metadata=in_range(0))
     """Passes of the value heads over each rollout."""
-    value_batch_size: int = 128
+    value_batch_size: int = field(default=128, metadata=in_range(1))
     """Minibatch size of the value-head updates."""
-    value_max_grad_norm: float = 40.0
+    value_max_grad_norm: float = field(default=40.0, metadata=POSITIVE)
     """Gradient-norm clip of the value updates."""
-    hidden_sizes: tuple[int, ...] = (64, 64)
+    hidden_sizes: tuple[int, ...] = field(default=(64, 64), metadata=in_range(1, min_items=1))
     """Hidden layer widths of the actor and of each value network (tanh)."""
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy."""
-    torch_threads: int = 1
+    torch_threads: int = field(default=1, metadata=in_range(1))
     """torch intra-op threads for this process."""
     checkpoint_path: str | None = None
     """Checkpoint file; if it exists when ``train`` starts, the run resumes from it."""
-    checkpoint_every: int = 0
+    checkpoint_every: int = field(default=0, metadata=in_range(0))
     """Save after the first update after every this many steps (0: only at the end)."""
-
-    def __post_init__(self) -> None:
-        check_config(self, {
-            "total_steps": self.total_steps >= 1, "n_steps": self.n_steps >= 2, "cost_limit": self.cost_limit >= 0,
-            "gamma": 0 <= self.gamma <= 1, "gae_lambda": 0 <= self.gae_lambda <= 1,
-            "cost_gamma": 0 <= self.cost_gamma <= 1, "cost_gae_lambda": 0 <= self.cost_gae_lambda <= 1,
-            "target_kl": self.target_kl > 0, "cg_iters": self.cg_iters >= 1, "cg_damping": self.cg_damping >= 0,
-            "backtrack_iters": self.backtrack_iters >= 1, "backtrack_coef": 0 < self.backtrack_coef < 1,
-            "value_lr": self.value_lr > 0, "value_epochs": self.value_epochs >= 0,
-            "value_batch_size": self.value_batch_size >= 1, "value_max_grad_norm": self.value_max_grad_norm > 0,
-            "hidden_sizes": len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
-            "torch_threads": self.torch_threads >= 1, "checkpoint_every": self.checkpoint_every >= 0,
-        })
 
 
 def conjugate_gradient(Avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int,

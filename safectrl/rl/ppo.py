@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium
@@ -27,73 +27,58 @@ from torch import nn
 
 from safectrl.rl.buffers import RolloutBuffer
 from safectrl.rl.common import (
-    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, action_bounds, check_config, episode_seed,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, action_bounds, episode_seed,
     flat_obs_dim, progress_bar, seed_everything, set_torch_threads,
 )
+from safectrl.validation import POSITIVE, Checked, in_range
 
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(Checked):
     """PPO hyperparameters (defaults: stable-baselines3's)."""
 
     seed: int = 0
     """Seeds python, numpy, torch and the environment's resets."""
-    total_steps: int = 1_000_000
+    total_steps: int = field(default=1_000_000, metadata=in_range(1))
     """Environment steps (rounded up to whole rollouts)."""
-    n_steps: int = 2048
+    n_steps: int = field(default=2048, metadata=in_range(2))
     """Steps per rollout (one update per rollout)."""
-    batch_size: int = 64
+    batch_size: int = field(default=64, metadata=in_range(1))
     """Minibatch size of the update epochs."""
-    n_epochs: int = 10
+    n_epochs: int = field(default=10, metadata=in_range(1))
     """Passes over each rollout."""
-    learning_rate: float = 3e-4
+    learning_rate: float = field(default=3e-4, metadata=POSITIVE)
     """Adam step size (actor and value heads share one optimiser)."""
-    gamma: float = 0.99
+    gamma: float = field(default=0.99, metadata=in_range(0.0, 1.0))
     """Discount factor."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = field(default=0.95, metadata=in_range(0.0, 1.0))
     """GAE lambda."""
-    clip_coef: float = 0.2
+    clip_coef: float = field(default=0.2, metadata=POSITIVE)
     """Clipping range of the probability ratio."""
-    clip_value: float | None = None
+    clip_value: float | None = field(default=None, metadata=POSITIVE)
     """Clipping range of the value update around the old value (``None``: not clipped)."""
-    ent_coef: float = 0.0
+    ent_coef: float = field(default=0.0, metadata=in_range(0.0))
     """Weight of the entropy bonus."""
-    vf_coef: float = 0.5
+    vf_coef: float = field(default=0.5, metadata=in_range(0.0))
     """Weight of the value losses."""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = field(default=0.5, metadata=POSITIVE)
     """Global gradient-norm clip."""
-    target_kl: float | None = None
+    target_kl: float | None = field(default=None, metadata=POSITIVE)
     """Stop an update's epochs early once the approximate KL exceeds 1.5x this (``None``: never)."""
     normalize_advantage: bool = True
     """Standardise the advantages of each minibatch."""
-    hidden_sizes: tuple[int, ...] = (64, 64)
+    hidden_sizes: tuple[int, ...] = field(default=(64, 64), metadata=in_range(1, min_items=1))
     """Hidden layer widths of the actor and of each value network (tanh)."""
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy."""
-    torch_threads: int = 1
+    torch_threads: int = field(default=1, metadata=in_range(1))
     """torch intra-op threads for this process."""
     checkpoint_path: str | None = None
     """Checkpoint file; if it exists when ``train`` starts, the run resumes from it."""
-    checkpoint_every: int = 0
+    checkpoint_every: int = field(default=0, metadata=in_range(0))
     """Save after the first update after every this many steps (0: only at the end)."""
-
-    def __post_init__(self) -> None:
-        check_config(self, _ppo_checks(self))
-
-
-def _ppo_checks(c: Any) -> dict[str, bool]:
-    return {
-        "total_steps": c.total_steps >= 1, "n_steps": c.n_steps >= 2, "batch_size": c.batch_size >= 1,
-        "n_epochs": c.n_epochs >= 1, "learning_rate": c.learning_rate > 0, "gamma": 0.0 <= c.gamma <= 1.0,
-        "gae_lambda": 0.0 <= c.gae_lambda <= 1.0, "clip_coef": c.clip_coef > 0,
-        "clip_value": c.clip_value is None or c.clip_value > 0, "ent_coef": c.ent_coef >= 0,
-        "vf_coef": c.vf_coef >= 0, "max_grad_norm": c.max_grad_norm > 0,
-        "target_kl": c.target_kl is None or c.target_kl > 0,
-        "hidden_sizes": len(c.hidden_sizes) >= 1 and all(h >= 1 for h in c.hidden_sizes),
-        "torch_threads": c.torch_threads >= 1, "checkpoint_every": c.checkpoint_every >= 0,
-    }
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,42 +17,43 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from safectrl.errors import ConfigError
 from safectrl.rl.buffers import RolloutBuffer
 from safectrl.rl.common import (
-    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, check_config, flat_obs_dim, progress_bar,
+    Callback, Checkpointed, EnvFn, EpisodeTracker, TrainResult, flat_obs_dim, progress_bar,
     seed_everything, set_torch_threads,
 )
-from safectrl.rl.ppo import PPOConfig, RolloutCollector, _ppo_checks, build_nets, ppo_update
+from safectrl.rl.ppo import PPOConfig, RolloutCollector, build_nets, ppo_update
+from safectrl.validation import in_range
 
 
 @dataclass(frozen=True)
 class PPOLagConfig(PPOConfig):
     """PPO hyperparameters plus the constraint and its multiplier."""
 
-    cost_limit: float = 25.0
+    cost_limit: float = field(default=25.0, metadata=in_range(0.0))
     """``d``: the limit on the expected episode cost (sum of ``info["cost"]``)."""
-    lagrange_init: float = 0.0
+    lagrange_init: float = field(default=0.0, metadata=in_range(0.0))
     """Initial multiplier."""
-    lagrange_lr: float = 0.05
+    lagrange_lr: float = field(default=0.05, metadata=in_range(0.0))
     """Step size of the multiplier's ascent, per unit of ``J_C - d``."""
     lagrange_max: float | None = None
-    """Upper bound of the multiplier (``None``: unbounded)."""
-    cost_gamma: float = 0.99
+    """Upper bound of the multiplier (``None``: unbounded), at least ``lagrange_init``."""
+    cost_gamma: float = field(default=0.99, metadata=in_range(0.0, 1.0))
     """Discount factor of the cost returns."""
-    cost_gae_lambda: float = 0.95
+    cost_gae_lambda: float = field(default=0.95, metadata=in_range(0.0, 1.0))
     """GAE lambda of the cost advantages."""
 
     def __post_init__(self) -> None:
-        check_config(self, {**_ppo_checks(self), "cost_limit": self.cost_limit >= 0,
-                            "lagrange_init": self.lagrange_init >= 0, "lagrange_lr": self.lagrange_lr >= 0,
-                            "lagrange_max": self.lagrange_max is None or self.lagrange_max >= self.lagrange_init,
-                            "cost_gamma": 0.0 <= self.cost_gamma <= 1.0,
-                            "cost_gae_lambda": 0.0 <= self.cost_gae_lambda <= 1.0})
+        super().__post_init__()
+        if self.lagrange_max is not None and self.lagrange_max < self.lagrange_init:
+            raise ConfigError(f"PPOLagConfig: key 'lagrange_max': value {self.lagrange_max!r} is out of range; "
+                              f"expected value >= lagrange_init = {self.lagrange_init!r} (or None: unbounded)")
 
 
 def update_multiplier(lam: float, ep_cost: float, cfg: PPOLagConfig) -> float:

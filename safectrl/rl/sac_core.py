@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,73 +22,62 @@ import torch.nn.functional as F
 from torch import nn
 
 from safectrl.rl.buffers import ReplayBatch
-from safectrl.rl.common import check_config, mlp
+from safectrl.rl.common import mlp
+from safectrl.validation import POSITIVE, Checked, in_range
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # as stable-baselines3
 
 
 @dataclass(frozen=True)
-class SACConfig:
+class SACConfig(Checked):
     """Soft actor-critic hyperparameters (defaults: stable-baselines3's)."""
 
     seed: int = 0
     """Seeds python, numpy, torch and the environment's resets."""
-    total_steps: int = 100_000
+    total_steps: int = field(default=100_000, metadata=in_range(1))
     """Environment steps to train for."""
-    buffer_size: int = 1_000_000
+    buffer_size: int = field(default=1_000_000, metadata=in_range(1))
     """Replay capacity in transitions (allocated: ``min(buffer_size, total_steps)``)."""
-    learning_starts: int = 100
+    learning_starts: int = field(default=100, metadata=in_range(0))
     """Steps of uniform random actions before the first update."""
-    batch_size: int = 256
+    batch_size: int = field(default=256, metadata=in_range(1))
     """Transitions per gradient step."""
-    gamma: float = 0.99
+    gamma: float = field(default=0.99, metadata=in_range(0.0, 1.0))
     """Discount factor."""
-    tau: float = 0.005
+    tau: float = field(default=0.005, metadata=in_range(0.0, 1.0, open_lo=True))
     """Polyak coefficient of the target critics (1: hard copy)."""
-    learning_rate: float = 3e-4
+    learning_rate: float = field(default=3e-4, metadata=POSITIVE)
     """Adam step size of actor, critics and entropy coefficient."""
-    hidden_sizes: tuple[int, ...] = (256, 256)
+    hidden_sizes: tuple[int, ...] = field(default=(256, 256), metadata=in_range(1, min_items=1))
     """Hidden layer widths of the actor and of each critic (ReLU)."""
-    train_freq: int = 1
+    train_freq: int = field(default=1, metadata=in_range(1))
     """Update every ``train_freq`` environment steps ..."""
-    gradient_steps: int = 1
+    gradient_steps: int = field(default=1, metadata=in_range(0))
     """... with this many gradient steps each time."""
-    alpha_init: float = 1.0
+    alpha_init: float = field(default=1.0, metadata=POSITIVE)
     """Initial entropy coefficient."""
     autotune_alpha: bool = True
     """Tune the entropy coefficient towards ``target_entropy``; False keeps ``alpha_init``."""
     target_entropy: float | None = None
     """Target policy entropy; ``None``: ``-act_dim``."""
-    cost_penalty: float = 0.0
+    cost_penalty: float = field(default=0.0, metadata=in_range(0.0))
     """Learn from ``reward - cost_penalty * info["cost"]`` (RP); records keep the env reward."""
-    torch_threads: int = 1
+    torch_threads: int = field(default=1, metadata=in_range(1))
     """torch intra-op threads for this process."""
     checkpoint_path: str | None = None
     """Checkpoint file; if it exists when ``train`` starts, the run resumes from it."""
-    checkpoint_every: int = 0
+    checkpoint_every: int = field(default=0, metadata=in_range(0))
     """Save every this many steps (0: only at the end); mid-episode too: a resume replays the
     episode in progress from its reset."""
-    log_every: int = 1000
+    log_every: int = field(default=1000, metadata=in_range(1))
     """Append losses and entropy to ``TrainResult.updates`` every this many steps."""
-
-    def __post_init__(self) -> None:
-        check_config(self, {
-            "total_steps": self.total_steps >= 1, "buffer_size": self.buffer_size >= 1,
-            "learning_starts": self.learning_starts >= 0, "batch_size": self.batch_size >= 1,
-            "gamma": 0.0 <= self.gamma <= 1.0, "tau": 0.0 < self.tau <= 1.0,
-            "learning_rate": self.learning_rate > 0, "hidden_sizes": len(self.hidden_sizes) >= 1
-            and all(h >= 1 for h in self.hidden_sizes), "train_freq": self.train_freq >= 1,
-            "gradient_steps": self.gradient_steps >= 0, "alpha_init": self.alpha_init > 0,
-            "cost_penalty": self.cost_penalty >= 0, "torch_threads": self.torch_threads >= 1,
-            "checkpoint_every": self.checkpoint_every >= 0, "log_every": self.log_every >= 1,
-        })
 
 
 @dataclass(frozen=True)
 class RPConfig(SACConfig):
     """RP: SAC on ``reward - cost_penalty * cost`` (cost = 1 per step in violation)."""
 
-    cost_penalty: float = 50.0
+    cost_penalty: float = field(default=50.0, metadata=in_range(0.0))
     """Reward penalty per unit of cost (default: the tasks' success bonus)."""
 
 

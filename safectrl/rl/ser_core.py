@@ -11,66 +11,58 @@ and its variants.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import gymnasium
 import torch
 
-from safectrl.control.filters import SERProjection
+from safectrl.control.filters import MODES, ProjectionMode, SERProjection
 from safectrl.defaults import FILTER_XI
 from safectrl.envs.env import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.rl.common import EnvFn, TrainResult, evaluate
 from safectrl.rl.sac_core import SACConfig, SACLearner
+from safectrl.validation import Checked, in_range
 
-BEHAVIOURS = ("guide", "policy", "schedule")
-INITS = ("scratch", "guide")
-MODES = ("tangent", "halfspace")
+Behaviour = Literal["guide", "policy", "schedule"]
+"""Who acts while SER trains (:attr:`SERConfig.behaviour`)."""
+BEHAVIOURS: tuple[str, ...] = typing.get_args(Behaviour)
+Init = Literal["scratch", "guide"]
+"""How SER's safe policy starts (:attr:`SERConfig.init`)."""
+INITS: tuple[str, ...] = typing.get_args(Init)
 
 
 @dataclass(frozen=True)
-class SERConfig:
+class SERConfig(Checked):
     """SER on top of SAC (see the module docstring for the variants)."""
 
     sac: SACConfig = field(default_factory=SACConfig)
     """The safe policy's SAC; its ``total_steps`` is SER's training budget, its ``seed`` SER's seed."""
-    xi: float = field(default=FILTER_XI, metadata={"range": (None, None)})
+    xi: float = FILTER_XI
     """Safety threshold: actions are reshaped where the critic's risk ``G(p) > xi`` (default:
     :data:`safectrl.defaults.FILTER_XI`, the one shared with the comparison runs and ``mpc_critic``)."""
-    mode: Literal["tangent", "halfspace"] = "tangent"
+    mode: ProjectionMode = "tangent"
     """``"tangent"`` (the paper: motion along the risk's level set) or ``"halfspace"`` (recovers
     toward ``G = xi``)."""
-    behaviour: Literal["guide", "policy", "schedule"] = "guide"
+    behaviour: Behaviour = "guide"
     """Who acts while training: ``"guide"`` (Algorithm 1 as written), ``"policy"`` (the safe
     policy, section IV-C), ``"schedule"`` (the guide with a probability falling over
     ``schedule_steps``, the safe policy otherwise)."""
-    schedule_steps: int = field(default=10_000, metadata={"range": (1, None)})
+    schedule_steps: int = field(default=10_000, metadata=in_range(1))
     """With ``"schedule"``: steps over which the guide's probability to act falls linearly from 1 to 0."""
-    init: Literal["scratch", "guide"] = "scratch"
+    init: Init = "scratch"
     """``"scratch"``: fresh networks; ``"guide"``: start from the guide's actor and critics (and alpha)."""
-    pull_weight: float = field(default=0.0, metadata={"range": (0.0, None)})
+    pull_weight: float = field(default=0.0, metadata=in_range(0.0))
     """Weight of ``||tanh(mu(s)) - a_executed||^2`` on reshaped transitions in the actor's loss
     (actions in [-1, 1]); 0: the paper's plain off-policy update."""
-    eval_every: int = field(default=2000, metadata={"range": (1, None)})
+    eval_every: int = field(default=2000, metadata=in_range(1))
     """Evaluate the safe policy alone (deterministic, no filter) every this many steps, and at the end."""
-    eval_episodes: int = field(default=3, metadata={"range": (0, None)})
+    eval_episodes: int = field(default=3, metadata=in_range(0))
     """Episodes of each evaluation (0: none)."""
-    eval_horizon: int | None = field(default=600, metadata={"range": (1, None)})
+    eval_horizon: int | None = field(default=600, metadata=in_range(1))
     """Step cap of evaluation episodes (None: the task's horizon)."""
-
-    def __post_init__(self) -> None:
-        for name, choices in (("mode", MODES), ("behaviour", BEHAVIOURS), ("init", INITS)):
-            if getattr(self, name) not in choices:
-                raise ConfigError(f"SERConfig.{name}={getattr(self, name)!r} is not one of {choices}; use one of them")
-        checks = {"xi": math.isfinite(self.xi), "schedule_steps": self.schedule_steps >= 1,
-                  "pull_weight": math.isfinite(self.pull_weight) and self.pull_weight >= 0,
-                  "eval_every": self.eval_every >= 1, "eval_episodes": self.eval_episodes >= 0,
-                  "eval_horizon": self.eval_horizon is None or self.eval_horizon >= 1}
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"SERConfig.{name}={getattr(self, name)!r} is out of range; "
-                                  f"see the field's docstring in safectrl.rl.ser_core")
 
 
 VARIANTS: dict[str, dict[str, Any]] = {

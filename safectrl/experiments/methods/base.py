@@ -20,30 +20,21 @@ import numpy as np
 
 from safectrl.defaults import FILTER_XI
 from safectrl.experiments.episodes import Controller, StatefulController, load_state, make_env
-from safectrl.experiments.settings import check_value, field_types
+from safectrl.validation import Checked, check_fields
 
 XI = FILTER_XI
 """The critic threshold of every method that uses one (:data:`safectrl.defaults.FILTER_XI`)."""
 
 
 @dataclass(frozen=True)
-class Settings:
-    """Base of every method's settings: checks its fields when built."""
-
-    def __post_init__(self) -> None:
-        check_fields(self)
+class Settings(Checked):
+    """Base of every method's settings: checks its fields when built (:mod:`safectrl.validation`,
+    the validator of the algorithms' configs too)."""
 
     def resolved(self, spec: Any) -> Any:
         """These settings with every task- or budget-dependent default (``None``) made concrete
         for ``spec`` (a RunSpec). The base has none."""
         return self
-
-
-def check_fields(cfg: Any) -> None:
-    """Every field of a settings instance against its type and range (ConfigError otherwise)."""
-    name = type(cfg).__name__
-    for key, (tp, f) in field_types(type(cfg)).items():
-        check_value(tp, getattr(cfg, key), key=key, source=name, meta=f.metadata)
 
 
 def replace_none(settings: Any, **values: Any) -> Any:
