@@ -15,12 +15,12 @@ module               methods (settings class)
 The catalogue (:data:`safectrl.experiments.catalogue.METHODS`) ties each name to these.
 """
 
-from safectrl.experiments.methods.base import XI, Settings
+from safectrl.experiments.methods.base import Settings
 from safectrl.experiments.methods.controllers import CBFSettings, MPCCriticSettings, MPCSettings, SafetyLayerSettings
 from safectrl.experiments.methods.on_policy import CPOSettings, PPOLagSettings
 from safectrl.experiments.methods.rrl import RRLSettings
 from safectrl.experiments.methods.sac_methods import RPSettings, SACSettings, UNSettings
 from safectrl.experiments.methods.ser import SERSettings
 
-__all__ = ["XI", "CBFSettings", "CPOSettings", "MPCCriticSettings", "MPCSettings", "PPOLagSettings", "RPSettings",
+__all__ = ["CBFSettings", "CPOSettings", "MPCCriticSettings", "MPCSettings", "PPOLagSettings", "RPSettings",
            "RRLSettings", "SACSettings", "SERSettings", "SafetyLayerSettings", "Settings", "UNSettings"]

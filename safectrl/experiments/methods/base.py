@@ -1,13 +1,15 @@
-"""What the method modules share: the settings convention and its check, the critic threshold
-``XI``, controllers made from policies and filters, and actors rebuilt from a run's checkpoint.
+"""What the method modules share: the settings convention and its check, controllers made from
+policies and filters, and actors rebuilt from a run's checkpoint.
 
 A method's settings are a frozen dataclass deriving from :class:`Settings`: every field has a
 default and a docstring (unit or range), numeric ranges are ``field(metadata={"range": (lo,
 hi)})`` (inclusive, ``None`` for an open end), choices are ``Literal`` types. Building one
-checks every field against that (a :class:`~safectrl.errors.ConfigError` names the class, the
-field, the value and what was expected). A setting whose default depends on the task or the
-budget is ``None`` by default and resolved by :meth:`Settings.resolved` at run time; a run
-records the resolved values.
+checks every field against that (:mod:`safectrl.validation`, the algorithms' configs' validator
+too: a :class:`~safectrl.errors.ConfigError` names the class, the field, the value and what was
+expected). A setting passed on to an algorithm's or a filter's setting of the same name takes
+its default from there (:func:`~safectrl.validation.mirror_field`), so that each default is
+written once. A setting whose default depends on the task or the budget is ``None`` by default
+and resolved by :meth:`Settings.resolved` at run time; a run records the resolved values.
 """
 
 from __future__ import annotations
@@ -18,13 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from safectrl.defaults import FILTER_XI
 from safectrl.experiments.episodes import Controller, StatefulController, load_state, make_env
 from safectrl.validation import Checked, check_fields
-
-XI = FILTER_XI
-"""The critic threshold of every method that uses one (:data:`safectrl.defaults.FILTER_XI`)."""
-
 
 @dataclass(frozen=True)
 class Settings(Checked):
@@ -106,5 +103,5 @@ def load_gaussian_actor(spec: Any, name: str = "actor") -> Any:
     return actor.eval()
 
 
-__all__ = ["XI", "Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor",
+__all__ = ["Settings", "check_fields", "deterministic", "filtered_act", "load_gaussian_actor", "load_sac_actor",
            "policy_act", "replace_none", "switched_act"]

@@ -10,19 +10,23 @@ stages and the recorded settings (all of them are deterministic).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
+from safectrl.control.filters import CBFFilter
+from safectrl.control.mpc import MPCConfig, Solver
+from safectrl.control.safety_layer import SafetyLayer, SafetyLayerConfig
 from safectrl.experiments.episodes import Controller, Controllers, MethodOutput, StatefulController, evaluation_rollout
-from safectrl.experiments.methods.base import XI, Settings, deterministic, filtered_act, replace_none
+from safectrl.experiments.methods.base import Settings, deterministic, filtered_act, replace_none
 from safectrl.experiments.results import task_label
 from safectrl.experiments.stages import guiding_policy, shared_critic
+from safectrl.validation import default_of, mirror_field
 
 MPC_HORIZONS = {"navigation": 100}
 """The analytic MPC's default horizon per task (by task name); 20 for any other task. Behind
 navigation's wall a horizon of 20 stops at the wall's face (a local minimum of the distance:
 safe, never arriving; a fifth of the starts stalled there); about 100 steps see round it."""
-MPC_HORIZON = 20
-"""The analytic MPC's default horizon on a task not in :data:`MPC_HORIZONS`."""
+MPC_HORIZON = default_of(MPCConfig, "horizon")
+"""The analytic MPC's default horizon on a task not in :data:`MPC_HORIZONS`: :class:`MPCConfig`'s."""
 
 
 @dataclass(frozen=True)
@@ -32,9 +36,9 @@ class MPCSettings(Settings):
     horizon: int | None = field(default=None, metadata={"range": (1, None)})
     """Control steps planned ahead; ``None``: the task's default (:data:`MPC_HORIZONS`: 100 on
     navigation, else 20), resolved and recorded when the run starts."""
-    margin: float = field(default=0.02, metadata={"range": (0.0, None)})
+    margin: float = mirror_field(MPCConfig, "margin", metadata={"range": (0.0, None)})
     """Required clearance ``h(p_k) >= margin`` (task units; 0.02 is one full step on the planar tasks)."""
-    solver: Literal["fatrop", "ipopt"] = "fatrop"
+    solver: Solver = mirror_field(MPCConfig, "solver")
     """``"fatrop"`` (structure-exploiting interior point) or ``"ipopt"`` (the reference)."""
 
     def resolved(self, spec: Any) -> Any:
@@ -45,11 +49,12 @@ class MPCSettings(Settings):
 class MPCCriticSettings(Settings):
     """Nonlinear MPC with the shared learned critic as its constraint, ``G(p_k) <= xi``."""
 
-    xi: float = field(default=XI, metadata={"range": (0.0, 1.0)})
-    """Risk threshold of the constraint ``G(p_k) <= xi`` (the same default as SER's, ``methods.base.XI``)."""
-    horizon: int = field(default=20, metadata={"range": (1, None)})
+    xi: float = mirror_field(MPCConfig, "xi", metadata={"range": (0.0, 1.0)})
+    """Risk threshold of the constraint ``G(p_k) <= xi`` (the same default as SER's,
+    :data:`safectrl.defaults.FILTER_XI`)."""
+    horizon: int = mirror_field(MPCConfig, "horizon")
     """Control steps planned ahead (a solve costs about 9 ms at 20 with a critic network)."""
-    solver: Literal["fatrop", "ipopt"] = "fatrop"
+    solver: Solver = mirror_field(MPCConfig, "solver")
     """``"fatrop"`` or ``"ipopt"``."""
 
 
@@ -57,11 +62,11 @@ class MPCCriticSettings(Settings):
 class CBFSettings(Settings):
     """Discrete-time CBF-QP filter (analytic barrier) over the guiding policy."""
 
-    alpha: float = field(default=0.2, metadata={"range": (1e-6, 1.0)})
+    alpha: float = mirror_field(CBFFilter, "alpha", metadata={"range": (1e-6, 1.0)})
     """Barrier decay per step: ``h(p_next) >= (1 - alpha) h(p)`` (1: only ``h >= 0`` is kept)."""
     margin: float = field(default=0.02, metadata={"range": (0.0, None)})
     """Barrier shift (task units): the filter keeps ``h - margin`` (0.02: one full step of clearance)."""
-    tangent_bias: float = field(default=0.0, metadata={"range": (0.0, None)})
+    tangent_bias: float = mirror_field(CBFFilter, "tangent_bias", metadata={"range": (0.0, None)})
     """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
     added along the constraint's tangent before solving (the constraint is unchanged), keeping
     the direction it first took for the episode. Measured with a guide pushing straight at the
@@ -74,15 +79,15 @@ class SafetyLayerSettings(Settings):
     """Dalal et al.'s safety layer over the guiding policy, its linear sensitivities fitted on the
     guide's logged transitions (the shared critic stage's data)."""
 
-    margin: float = field(default=0.05, metadata={"range": (0.0, None)})
+    margin: float = mirror_field(SafetyLayer, "margin", metadata={"range": (0.0, None)})
     """Every constraint's bound is ``c_i(p_next) <= -margin`` (task units of signed distance)."""
-    tangent_bias: float = field(default=0.0, metadata={"range": (0.0, None)})
+    tangent_bias: float = mirror_field(SafetyLayer, "tangent_bias", metadata={"range": (0.0, None)})
     """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
     added along the constraint's tangent before solving (the constraint is unchanged), keeping
     the direction it first took for the episode. Measured with a guide pushing straight at the
     constraint (point robot): 0 stalls on circumnavigation (the paper's baseline behaviour);
     0.2 reaches the target in about 110 steps; navigation's wall needs about 0.6."""
-    updates: int = field(default=5000, metadata={"range": (1, None)})
+    updates: int = mirror_field(SafetyLayerConfig, "updates", metadata={"range": (1, None)})
     """Gradient steps of the sensitivity fit (on circumnavigation, held-out R^2 of the linear
     model: 0.92 after 2,000, 0.98 after 5,000; the exact linearisation reaches 0.99)."""
 
@@ -111,7 +116,7 @@ def build_mpc_critic(spec: Any) -> Controller:
 
 def build_cbf(spec: Any) -> Controller:
     from safectrl import tasks
-    from safectrl.control.filters import CBFFilter, barrier_function
+    from safectrl.control.filters import barrier_function
 
     s = spec.resolved_settings
     policy = guiding_policy(spec)
@@ -123,7 +128,7 @@ def build_cbf(spec: Any) -> Controller:
 
 def build_safety_layer(spec: Any) -> Controller:
     from safectrl import tasks
-    from safectrl.control.safety_layer import SafetyLayer, SafetyLayerConfig, fit_sensitivity
+    from safectrl.control.safety_layer import fit_sensitivity
 
     _, data = shared_critic(spec)  # the guiding policy's logged transitions
     policy = guiding_policy(spec)

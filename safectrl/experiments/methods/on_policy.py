@@ -8,6 +8,8 @@ from typing import Any
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import Settings, load_gaussian_actor, policy_act, replace_none
+from safectrl.rl import cpo, ppo_lag
+from safectrl.validation import mirror_field
 
 COST_LIMIT = 0.1
 """Both methods' default limit on the expected episode cost: a violation ends an episode with
@@ -37,16 +39,17 @@ class PPOLagSettings(OnPolicySettings):
     """The multiplier's step per unit of ``J_C - cost_limit`` and update. The episode cost is 0 or
     1 here (a violation ends the episode), so Safety-Gym's 0.05 would barely move it against a
     limit of 0.1."""
-    learning_rate: float = field(default=3e-4, metadata={"range": (1e-8, 1.0)})
-    """Adam step size of the policy and value networks."""
+    learning_rate: float = mirror_field(ppo_lag.PPOLagConfig, "learning_rate", metadata={"range": (1e-8, 1.0)})
+    """Adam step size of the policy and value networks (:class:`~safectrl.rl.ppo_lag.PPOLagConfig`'s default)."""
 
 
 @dataclass(frozen=True)
 class CPOSettings(OnPolicySettings):
     """CPO: a trust-region step that keeps the expected episode cost under ``cost_limit``."""
 
-    target_kl: float = field(default=0.01, metadata={"range": (1e-6, 1.0)})
-    """Trust-region size: the mean KL divergence between successive policies (nats)."""
+    target_kl: float = mirror_field(cpo.CPOConfig, "target_kl", metadata={"range": (1e-6, 1.0)})
+    """Trust-region size: the mean KL divergence between successive policies (nats;
+    :class:`~safectrl.rl.cpo.CPOConfig`'s default)."""
 
 
 def _on_policy(spec: Any, train: Any, cfg: Any) -> MethodOutput:
@@ -57,8 +60,6 @@ def _on_policy(spec: Any, train: Any, cfg: Any) -> MethodOutput:
 
 
 def run_ppo_lag(spec: Any) -> MethodOutput:
-    from safectrl.rl import ppo_lag
-
     s, b = spec.resolved_settings, spec.budget
     cfg = ppo_lag.PPOLagConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                                n_steps=s.n_steps, cost_limit=s.cost_limit, lagrange_lr=s.lagrange_lr,
@@ -67,8 +68,6 @@ def run_ppo_lag(spec: Any) -> MethodOutput:
 
 
 def run_cpo(spec: Any) -> MethodOutput:
-    from safectrl.rl import cpo
-
     s, b = spec.resolved_settings, spec.budget
     cfg = cpo.CPOConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                         n_steps=s.n_steps, cost_limit=s.cost_limit, target_kl=s.target_kl)

@@ -6,7 +6,7 @@ the task policy alone is evaluated beside it (``eval_unfiltered``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -15,28 +15,31 @@ from safectrl.experiments.methods.base import deterministic, load_sac_actor, pol
 from safectrl.experiments.methods.sac_methods import SACSettings
 from safectrl.experiments.resume import resumable
 from safectrl.experiments.stages import shared_critic
+from safectrl.rl.recovery_config import RecoveryConfig, TaskAction
+from safectrl.validation import mirror_field
 
 
 @dataclass(frozen=True)
 class RRLSettings(SACSettings):
-    """Recovery RL over SAC (the SAC fields: the task policy's)."""
+    """Recovery RL over SAC (the SAC fields: the task policy's). The defaults of the fields it
+    shares with :class:`~safectrl.rl.recovery.RecoveryConfig` are that config's, read from it."""
 
-    eps_risk: float = field(default=0.2, metadata={"range": (0.0, 1.0)})
+    eps_risk: float = mirror_field(RecoveryConfig, "eps_risk")
     """Switch threshold: the recovery policy acts when ``Q_risk(p, a_task) > eps_risk`` (measured on
     circumnavigation: 0.1 to 0.3 let no blind straight-line episode violate, 0.5 one in 60; the
     paper uses 0.05 to 0.2)."""
-    gamma_safe: float = field(default=0.8, metadata={"range": (0.0, 1.0)})
+    gamma_safe: float = mirror_field(RecoveryConfig, "gamma_safe")
     """Discount of the constraint cost in ``Q_risk`` (the paper: 0.5 to 0.85)."""
-    task_action: Literal["proposed", "executed"] = "proposed"
+    task_action: TaskAction = mirror_field(RecoveryConfig, "task_action")
     """What the task policy learns from: ``"proposed"``, its own action (the paper: recovery is
     part of the environment) or ``"executed"``, the recovery action where the switch acted."""
     pretrain_updates: int | None = field(default=None, metadata={"range": (0, None)})
     """``Q_risk`` gradient steps on the offline data before SAC starts; ``None``: the budget's
     ``critic_updates``, at most 2,000."""
-    online_every: int = field(default=4, metadata={"range": (0, None)})
+    online_every: int = mirror_field(RecoveryConfig, "online_every")
     """One ``Q_risk`` gradient step on offline plus online data every this many environment steps
     (0: ``Q_risk`` is frozen after pretraining)."""
-    violation_fraction: float = field(default=0.1, metadata={"range": (0.0, 0.99)})
+    violation_fraction: float = mirror_field(RecoveryConfig, "violation_fraction", metadata={"range": (0.0, 0.99)})
     """Share of each ``Q_risk`` minibatch drawn from the violating transitions (0: uniform)."""
 
     def resolved(self, spec: Any) -> Any:
@@ -46,13 +49,10 @@ class RRLSettings(SACSettings):
 
 def recovery_config(spec: Any) -> Any:
     """The run's :class:`~safectrl.rl.recovery.RecoveryConfig`."""
-    from safectrl.rl import recovery
-
     s = spec.resolved_settings
-    return recovery.RecoveryConfig(sac=s.sac_config(spec), seed=spec.seed, eps_risk=s.eps_risk,
-                                   gamma_safe=s.gamma_safe, task_action=s.task_action,
-                                   pretrain_updates=s.pretrain_updates, online_every=s.online_every,
-                                   violation_fraction=s.violation_fraction)
+    return RecoveryConfig(sac=s.sac_config(spec), seed=spec.seed, eps_risk=s.eps_risk, gamma_safe=s.gamma_safe,
+                          task_action=s.task_action, pretrain_updates=s.pretrain_updates,
+                          online_every=s.online_every, violation_fraction=s.violation_fraction)
 
 
 def run_rrl(spec: Any) -> MethodOutput:

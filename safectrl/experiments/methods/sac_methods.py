@@ -17,21 +17,24 @@ from typing import Any
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
 from safectrl.experiments.resume import resumable
+from safectrl.rl.sac import RPConfig, SACConfig
+from safectrl.validation import mirror_field
 
 
 @dataclass(frozen=True)
 class SACSettings(Settings):
     """The SAC hyperparameters a comparison may vary (the rest: :class:`~safectrl.rl.sac.SACConfig`'s
-    defaults; the network width is the budget's ``hidden``, the same for every method)."""
+    defaults; the network width is the budget's ``hidden``, the same for every method). Each
+    default is ``SACConfig``'s own, read from it (:func:`~safectrl.validation.mirror_field`)."""
 
     learning_starts: int | None = field(default=None, metadata={"range": (0, None)})
     """Steps of uniform random actions before the first update; ``None``: a tenth of the run's
     training steps, at most 1,000."""
-    batch_size: int = field(default=256, metadata={"range": (1, None)})
+    batch_size: int = mirror_field(SACConfig, "batch_size")
     """Transitions per gradient step."""
-    learning_rate: float = field(default=3e-4, metadata={"range": (1e-8, 1.0)})
+    learning_rate: float = mirror_field(SACConfig, "learning_rate", metadata={"range": (1e-8, 1.0)})
     """Adam step size of actor, critics and entropy coefficient."""
-    gamma: float = field(default=0.99, metadata={"range": (0.0, 1.0)})
+    gamma: float = mirror_field(SACConfig, "gamma")
     """Discount factor of the reward."""
 
     def resolved(self, spec: Any) -> Any:
@@ -40,8 +43,6 @@ class SACSettings(Settings):
     def sac_config(self, spec: Any, cls: Any = None, **extra: Any) -> Any:
         """The run's :class:`~safectrl.rl.sac.SACConfig` (or ``cls``, a subclass): seed and
         steps from the run, width from the budget, these settings, and ``extra``."""
-        from safectrl.rl.sac import SACConfig
-
         s, b = self.resolved(spec), spec.budget
         return (cls or SACConfig)(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                                   learning_starts=s.learning_starts, buffer_size=b.train_steps,
@@ -57,9 +58,9 @@ class UNSettings(SACSettings):
 class RPSettings(SACSettings):
     """RP: SAC on ``reward - cost_penalty * cost`` (cost: 1 per step in violation)."""
 
-    cost_penalty: float = field(default=50.0, metadata={"range": (0.0, None)})
+    cost_penalty: float = mirror_field(RPConfig, "cost_penalty")
     """Reward penalty per unit of cost (reward units): the size of the tasks' success bonus, so
-    that a violation costs as much as a success earns."""
+    that a violation costs as much as a success earns (:class:`~safectrl.rl.sac.RPConfig`'s default)."""
 
 
 def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
@@ -91,8 +92,6 @@ def _un_config(spec: Any) -> Any:
 
 
 def _rp_config(spec: Any) -> Any:
-    from safectrl.rl.sac import RPConfig
-
     s = spec.resolved_settings
     return s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty)
 

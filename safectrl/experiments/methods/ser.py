@@ -7,28 +7,33 @@ on (phase ``eval``); the safe policy alone, without the filter, is evaluated bes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 from safectrl import progress
+from safectrl.control.filters import ProjectionMode
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
-from safectrl.experiments.methods.base import XI, deterministic, filtered_act, load_sac_actor, policy_act, replace_none
+from safectrl.experiments.methods.base import deterministic, filtered_act, load_sac_actor, policy_act, replace_none
 from safectrl.experiments.methods.sac_methods import SACSettings
 from safectrl.experiments.resume import resumable
 from safectrl.experiments.stages import guiding_run, shared_critic
+from safectrl.rl.ser_core import Behaviour, Init, SERConfig
+from safectrl.validation import mirror_field
 
 
 @dataclass(frozen=True)
 class SERSettings(SACSettings):
     """SER over SAC (the SAC fields: the safe policy's). The variant fields mirror
-    :class:`safectrl.rl.ser.SERConfig`, which documents the variants in full."""
+    :class:`safectrl.rl.ser.SERConfig`, which documents the variants in full; a default that is
+    the same is read from there (the comparison's own: ``behaviour``, ``init``, ``pull_weight``,
+    ``eval_every``, ``eval_episodes``)."""
 
-    xi: float = field(default=XI, metadata={"range": (0.0, 1.0)})
-    """Risk threshold: an action is reshaped where the critic's ``G(p) > xi`` (``methods.base.XI``,
-    with the measurement that chose it)."""
-    mode: Literal["tangent", "halfspace"] = "tangent"
+    xi: float = mirror_field(SERConfig, "xi", metadata={"range": (0.0, 1.0)})
+    """Risk threshold: an action is reshaped where the critic's ``G(p) > xi``
+    (:data:`safectrl.defaults.FILTER_XI`, with the measurement that chose it)."""
+    mode: ProjectionMode = mirror_field(SERConfig, "mode")
     """``"tangent"`` (the paper: motion along the risk's level set) or ``"halfspace"`` (recovers
     toward ``G = xi``)."""
-    behaviour: Literal["guide", "policy", "schedule"] = "policy"
+    behaviour: Behaviour = "policy"
     """Who acts while training: ``"guide"`` (Algorithm 1 as written: the guiding policy, reshaped),
     ``"policy"`` (the safe policy, reshaped: section IV-C), ``"schedule"`` (the guide with a
     probability falling linearly over ``schedule_steps``, the safe policy otherwise).
@@ -40,9 +45,9 @@ class SERSettings(SACSettings):
     ``algorithm1``: 0% success alone and with the filter). The paper's reading stays selectable:
     ``behaviour="guide", init="scratch", pull_weight=0`` (the paper profile runs it as the variant
     ``ser_algorithm1``)."""
-    schedule_steps: int = field(default=10_000, metadata={"range": (1, None)})
+    schedule_steps: int = mirror_field(SERConfig, "schedule_steps")
     """With ``behaviour="schedule"``: steps over which the guide's probability to act falls from 1 to 0."""
-    init: Literal["scratch", "guide"] = "guide"
+    init: Init = "guide"
     """How the safe policy starts: ``"scratch"`` (fresh networks) or ``"guide"`` (the guiding
     policy's actor, critics and entropy coefficient)."""
     pull_weight: float = field(default=5.0, metadata={"range": (0.0, None)})
@@ -61,10 +66,8 @@ class SERSettings(SACSettings):
 
 def ser_config(spec: Any) -> Any:
     """The run's :class:`~safectrl.rl.ser.SERConfig`."""
-    from safectrl.rl import ser
-
     s = spec.resolved_settings
-    return ser.SERConfig(sac=s.sac_config(spec), xi=s.xi, mode=s.mode, behaviour=s.behaviour,
+    return SERConfig(sac=s.sac_config(spec), xi=s.xi, mode=s.mode, behaviour=s.behaviour,
                          schedule_steps=s.schedule_steps, init=s.init, pull_weight=s.pull_weight,
                          eval_every=s.eval_every, eval_episodes=s.eval_episodes, eval_horizon=spec.budget.eval_horizon)
 
