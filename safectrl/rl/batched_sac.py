@@ -25,7 +25,6 @@ unbatched products and the global torch stream: the same learner, other numbers;
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -36,22 +35,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from safectrl.errors import ConfigError
-from safectrl.rl.batching import in_progress_state, outcomes_text, replay_in_progress, seeded_envs
-from safectrl.rl.buffers import ReplayBuffer
-from safectrl.rl.common import (
-    ActionFilter,
-    EnvFn,
-    EpisodeTracker,
-    TrainResult,
-    apply_filter,
-    episode_seed,
-    load_checkpoint,
-    progress_bar,
-    restore_rng_states,
-    rng_states,
-    save_checkpoint,
-    set_torch_threads,
-)
+from safectrl.rl.batching import SeedBatch, seeded_envs
+from safectrl.rl.common import ActionFilter, EnvFn, TrainResult, apply_filter, set_torch_threads
 from safectrl.rl.sac_core import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -356,6 +341,39 @@ class BatchedSACLearner:
             g.set_state(state)
 
 
+CHECKPOINT = "sac-batched-2"
+"""The algorithm name of a batched SAC checkpoint (:func:`safectrl.rl.common.save_checkpoint`)."""
+
+
+class _SACBatch(SeedBatch):
+    """Batched SAC's loop: each seed acts uniformly at random while warming up, then by its own
+    actor's sample; an action filter (if the seed has one) reshapes the action, and the executed
+    action is stored."""
+
+    algo, label = CHECKPOINT, "sac"
+
+    def __init__(self, *args: Any, filters: list[ActionFilter | None], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.filters = filters
+
+    def behaviour_step(self, obs: np.ndarray, callback: BatchCallback | None) -> None:
+        if self.step < self.cfg.learning_starts:
+            a_all = np.stack([r.uniform(-1.0, 1.0, self.act_dim) for r in self.rngs])
+        else:
+            with torch.no_grad():
+                a_all = self.learner.actor.sample(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1),
+                                                  self.learner.noise(1))[0][:, 0].numpy().astype(np.float64)
+        for i in range(self.S):
+            a = a_all[i]
+            action = self.bias + self.scale * a
+            if self.filters[i] is not None:
+                action, intervened = apply_filter(self.filters[i], obs[i], action, self.low, self.high)
+                a = (action - self.bias) / self.scale
+            else:
+                intervened = False
+            self.execute(i, obs, action, a, intervened, callback)
+
+
 def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int], *,
                   action_filters: Sequence[ActionFilter | None] | None = None,
                   callback: BatchCallback | None = None, progress: bool = False) -> list[TrainResult]:
@@ -370,112 +388,13 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     filters = list(action_filters) if action_filters is not None else [None] * len(seeds)
     t0 = time.perf_counter()
     set_torch_threads(cfg.torch_threads)
-    envs, rngs, (low, high, obs_dim, act_dim, scale, bias) = seeded_envs(env_fns, seeds)
+    envs, rngs, box = seeded_envs(env_fns, seeds)
+    low, high, obs_dim, act_dim = box[:4]
     learner = BatchedSACLearner(obs_dim, act_dim, low, high, cfg, seeds)
-    buffers = [ReplayBuffer(min(cfg.buffer_size, cfg.total_steps), obs_dim, act_dim) for _ in seeds]
-    S = len(seeds)
-    step, wall_offset = 0, 0.0
-    records: list[list[dict[str, Any]]] = [[] for _ in seeds]
-    updates: list[dict[str, Any]] = []
-    episodes = [0] * S
-    if cfg.checkpoint_path and os.path.exists(cfg.checkpoint_path):
-        _, state = load_checkpoint(cfg.checkpoint_path, "sac-batched-2", cfg)
-        if list(state["seeds"]) != seeds:
-            raise ConfigError(f"{cfg.checkpoint_path} holds seeds {list(state['seeds'])}, not {seeds}: "
-                              "remove it or give another checkpoint_path")
-        learner.load_state_dict(state["learner"])
-        for b, bs in zip(buffers, state["buffers"]):
-            b.load_state_dict(bs)
-        for r, rs in zip(rngs, state["rng"]):
-            restore_rng_states(rs, r)
-        step, wall_offset, episodes = int(state["step"]), float(state["wall_time"]), list(state["episodes"])
-        records, updates = [list(r) for r in state["records"]], list(state["updates"])
-        resumed = state.get("current")  # each seed's episode in progress (absent: all at a boundary)
-        for env, saved in zip(envs, state.get("env_states") or [None] * S):
-            if saved is not None:
-                env.restore_checkpoint_state(saved)
-    else:
-        resumed = None
-    trackers = [EpisodeTracker(t0, episodes[i], wall_offset) for i in range(S)]
-    current: list[list[tuple[np.ndarray, bool]]] = [[] for _ in seeds]  # (action, intervened) since the reset
-
-    def checkpoint() -> None:
-        if cfg.checkpoint_path:
-            save_checkpoint(cfg.checkpoint_path, "sac-batched-2", cfg, {
-                "seeds": seeds, "learner": learner.state_dict(), "buffers": [b.state_dict() for b in buffers],
-                "rng": [rng_states(r) for r in rngs], "step": step, "episodes": [t.episode for t in trackers],
-                "records": records, "updates": updates, "wall_time": wall_offset + time.perf_counter() - t0,
-                **in_progress_state(current, act_dim, envs)})
-
-    def start(i: int) -> np.ndarray:
-        """Seed ``i``'s observation: its episode reset, then (resuming) the steps it had taken in it."""
-        o = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
-        if resumed is None:
-            return o
-        where = f"{cfg.checkpoint_path}: seed {seeds[i]}'s"
-        return replay_in_progress(envs[i], trackers[i], o, *resumed[i], current[i], buffers[i], where)
-
-    bar = progress_bar(progress, cfg.total_steps, step, f"sac x{S}")
-    next_checkpoint = step + cfg.checkpoint_every if cfg.checkpoint_every else None
-    obs = np.stack([start(i) for i in range(S)])
-    stop = False
-    while step < cfg.total_steps and not stop:
-        if step < cfg.learning_starts:
-            a_all = np.stack([r.uniform(-1.0, 1.0, act_dim) for r in rngs])
-        else:
-            with torch.no_grad():
-                a_all = learner.actor.sample(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1),
-                                             learner.noise(1))[0][:, 0].numpy().astype(np.float64)
-        for i in range(S):
-            a = a_all[i]
-            action = bias + scale * a
-            if filters[i] is not None:
-                action, intervened = apply_filter(filters[i], obs[i], action, low, high)
-                a = (action - bias) / scale
-            else:
-                intervened = False
-            next_obs, reward, terminated, truncated, info = envs[i].step(action)
-            cost = trackers[i].step(reward, info, intervened)
-            buffers[i].add(obs[i], a, float(reward) - cfg.cost_penalty * cost, cost, next_obs, terminated, truncated)
-            obs[i] = next_obs
-            current[i].append((np.array(action, dtype=np.float64), bool(intervened)))
-            if terminated or truncated:
-                current[i] = []
-                record = trackers[i].finish(step + 1, alpha=learner.alphas()[i], seed=seeds[i])
-                records[i].append(record)
-                if callback is not None and callback(i, record) is False:
-                    stop = True
-                obs[i] = envs[i].reset(seed=episode_seed(seeds[i], trackers[i].episode))[0]
-        step += 1
-        if step >= cfg.learning_starts and step % cfg.train_freq == 0:
-            for _ in range(cfg.gradient_steps):
-                # each seed's minibatch indices from its own stream, as ReplayBuffer.sample draws them
-                rows = torch.from_numpy(np.stack([b._data[r.integers(0, len(b), size=cfg.batch_size)]
-                                                  for r, b in zip(rngs, buffers)]))
-                learner.update(rows, (obs_dim, act_dim))
-            if step % cfg.log_every == 0:
-                updates.append({"step": step, "seeds": learner.diagnostics()})
-        if bar is not None and step % 500 == 0:
-            bar.set_postfix_str(outcomes_text(records))
-            bar.update(step - bar.n)
-        if next_checkpoint is not None and step >= next_checkpoint:  # mid-episode too: resuming replays it
-            checkpoint()
-            next_checkpoint = step + cfg.checkpoint_every
-    checkpoint()
-    if bar is not None:
-        bar.update(step - bar.n)
-        bar.close()
-    for env in envs:
-        env.close()
-    wall = wall_offset + time.perf_counter() - t0
-    out = []
-    for i in range(S):
-        actor = learner.actor.member(i)
-        out.append(TrainResult(policy=actor, records=records[i], wall_time=wall, resumed_seconds=wall_offset, total_steps=step,
-                               updates=[{"step": u["step"], **u["seeds"][i]} for u in updates], replay_buffer=buffers[i],
-                               modules={"actor": actor, "qf": learner.qf.member(i),
-                                        "qf_target": learner.qf_target.member(i)}))
-    return out
+    batch = _SACBatch(envs, rngs, box, cfg, seeds, learner, t0, filters=filters)
+    batch.resume()
+    batch.run(callback, progress)
+    return batch.results()
 
 
-__all__ = ["BLOCK", "BatchedSACLearner", "StackedActor", "StackedAdam", "StackedLinear", "StackedTwinQ", "train_batched"]
+__all__ = ["BLOCK", "CHECKPOINT", "BatchedSACLearner", "StackedActor", "StackedAdam", "StackedLinear", "StackedTwinQ", "train_batched"]
