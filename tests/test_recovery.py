@@ -7,6 +7,7 @@ episodes are cut to a few hundred steps so that the closed-loop tests stay short
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -34,9 +35,16 @@ def with_horizon(horizon: int) -> tasks.TaskSpec:
 SHORT = with_horizon(300)
 
 
+@functools.cache
+def offline_data() -> Transitions:
+    """The default explorer's 60,000 steps of circumnavigation (violations included), made once
+    for every module that trains Recovery RL on them."""
+    return explore("circumnavigation", 60_000, seed=0)
+
+
 @pytest.fixture(scope="module")
 def offline() -> Transitions:
-    return explore("circumnavigation", 60_000, seed=0)
+    return offline_data()
 
 
 @pytest.fixture(scope="module")
@@ -212,30 +220,6 @@ def test_executed_mode_stores_the_recovery_action(offline: Transitions) -> None:
     assert len(result.online_losses) == 0  # frozen after pretraining
 
 
-def test_same_seed_same_returns_and_weights(offline: Transitions) -> None:
-    def env_fn() -> SafeCtrlEnv:
-        return SafeCtrlEnv(with_horizon(100), randomize_target=True)
-
-    data = Transitions(offline.p[:8000], offline.a[:8000], offline.p_next[:8000], offline.c[:8000],
-                       offline.done[:8000])
-    cfg = small_config(total_steps=300, pretrain_updates=100)
-    a, b = recovery.train(env_fn, cfg, offline=data), recovery.train(env_fn, cfg, offline=data)
-    assert len(a.records) == 3
-    assert [r["return"] for r in a.records] == [r["return"] for r in b.records]
-    assert [r["interventions"] for r in a.records] == [r["interventions"] for r in b.records]
-    assert np.array_equal(a.online_losses, b.online_losses)
-
-    def weights(result: recovery.RecoveryResult) -> dict[str, torch.Tensor]:
-        return {f"{m}.{k}": v for m, mod in result.train.modules.items() for k, v in mod.state_dict().items()}
-
-    wa, wb = weights(a), weights(b)
-    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
-    c = recovery.train(env_fn, small_config(total_steps=300, pretrain_updates=100, seed=1), offline=data)
-    wc = weights(c)
-    assert not torch.equal(wa["safety_critic.net.0.weight"], wc["safety_critic.net.0.weight"])
-    assert not torch.equal(wa["actor.mu.weight"], wc["actor.mu.weight"])
-
-
 def test_config_and_data_are_validated() -> None:
     with pytest.raises(ConfigError, match="task_action"):
         RecoveryConfig(task_action="mixed")
@@ -277,78 +261,3 @@ def test_batched_recovery_is_each_seed_as_in_a_batch_of_one_and_shielded(offline
         assert differ.sum() == total(run.records, "interventions") > 0
     with pytest.raises(ConfigError, match="one offline data set per seed"):
         recovery.train_batched([env_fn] * 2, cfg, [0, 1], offlines=[data])
-
-
-class _Stop(Exception):
-    pass
-
-
-@pytest.mark.parametrize("task_action", ["proposed", "executed"])
-def test_a_batch_stopped_mid_episode_resumes_to_the_same_numbers(offline: Transitions, tmp_path,
-                                                                  task_action: str) -> None:
-    """A checkpoint inside both seeds' episodes (capped at 97 and 131 steps), a stop after it and a
-    resume give every record, wrapper row, Q_risk loss, stored transition and weight of the
-    uninterrupted batch: each seed's Q_risk, its store and the switch's counts are in the
-    checkpoint, and the episode in progress is replayed without learning from it twice. A
-    checkpoint made with another switch threshold is refused."""
-    import gymnasium
-
-    from safectrl.experiments.episodes import EpisodeMetrics
-
-    class Stopping(EpisodeMetrics):
-        def __init__(self, env, stop_at: int | None) -> None:
-            super().__init__(env)
-            self.n, self.stop_at = 0, stop_at
-
-        def step(self, action):
-            self.n += 1
-            if self.n == self.stop_at:
-                raise _Stop
-            return super().step(action)
-
-    def envs(stop_at: int | None = None) -> list:
-        return [Stopping(gymnasium.wrappers.TimeLimit(SafeCtrlEnv(SPEC), max_episode_steps=c), stop_at)
-                for c in (97, 131)]
-
-    data = Transitions(offline.p[:8000], offline.a[:8000], offline.p_next[:8000], offline.c[:8000],
-                       offline.done[:8000])
-    cfg = small_config(total_steps=700, pretrain_updates=100, task_action=task_action)
-    cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, learning_starts=100))
-    seeds, offlines = [0, 1], [data, data]
-    first = envs()
-    whole = recovery.train_batched([lambda e=e: e for e in first], cfg, seeds, offlines=offlines)
-    path = tmp_path / "batch.pt"
-    resumable = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(path),
-                                                                 checkpoint_every=250))
-    with pytest.raises(_Stop):
-        recovery.train_batched([lambda e=e: e for e in envs(stop_at=560)], resumable, seeds, offlines=offlines)
-    from safectrl.rl.common import load_checkpoint
-
-    _, state = load_checkpoint(path, "sac-batched-2")
-    assert state["step"] == 500 and all(len(s["executed"]) > 0 for s in state["env_states"])
-    again = envs()
-    resumed = recovery.train_batched([lambda e=e: e for e in again], resumable, seeds, offlines=offlines)
-    assert all(y.wall_time > state["wall_time"] for y in resumed)  # every segment's time, not the last one's
-    for x, y, ex, ey in zip(whole, resumed, first, again):
-        assert total(x.records, "interventions") > 0
-        assert [(r["return"], r["length"], r["interventions"]) for r in x.records] == \
-            [(r["return"], r["length"], r["interventions"]) for r in y.records]
-        assert ex.min_distances == ey.min_distances and ex.stalls == ey.stalls
-        assert np.array_equal(x.pretrain_losses, y.pretrain_losses) and np.array_equal(x.online_losses, y.online_losses)
-        assert np.array_equal(x.online.a, y.online.a) and np.array_equal(x.online.p_next, y.online.p_next)
-        for name in ("actor", "qf", "safety_critic", "safety_critic_target"):
-            for a, b in zip(x.train.modules[name].state_dict().values(), y.train.modules[name].state_dict().values()):
-                assert torch.equal(a, b), name
-    other = dataclasses.replace(resumable, eps_risk=0.3)
-    with pytest.raises(ConfigError, match="eps_risk"):
-        recovery.train_batched([lambda e=e: e for e in envs()], other, seeds, offlines=offlines)
-    from safectrl.rl.batched_sac import train_batched as sac_batched
-
-    plain = tmp_path / "plain.pt"  # a plain SAC batch's checkpoint (no Q_risk in it) is refused by name
-    sac_batched([lambda e=e: e for e in envs()], dataclasses.replace(resumable.sac, total_steps=120,
-                                                                      checkpoint_path=str(plain)), seeds)
-    with pytest.raises(ConfigError, match="without Recovery RL's state"):
-        recovery.train_batched([lambda e=e: e for e in envs()],
-                               dataclasses.replace(resumable, sac=dataclasses.replace(resumable.sac,
-                                                                                      checkpoint_path=str(plain))),
-                               seeds, offlines=offlines)

@@ -328,35 +328,6 @@ def test_the_packages_docstring_says_what_every_train_returns() -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Determinism: same seed, same numbers
-
-
-SMALL = {
-    "sac": sac.SACConfig(total_steps=300, learning_starts=100, batch_size=32, hidden_sizes=(32, 32)),
-    "rp": sac.RPConfig(total_steps=300, learning_starts=100, batch_size=32, hidden_sizes=(32, 32)),
-    "ppo": ppo.PPOConfig(total_steps=384, n_steps=128, batch_size=32, n_epochs=3, hidden_sizes=(32, 32)),
-    "ppo_lag": ppo_lag.PPOLagConfig(total_steps=384, n_steps=128, batch_size=32, n_epochs=3, hidden_sizes=(32, 32),
-                                    cost_limit=1.0),
-    "cpo": cpo.CPOConfig(total_steps=384, n_steps=128, value_epochs=3, hidden_sizes=(32, 32), cost_limit=1.0),
-}
-
-
-@pytest.mark.parametrize("name", list(SMALL))
-def test_same_seed_same_returns_and_weights(name: str) -> None:
-    train, _ = ALGORITHMS[name]
-    cfg = SMALL[name]
-    a, b = train(short_env, cfg), train(short_env, cfg)
-    assert len(a.records) >= 3
-    assert [r["return"] for r in a.records] == [r["return"] for r in b.records]
-    assert [r["cost"] for r in a.records] == [r["cost"] for r in b.records]
-    wa, wb = weights(a), weights(b)
-    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
-    c = train(short_env, dataclasses.replace(cfg, seed=1))
-    wc = weights(c)
-    assert not all(torch.equal(wa[k], wc[k]) for k in wa)
-
-
-# ---------------------------------------------------------------------------------------------
 # CPO's inner problem against a generic solver
 
 

@@ -1,6 +1,6 @@
 """SER (Algorithm 1 and its variants): reshaped experience in the buffer, safe behaviour, the
-safe policy evaluated alone inside the loop, the guide's networks as a start, the pulling term's
-effect, and determinism of every variant."""
+safe policy evaluated alone inside the loop, the guide's networks as a start and the pulling
+term's effect. (Every variant's determinism is ``test_learner_contracts.py``'s.)"""
 
 from __future__ import annotations
 
@@ -132,23 +132,6 @@ def test_evaluating_does_not_change_training() -> None:
     assert len(a.evaluations) == 2 and b.evaluations == []
     for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
         assert torch.equal(x, y), name
-
-
-VARIANTS = [dict(behaviour="guide"), dict(behaviour="policy"), dict(behaviour="schedule", schedule_steps=200),
-            dict(behaviour="policy", init="guide", pull_weight=5.0), dict(behaviour="schedule", pull_weight=1.0)]
-
-
-@pytest.mark.parametrize("fields", VARIANTS, ids=lambda f: "-".join(f"{k}={v}" for k, v in f.items()))
-def test_each_variant_is_deterministic_for_a_seed(fields: dict) -> None:
-    guide = cloned_guide()
-    a = ser.train(env_fn, short_config(seed=3, steps=300, **fields), guide=guide, risk=RISK)
-    b = ser.train(env_fn, short_config(seed=3, steps=300, **fields), guide=guide, risk=RISK)
-    assert a.records and [r["return"] for r in a.records] == [r["return"] for r in b.records]
-    assert a.evaluations == b.evaluations
-    for (name, x), (_, y) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
-        assert torch.equal(x, y), name
-    c = ser.train(env_fn, short_config(seed=4, steps=300, **fields), guide=guide, risk=RISK)
-    assert not torch.equal(a.policy.mu.weight, c.policy.mu.weight), "another seed, other weights"
 
 
 def test_the_schedule_hands_over_from_the_guide_to_the_policy() -> None:
