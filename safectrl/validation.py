@@ -249,7 +249,8 @@ def check_value(tp: Any, raw: Any, *, key: str, source: str, meta: Mapping[str, 
         meta = meta or {}
         if _outside(raw, meta):
             lo, hi = meta.get("range", (None, None))
-            raise fail(f"value {raw!r} is out of range; expected {_range_text(lo, hi, *meta.get('open', (False, False)))}")
+            expected = _range_text(lo, hi, *meta.get("open", (False, False)))
+            raise fail(f"value {raw!r} is out of range; expected {expected}")
         return tp(raw)
     if origin in (tuple, list):
         if not isinstance(raw, (list, tuple)):
@@ -261,7 +262,8 @@ def check_value(tp: Any, raw: Any, *, key: str, source: str, meta: Mapping[str, 
         if args and (args[-1] is not Ellipsis or len(args) != 2) and origin is tuple:
             if len(raw) != len(args):
                 raise fail(f"expected {describe_type(tp)}, got {len(raw)} entries: {raw!r}")
-            items = [check_value(a, x, key=f"{key}[{i}]", source=source, meta=meta) for i, (a, x) in enumerate(zip(args, raw))]
+            items = [check_value(a, x, key=f"{key}[{i}]", source=source, meta=meta)
+                     for i, (a, x) in enumerate(zip(args, raw))]
         else:
             inner = args[0] if args else Any
             items = [x if inner is Any else check_value(inner, x, key=f"{key}[{i}]", source=source, meta=meta)

@@ -228,7 +228,8 @@ class SERBatch(SACBatch):
         return ser_config(steps=700, **self.fields)
 
     def with_checkpoint(self, cfg: Any, path: Any) -> Any:
-        return dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(path), checkpoint_every=250))
+        sac_cfg = dataclasses.replace(cfg.sac, checkpoint_path=str(path), checkpoint_every=250)
+        return dataclasses.replace(cfg, sac=sac_cfg)
 
     def train(self, envs: list, cfg: Any, callback: Any = None) -> list:
         return batched_ser.train_batched([lambda e=e: e for e in envs], cfg, SEEDS, guides=[self.guide] * 2,
@@ -268,7 +269,8 @@ class RecoveryBatch(SACBatch):
         return dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, learning_starts=100))
 
     def with_checkpoint(self, cfg: Any, path: Any) -> Any:
-        return dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(path), checkpoint_every=250))
+        sac_cfg = dataclasses.replace(cfg.sac, checkpoint_path=str(path), checkpoint_every=250)
+        return dataclasses.replace(cfg, sac=sac_cfg)
 
     def train(self, envs: list, cfg: Any, callback: Any = None) -> list:
         data = offline_subset()
@@ -298,7 +300,8 @@ class RecoveryBatch(SACBatch):
         sac_batched([lambda e=e: e for e in capped_envs()],
                     dataclasses.replace(cfg.sac, total_steps=120, checkpoint_path=str(plain)), SEEDS)
         with pytest.raises(ConfigError, match="without Recovery RL's state"):
-            self.train(capped_envs(), dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, checkpoint_path=str(plain))))
+            self.train(capped_envs(), dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac,
+                                                                                       checkpoint_path=str(plain))))
 
 
 RESUME = {

@@ -397,4 +397,5 @@ def train_batched(env_fns: Sequence[EnvFn], cfg: SACConfig, seeds: Sequence[int]
     return batch.results()
 
 
-__all__ = ["BLOCK", "CHECKPOINT", "BatchedSACLearner", "StackedActor", "StackedAdam", "StackedLinear", "StackedTwinQ", "train_batched"]
+__all__ = ["BLOCK", "CHECKPOINT", "BatchedSACLearner", "StackedActor", "StackedAdam", "StackedLinear", "StackedTwinQ",
+           "train_batched"]

@@ -179,7 +179,8 @@ class _SERBatch(SeedBatch):
                                                           self.seed_cfgs[i], self.step))
 
 
-def _safe_policies(guides: Sequence[Any], cfg: SERConfig, seeds: list[int], box: tuple) -> tuple[BatchedSACLearner, list]:
+def _safe_policies(guides: Sequence[Any], cfg: SERConfig, seeds: list[int],
+                   box: tuple) -> tuple[BatchedSACLearner, list]:
     """The seeds' safe policies, each built as its one-seed run builds it (from its guide with
     ``init="guide"``), stacked; and what each copied from its guide."""
     low, high, obs_dim, act_dim = box[:4]

@@ -148,7 +148,8 @@ class SeedBatch:
         for env, saved in zip(self.envs, state.get("env_states") or [None] * self.S):
             if saved is not None:
                 env.restore_checkpoint_state(saved)
-        self.step, self.wall_offset, self.episodes = int(state["step"]), float(state["wall_time"]), list(state["episodes"])
+        self.step, self.wall_offset = int(state["step"]), float(state["wall_time"])
+        self.episodes = list(state["episodes"])
         self.records, self.updates = [list(r) for r in state["records"]], list(state["updates"])
         self.resumed = state.get("current")
         self.restore_extra(state)
@@ -280,8 +281,9 @@ class SeedBatch:
         out = []
         for i in range(self.S):
             actor = self.learner.actor.member(i)
-            out.append(TrainResult(policy=actor, records=self.records[i], wall_time=wall, resumed_seconds=self.wall_offset,
-                                   total_steps=self.step, updates=[{"step": u["step"], **u["seeds"][i]} for u in self.updates],
+            updates = [{"step": u["step"], **u["seeds"][i]} for u in self.updates]
+            out.append(TrainResult(policy=actor, records=self.records[i], wall_time=wall,
+                                   resumed_seconds=self.wall_offset, total_steps=self.step, updates=updates,
                                    replay_buffer=self.buffers[i],
                                    modules={"actor": actor, "qf": self.learner.qf.member(i),
                                             "qf_target": self.learner.qf_target.member(i)}))
