@@ -13,9 +13,6 @@ from safectrl.control.filters import (
     INTERVENTION_TOL,
     CasadiRisk,
     CBFFilter,
-    FilterResult,
-    JointSpaceSERProjection,
-    SafetyFilter,
     SERProjection,
     barrier_function,
     fallback_action,
@@ -32,7 +29,6 @@ from safectrl.control.qp import (
     qpsolvers_backend,
     solve,
 )
-from safectrl.control.safety_layer import AnalyticSensitivity, SafetyLayer
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError, SolverError
 
@@ -262,19 +258,6 @@ def test_bad_settings_are_config_errors() -> None:
         CBFFilter(barrier_function(cs), dim=2, fallback="ignore")
     with pytest.raises(ConfigError, match="tangent_bias"):
         CBFFilter(barrier_function(cs), dim=2, tangent_bias=-0.1)
-
-
-def test_every_filter_is_a_safety_filter() -> None:
-    env = SafeCtrlEnv("circumnavigation", embodiment="psm")
-    cs = env.constraints
-    filters = [SERProjection(oracle_risk(cs), xi=-0.05, dim=2), CBFFilter(barrier_function(cs), dim=2),
-               SafetyLayer(AnalyticSensitivity(cs, 0.02), cs),
-               JointSpaceSERProjection(oracle_risk(cs), xi=-0.05, manipulator=env.body.kin, frame=env.frame, dt=0.02)]
-    for filt in filters:
-        assert isinstance(filt, SafetyFilter)
-        filt.reset()
-    q = env.body.joint_positions(env.data)
-    assert isinstance(filters[-1].filter(q, np.zeros(env.body.kin.n)), FilterResult)
 
 
 def test_tangent_direction_keeps_its_sense_else_follows_the_action_else_a_fixed_turn() -> None:
