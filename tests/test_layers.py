@@ -119,13 +119,6 @@ def test_no_import_circle() -> None:
     assert not found, "import circles:\n" + "\n".join(found)
 
 
-KNOWN_CIRCLES_INSIDE: dict[str, set[str]] = {
-    # being broken apart where rl/ is refactored; then remove the entry (the test says when)
-    "rl": {"safectrl.rl.recovery -> safectrl.rl.safety_critic -> safectrl.rl.recovery"},
-}
-"""The circles inside a subpackage still to be broken, by subpackage: the only exceptions."""
-
-
 @pytest.mark.parametrize("subpackage", LAYERS[1:])
 def test_no_import_circle_inside_a_subpackage(subpackage: str) -> None:
     """Among one subpackage's modules (its ``__init__`` and nested packages included), no circle,
@@ -133,10 +126,7 @@ def test_no_import_circle_inside_a_subpackage(subpackage: str) -> None:
     prefix = f"safectrl.{subpackage}"
     inside = {m: deps for m, deps in graph(annotations=True).items() if m == prefix or m.startswith(prefix + ".")}
     found = {_canonical(c) for c in circles({m: {d for d in deps if d in inside} for m, deps in inside.items()})}
-    known = KNOWN_CIRCLES_INSIDE.get(subpackage, set())
-    assert not found - known, f"import circles inside {prefix}:\n" + "\n".join(sorted(found - known))
-    assert not known - found, (f"{', '.join(sorted(known - found))}: no longer a circle; remove it from "
-                               "KNOWN_CIRCLES_INSIDE")
+    assert not found, f"import circles inside {prefix}:\n" + "\n".join(sorted(found))
 
 
 def _circle_detected(edges: dict[str, set[str]]) -> bool:
