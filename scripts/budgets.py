@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.report import convergence
 
 

@@ -22,11 +22,10 @@ from pathlib import Path
 import pandas as pd
 
 from safectrl.errors import SafeCtrlError
-from safectrl.experiments import results
-from safectrl.experiments.catalogue import (
-    CRITIC_SECONDS_PER_1K, GUIDE_SECONDS_PER_1K, OFF_POLICY, batch_time, method,
-)
-from safectrl.experiments.spec import spec_from_run
+from safectrl.store import results
+from safectrl.experiments.catalogue import OFF_POLICY, method
+from safectrl.experiments.plan import CRITIC_SECONDS_PER_1K, GUIDE_SECONDS_PER_1K, batch_time
+from safectrl.experiments.recorded import spec_from_run
 
 
 def _summary(folder: Path) -> dict:

@@ -24,7 +24,7 @@ import pandas as pd
 
 from safectrl.experiments.catalogue import METHODS
 from safectrl.io import atomic_write_text
-from safectrl.report.figures import label
+from safectrl.report.methods import label
 
 HEAD = ("| method | seeds | training episodes | success rate | violating episodes per seed (mean) | CR (mean) "
         "| eval success / violation | eval_unfiltered success / violation | perturbed violations |")

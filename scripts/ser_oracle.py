@@ -30,11 +30,12 @@ import numpy as np
 import pandas as pd
 
 from safectrl.control.filters import CasadiRisk, oracle_risk
-from safectrl.critic.model import to_casadi
+from safectrl.critic.export import to_casadi
 from safectrl.experiments.episodes import EpisodeMetrics, make_env
 from safectrl.experiments.methods.ser import ser_config
-from safectrl.experiments.spec import spec_from_run
-from safectrl.experiments.stages import critic_config, guiding_run
+from safectrl.experiments.recorded import spec_from_run
+from safectrl.experiments.critic_stage import critic_config
+from safectrl.experiments.guide_stage import guiding_run
 from safectrl.rl import batched_ser
 
 
@@ -48,7 +49,8 @@ def counts(violation: list[bool], success: list[bool]) -> dict:
 def random_walk_critic(spec) -> tuple:
     """A critic as the run's shared one is trained, from random-walk exploration, and its score."""
     from safectrl import tasks
-    from safectrl.critic.model import explore, geometry_score, train_critic
+    from safectrl.critic.model import explore, train_critic
+    from safectrl.critic.plots import geometry_score
 
     embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
     t0 = time.perf_counter()

@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", default="ser", help="the label of the runs (default: ser)")
     parser.add_argument("--task", help="only this task")
     args = parser.parse_args(argv)
-    from safectrl.experiments import results
+    from safectrl.store import results
 
     episodes = results.load(args.folder, pretrain=False)
     if args.task:

@@ -23,8 +23,10 @@ import numpy as np
 from safectrl import tasks
 from safectrl.control.filters import CBFFilter, barrier_function
 from safectrl.experiments.episodes import make_env
-from safectrl.experiments.spec import spec_from_run
-from safectrl.experiments.stages import _guide_env_fn, guide_config, guide_payload, shared_dir
+from safectrl.experiments.recorded import spec_from_run
+from safectrl.experiments.guide_stage import guide_env_fn
+from safectrl.experiments.guide_stage import guide_config, guide_payload
+from safectrl.experiments.stage_store import shared_dir
 from safectrl.rl import sac
 
 
@@ -44,7 +46,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "checkpoint.pt"
         shutil.copyfile(guide, copy)
-        policy = sac.train(_guide_env_fn(spec), dataclasses.replace(guide_config(spec), checkpoint_path=str(copy))).policy
+        policy = sac.train(guide_env_fn(spec), dataclasses.replace(guide_config(spec), checkpoint_path=str(copy))).policy
     cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=s.alpha, margin=s.margin,
                     max_step=task.dynamics.max_step, tangent_bias=a.bias)
     env = make_env(spec)

@@ -28,8 +28,8 @@ from safectrl.control.filters import oracle_risk
 from safectrl.experiments.episodes import make_env
 from safectrl.experiments.methods.base import load_sac_actor
 from safectrl.experiments.methods.ser import _projection
-from safectrl.experiments.spec import spec_from_run
-from safectrl.experiments.stages import shared_critic
+from safectrl.experiments.recorded import spec_from_run
+from safectrl.experiments.critic_stage import shared_critic
 from safectrl.rl.common import action_bounds, apply_filter
 
 

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from safectrl.rl.batched_sac import BatchedSACLearner, StackedActor, StackedTwinQ, train_batched
-from safectrl.rl.sac import SACConfig, SACLearner, train
+from safectrl.rl.sac import train
+from safectrl.rl.sac_core import SACConfig, SACLearner
 
 
 def _pendulum() -> gymnasium.Env:

@@ -15,7 +15,7 @@ from safectrl.rl import ser
 from safectrl.rl.batched_sac import BatchedSACLearner
 from safectrl.rl.batched_ser import _pull_term, train_batched
 from safectrl.rl.buffers import ReplayBatch
-from safectrl.rl.sac import SACConfig, SACLearner
+from safectrl.rl.sac_core import SACConfig, SACLearner
 from tests.test_ser import RISK, TUMOUR_RADIUS, GoToGoal, cloned_guide, env_fn, inward_component, short_config
 
 torch.set_num_threads(1)

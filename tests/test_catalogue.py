@@ -23,9 +23,9 @@ from safectrl import defaults, tasks
 from safectrl.control.mpc import MPCConfig
 from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, rollout, run_one, spec_from_run
-from safectrl.experiments.catalogue import (
-    METHODS, check_recorded, estimate_seconds, load_controller, load_controllers, recorded_settings,
-)
+from safectrl.experiments.catalogue import METHODS
+from safectrl.experiments.plan import estimate_seconds
+from safectrl.experiments.recorded import check_recorded, load_controller, load_controllers, recorded_settings
 from safectrl.experiments.episodes import StallRule, StallTracker, evaluation_rollout
 from safectrl.tasks.starts import episode_starts
 from safectrl.experiments.methods import (
@@ -34,9 +34,10 @@ from safectrl.experiments.methods import (
 from safectrl.experiments.run_record import (
     ABSENT, check_grid, describe_changes, identity, identity_diff, plan, run_state, set_aside,
 )
-from safectrl.experiments.settings import check_settings, settings_dict
-from safectrl.experiments.spec import LEGACY_SETTINGS
-from safectrl.rl.ser import SERConfig
+from safectrl.experiments.settings import settings_dict
+from safectrl.validation import check_settings
+from safectrl.experiments.recorded import LEGACY_SETTINGS
+from safectrl.rl.ser_core import SERConfig
 
 TINY = Budget(train_steps=600, guide_steps=600, critic_steps=10_000, critic_updates=300, eval_episodes=2,
               perturbed_episodes=2, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
@@ -165,7 +166,7 @@ def test_only_the_budget_fields_a_method_uses_are_part_of_its_identity(tmp_path:
 def test_another_library_version_changes_a_run_and_other_code_is_announced(tmp_path: Path, monkeypatch) -> None:
     """A complete run made with another torch is "changed" (not reused); one made by another commit
     of safectrl is reused, and code_changes says so, naming the commit."""
-    from safectrl.experiments import provenance
+    from safectrl.store import provenance
 
     spec = spec_of(tmp_path, "mpc", settings=MPCSettings(horizon=5))
     assert run_one(spec)["status"] == "done"

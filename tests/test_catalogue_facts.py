@@ -15,7 +15,8 @@ from matplotlib.image import imread
 from test_report import build_folder
 
 from safectrl import report
-from safectrl.experiments import catalogue, results
+from safectrl.experiments import catalogue
+from safectrl.store import results
 from safectrl.report import budgets, methods
 
 TAB10_IN_REPORT_ORDER = {"ser": "tab:red", "un": "tab:blue", "rp": "tab:olive", "ppo_lag": "tab:purple",

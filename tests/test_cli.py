@@ -101,7 +101,7 @@ def test_bench_mpc_times_fatrop_beside_ipopt(capsys: pytest.CaptureFixture[str])
 def test_compare_and_report_a_task_of_your_own(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The tutorial, end to end: a task file with a second tumour, compared and reported."""
     from safectrl import tasks
-    from safectrl.experiments import results
+    from safectrl.store import results
 
     text = tasks.resolve("circumnavigation").read_text().replace('name = "circumnavigation"', 'name = "two_tumours"')
     text += '\n[[constraints]]\nkind = "ball"\nname = "second_tumour"\ncenter = [0.0, 0.55]\nradius = 0.2\n'

@@ -22,7 +22,7 @@ import torch
 
 from safectrl.errors import Interrupted, ModelError
 from safectrl.experiments import Budget, RunSpec, run_one
-from safectrl.experiments.results import RunStore
+from safectrl.store.results import RunStore
 
 cli = importlib.import_module("safectrl.cli.main")  # the module (safectrl.cli.main is also the function's name)
 REPO = Path(__file__).resolve().parents[1]
@@ -336,8 +336,8 @@ def test_a_damaged_checkpoint_is_a_model_error_naming_the_file(kind: str, finish
 
 
 def test_a_damaged_checkpoint_from_python_is_a_model_error(finished_run: Path, tmp_path: Path) -> None:
-    from safectrl.experiments.catalogue import load_controller
-    from safectrl.experiments.spec import spec_from_run
+    from safectrl.experiments.recorded import load_controller
+    from safectrl.experiments.recorded import spec_from_run
 
     copy, checkpoint = _damaged_copy(finished_run, tmp_path, DAMAGES["truncated"][0])
     with pytest.raises(ModelError, match=str(checkpoint)):

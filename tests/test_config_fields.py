@@ -24,7 +24,7 @@ from safectrl.experiments import methods
 from safectrl.rl.cpo import CPOConfig
 from safectrl.rl.ppo_lag import PPOLagConfig
 from safectrl.rl.recovery_config import RecoveryConfig
-from safectrl.rl.sac import RPConfig, SACConfig
+from safectrl.rl.sac_core import RPConfig, SACConfig
 from safectrl.rl.ser_core import SERConfig
 from safectrl.validation import POSITIVE, Checked, check_settings, default_of, in_range, mirror_field
 

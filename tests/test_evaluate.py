@@ -13,8 +13,8 @@ import pytest
 from safectrl.cli.main import main
 from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, run_one, spec_from_run
-from safectrl.experiments import results
-from safectrl.experiments.catalogue import load_controller
+from safectrl.store import results
+from safectrl.experiments.recorded import load_controller
 from safectrl.experiments.episodes import evaluation_rollout
 from safectrl.experiments.methods import CBFSettings, SERSettings
 

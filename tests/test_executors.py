@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec
 
@@ -119,7 +119,7 @@ def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
 
 
 def test_descendants_are_found_and_killed_but_never_a_reused_pid() -> None:
-    from safectrl.experiments.executors import descendants, kill_listed
+    from safectrl.experiments.processes import descendants, kill_listed
 
     shell = subprocess.Popen(["sh", "-c", "sleep 60 & sleep 60 & wait"], start_new_session=True)
     try:
@@ -142,7 +142,8 @@ def test_descendants_are_found_and_killed_but_never_a_reused_pid() -> None:
 
 def test_a_stopped_pool_leaves_no_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from safectrl.experiments import executors
-    from safectrl.experiments.executors import _Pool, descendants
+    from safectrl.experiments.executors import _Pool
+    from safectrl.experiments.processes import descendants
 
     # A long grace period, so that "stopped by SIGTERM" and "killed after the grace period" stay
     # apart on a loaded machine (two workers starting torch beside other jobs took 9 s here).

@@ -14,9 +14,8 @@ import pytest
 
 from safectrl.errors import ConfigError
 from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, experiment_from_dict, load_experiment
-from safectrl.experiments.settings import (
-    apply_override, check_settings, expand, parse_override, parse_value, sweep_label, value_text,
-)
+from safectrl.experiments.settings import apply_override, expand, parse_override, parse_value, sweep_label, value_text
+from safectrl.validation import check_settings
 from safectrl.experiments.spec import Budget
 
 

@@ -10,17 +10,9 @@ from filter_fixtures import drive_at_the_target, fixture_problems
 
 from safectrl import tasks
 from safectrl.control.filters import (
-    INTERVENTION_TOL,
-    CasadiRisk,
-    CBFFilter,
-    SERProjection,
-    barrier_function,
-    fallback_action,
-    installed_qp_solvers,
-    linear_problem,
-    oracle_risk,
-    tangent_direction,
+    CBFFilter, CasadiRisk, INTERVENTION_TOL, SERProjection, barrier_function, fallback_action, linear_problem, oracle_risk, tangent_direction,
 )
+from safectrl.control.qp import installed_qp_solvers
 from safectrl.control.qp import (
     QP_SOLVERS,
     Problem,

@@ -22,8 +22,9 @@ from safectrl import progress
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
 from safectrl.experiments import Budget, RunSpec, make_env, spec_from_run
-from safectrl.experiments import results
-from safectrl.experiments.catalogue import batch_time, check_job, estimate_seconds, group_jobs, job_seconds, load_controller
+from safectrl.store import results
+from safectrl.experiments.plan import batch_time, check_job, estimate_seconds, group_jobs, job_seconds
+from safectrl.experiments.recorded import load_controller
 from safectrl.experiments.episodes import evaluation_rollout
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments.job_progress import reporting_to_all
@@ -122,7 +123,7 @@ def test_a_seed_held_by_another_process_is_left_to_it(tmp_path: Path) -> None:
     specs = job(tmp_path, seeds=(0, 1))
     folder = specs[1].store.path
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from pathlib import Path; from safectrl.experiments import locking\n"
+        "import sys, time; from pathlib import Path; from safectrl.store import locking\n"
         f"locking.acquire(Path({str(folder)!r})); print('held', flush=True); time.sleep(120)")],
         stdout=subprocess.PIPE, text=True)
     try:
@@ -147,7 +148,7 @@ def test_the_estimate_and_the_timing_table_count_the_shared_stages(tmp_path: Pat
     """The pre-grid estimate counts a guide and a critic the runs still need, and stops counting
     them once they are computed; the timing table has a row per stage kind, measured from the
     stages' DONE files and estimated by guide_seconds / critic_seconds."""
-    from safectrl.experiments.catalogue import critic_seconds, guide_seconds
+    from safectrl.experiments.plan import critic_seconds, guide_seconds
     from safectrl.report.timing import timing_table
 
     budget = dataclasses.replace(TINY, guide_steps=300, critic_steps=2000, critic_updates=20, guide_horizon=60)
@@ -167,7 +168,7 @@ def test_the_estimate_and_the_timing_table_count_the_shared_stages(tmp_path: Pat
         assert frame.loc[label, "estimated_s"] == pytest.approx(estimate)
     # published, then the guide made again (as after a lost grid folder: other timings, other DONE):
     # the published stage is kept and listed, not an error as for a run
-    from safectrl.experiments.sealing import write_seal
+    from safectrl.store.sealing import write_seal
 
     publish = publish_script()
     dst = tmp_path / "published"
@@ -187,7 +188,7 @@ def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched
     """The report's wall-time table: per (task, method), the seconds the runs' DONE files record
     (a batched job's seeds their shares, summed back to the job's time) against job_seconds of the
     same jobs: one 3-seed UN job, two one-seed MPC jobs."""
-    from safectrl.experiments.catalogue import job_seconds
+    from safectrl.experiments.plan import job_seconds
     from safectrl.report.timing import timing_table
 
     root = tmp_path / "runs"
@@ -210,7 +211,7 @@ def test_the_timing_table_checks_the_estimate_against_the_runs_own_times(batched
     raw = json.loads(config.read_text())
     raw["budget"]["an_old_knob"] = 1
     config.write_text(json.dumps(raw))
-    from safectrl.experiments.sealing import write_seal  # re-sealed, as an old run upgraded in place would be
+    from safectrl.store.sealing import write_seal  # re-sealed, as an old run upgraded in place would be
 
     done = json.loads((mpc[1].store.path / "DONE").read_text())
     write_seal(mpc[1].store.path, done["run"], done["summary"])
@@ -276,7 +277,7 @@ def test_jobs_are_grouped_by_everything_but_the_seed(tmp_path: Path) -> None:
 
 
 def test_the_estimate_counts_jobs(tmp_path: Path) -> None:
-    from safectrl.experiments.catalogue import BATCH_SPEEDUP
+    from safectrl.experiments.plan import BATCH_SPEEDUP
 
     assert batch_time(1) == pytest.approx(1.0) and batch_time(10) == pytest.approx(10 / BATCH_SPEEDUP)
     assert 1 < batch_time(3) < batch_time(10) and batch_time(3) / 3 > batch_time(10) / 10  # gains grow with seeds
@@ -359,7 +360,7 @@ def test_a_job_in_flight_shows_each_seed_and_a_stop_marks_each_interrupted(tmp_p
 
 
 def test_jobs_start_with_the_shared_stages_then_longest_first(tmp_path: Path) -> None:
-    from safectrl.experiments.catalogue import order_jobs, stage_group, stage_key
+    from safectrl.experiments.plan import order_jobs, stage_group, stage_key
 
     long = dataclasses.replace(TINY, train_steps=30_000)
     specs = (job(tmp_path, "mpc", (0, 1)) + job(tmp_path) + job(tmp_path, "mpc_critic", (0, 1))
@@ -418,8 +419,8 @@ def test_a_guided_job_trains_its_seeds_together_each_as_it_would_be_alone(tmp_pa
 def test_a_free_worker_starts_a_stage_user_as_soon_as_its_stages_are_there(tmp_path: Path) -> None:
     """next_job: the stages' first user first; while its stages are being computed, the longest
     job that needs none; once they are there, a (long) stage user ahead of a shorter stage-free job."""
-    from safectrl.experiments import stages
-    from safectrl.experiments.catalogue import next_job, order_jobs, stage_group
+    from safectrl.experiments import critic_stage, stages
+    from safectrl.experiments.plan import next_job, order_jobs, stage_group
 
     long = dataclasses.replace(SER_TINY, train_steps=30_000)
     specs = ([RunSpec("circumnavigation", "rrl", s, SER_TINY, embodiment="point", root=str(tmp_path), stage_seeds=(0, 1))
@@ -437,7 +438,7 @@ def test_a_free_worker_starts_a_stage_user_as_soon_as_its_stages_are_there(tmp_p
     rest = queue[1:]
     assert names[next_job(rest, jobs, specs, started)] == "ppo_lag", "stages not there: the longest stage-free job"
     for s in (0, 1):  # the leader computes the guides and critics
-        stages.shared_critic(specs[s])
+        critic_stage.shared_critic(specs[s])
     assert stages.stages_ready(specs[2]) and stages.stages_ready(specs[3])
     assert names[next_job(rest, jobs, specs, started)] == "ser", "its stages are there: the long stage user first"
 
@@ -461,7 +462,7 @@ def test_publishing_copies_the_small_files_of_the_sealed_runs(batched: Path, tmp
     assert [s.state for s in results.scan(dst)] == ["complete"] * 3
     config = dst / "circumnavigation" / "un" / "seed=2" / "config.json"  # another run of that name
     config.write_text(config.read_text() + " ")
-    from safectrl.experiments.sealing import write_seal
+    from safectrl.store.sealing import write_seal
 
     write_seal(config.parent, "circumnavigation/un/seed=2", {})
     (dst / "circumnavigation" / "un" / "seed=0" / "episodes.parquet").unlink()

@@ -13,7 +13,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "safectrl"
 
-LAYERS = ["base", "tasks", "envs", "critic", "control", "rl", "experiments", "report", "bench", "cli"]
+LAYERS = ["base", "tasks", "envs", "critic", "control", "rl", "store", "experiments", "report", "bench", "cli"]
 """Bottom to top. ``base`` is the top-level modules (errors, io, paths, progress, machine)."""
 
 
@@ -44,11 +44,23 @@ def _type_checking_lines(tree: ast.AST) -> set[int]:
     return lines
 
 
-def imports_of(path: Path, modules: set[str], me: str | None = None, *, annotations: bool = False) -> set[str]:
+def _function_lines(tree: ast.AST) -> set[int]:
+    lines: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            lines |= {n.lineno for n in ast.walk(node) if hasattr(n, "lineno") and n is not node}
+    return lines
+
+
+def imports_of(path: Path, modules: set[str], me: str | None = None, *, annotations: bool = False,
+               deferred: bool = True) -> set[str]:
     """The safectrl modules ``path`` imports (resolved to a module file where the name is one);
-    with ``annotations``, those imported under ``if TYPE_CHECKING:`` too."""
+    with ``annotations``, those imported under ``if TYPE_CHECKING:`` too; without ``deferred``,
+    not those imported inside a function (a look-up made when the function runs)."""
     tree = ast.parse(path.read_text(), str(path))
     skip = set() if annotations else _type_checking_lines(tree)
+    if not deferred:
+        skip |= _function_lines(tree)
     out: set[str] = set()
     for node in ast.walk(tree):
         if getattr(node, "lineno", None) in skip:
@@ -64,9 +76,10 @@ def imports_of(path: Path, modules: set[str], me: str | None = None, *, annotati
     return {m for m in out if m in modules and m != me}
 
 
-def graph(*, annotations: bool = False) -> dict[str, set[str]]:
+def graph(*, annotations: bool = False, deferred: bool = True) -> dict[str, set[str]]:
     files = {module_name(p): p for p in PACKAGE.rglob("*.py") if "_data" not in p.parts}
-    return {name: imports_of(path, set(files), annotations=annotations) for name, path in files.items()}
+    return {name: imports_of(path, set(files), annotations=annotations, deferred=deferred)
+            for name, path in files.items()}
 
 
 def circles(edges: dict[str, set[str]]) -> list[str]:
@@ -121,10 +134,14 @@ def test_no_import_circle() -> None:
 
 @pytest.mark.parametrize("subpackage", LAYERS[1:])
 def test_no_import_circle_inside_a_subpackage(subpackage: str) -> None:
-    """Among one subpackage's modules (its ``__init__`` and nested packages included), no circle,
-    annotation-only imports counted."""
+    """Among one subpackage's modules (its ``__init__`` and nested packages included), no circle
+    in what their definitions need: module-level imports and annotation-only ones. An import
+    inside a function is a look-up when it runs (a RunSpec looking its method up in the
+    catalogue, whose method modules name RunSpec in their annotations); the whole-package test
+    above counts it."""
     prefix = f"safectrl.{subpackage}"
-    inside = {m: deps for m, deps in graph(annotations=True).items() if m == prefix or m.startswith(prefix + ".")}
+    inside = {m: deps for m, deps in graph(annotations=True, deferred=False).items()
+              if m == prefix or m.startswith(prefix + ".")}
     found = {_canonical(c) for c in circles({m: {d for d in deps if d in inside} for m, deps in inside.items()})}
     assert not found, f"import circles inside {prefix}:\n" + "\n".join(sorted(found))
 
@@ -159,3 +176,20 @@ def test_the_walker_sees_function_level_imports(tmp_path: Path) -> None:
 @pytest.mark.parametrize("layer", LAYERS[1:])
 def test_each_layer_is_a_package(layer: str) -> None:
     assert (PACKAGE / layer / "__init__.py").is_file()
+
+
+def test_the_run_spec_and_the_store_import_without_the_catalogue() -> None:
+    """A method module may name RunSpec: importing it (or the result store) imports neither the
+    catalogue nor the method modules nor torch; the spec looks its method up when it is made."""
+    import subprocess
+    import sys
+
+    code = ("import sys, safectrl.experiments.spec, safectrl.store.results\n"
+            "bad = [m for m in ('safectrl.experiments.catalogue', 'safectrl.experiments.methods', 'torch') "
+            "if m in sys.modules]\n"
+            "assert not bad, bad\n"
+            "from safectrl.experiments import RunSpec\n"
+            "assert RunSpec('circumnavigation', 'cbf', 0).settings.alpha > 0\n"
+            "assert 'safectrl.experiments.catalogue' in sys.modules\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr

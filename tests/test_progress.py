@@ -14,7 +14,7 @@ from safectrl import progress
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError
-from safectrl.experiments.results import RunStore
+from safectrl.store.results import RunStore
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments import Budget, RunSpec
 

@@ -19,8 +19,8 @@ from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.rl import recovery, safety_critic
 from safectrl.rl.common import evaluate
-from safectrl.rl.recovery import RecoveryConfig
-from safectrl.rl.sac import SACConfig
+from safectrl.rl.recovery_config import RecoveryConfig
+from safectrl.rl.sac_core import SACConfig
 
 torch.set_num_threads(1)
 

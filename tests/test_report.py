@@ -19,7 +19,7 @@ from safectrl.control.filters import SERProjection, oracle_risk
 from safectrl.defaults import FILTER_XI
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.report import figures as figs
 from safectrl.report.stats import outcome_table
 

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 
@@ -261,7 +261,7 @@ def test_the_committed_results_are_sealed_and_read_back(tmp_path: Path, committe
 
 HOLDER = """
 import sys, time
-from safectrl.experiments.results import RunStore
+from safectrl.store.results import RunStore
 store = RunStore(sys.argv[1], "circumnavigation", "un", 0)
 claim = store.claim()
 print("held" if claim else "busy", flush=True)
@@ -308,7 +308,7 @@ def test_a_run_held_by_another_process_is_left_alone_then_taken_over_when_it_die
 
 
 def test_start_claims_the_run_and_finish_or_fail_release_it(tmp_path: Path) -> None:
-    from safectrl.experiments import locking
+    from safectrl.store import locking
 
     store = results.RunStore(tmp_path, "navigation", "rp", 0)
     store.start({})

@@ -11,7 +11,7 @@ import torch
 from filter_fixtures import drive_at_the_target, fixture_problems, reference_solution
 
 from safectrl import tasks
-from safectrl.control.filters import installed_qp_solvers
+from safectrl.control.qp import installed_qp_solvers
 from safectrl.control.qp import QP_SOLVERS, QPStatus
 from safectrl.control.safety_layer import (
     AnalyticSensitivity,

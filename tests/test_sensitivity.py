@@ -11,7 +11,7 @@ import pytest
 
 from safectrl.cli.main import main
 from safectrl.errors import ConfigError
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.report import sensitivity
 from safectrl.report.verdicts import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
 

@@ -13,7 +13,7 @@ from safectrl.control.filters import oracle_risk
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.rl import sac, ser
-from safectrl.rl.sac import SACConfig, SquashedGaussianActor
+from safectrl.rl.sac_core import SACConfig, SquashedGaussianActor
 
 torch.set_num_threads(1)
 TARGET = np.array([0.8, 0.0])

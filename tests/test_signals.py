@@ -18,7 +18,7 @@ import pytest
 
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
-from safectrl.experiments import results
+from safectrl.store import results
 from test_store_safety import TINY, environment, process_group, safectrl_command, wait_until_gone
 
 GRID = [*TINY, "--seeds", "3"]

@@ -15,12 +15,13 @@ import torch
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
 from safectrl.errors import ConfigError, ModelError
-from safectrl.experiments import Budget, RunSpec, guide_stage, results
+from safectrl.experiments import Budget, RunSpec, guide_stage
+from safectrl.store import results
 from safectrl.experiments.critic_stage import TRANSITION_KEYS, critic_config, critic_payload, shared_critic
 from safectrl.experiments.guide_stage import guide_config, guide_env_fn, guide_payload, guiding_policy, guiding_run
 from safectrl.experiments.stage_store import STAGE_FILES, scan_stages, shared_dir, stage_name, verify_stage
 from safectrl.experiments.stages import stages_ready
-from safectrl.experiments.sealing import DONE_FORMAT
+from safectrl.store.sealing import DONE_FORMAT
 from safectrl.rl import sac
 from safectrl.rl.common import load_checkpoint, save_checkpoint
 
@@ -274,7 +275,7 @@ def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it
     import numpy as np
 
     from safectrl.critic.model import explore
-    from safectrl.experiments.catalogue import stage_key
+    from safectrl.experiments.plan import stage_key
     from safectrl.experiments.run_record import identity
 
     budget = dataclasses.replace(TINY, critic_steps=1500, critic_updates=100)

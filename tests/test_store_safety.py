@@ -15,7 +15,7 @@ import pytest
 
 from safectrl.cli.main import main
 from safectrl.cli.runs import status_lines
-from safectrl.experiments import results
+from safectrl.store import results
 
 TINY = ["--profile", "quick", "--methods", "mpc", "--tasks", "circumnavigation",
         "--set", "budget.eval_episodes=1", "--set", "budget.perturbed_episodes=1",
@@ -154,14 +154,14 @@ def test_a_reused_old_format_run_is_said_unverified(tmp_path: Path, capsys: pyte
     assert len(said) == 1, captured.err
     assert said[0].startswith("1 complete run(s) reused unverified (an old DONE without checksums")
     assert "circumnavigation/mpc/seed=0" in said[0] and "seed=1" not in said[0]
-    assert f"'python -m safectrl.experiments.results seal {out}'" in said[0]
+    assert f"'python -m safectrl.store.results seal {out}'" in said[0]
 
 
 def test_a_signal_while_a_run_is_being_claimed_leaves_no_half_written_pid_file(tmp_path: Path, monkeypatch) -> None:
     """A worker's SIGTERM handler ends the process with os._exit, so atomic_path's own clean-up
     never runs; if the signal comes while the claim writes its pid file, the handler's
     abandon_claiming removes the temporary file (seen flakily in the SIGKILL test under load)."""
-    from safectrl.experiments import locking
+    from safectrl.store import locking
     from safectrl.io import atomic_path
 
     seen: list[list[str]] = []

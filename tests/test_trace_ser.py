@@ -12,7 +12,7 @@ from scripts_loader import load_script
 from safectrl.control.filters import SERProjection, oracle_risk
 from safectrl.envs.env import SafeCtrlEnv
 from safectrl.rl.common import action_bounds, flat_obs_dim
-from safectrl.rl.sac import SquashedGaussianActor
+from safectrl.rl.sac_core import SquashedGaussianActor
 
 
 @pytest.fixture(scope="module")

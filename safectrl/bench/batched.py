@@ -29,7 +29,8 @@ def bench_batched(seeds: Sequence[int], steps: int = 3000, hidden: tuple[int, ..
     import gymnasium
 
     from safectrl.rl.batched_sac import train_batched
-    from safectrl.rl.sac import SACConfig, train
+    from safectrl.rl.sac import train
+    from safectrl.rl.sac_core import SACConfig
 
     cfg = SACConfig(total_steps=steps, hidden_sizes=hidden, buffer_size=steps, **SETTINGS)
 

@@ -195,7 +195,8 @@ def run_filter_bench(task: str = "circumnavigation", calls: int = 3000, seed: in
     from tqdm import tqdm
 
     from safectrl import tasks as _tasks
-    from safectrl.critic.model import make_critic, to_casadi
+    from safectrl.critic.model import make_critic
+    from safectrl.critic.export import to_casadi
 
     _at_least_one(calls=calls)
     from safectrl.control.filters import CasadiRisk, CBFFilter, SERProjection, barrier_function, oracle_risk
@@ -277,7 +278,8 @@ def run_qp_backend_bench(dim: int = 2, problems: int = 500, seed: int = 0) -> li
     form does not apply), median microseconds per solve and the largest deviation from daqp."""
     import warnings
 
-    from safectrl.control.filters import Projection, installed_qp_solvers
+    from safectrl.control.filters import Projection
+    from safectrl.control.qp import installed_qp_solvers
 
     _at_least_one(dim=dim, problems=problems)
     rng = np.random.default_rng(seed)
@@ -374,7 +376,7 @@ def run_ser_check(root: str, seed: int = 0, task: str = "circumnavigation") -> A
     the training-episode successes and violations of each, and SER's safe policy alone."""
     import pandas as pd
 
-    from safectrl.experiments import results
+    from safectrl.store import results
     from safectrl.experiments.runner import run_one
     from safectrl.experiments.spec import Budget, RunSpec
 

@@ -14,9 +14,12 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl.errors import ConfigError
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 MAX_GRID = 10_000
 """A grid of more runs than this asks for ``--yes`` (a mistyped ``--seeds 1000000``, say)."""
@@ -128,12 +131,12 @@ def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = ""
 # Resume never mixes: complete runs made with other settings
 
 
-def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
+def prepare(specs: list[RunSpec], args: argparse.Namespace) -> list[Any]:
     """Every run's state (:func:`safectrl.experiments.run_record.plan`: a clash of two task files of
     one name is an error). Complete runs made with other settings than requested stop the command,
     naming them and the keys that differ; with ``--redo-changed`` they are moved to
     ``OUT/_replaced/`` and redone. Nothing has run when this raises."""
-    from safectrl.experiments.provenance import code_changes
+    from safectrl.store.provenance import code_changes
     from safectrl.experiments.run_record import describe_changes, plan, set_aside
 
     states = plan(specs)
@@ -160,9 +163,9 @@ def prepare(specs: list[Any], args: argparse.Namespace) -> list[Any]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from safectrl.experiments.catalogue import estimate_seconds, group_jobs
+    from safectrl.experiments.plan import estimate_seconds, group_jobs
     from safectrl.experiments.executors import run_grid
-    from safectrl.experiments.results import run_dir, run_name
+    from safectrl.store.results import run_dir, run_name
 
     exp = load_for_cli(args, tasks=args.tasks, methods=args.methods, seeds=args.seeds)
     specs = exp.specs(args.out)
@@ -192,11 +195,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def print_plan(specs: list[Any], todo: list[Any], args: argparse.Namespace) -> None:
+def print_plan(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) -> None:
     """``--plan``: each job to run with its estimate, longest first, and the shared stages still to
     compute; nothing is run or written."""
-    from safectrl.experiments.catalogue import plan_jobs, seed_list
-    from safectrl.experiments.results import task_label
+    from safectrl.experiments.plan import plan_jobs, seed_list
+    from safectrl.store.results import task_label
 
     jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds, todo=todo)
     if not jobs:

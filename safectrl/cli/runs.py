@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl.cli.args import (
     existing_folder,
@@ -16,6 +16,9 @@ from safectrl.cli.args import (
 )
 from safectrl.errors import ConfigError, ModelError
 
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
+
 FOLDER_HINT = "give the --out folder of 'safectrl compare'"
 
 STALE_SECONDS = 300.0
@@ -23,7 +26,7 @@ STALE_SECONDS = 300.0
 
 
 def status_lines(folder: Any, now: float | None = None) -> list[str]:
-    """One line per run of a comparison folder, verified (:func:`safectrl.experiments.results.scan`):
+    """One line per run of a comparison folder, verified (:func:`safectrl.store.results.scan`):
     complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
     not verify: the reason, and that compare redoes it if it is part of the grid), failed, running
     (held by a live process: its stage, steps, elapsed and ETA from its progress file) or
@@ -33,9 +36,9 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     from pathlib import Path
 
     from safectrl import progress
-    from safectrl.experiments.locking import describe_owner
-    from safectrl.experiments.results import scan
-    from safectrl.experiments.stages import scan_stages
+    from safectrl.store.locking import describe_owner
+    from safectrl.store.results import scan
+    from safectrl.experiments.stage_store import scan_stages
 
     now = time.time() if now is None else now
     root = Path(folder)
@@ -121,10 +124,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     import pandas as pd
 
-    from safectrl.experiments.catalogue import load_controller
-    from safectrl.experiments.results import RunStore
+    from safectrl.experiments.recorded import load_controller
+    from safectrl.store.results import RunStore
     from safectrl.experiments.episodes import evaluation_rollout
-    from safectrl.experiments.spec import spec_from_run
+    from safectrl.experiments.recorded import spec_from_run
     from safectrl.io import atomic_path
 
     existing_folder("results folder", args.folder, FOLDER_HINT)
@@ -159,7 +162,7 @@ def _no_such_run(root: Any, name: str) -> str:
     import difflib
     from pathlib import Path
 
-    from safectrl.experiments.results import scan
+    from safectrl.store.results import scan
 
     names = [r.path.relative_to(root).as_posix() for r in scan(Path(root))]
     close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
@@ -169,7 +172,7 @@ def _no_such_run(root: Any, name: str) -> str:
             "and --seed of a run there")
 
 
-def _load_controller(load: Any, spec: Any, folder: Any) -> Any:
+def _load_controller(load: Any, spec: RunSpec, folder: Any) -> Any:
     """``load(spec)``, with torch's refusal of weights that do not fit the network (a checkpoint of
     other shapes than the run's recorded settings build) as a ModelError naming the run."""
     try:

@@ -58,19 +58,16 @@ import casadi as ca
 import numpy as np
 
 from safectrl.control.qp import (
-    QP_OPTIONS,
     Problem,
     Solution,
     check_solver,
-    installed_qp_solvers,
     solve,
 )
 from safectrl.errors import ConfigError, SolverError
 
-__all__ = ["FALLBACKS", "INTERVENTION_TOL", "MODES", "QP_OPTIONS", "CBFFilter", "CasadiRisk", "CriticBarrier",
-           "Fallback", "FilterResult", "JointSpaceSERProjection", "Projection", "ProjectionMode", "QPFilter",
-           "SERProjection", "SafetyFilter", "barrier_function", "fallback_action", "installed_qp_solvers",
-           "linear_problem", "oracle_risk", "tangent_direction"]
+__all__ = ["CBFFilter", "CasadiRisk", "CriticBarrier", "FALLBACKS", "Fallback", "FilterResult", "INTERVENTION_TOL",
+           "JointSpaceSERProjection", "MODES", "Projection", "ProjectionMode", "QPFilter", "SERProjection",
+           "SafetyFilter", "barrier_function", "fallback_action", "linear_problem", "oracle_risk", "tangent_direction"]
 
 Fallback = Literal["brake", "raise"]
 """What a filter or controller does when its solver fails: the zero action, or raise."""

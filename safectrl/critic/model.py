@@ -39,22 +39,13 @@ from safectrl import tasks as _tasks
 from safectrl.errors import ConfigError, ModelError
 from safectrl.io import atomic_path
 from safectrl.tasks.spec import TaskSpec
-from safectrl.critic.export import (  # noqa: F401  (re-exported: the CasADi export lives there)
+from safectrl.critic.export import (
     FORMAT,
-    CompilerWarning,
-    casadi_expression,
-    critic_hash,
-    default_cache_dir,
-    find_compiler,
-    to_casadi,
 )
 from safectrl.critic.network import ConstraintCritic, CriticConfig
-from safectrl.critic.plots import (  # noqa: F401  (re-exported: the scores and figures live there)
+from safectrl.critic.plots import (
     GeometryScore,
     geometry_score,
-    plot_heatmap,
-    plot_point_cloud,
-    workspace_grid,
 )
 
 
@@ -375,8 +366,5 @@ def train_for_task(task: str | TaskSpec, *, steps: int = DEFAULT_STEPS, config: 
     return critic, report
 
 
-__all__ = ["CriticConfig", "ConstraintCritic", "Transitions", "RandomWalkExplorer", "GeometryScore",
-           "TrainReport", "CompilerWarning", "make_critic", "explore", "bellman_target", "train_critic",
-           "geometry_score", "workspace_grid", "to_casadi", "casadi_expression", "critic_hash", "find_compiler",
-           "default_cache_dir", "save_critic", "load_critic", "train_for_task", "plot_heatmap", "plot_point_cloud",
-           "DEFAULT_STEPS"]
+__all__ = ["DEFAULT_STEPS", "RandomWalkExplorer", "TrainReport", "Transitions", "bellman_target", "explore",
+           "load_critic", "make_critic", "save_critic", "train_critic", "train_for_task"]

@@ -41,7 +41,7 @@ import numpy as np
 from gymnasium import spaces
 
 from safectrl import tasks as _tasks
-from safectrl.envs.embodiments import PointEmbodiment, RobotEmbodiment, make_embodiment
+from safectrl.envs.embodiments import make_embodiment
 from safectrl.errors import ActionError, ConfigError, TaskError
 from safectrl.envs.inputs import check_reset_options, real_vector, short
 from safectrl.envs.scene import Frame, build_scene
@@ -455,4 +455,4 @@ def make(task: str | TaskSpec, **kwargs: Any) -> SafeCtrlEnv:
     return SafeCtrlEnv(task, **kwargs)
 
 
-__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "register_task", "make", "PointEmbodiment", "RobotEmbodiment"]
+__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "make", "register_task"]

@@ -4,12 +4,28 @@ catalogue (:mod:`~safectrl.experiments.catalogue`), the shared stages
 (:mod:`~safectrl.experiments.stages`), episodes and rollouts (:mod:`~safectrl.experiments.episodes`),
 the single-run function (:mod:`~safectrl.experiments.runner`) and run identity
 (:mod:`~safectrl.experiments.run_record`), executors
-(:mod:`~safectrl.experiments.executors`) and the result store (:mod:`~safectrl.experiments.results`)."""
+(:mod:`~safectrl.experiments.executors`) and the result store (:mod:`~safectrl.store.results`)."""
 
-from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, load_experiment
-from safectrl.experiments.run_record import identity, identity_diff
-from safectrl.experiments.runner import run_one
-from safectrl.experiments.spec import PERTURBATION, Budget, MethodOutput, RunSpec, make_env, rollout, spec_from_run
+import importlib
+from typing import Any
 
-__all__ = ["PERTURBATION", "PROFILE_SEEDS", "PROFILES", "Budget", "MethodOutput", "RunSpec", "identity",
-           "identity_diff", "load_experiment", "make_env", "rollout", "run_one", "spec_from_run"]
+_HOMES = {
+    "PROFILE_SEEDS": "experiment", "PROFILES": "experiment", "load_experiment": "experiment",
+    "identity": "run_record", "identity_diff": "run_record", "run_one": "runner",
+    "Budget": "spec", "RunSpec": "spec", "MethodOutput": "episodes", "PERTURBATION": "episodes",
+    "make_env": "episodes", "rollout": "episodes", "spec_from_run": "recorded",
+}
+"""The package's public names and the module each lives in. They are imported when first asked
+for, so that importing one module of the package (``safectrl.experiments.spec``, say) does not
+import the others (the catalogue, every method, torch)."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'safectrl.experiments' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"safectrl.experiments.{_HOMES[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+__all__ = sorted(_HOMES)

@@ -11,7 +11,7 @@ import json
 import time
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -21,11 +21,14 @@ from safectrl.experiments.guide_stage import guide_payload, guiding_policy
 from safectrl.experiments.stage_store import locked, prepare, seal, set_aside, shared_dir, stage_choices, task_sha256
 from safectrl.io import atomic_path
 
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
+
 TRANSITION_KEYS = ("p", "a", "p_next", "c", "done")
 """The arrays of the critic stage's ``transitions.npz``."""
 
 
-def guide_transitions(spec: Any, policy: Any) -> Any:
+def guide_transitions(spec: RunSpec, policy: Any) -> Any:
     """The guiding policy's exploration (random targets, a little action noise): the data the
     critic and the safety layer learn from. A function of the run's seed alone: the policy's own
     sampling noise comes from torch's global generator, so it is seeded here (inside a fork of it)
@@ -46,7 +49,7 @@ def guide_transitions(spec: Any, policy: Any) -> Any:
         return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
 
 
-def critic_transitions(spec: Any, policy: Any = None) -> Any:
+def critic_transitions(spec: RunSpec, policy: Any = None) -> Any:
     """The exploration the shared critic learns from, by ``budget.critic_explorer``: the guiding
     policy's (:func:`guide_transitions`; ``policy``, or the run's guide when None) or
     :class:`~safectrl.critic.model.RandomWalkExplorer`'s (seeded by the run's seed),
@@ -60,14 +63,14 @@ def critic_transitions(spec: Any, policy: Any = None) -> Any:
     return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment)
 
 
-def critic_config(spec: Any) -> Any:
+def critic_config(spec: RunSpec) -> Any:
     """The critic's training config: the library's defaults, the run's seed and update budget."""
     from safectrl.critic.network import CriticConfig
 
     return CriticConfig(seed=spec.seed, updates=spec.budget.critic_updates)
 
 
-def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
+def critic_payload(spec: RunSpec, cfg: Any) -> dict[str, Any]:
     """What the shared critic depends on (its cache key): the exploration budget, the critic's
     config, and everything the guiding policy that explores depends on."""
     if spec.budget.critic_explorer != "guide":  # no guide explores: the key leaves it out
@@ -80,7 +83,7 @@ def critic_payload(spec: Any, cfg: Any) -> dict[str, Any]:
             "exploration": "seeded"}  # the guide's sampling noise seeded (guide_transitions); before: not
 
 
-def shared_critic(spec: Any) -> tuple[Any, dict[str, np.ndarray]]:
+def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
     """The constraint critic learned from the guiding policy's transitions (cached), and those
     transitions (the safety layer's and Recovery RL's logged data)."""
     from safectrl.critic.model import load_critic, save_critic, train_critic

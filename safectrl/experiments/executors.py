@@ -35,10 +35,11 @@ from multiprocessing.connection import wait as wait_for
 from typing import Any
 
 from safectrl.errors import ConfigError, Interrupted
-from safectrl.experiments.catalogue import group_jobs, method, next_job, order_jobs, stage_group
-from safectrl.experiments.locking import abandon_claiming, describe_owner
+from safectrl.experiments.catalogue import method
+from safectrl.experiments.plan import group_jobs, next_job, order_jobs, stage_group
+from safectrl.store.locking import abandon_claiming, describe_owner
 from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
-from safectrl.experiments.results import run_name
+from safectrl.store.results import run_name
 from safectrl.experiments.runner import run_job
 from safectrl.experiments.spec import RunSpec
 from safectrl.stopping import STOP_SIGNALS, GridStop, check_stop, stop_on_signals
@@ -469,4 +470,4 @@ class _GridNotices:
         roots = sorted({str(s.root) for s in specs})
         self.say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
                  f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
-                 + " and ".join(f"'python -m safectrl.experiments.results seal {r}'" for r in roots))
+                 + " and ".join(f"'python -m safectrl.store.results seal {r}'" for r in roots))

@@ -58,7 +58,8 @@ from safectrl.experiments.experiment_tables import (
     Budgets, ExperimentTable, apply_overrides, as_table, build_runs, check_overrides_used, check_seeds, check_tables,
     check_tasks, select_runs,
 )
-from safectrl.experiments.settings import Override, Run, check_settings, closest, parse_override, settings_dict
+from safectrl.experiments.settings import Override, Run, parse_override, settings_dict
+from safectrl.validation import check_settings, closest
 from safectrl.experiments.spec import Budget, RunSpec
 
 PROFILES_DIR = Path(__file__).resolve().parent / "profiles"

@@ -14,10 +14,8 @@ from typing import Any, Literal, Mapping, Sequence
 
 from safectrl import tasks as task_files
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.experiments.settings import (
-    Override, Run, apply_override, check_key, check_settings, check_value, closest, expand, field_types,
-    is_sequence_type, is_sweep,
-)
+from safectrl.experiments.settings import Override, Run, apply_override, expand, is_sweep
+from safectrl.validation import check_key, check_settings, check_value, closest, field_types, is_sequence_type
 from safectrl.experiments.spec import Budget
 from safectrl.tasks.spec import RewardMode
 

@@ -17,38 +17,41 @@ import dataclasses
 import math
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from safectrl import progress
 from safectrl.errors import ConfigError, ModelError
-from safectrl.experiments import locking
+from safectrl.store import locking
 from safectrl.experiments.episodes import make_env, normalise_records
-from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
+from safectrl.store.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.stage_store import (
     locked, prepare, reading_link, seal, set_aside, shared_dir, stage_choices, stage_content, task_sha256,
 )
 from safectrl.io import atomic_path
 
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
-def guide_config(spec: Any) -> Any:
+
+def guide_config(spec: RunSpec) -> Any:
     """The guiding policy's SAC: the budget's ``guide_steps`` and network width."""
-    from safectrl.rl.sac import SACConfig
+    from safectrl.rl.sac_core import SACConfig
 
     b = spec.budget
     return SACConfig(seed=spec.seed, total_steps=b.guide_steps, hidden_sizes=(b.hidden, b.hidden),
                      learning_starts=min(1000, b.guide_steps // 10), buffer_size=b.guide_steps)
 
 
-def guide_cap(spec: Any) -> int | None:
+def guide_cap(spec: RunSpec) -> int | None:
     """The guiding policy's training-episode cap: ``guide_horizon``, else ``train_horizon``."""
     b = spec.budget
     return b.guide_horizon if b.guide_horizon is not None else b.train_horizon
 
 
-def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
+def guide_payload(spec: RunSpec, cfg: Any = None) -> dict[str, Any]:
     """What the guiding policy depends on (its cache key): the task file's content, embodiment,
     reward (:func:`~safectrl.experiments.stage_store.stage_choices`), SAC config and, when the
     budget caps its training episodes, that cap (the task's own horizon otherwise)."""
@@ -64,12 +67,12 @@ def guide_payload(spec: Any, cfg: Any = None) -> dict[str, Any]:
     return payload
 
 
-def guide_env_fn(spec: Any) -> Any:
+def guide_env_fn(spec: RunSpec) -> Any:
     """A factory of the guide's training environment: random targets, ``guide_cap``'s horizon."""
     return lambda: make_env(spec, randomize_target=True, training=True, horizon=guide_cap(spec))
 
 
-def guiding_run(spec: Any) -> Any:
+def guiding_run(spec: RunSpec) -> Any:
     """The guiding policy's SAC run (a :class:`~safectrl.rl.common.TrainResult`: its actor and
     critics), cached per task and seed.
 
@@ -109,18 +112,18 @@ def guiding_run(spec: Any) -> Any:
         return finished_guide(spec, cfg, checkpoint)
 
 
-def guiding_policy(spec: Any) -> Any:
+def guiding_policy(spec: RunSpec) -> Any:
     """The guiding policy's actor (``act(obs, deterministic)``); see :func:`guiding_run`."""
     return guiding_run(spec).policy
 
 
-def finished_guide(spec: Any, cfg: Any, path: Path) -> Any:
+def finished_guide(spec: RunSpec, cfg: Any, path: Path) -> Any:
     """The finished guide kept in ``path`` (a one-seed SAC checkpoint of ``cfg``) as a
     :class:`~safectrl.rl.common.TrainResult`; a checkpoint of other settings is a ConfigError, one
     that does not read or that stopped before ``cfg.total_steps`` a ModelError."""
     from safectrl.rl.buffers import ReplayBuffer
     from safectrl.rl.common import TrainResult, action_bounds, flat_obs_dim, load_checkpoint
-    from safectrl.rl.sac import SACLearner
+    from safectrl.rl.sac_core import SACLearner
 
     _, state = load_checkpoint(path, "sac", cfg)
     if int(state["step"]) < cfg.total_steps:
@@ -142,13 +145,13 @@ def finished_guide(spec: Any, cfg: Any, path: Path) -> Any:
 # Training guides in a seed batch and writing each
 
 
-def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
+def _train_guides_together(spec: RunSpec, cfg: Any, folder: Path) -> None:
     """Under ``spec``'s stage lock, its guide missing: train it together with the guides of the
     other seeds of its grid (``spec.stage_seeds``, with ``budget.guide_batched``) that are missing
     too and that no other process holds (taken without waiting), one
     :func:`~safectrl.rl.batched_sac.train_batched` batch (of one without them), and write each. A
     seed's guide does not depend on its batch-mates, so who computes which changes no number."""
-    from safectrl.experiments.resume import CHECKPOINT_EVERY
+    from safectrl.store.resume import CHECKPOINT_EVERY
     from safectrl.rl.batched_sac import train_batched
 
     members = [(spec, folder)]
@@ -178,25 +181,25 @@ def _train_guides_together(spec: Any, cfg: Any, folder: Path) -> None:
         resume.unlink(missing_ok=True)
 
 
-def _guides_checkpoint(spec: Any, cfg: Any, seeds: list[int]) -> Path:
+def _guides_checkpoint(spec: RunSpec, cfg: Any, seeds: list[int]) -> Path:
     """Where a batch of guides keeps its checkpoint while it trains:
     ``<root>/_resume/<task>-guides-<key>.pt``, the key a hash of the guide's payload (its cache
     key, without the seed) and the batch's seeds: what the stage itself is keyed by (as a finished
     guide is reused by another commit of the code, a stopped batch is resumed by one); removed once
     the guides are written."""
-    from safectrl.experiments.resume import checkpoint_file
+    from safectrl.store.resume import checkpoint_file
 
     return checkpoint_file(spec.root, f"{task_label(spec.task)}-guides",
                            {"guide": guide_payload(dataclasses.replace(spec, seed=0), dataclasses.replace(cfg, seed=0)),
                             "seeds": seeds})
 
 
-def _write_batched_guide(folder: Path, spec: Any, cfg: Any, result: Any, seeds: list[int]) -> None:
+def _write_batched_guide(folder: Path, spec: RunSpec, cfg: Any, result: Any, seeds: list[int]) -> None:
     """Under the stage's lock: a guide trained in a seed batch, written as a finished one-seed SAC
     run's checkpoint (actor, critics, entropy coefficient, replay buffer, episodes; fresh
     optimiser states: a finished guide is only read back), its episodes, and the seal."""
     from safectrl.rl.common import action_bounds, flat_obs_dim, rng_states, save_checkpoint
-    from safectrl.rl.sac import SACLearner
+    from safectrl.rl.sac_core import SACLearner
 
     env = guide_env_fn(spec)()
     low, high = action_bounds(env.action_space)
@@ -218,7 +221,7 @@ def _write_batched_guide(folder: Path, spec: Any, cfg: Any, result: Any, seeds: 
     seal(folder, {"episodes": len(result.records), "seconds": result.wall_time, "batch_seeds": seeds})
 
 
-def _write_guide_episodes(folder: Path, spec: Any, result: Any) -> None:
+def _write_guide_episodes(folder: Path, spec: RunSpec, result: Any) -> None:
     rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS}
             for r in normalise_records(result.records, "pretrain")]
     frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)

@@ -23,14 +23,15 @@ from typing import Any, Iterable
 
 from safectrl import machine
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.experiments import provenance
+from safectrl.store import provenance
 from safectrl.experiments.catalogue import Method, method
-from safectrl.experiments.locking import describe_owner
-from safectrl.experiments.provenance import IDENTITY_VERSIONS
-from safectrl.experiments.results import task_label
+from safectrl.store.locking import describe_owner
+from safectrl.store.provenance import IDENTITY_VERSIONS
+from safectrl.store.results import task_label
 from safectrl.experiments.settings import settings_dict
-from safectrl.experiments.spec import RunSpec, read_config
-from safectrl.experiments.stages import task_sha256
+from safectrl.experiments.spec import RunSpec
+from safectrl.store.results import read_config
+from safectrl.experiments.stage_store import task_sha256
 
 ABSENT = "<not recorded>"
 """The old value :func:`identity_diff` gives a key that a run's ``config.json`` does not have."""

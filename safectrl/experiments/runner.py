@@ -26,13 +26,14 @@ import pandas as pd
 
 from safectrl import progress
 from safectrl.errors import ConfigError, ModelError, SafeCtrlError
-from safectrl.experiments.catalogue import Method, check_job, method
+from safectrl.experiments.catalogue import Method, method
+from safectrl.experiments.plan import check_job
 from safectrl.experiments.episodes import (
     PERTURBATION, MethodOutput, evaluation_rollout, make_env, normalise_records, save_modules,
 )
 from safectrl.experiments.job_progress import reporting_to_all
-from safectrl.experiments.resume import BATCH_CHECKPOINT, checkpoint_file
-from safectrl.experiments.results import EPISODE_COLUMNS, episodes_frame, task_label
+from safectrl.store.resume import BATCH_CHECKPOINT, checkpoint_file
+from safectrl.store.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.run_record import describe_changes, run_config, run_state
 from safectrl.experiments.spec import RunSpec
 
@@ -65,7 +66,7 @@ def run_one(spec: RunSpec, *, echo_progress: bool = False, wait: bool = False) -
     (:mod:`safectrl.progress`); ``echo_progress`` also draws them here as bars (``safectrl train``).
     The result's ``method`` is the run's label, ``base_method`` the catalogue name.
 
-    The run's lock (:meth:`~safectrl.experiments.results.RunStore.claim`) is held from the check
+    The run's lock (:meth:`~safectrl.store.results.RunStore.claim`) is held from the check
     to the end: a run another live process holds is left alone and returned as ``"held"`` (with
     ``holder``, its pid file), unless ``wait`` (then this waits for it). "Complete" means that its
     ``DONE`` verifies (``unverified`` in the result: an old DONE without checksums that reads

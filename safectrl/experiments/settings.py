@@ -38,7 +38,7 @@ from typing import Any, Mapping, NamedTuple
 
 from safectrl.errors import ConfigError
 from safectrl.validation import (  # check_key and closest: for the experiment-file loader, which reads them here
-    check_key, check_settings, check_value, closest, field_types, is_sequence_type, is_table_type,
+    check_settings, check_value, field_types, is_sequence_type, is_table_type,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -213,6 +213,5 @@ def expand(label: str, method: str, cls: Any, table: Mapping[str, Any], *, sourc
     return runs
 
 
-__all__ = ["Override", "Run", "apply_override", "check_key", "check_settings", "check_value", "closest", "expand",
-           "field_types", "is_sequence_type", "is_sweep", "is_table_type", "parse_override", "parse_value",
-           "settings_dict", "sweep_label", "value_text"]
+__all__ = ["Override", "Run", "apply_override", "expand", "is_sweep", "parse_override", "parse_value", "settings_dict",
+           "sweep_label", "value_text"]

@@ -1,34 +1,28 @@
-"""Comparison runs: the budget, the run spec, and the spec of a finished run read back.
+"""Comparison runs: the budget and the run spec.
 
 One run is one (task, method or variant, seed). Its :class:`RunSpec` holds the method's
 catalogue name, its label (a variant's name; the method's by default) and its settings (an
 instance of the method's settings class, :mod:`safectrl.experiments.methods`). The run's folder
-is ``<root>/<task>/<label>/seed=<k>``; :func:`~safectrl.experiments.runner.run_one` writes it.
+is ``<root>/<task>/<label>/seed=<k>``; :func:`~safectrl.experiments.runner.run_one` writes it,
+and :func:`~safectrl.experiments.recorded.spec_from_run` reads a finished one back.
 
-The episode machinery (environments, rollouts, stalls, :class:`MethodOutput`) lives in
-:mod:`~safectrl.experiments.episodes` and the shared stages in
-:mod:`~safectrl.experiments.stages`; their names are re-exported here.
+This module does not import the catalogue: a method module may name :class:`RunSpec`. A spec
+looks its method up when it is made (to check its settings), through
+:func:`~safectrl.experiments.catalogue.method`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.catalogue import METHODS, method
-from safectrl.experiments.episodes import (  # noqa: F401  (re-exported)
-    PERTURBATION, STALL_DISTANCE, STALL_FRACTION, Controllers, StallRule, EpisodeMetrics, MethodOutput, load_state, make_env,
-    normalise_records, rollout, save_modules, with_min_distance,
-)
-from safectrl.experiments.methods.base import check_fields
-from safectrl.experiments.results import RunStore, run_name
-from safectrl.experiments.settings import check_settings, settings_dict
-from safectrl.experiments.stages import _locked, shared_dir  # noqa: F401  (re-exported)
+from safectrl.experiments.episodes import StallRule
+from safectrl.experiments.settings import settings_dict
+from safectrl.store.results import RunStore, run_name
+from safectrl.validation import check_fields
 
 
 @dataclass(frozen=True)
@@ -155,6 +149,8 @@ class RunSpec:
     the run's identity (a seed's guide does not depend on its batch-mates); empty: its own only."""
 
     def __post_init__(self) -> None:
+        from safectrl.experiments.catalogue import method  # the catalogue imports the method modules, which name RunSpec
+
         entry = method(self.method)
         label = self.method if self.label is None else self.label
         if not isinstance(label, str) or not _LABEL.fullmatch(label):
@@ -193,63 +189,4 @@ class RunSpec:
         return RunStore(self.root, self.task, self.label, self.seed)
 
 
-# ---------------------------------------------------------------------------------------------
-# A finished run's spec, read back
-
-LEGACY_BUDGET_KEYS = ("mpc_horizon",)
-"""Budget keys of runs recorded before method settings were (``mpc_horizon``: now a setting; the
-catalogue entry's :class:`~safectrl.experiments.catalogue.Legacy` says of which method)."""
-
-LEGACY_SETTINGS: dict[str, dict[str, Any]] = {name: dict(m.legacy.settings) for name, m in METHODS.items()}
-"""The settings of a run recorded before settings were (a ``config.json`` without ``settings``),
-by method: the module constants of that code, written out so that such a run is rebuilt as it
-ran, never with today's defaults. A view of the catalogue entries' ``legacy``
-(:class:`~safectrl.experiments.catalogue.Legacy`), which also maps the settings that were budget
-fields then (``mpc_critic``'s horizon was the budget's ``mpc_horizon``). Budget-dependent values
-(``learning_starts``, ``n_steps``, ...) were derived from the budget as they still are."""
-
-
-def read_config(folder: str | Path) -> dict[str, Any]:
-    """A run folder's ``config.json``; a missing or unreadable one is a ConfigError naming it."""
-    path = Path(folder) / "config.json"
-    try:
-        cfg = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path} does not exist: {Path(folder)} is not a run folder") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{path} cannot be read ({type(exc).__name__}: {exc}); the run is corrupt: "
-                          "rerun it (safectrl compare redoes it)") from None
-    if not isinstance(cfg, dict) or not {"task", "method", "seed", "budget"} <= set(cfg):
-        raise ConfigError(f"{path} is not a run's config (it needs task, method, seed and budget); rerun the run")
-    return cfg
-
-
-def spec_from_run(folder: str | Path) -> RunSpec:
-    """The RunSpec a run folder was made with, from its ``config.json``: its label and its
-    recorded settings (never today's defaults), rooted where the folder is now
-    (``<root>/<task>/<label>/seed=<k>``): a comparison folder moved or copied elsewhere still
-    finds its shared stages."""
-    folder = Path(folder)
-    cfg = read_config(folder)
-    source = str(folder / "config.json")
-    raw_budget = dict(cfg["budget"])
-    for key, value in BEFORE_RECORDED.items():  # recorded before the field: as the run was made
-        raw_budget.setdefault(key.removeprefix("budget."), value)
-    budget = check_settings(Budget, {k: v for k, v in raw_budget.items() if k not in LEGACY_BUDGET_KEYS},
-                            source=source, section="budget")
-    entry = method(cfg["method"])
-    if "settings" in cfg:
-        settings = check_settings(entry.config, cfg["settings"], source=source, section="settings")
-    else:
-        settings = check_settings(entry.config, entry.legacy(raw_budget),
-                                  source=f"{source} (recorded before settings were)", section="settings")
-    sweep = (cfg.get("variant") or {}).get("sweep")
-    return RunSpec(cfg["task"], entry.name, int(cfg["seed"]), budget, embodiment=cfg.get("embodiment"),
-                   reward_mode=cfg.get("reward_mode"), root=str(folder.resolve().parents[2]),
-                   label=cfg.get("label", entry.name), settings=settings,
-                   sweep=None if not sweep else (sweep["setting"], sweep["value"]))
-
-
-__all__ = ["BEFORE_RECORDED", "Budget", "LEGACY_SETTINGS", "PERTURBATION", "RunSpec", "STALL_DISTANCE",
-           "STALL_FRACTION", "Controllers", "EpisodeMetrics", "MethodOutput", "make_env", "read_config", "rollout",
-           "spec_from_run"]
+__all__ = ["BEFORE_RECORDED", "Budget", "RunSpec"]

@@ -4,7 +4,7 @@ lock, its seal, its verification, setting a damaged one aside, and the state of 
 A stage lives under ``<root>/_shared/<task>/seed=<k>/<stage>-<key>/``, the key a hash of all it
 depends on (its payload: :func:`~safectrl.experiments.guide_stage.guide_payload`,
 :func:`~safectrl.experiments.critic_stage.critic_payload`), and is computed behind its lock.
-It is sealed as a run is (:func:`~safectrl.experiments.sealing.write_seal`: ``DONE``, written
+It is sealed as a run is (:func:`~safectrl.store.sealing.write_seal`: ``DONE``, written
 last, lists the size and sha256 of its files, :data:`STAGE_FILES` among them) and verified under
 its lock each time a run enters it (:func:`prepare`). A sealed stage is reused; one with an
 old-format ``DONE`` (a bare summary) is reused and sealed when its files are all there and load;
@@ -26,11 +26,14 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
-from safectrl.experiments import locking
-from safectrl.experiments.results import RunStatus, task_label
-from safectrl.experiments.sealing import Verdict, check_legacy_stage, forget, verify_folder, write_seal
+from safectrl.store import locking
+from safectrl.store.results import RunStatus, task_label
+from safectrl.store.sealing import Verdict, check_legacy_stage, forget, verify_folder, write_seal
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 STAGES = ("guide", "critic")
 """The shared stages a catalogue entry may need."""
@@ -55,7 +58,7 @@ def task_sha256(task: str) -> str:
     return hashlib.sha256(tasks.resolve(task).read_bytes()).hexdigest()
 
 
-def stage_choices(spec: Any) -> tuple[str | None, str | None]:
+def stage_choices(spec: RunSpec) -> tuple[str | None, str | None]:
     """The run's embodiment and reward mode as the shared stages' keys name them: None for the
     task's default (how an experiment that does not set them names it), the name otherwise. A
     run's config records the resolved value (``point``, ``geodesic``); keyed as written, a spec
@@ -81,7 +84,7 @@ def _key(payload: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def shared_dir(spec: Any, stage: str, payload: dict[str, Any]) -> Path:
+def shared_dir(spec: RunSpec, stage: str, payload: dict[str, Any]) -> Path:
     """The folder of ``spec``'s ``stage`` keyed by ``payload``: ``_shared/<task>/seed=<k>/<stage>-<key>``."""
     return Path(spec.root) / "_shared" / task_label(spec.task) / f"seed={spec.seed}" / f"{stage}-{_key(payload)}"
 
@@ -94,7 +97,7 @@ def stage_name(folder: Path) -> str:
 
 @contextmanager
 def locked(folder: Path) -> Iterator[None]:
-    """Hold the stage's lock (:mod:`~safectrl.experiments.locking`: waits for another process
+    """Hold the stage's lock (:mod:`~safectrl.store.locking`: waits for another process
     computing it; its pid file tells ``status`` who)."""
     if locking.held_here(folder):
         yield
@@ -114,7 +117,7 @@ def _required(folder: Path) -> tuple[str, ...] | None:
 
 def verify_stage(folder: Path) -> Verdict:
     """Whether the stage's ``DONE`` verifies (``sealed``), is of the old format (``unverified``,
-    :func:`~safectrl.experiments.sealing.check_legacy_stage`), is ``absent`` or ``corrupt``."""
+    :func:`~safectrl.store.sealing.check_legacy_stage`), is ``absent`` or ``corrupt``."""
     folder = Path(folder)
     required = _required(folder)
     if required is None:

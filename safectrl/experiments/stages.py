@@ -10,26 +10,22 @@ needs it (the catalogue entry's ``stages``). Three modules hold them:
 - :mod:`~safectrl.experiments.guide_stage`: the guiding policy, trained in seed batches;
 - :mod:`~safectrl.experiments.critic_stage`: the critic and the transitions it learns from.
 
-This module answers for the stages together (:func:`stages_ready`) and gives their public names
-under one roof.
+This module answers for the stages together (:func:`stages_ready`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from safectrl.experiments.critic_stage import (
-    critic_config, critic_payload, critic_transitions, guide_transitions, shared_critic,
-)
-from safectrl.experiments.guide_stage import (
-    guide_cap, guide_config, guide_env_fn, guide_payload, guiding_policy, guiding_run,
-)
-from safectrl.experiments.stage_store import (
-    STAGE_FILES, STAGES, locked, scan_stages, shared_dir, stage_name, task_sha256, verify_stage,
-)
+from safectrl.experiments.critic_stage import critic_config, critic_payload
+from safectrl.experiments.guide_stage import guide_payload
+from safectrl.experiments.stage_store import STAGE_FILES, shared_dir
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 
-def stages_ready(spec: Any, stages: Any = ("guide", "critic")) -> bool:
+def stages_ready(spec: RunSpec, stages: Any = ("guide", "critic")) -> bool:
     """Whether ``spec``'s shared ``stages`` have been computed (their folders hold a ``DONE`` and the
     files a run reads): a cheap look, no verification (the run verifies when it reads them), used to
     start a run that would otherwise wait for another's stage training."""
@@ -39,10 +35,4 @@ def stages_ready(spec: Any, stages: Any = ("guide", "critic")) -> bool:
                for f, stage in zip(folders, stages))  # a published copy (without its checkpoint) is not ready
 
 
-# the names under which experiments/spec.py and scripts/trace_filter.py still import these
-_locked = locked
-_guide_env_fn = guide_env_fn
-
-__all__ = ["STAGES", "STAGE_FILES", "critic_config", "critic_payload", "guide_cap", "guide_config", "guide_payload",
-           "critic_transitions", "guide_transitions", "guiding_policy", "guiding_run", "scan_stages", "shared_critic",
-           "shared_dir", "stage_name", "stages_ready", "task_sha256", "verify_stage"]
+__all__ = ["stages_ready"]

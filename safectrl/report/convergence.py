@@ -4,7 +4,7 @@ A seed has converged at the end of the first window of :data:`WINDOW` consecutiv
 episodes with a success rate of at least :data:`RATE`; its convergence step is the cumulative
 environment step count (``env_steps``) at the end of that window, ``inf`` if it never does.
 
-    >>> from safectrl.experiments import results
+    >>> from safectrl.store import results
     >>> from safectrl.report import convergence
     >>> table = convergence.convergence_steps(results.load("runs/width64"), hidden=64)
     >>> convergence.budget_table(table, margin=1.5)

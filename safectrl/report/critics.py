@@ -53,7 +53,8 @@ def critic_table(inp: ReportInput) -> pd.DataFrame:
     training episodes on the task and seed (NaN where the label has no run of that seed, or where
     the seed has more than one critic file, so that which one a run read is not known here)."""
     from safectrl import tasks as _tasks
-    from safectrl.critic.model import geometry_score, load_critic
+    from safectrl.critic.model import load_critic
+    from safectrl.critic.plots import geometry_score
     from safectrl.errors import SafeCtrlError
 
     labels = users(inp)

@@ -3,7 +3,7 @@
     >>> from safectrl import report
     >>> paths = report.write_report("comparison")        # reads comparison/runs/..., writes beside it
     >>> paths.html, paths.markdown, paths.tables["claims"], paths.figures["tradeoff_navigation"]
-    >>> df = safectrl.experiments.results.load("comparison/runs")
+    >>> df = safectrl.store.results.load("comparison/runs")
     >>> report.summary_table(df), report.wilcoxon_table(df, metric="cv"), report.stars(0.003)  # '**'
 
 The page opens with the claims table (:mod:`safectrl.report.claims`) and one figure per task of
@@ -36,14 +36,13 @@ from safectrl.report.inputs import ReportInput, load_runs, runs_root
 from safectrl.report.markup import interval, num, pm, seconds
 from safectrl.report.methods import BASELINE, label, paper_baselines, unfiltered
 from safectrl.report.stats import (
-    deployment_table, in_phase, outcome_table, per_seed, perturbed_table, stars, summary_table, sweep_table,
+    deployment_table, in_phase, outcome_table, per_seed, perturbed_table, summary_table, sweep_table,
     wilcoxon_table,
 )
 from safectrl.report.verdicts import MIN_SEEDS, VERDICTS
 from safectrl.report.writer import ReportWriter
 
-__all__ = ["BASELINE", "ReportPaths", "cumulative_curve", "findings", "label", "learning_curve", "per_seed",
-           "perturbed_table", "runs_root", "stars", "summary_table", "wilcoxon_table", "write_input", "write_report"]
+__all__ = ["ReportPaths", "findings", "write_input", "write_report"]
 
 
 @dataclass(frozen=True)

@@ -161,7 +161,8 @@ def plot_critics(root: Path, out: Path, xi: Any = None) -> tuple[Path | None, li
     ``config.xi``). Returns the figure (or ``None``) and one note per task saying which file was
     drawn at which level, or why none could be."""
     from safectrl import tasks as _tasks
-    from safectrl.critic.model import load_critic, plot_heatmap, plot_point_cloud
+    from safectrl.critic.model import load_critic
+    from safectrl.critic.plots import plot_heatmap, plot_point_cloud
     from safectrl.errors import SafeCtrlError
 
     notes, drawable = [], []

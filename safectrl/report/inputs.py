@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.report.methods import BASELINE, method_key
 
 NUMERIC = ("return", "cost", "length", "min_distance", "interventions", "compute_time_per_step", "env_steps")

@@ -9,7 +9,7 @@ the edge of the statistical precipice", the protocol of the rliable library), in
     >>> robust.wilson(81, 263)                                      # (0.2553, 0.3662), Newcombe 1998
 
 The tables (:func:`iqm_table`, :func:`poi_table`, :func:`wilson_table`) work on the episode table
-of :func:`safectrl.experiments.results.load`; one sample is one seed (a run), as in rliable, where
+of :func:`safectrl.store.results.load`; one sample is one seed (a run), as in rliable, where
 a "run" is a seed and a "task" a stratum. Returns, successes and violations are on different scales
 on different tasks, so they are summarised per task; the success and violation *rates* (fractions
 of training episodes, in [0, 1]) are also aggregated over all tasks, with the bootstrap stratified

@@ -36,9 +36,10 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import SafeCtrlError
-from safectrl.experiments import results
-from safectrl.experiments.catalogue import critic_seconds, guide_seconds, job_seconds, method
-from safectrl.experiments.spec import spec_from_run
+from safectrl.store import results
+from safectrl.experiments.catalogue import method
+from safectrl.experiments.plan import critic_seconds, guide_seconds, job_seconds
+from safectrl.experiments.recorded import spec_from_run
 from safectrl.report.markup import Document
 
 COLUMNS = ["task", "method", "runs", "jobs", "measured_s", "estimated_s", "ratio", "not_estimated"]

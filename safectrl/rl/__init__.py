@@ -45,7 +45,7 @@ from safectrl.rl.common import (
 from safectrl.rl.cpo import CPOConfig
 from safectrl.rl.ppo import PPOConfig
 from safectrl.rl.ppo_lag import PPOLagConfig
-from safectrl.rl.sac import RPConfig, SACConfig
+from safectrl.rl.sac_core import RPConfig, SACConfig
 
 ALGORITHMS: dict[str, tuple[Callable[..., TrainResult], type[Any]]] = {
     "sac": (sac.train, SACConfig),

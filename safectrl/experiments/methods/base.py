@@ -16,19 +16,22 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from safectrl.experiments.episodes import Controller, StatefulController, load_state, make_env
 from safectrl.validation import Checked, check_fields
 
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
+
 @dataclass(frozen=True)
 class Settings(Checked):
     """Base of every method's settings: checks its fields when built (:mod:`safectrl.validation`,
     the validator of the algorithms' configs too)."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         """These settings with every task- or budget-dependent default (``None``) made concrete
         for ``spec`` (a RunSpec). The base has none."""
         return self
@@ -77,15 +80,15 @@ def switched_act(nominal: Any, switch: Any) -> Controller:
 # Actors from a run's checkpoint
 
 
-def _dims(spec: Any) -> tuple[int, int, np.ndarray, np.ndarray]:
+def _dims(spec: RunSpec) -> tuple[int, int, np.ndarray, np.ndarray]:
     env = make_env(spec)
     space = env.action_space
     return env.observation_space.shape[0], space.shape[0], space.low.astype(float), space.high.astype(float)
 
 
-def load_sac_actor(spec: Any, name: str = "actor") -> Any:
+def load_sac_actor(spec: RunSpec, name: str = "actor") -> Any:
     """The squashed-Gaussian actor a SAC-based run saved as ``checkpoint/<name>.pt``."""
-    from safectrl.rl.sac import SquashedGaussianActor
+    from safectrl.rl.sac_core import SquashedGaussianActor
 
     obs_dim, act_dim, low, high = _dims(spec)
     actor = SquashedGaussianActor(obs_dim, act_dim, (spec.budget.hidden, spec.budget.hidden), low, high)
@@ -93,7 +96,7 @@ def load_sac_actor(spec: Any, name: str = "actor") -> Any:
     return actor.eval()
 
 
-def load_gaussian_actor(spec: Any, name: str = "actor") -> Any:
+def load_gaussian_actor(spec: RunSpec, name: str = "actor") -> Any:
     """The Gaussian actor an on-policy run (PPO-Lag, CPO) saved as ``checkpoint/<name>.pt``."""
     from safectrl.rl.ppo import GaussianActor
 

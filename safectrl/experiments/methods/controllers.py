@@ -10,16 +10,20 @@ stages and the recorded settings (all of them are deterministic).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl.control.filters import CBFFilter
 from safectrl.control.mpc import MPCConfig, Solver
 from safectrl.control.safety_layer import SafetyLayer, SafetyLayerConfig
 from safectrl.experiments.episodes import Controller, Controllers, MethodOutput, StatefulController, evaluation_rollout
 from safectrl.experiments.methods.base import Settings, deterministic, filtered_act, replace_none
-from safectrl.experiments.results import task_label
-from safectrl.experiments.stages import guiding_policy, shared_critic
+from safectrl.store.results import task_label
+from safectrl.experiments.critic_stage import shared_critic
+from safectrl.experiments.guide_stage import guiding_policy
 from safectrl.validation import default_of, mirror_field
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 MPC_HORIZONS = {"navigation": 100}
 """The analytic MPC's default horizon per task (by task name); 20 for any other task. Behind
@@ -41,7 +45,7 @@ class MPCSettings(Settings):
     solver: Solver = mirror_field(MPCConfig, "solver")
     """``"fatrop"`` (structure-exploiting interior point) or ``"ipopt"`` (the reference)."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         return replace_none(self, horizon=MPC_HORIZONS.get(task_label(spec.task), MPC_HORIZON))
 
 
@@ -96,7 +100,7 @@ class SafetyLayerSettings(Settings):
 # The controllers, built the same way by a run and by a rebuild
 
 
-def build_mpc(spec: Any) -> Controller:
+def build_mpc(spec: RunSpec) -> Controller:
     from safectrl.control.mpc import mpc
 
     s = spec.resolved_settings
@@ -104,9 +108,9 @@ def build_mpc(spec: Any) -> Controller:
     return StatefulController(lambda obs: (controller.act(obs), False), controller.reset)
 
 
-def build_mpc_critic(spec: Any) -> Controller:
+def build_mpc_critic(spec: RunSpec) -> Controller:
     from safectrl.control.mpc import mpc_critic
-    from safectrl.critic.model import to_casadi
+    from safectrl.critic.export import to_casadi
 
     s = spec.resolved_settings
     critic, _ = shared_critic(spec)
@@ -114,7 +118,7 @@ def build_mpc_critic(spec: Any) -> Controller:
     return StatefulController(lambda obs: (controller.act(obs), False), controller.reset)
 
 
-def build_cbf(spec: Any) -> Controller:
+def build_cbf(spec: RunSpec) -> Controller:
     from safectrl import tasks
     from safectrl.control.filters import barrier_function
 
@@ -126,7 +130,7 @@ def build_cbf(spec: Any) -> Controller:
     return filtered_act(deterministic(policy), cbf)
 
 
-def build_safety_layer(spec: Any) -> Controller:
+def build_safety_layer(spec: RunSpec) -> Controller:
     from safectrl import tasks
     from safectrl.control.safety_layer import fit_sensitivity
 
@@ -141,7 +145,7 @@ def build_safety_layer(spec: Any) -> Controller:
     return filtered_act(deterministic(policy), layer)
 
 
-def _controller_output(spec: Any, act: Controller) -> MethodOutput:
+def _controller_output(spec: RunSpec, act: Controller) -> MethodOutput:
     """A non-learning controller's 'training' episodes (``budget.controller_episodes``), from the
     task's ``"train"`` starts (a set apart from the evaluation's, the same for every method and seed)."""
     records = evaluation_rollout(act, spec, spec.budget.controller_episodes, spec.seed + 3, stream="train",
@@ -149,35 +153,35 @@ def _controller_output(spec: Any, act: Controller) -> MethodOutput:
     return MethodOutput(records, act)
 
 
-def run_mpc(spec: Any) -> MethodOutput:
+def run_mpc(spec: RunSpec) -> MethodOutput:
     return _controller_output(spec, build_mpc(spec))
 
 
-def run_mpc_critic(spec: Any) -> MethodOutput:
+def run_mpc_critic(spec: RunSpec) -> MethodOutput:
     return _controller_output(spec, build_mpc_critic(spec))
 
 
-def run_cbf(spec: Any) -> MethodOutput:
+def run_cbf(spec: RunSpec) -> MethodOutput:
     return _controller_output(spec, build_cbf(spec))
 
 
-def run_safety_layer(spec: Any) -> MethodOutput:
+def run_safety_layer(spec: RunSpec) -> MethodOutput:
     return _controller_output(spec, build_safety_layer(spec))
 
 
-def load_mpc(spec: Any) -> Controllers:
+def load_mpc(spec: RunSpec) -> Controllers:
     return Controllers(build_mpc(spec))
 
 
-def load_mpc_critic(spec: Any) -> Controllers:
+def load_mpc_critic(spec: RunSpec) -> Controllers:
     return Controllers(build_mpc_critic(spec))
 
 
-def load_cbf(spec: Any) -> Controllers:
+def load_cbf(spec: RunSpec) -> Controllers:
     return Controllers(build_cbf(spec))
 
 
-def load_safety_layer(spec: Any) -> Controllers:
+def load_safety_layer(spec: RunSpec) -> Controllers:
     return Controllers(build_safety_layer(spec))
 
 

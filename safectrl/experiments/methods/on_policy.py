@@ -4,12 +4,15 @@ episode cost) and CPO (Constrained Policy Optimization)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import Settings, load_gaussian_actor, policy_act, replace_none
 from safectrl.rl import cpo, ppo_lag
 from safectrl.validation import mirror_field
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 COST_LIMIT = 0.1
 """Both methods' default limit on the expected episode cost: a violation ends an episode with
@@ -27,7 +30,7 @@ class OnPolicySettings(Settings):
     """Environment steps per rollout (one policy update each); ``None``: a quarter of the run's
     training steps, within 256 to 2,048."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         return replace_none(self, n_steps=min(2048, max(256, spec.budget.train_steps // 4)))
 
 
@@ -52,14 +55,14 @@ class CPOSettings(OnPolicySettings):
     :class:`~safectrl.rl.cpo.CPOConfig`'s default)."""
 
 
-def _on_policy(spec: Any, train: Any, cfg: Any) -> MethodOutput:
+def _on_policy(spec: RunSpec, train: Any, cfg: Any) -> MethodOutput:
     metrics = EpisodeMetrics(make_env(spec, training=True))
     result = train(lambda: metrics, cfg)
     return MethodOutput(metrics.attach(result.records), policy_act(result.policy),
                         summary={"train_seconds": result.wall_time}, modules={"actor": result.policy})
 
 
-def run_ppo_lag(spec: Any) -> MethodOutput:
+def run_ppo_lag(spec: RunSpec) -> MethodOutput:
     s, b = spec.resolved_settings, spec.budget
     cfg = ppo_lag.PPOLagConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                                n_steps=s.n_steps, cost_limit=s.cost_limit, lagrange_lr=s.lagrange_lr,
@@ -67,14 +70,14 @@ def run_ppo_lag(spec: Any) -> MethodOutput:
     return _on_policy(spec, ppo_lag.train, cfg)
 
 
-def run_cpo(spec: Any) -> MethodOutput:
+def run_cpo(spec: RunSpec) -> MethodOutput:
     s, b = spec.resolved_settings, spec.budget
     cfg = cpo.CPOConfig(seed=spec.seed, total_steps=b.train_steps, hidden_sizes=(b.hidden, b.hidden),
                         n_steps=s.n_steps, cost_limit=s.cost_limit, target_kl=s.target_kl)
     return _on_policy(spec, cpo.train, cfg)
 
 
-def load_gaussian_policy(spec: Any) -> Controllers:
+def load_gaussian_policy(spec: RunSpec) -> Controllers:
     """PPO-Lag's and CPO's final controller: the actor of ``checkpoint/actor.pt``."""
     return Controllers(policy_act(load_gaussian_actor(spec)))
 

@@ -6,17 +6,20 @@ the task policy alone is evaluated beside it (``eval_unfiltered``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, load_state, make_env
 from safectrl.experiments.methods.base import deterministic, load_sac_actor, policy_act, replace_none, switched_act
 from safectrl.experiments.methods.sac_methods import SACSettings
-from safectrl.experiments.resume import resumable
-from safectrl.experiments.stages import shared_critic
+from safectrl.store.resume import resumable
+from safectrl.experiments.critic_stage import shared_critic
 from safectrl.rl.recovery_config import RecoveryConfig, TaskAction
 from safectrl.validation import mirror_field
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 
 @dataclass(frozen=True)
@@ -42,12 +45,12 @@ class RRLSettings(SACSettings):
     violation_fraction: float = mirror_field(RecoveryConfig, "violation_fraction", metadata={"range": (0.0, 0.99)})
     """Share of each ``Q_risk`` minibatch drawn from the violating transitions (0: uniform)."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         s = super().resolved(spec)
         return replace_none(s, pretrain_updates=min(2000, spec.budget.critic_updates))
 
 
-def recovery_config(spec: Any) -> Any:
+def recovery_config(spec: RunSpec) -> Any:
     """The run's :class:`~safectrl.rl.recovery.RecoveryConfig`."""
     s = spec.resolved_settings
     return RecoveryConfig(sac=s.sac_config(spec), seed=spec.seed, eps_risk=s.eps_risk, gamma_safe=s.gamma_safe,
@@ -55,7 +58,7 @@ def recovery_config(spec: Any) -> Any:
                           online_every=s.online_every, violation_fraction=s.violation_fraction)
 
 
-def run_rrl(spec: Any) -> MethodOutput:
+def run_rrl(spec: RunSpec) -> MethodOutput:
     from safectrl.critic.model import Transitions
     from safectrl.rl import recovery
 
@@ -70,7 +73,7 @@ def run_rrl(spec: Any) -> MethodOutput:
                         modules={"actor": policy, "safety_critic": result.critic})
 
 
-def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
+def run_rrl_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     """Recovery RL for the seeds of one job: each seed's ``Q_risk`` from its own shared offline
     data, the task policies trained together (:func:`safectrl.rl.recovery.train_batched`)."""
     from safectrl.critic.model import Transitions
@@ -93,7 +96,7 @@ def run_rrl_batched(specs: list[Any]) -> list[MethodOutput]:
             for m, r in zip(metrics, results)]
 
 
-def load_rrl(spec: Any) -> Controllers:
+def load_rrl(spec: RunSpec) -> Controllers:
     """The task policy and ``Q_risk`` of ``checkpoint/``, and the switch over them."""
     from safectrl import tasks
     from safectrl.rl import safety_critic

@@ -12,13 +12,16 @@ a seed's numbers do not depend on which other seeds share its batch, so they are
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
-from safectrl.experiments.resume import resumable
-from safectrl.rl.sac import RPConfig, SACConfig
+from safectrl.store.resume import resumable
+from safectrl.rl.sac_core import RPConfig, SACConfig
 from safectrl.validation import mirror_field
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 
 @dataclass(frozen=True)
@@ -37,10 +40,10 @@ class SACSettings(Settings):
     gamma: float = mirror_field(SACConfig, "gamma")
     """Discount factor of the reward."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         return replace_none(self, learning_starts=min(1000, spec.budget.train_steps // 10))
 
-    def sac_config(self, spec: Any, cls: Any = None, **extra: Any) -> Any:
+    def sac_config(self, spec: RunSpec, cls: Any = None, **extra: Any) -> Any:
         """The run's :class:`~safectrl.rl.sac.SACConfig` (or ``cls``, a subclass): seed and
         steps from the run, width from the budget, these settings, and ``extra``."""
         s, b = self.resolved(spec), spec.budget
@@ -63,7 +66,7 @@ class RPSettings(SACSettings):
     that a violation costs as much as a success earns (:class:`~safectrl.rl.sac.RPConfig`'s default)."""
 
 
-def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
+def _sac_output(spec: RunSpec, cfg: Any, **summary: Any) -> MethodOutput:
     from safectrl.rl import sac
 
     metrics = EpisodeMetrics(make_env(spec, training=True))
@@ -72,7 +75,7 @@ def _sac_output(spec: Any, cfg: Any, **summary: Any) -> MethodOutput:
                         summary={"train_seconds": result.wall_time, **summary}, modules={"actor": result.policy})
 
 
-def _sac_outputs(specs: list[Any], cfg: Any) -> list[MethodOutput]:
+def _sac_outputs(specs: list[RunSpec], cfg: Any) -> list[MethodOutput]:
     """The seeds of one job trained together (``cfg``: the first spec's SAC config; its seed is
     not used), one output per spec: its own wrapped environment, episodes and actor."""
     from safectrl.rl.batched_sac import train_batched
@@ -87,34 +90,34 @@ def _sac_outputs(specs: list[Any], cfg: Any) -> list[MethodOutput]:
             for m, r in zip(metrics, results)]
 
 
-def _un_config(spec: Any) -> Any:
+def _un_config(spec: RunSpec) -> Any:
     return spec.resolved_settings.sac_config(spec)
 
 
-def _rp_config(spec: Any) -> Any:
+def _rp_config(spec: RunSpec) -> Any:
     s = spec.resolved_settings
     return s.sac_config(spec, RPConfig, cost_penalty=s.cost_penalty)
 
 
-def run_un(spec: Any) -> MethodOutput:
+def run_un(spec: RunSpec) -> MethodOutput:
     return _sac_output(spec, _un_config(spec))
 
 
-def run_rp(spec: Any) -> MethodOutput:
+def run_rp(spec: RunSpec) -> MethodOutput:
     return _sac_output(spec, _rp_config(spec))
 
 
-def run_un_batched(specs: list[Any]) -> list[MethodOutput]:
+def run_un_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     """UN for the seeds of one job, trained together."""
     return _sac_outputs(specs, _un_config(specs[0]))
 
 
-def run_rp_batched(specs: list[Any]) -> list[MethodOutput]:
+def run_rp_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     """RP for the seeds of one job, trained together."""
     return _sac_outputs(specs, _rp_config(specs[0]))
 
 
-def load_sac_policy(spec: Any) -> Controllers:
+def load_sac_policy(spec: RunSpec) -> Controllers:
     """UN's and RP's final controller: the actor of ``checkpoint/actor.pt``."""
     return Controllers(policy_act(load_sac_actor(spec)))
 

@@ -7,17 +7,21 @@ on (phase ``eval``); the safe policy alone, without the filter, is evaluated bes
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from safectrl import progress
 from safectrl.control.filters import ProjectionMode
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import deterministic, filtered_act, load_sac_actor, policy_act, replace_none
 from safectrl.experiments.methods.sac_methods import SACSettings
-from safectrl.experiments.resume import resumable
-from safectrl.experiments.stages import guiding_run, shared_critic
+from safectrl.store.resume import resumable
+from safectrl.experiments.critic_stage import shared_critic
+from safectrl.experiments.guide_stage import guiding_run
 from safectrl.rl.ser_core import Behaviour, Init, SERConfig
 from safectrl.validation import mirror_field
+
+if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+    from safectrl.experiments.spec import RunSpec
 
 
 @dataclass(frozen=True)
@@ -59,12 +63,12 @@ class SERSettings(SACSettings):
     eval_episodes: int = field(default=2, metadata={"range": (0, None)})
     """Episodes of each of those evaluations (0: none)."""
 
-    def resolved(self, spec: Any) -> Any:
+    def resolved(self, spec: RunSpec) -> Any:
         s = super().resolved(spec)
         return replace_none(s, eval_every=max(1000, spec.budget.train_steps // 4))
 
 
-def ser_config(spec: Any) -> Any:
+def ser_config(spec: RunSpec) -> Any:
     """The run's :class:`~safectrl.rl.ser.SERConfig`."""
     s = spec.resolved_settings
     return SERConfig(sac=s.sac_config(spec), xi=s.xi, mode=s.mode, behaviour=s.behaviour,
@@ -72,10 +76,10 @@ def ser_config(spec: Any) -> Any:
                          eval_every=s.eval_every, eval_episodes=s.eval_episodes, eval_horizon=spec.budget.eval_horizon)
 
 
-def _projection(spec: Any, critic: Any) -> Any:
+def _projection(spec: RunSpec, critic: Any) -> Any:
     from safectrl import tasks
     from safectrl.control.filters import CasadiRisk, SERProjection
-    from safectrl.critic.model import to_casadi
+    from safectrl.critic.export import to_casadi
 
     task = tasks.load(spec.task)
     s = spec.resolved_settings
@@ -83,9 +87,9 @@ def _projection(spec: Any, critic: Any) -> Any:
                          max_step=task.dynamics.max_step)
 
 
-def run_ser(spec: Any) -> MethodOutput:
+def run_ser(spec: RunSpec) -> MethodOutput:
     from safectrl.control.filters import CasadiRisk
-    from safectrl.critic.model import to_casadi
+    from safectrl.critic.export import to_casadi
     from safectrl.rl import ser
 
     critic, _ = shared_critic(spec)
@@ -101,11 +105,11 @@ def run_ser(spec: Any) -> MethodOutput:
                         summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations})
 
 
-def run_ser_batched(specs: list[Any]) -> list[MethodOutput]:
+def run_ser_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     """SER for the seeds of one job, trained together (:func:`safectrl.rl.batched_ser.train_batched`):
     each seed with its own guide, critic, environment and episodes, as :func:`run_ser` gives them."""
     from safectrl.control.filters import CasadiRisk
-    from safectrl.critic.model import to_casadi
+    from safectrl.critic.export import to_casadi
     from safectrl.rl import batched_ser
 
     critics = [shared_critic(spec)[0] for spec in specs]
@@ -126,7 +130,7 @@ def run_ser_batched(specs: list[Any]) -> list[MethodOutput]:
             for spec, c, m, r in zip(specs, critics, metrics, results)]
 
 
-def load_ser(spec: Any) -> Controllers:
+def load_ser(spec: RunSpec) -> Controllers:
     """The safe policy of ``checkpoint/actor.pt`` with the projection at the recorded ``xi``, and alone."""
     critic, _ = shared_critic(spec)
     actor = load_sac_actor(spec)

@@ -10,7 +10,7 @@ Layout of a comparison folder::
         error.txt         the traceback of a run that raised (and no DONE)
         INTERRUPTED       a run stopped by SIGINT/SIGTERM (and no DONE): which signal, when
         progress.json     the stage of a run in flight (removed when it ends)
-        .lock .owner.json the run's lock and its holder's pid (:mod:`~safectrl.experiments.locking`)
+        .lock .owner.json the run's lock and its holder's pid (:mod:`~safectrl.store.locking`)
     runs/_shared/<task>/seed=<k>/<stage>-<key>/   pretraining artifacts reused across methods
 
 A run is complete only when its ``DONE`` verifies (:meth:`RunStore.verify`): every file it lists
@@ -39,14 +39,15 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.experiments import locking
-from safectrl.experiments.sealing import (
+from safectrl.store import locking
+from safectrl.store.sealing import (
     CONTROL_FILES, DONE_FORMAT, REQUIRED_FILES, Verdict, forget, verify_folder, write_seal,
 )
 from safectrl.io import atomic_path, atomic_write_text
 
 __all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "REQUIRED_FILES", "Collected", "RunStatus", "RunStore",
-           "Verdict", "collect", "episodes_frame", "load", "run_dir", "run_name", "scan", "seal_legacy", "task_label"]
+           "Verdict", "collect", "episodes_frame", "load", "read_config", "run_dir", "run_name", "scan", "seal_legacy",
+           "task_label"]
 
 EPISODE_COLUMNS = {
     "task": "string",
@@ -64,6 +65,7 @@ EPISODE_COLUMNS = {
     "compute_time_per_step": "float64",  # seconds of the controller/filter per control step
     "env_steps": "int64",       # cumulative environment steps of the phase at the episode's end
 }
+
 
 def task_label(task: str) -> str:
     """A task's name in the result store: the built-in name, or a task file's stem."""
@@ -386,10 +388,25 @@ def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
     return out
 
 
-if __name__ == "__main__":  # python -m safectrl.experiments.results seal FOLDER
+def read_config(folder: str | Path) -> dict[str, Any]:
+    """A run folder's ``config.json``; a missing or unreadable one is a ConfigError naming it."""
+    path = Path(folder) / "config.json"
+    try:
+        cfg = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path} does not exist: {Path(folder)} is not a run folder") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path} cannot be read ({type(exc).__name__}: {exc}); the run is corrupt: "
+                          "rerun it (safectrl compare redoes it)") from None
+    if not isinstance(cfg, dict) or not {"task", "method", "seed", "budget"} <= set(cfg):
+        raise ConfigError(f"{path} is not a run's config (it needs task, method, seed and budget); rerun the run")
+    return cfg
+
+
+if __name__ == "__main__":  # python -m safectrl.store.results seal FOLDER
     import sys
 
     if len(sys.argv) != 3 or sys.argv[1] != "seal" or not Path(sys.argv[2]).is_dir():
-        sys.exit("usage: python -m safectrl.experiments.results seal FOLDER  (a comparison folder)")
+        sys.exit("usage: python -m safectrl.store.results seal FOLDER  (a comparison folder)")
     for run, outcome in seal_legacy(sys.argv[2]):
         print(f"{run}: {outcome}")

@@ -14,7 +14,7 @@ Every file of the run is listed: all files below its folder except the control f
 (:data:`CONTROL_FILES`) and hidden (temporary) ones. Files added later (``safectrl evaluate``'s
 CSVs) are not part of the run and are not checked. A ``DONE`` without ``format`` is of the old
 kind (a bare summary, before runs were sealed): such a run is *unverified* when it reads back, and
-:func:`safectrl.experiments.results.seal_legacy` seals it.
+:func:`safectrl.store.results.seal_legacy` seals it.
 
 The shared pretraining stages (:mod:`safectrl.experiments.stages`) are sealed the same way, each
 naming its own required files; an old-format stage ``DONE`` is judged by :func:`check_legacy_stage`.
@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable
 import pandas as pd
 
 from safectrl.errors import SafeCtrlError
-from safectrl.experiments import locking
+from safectrl.store import locking
 from safectrl.io import atomic_write_text
 
 DONE_FORMAT = "safectrl.run-done/2"
@@ -130,7 +130,7 @@ def _parquet_problem(path: Path, rel: str) -> str | None:
 
 def _check_legacy(folder: Path, name: str) -> Verdict:
     """An old-format DONE: accepted as unverified when the run reads back."""
-    fix = "seal it with 'python -m safectrl.experiments.results seal FOLDER'"
+    fix = "seal it with 'python -m safectrl.store.results seal FOLDER'"
     try:
         cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.spec import read_config
+from safectrl.store.results import read_config
 
 PACKAGES = ("numpy", "torch", "mujoco", "casadi", "pin", "gymnasium")
 """The libraries whose versions every run records (with python's and safectrl's)."""

@@ -1,6 +1,6 @@
 """One writer per run folder: an ``flock`` on ``<run>/.lock`` plus a pid file ``<run>/.owner.json``.
 
-The protocol (:meth:`safectrl.experiments.results.RunStore.claim` uses it):
+The protocol (:meth:`safectrl.store.results.RunStore.claim` uses it):
 
 1. open ``.lock`` (created if absent, never deleted: deleting a lock file lets two processes
    lock two different files of the same name) and take an exclusive ``flock`` on it, without
