@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments import PROFILES, RunSpec
 from safectrl.report import summary_table, write_report
-from safectrl.experiments import results
+from safectrl.store import results
 
 budget = dataclasses.replace(PROFILES["quick"], train_steps=2000, guide_steps=2000, critic_steps=15_000,
                              critic_updates=1000, eval_episodes=2, perturbed_episodes=5)

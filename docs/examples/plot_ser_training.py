@@ -22,7 +22,7 @@ import tempfile
 import matplotlib.pyplot as plt
 import numpy as np
 
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.experiments import PROFILES, RunSpec, run_one
 
 budget = dataclasses.replace(PROFILES["quick"], train_steps=2000, guide_steps=2000, critic_steps=15_000,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from safectrl.experiments import results
+from safectrl.store import results
 from safectrl.experiments.executors import run_grid
 from safectrl.experiments.experiment import load_experiment
 
