@@ -30,4 +30,5 @@ def _register_builtin_envs() -> None:
 
 _register_builtin_envs()
 
-__all__ = ["SafeCtrlError", "Interrupted", "TaskError", "ModelError", "ActionError", "SolverError", "ConfigError", "BUILTIN_TASKS"]
+__all__ = ["SafeCtrlError", "Interrupted", "TaskError", "ModelError", "ActionError", "SolverError", "ConfigError",
+           "BUILTIN_TASKS"]

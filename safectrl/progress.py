@@ -73,7 +73,8 @@ class StageBar:
         if owner.echo:
             from tqdm.auto import tqdm
 
-            self._tqdm = tqdm(total=self.total, initial=initial, desc=self.desc, unit="step", dynamic_ncols=True, leave=False)
+            self._tqdm = tqdm(total=self.total, initial=initial, desc=self.desc, unit="step", dynamic_ncols=True,
+                              leave=False)
         owner.state = {"stage": self.desc, "n": self.n, "total": self.total, "stage_started": time.time(),
                        "stage_initial": self.n, "postfix": ""}
         owner.write(force=True)

@@ -6,7 +6,8 @@ For each (task, method): a learner's training seconds per 1,000 steps of one see
 ``train_seconds``, a batched seed's share of its batch, over the training steps its episodes
 table holds), converted to the one-seed-alone cost the :class:`~safectrl.experiments.catalogue.
 CostModel` holds (times ``seeds / batch_time(seeds)`` for a batch, divided by the width factor);
-a controller's seconds per 1,000 control steps it ran (every phase). For the shared stages (``_shared/<task>/``, made with the budget of the task's runs that use
+a controller's seconds per 1,000 control steps it ran (every phase). For the shared stages
+(``_shared/<task>/``, made with the budget of the task's runs that use
 them): the guides' seconds per 1,000 steps of one seed (a batch's seconds once, converted as a learner's)
 and the critics' seconds per 1,000 transitions. Each beside the constant the model has today, and
 their ratio. The model's constants were set from this table on circumnavigation's paper grid.
@@ -61,7 +62,8 @@ def fit(root: Path) -> pd.DataFrame:
             seconds, n = summary.get("train_seconds"), int(steps.get("train", 0))
             if not isinstance(seconds, (int, float)) or n == 0:
                 continue
-            one = float(seconds) / n * 1000 * batch / batch_time(batch) / _width(budget.hidden, entry.cost.width_exponent)
+            one = (float(seconds) / n * 1000 * batch / batch_time(batch)
+                   / _width(budget.hidden, entry.cost.width_exponent))
         else:
             n = int(steps.sum())
             one = float(summary["seconds"]) / n * 1000
@@ -93,8 +95,8 @@ def fit(root: Path) -> pd.DataFrame:
                          "one": float(seconds) / (budget.critic_steps / 1000), "steps": budget.critic_steps})
     frame = pd.DataFrame(rows, columns=["task", "what", "model", "one", "steps"])
     frame["weighted"] = frame["one"] * frame["steps"]  # the mean over steps: total seconds over total steps
-    out = frame.groupby(["task", "what"]).agg(runs=("one", "size"), weighted=("weighted", "sum"), steps=("steps", "sum"),
-                                              model=("model", "first")).reset_index()
+    out = frame.groupby(["task", "what"]).agg(runs=("one", "size"), weighted=("weighted", "sum"),
+                                              steps=("steps", "sum"), model=("model", "first")).reset_index()
     out["measured"] = out.pop("weighted") / out.pop("steps")
     out["measured / model"] = out["measured"] / out["model"]
     return out[["task", "what", "runs", "measured", "model", "measured / model"]]

@@ -66,7 +66,8 @@ def task_rows(folder: Path, task: str) -> list[str]:
         cells = [label(r.method), str(int(r.seeds)),
                  f"{int(r.episodes):,}" if learner else "", _pct(r.success_rate, 1) if learner else "",
                  f"{r.cv_mean:.1f}" if learner else "", f"{r.cr_mean:.2f}" if learner else "",
-                 _pair(d, "eval") if d is not None else _eval_pair(ev[(ev["task"] == task) & (ev["method"] == r.method)]),
+                 (_pair(d, "eval") if d is not None
+                  else _eval_pair(ev[(ev["task"] == task) & (ev["method"] == r.method)])),
                  _pair(d, "eval_unfiltered"),
                  f"{int(p.iloc[0].violations)} / {int(p.iloc[0].runs)}" if len(p) else ""]
         rows.append("| " + " | ".join(cells) + " |")

@@ -165,8 +165,8 @@ class AsBatchOfOne:
 
         o, a = dims
         r = rows[0]
-        self.inner.update(ReplayBatch(r[:, :o], r[:, o:o + a], r[:, o + a], r[:, o + a + 1], r[:, o + a + 2:2 * o + a + 2],
-                                      r[:, 2 * o + a + 2], r[:, 2 * o + a + 3]))
+        self.inner.update(ReplayBatch(r[:, :o], r[:, o:o + a], r[:, o + a], r[:, o + a + 1],
+                                      r[:, o + a + 2:2 * o + a + 2], r[:, 2 * o + a + 2], r[:, 2 * o + a + 3]))
 
     def diagnostics(self) -> list[dict[str, float]]:
         return [self.inner.diagnostics()]

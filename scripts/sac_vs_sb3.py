@@ -350,7 +350,8 @@ def run_sb3_pcg64(env_fn, seed: int, steps: int, hp: dict[str, Any]):
         ReplayBuffer.sample = original_sample
 
 
-RUNNERS = {"sb3": run_sb3, "sb3_pcg64": run_sb3_pcg64, "safectrl": run_safectrl, "safectrl_sb3streams": run_safectrl_sb3streams,
+RUNNERS = {"sb3": run_sb3, "sb3_pcg64": run_sb3_pcg64, "safectrl": run_safectrl,
+           "safectrl_sb3streams": run_safectrl_sb3streams,
            "safectrl_sb3minibatch": run_safectrl_sb3minibatch, "safectrl_decoupled": run_safectrl_decoupled,
            "sb3_decoupled": run_sb3_decoupled, "safectrl_othergen": run_safectrl_othergen}
 
@@ -391,7 +392,8 @@ def table(runs: list[dict[str, Any]]) -> str:
         ls = [r["late_success"] for r in rs]
         fs = ["-" if r["first_success"] is None else f"{r['first_success']:,}" for r in rs]
         lines.append(
-            f"| {label} | {task} | {learner} | {len(rs)} | {np.nanmean(ls):.2f} ({', '.join(f'{x:.2f}' for x in ls)}) | "
+            f"| {label} | {task} | {learner} | {len(rs)} | "
+            f"{np.nanmean(ls):.2f} ({', '.join(f'{x:.2f}' for x in ls)}) | "
             f"{', '.join(fs)} | {', '.join(str(r['violation_episodes']) for r in rs)} | "
             f"{', '.join(str(r['episodes']) for r in rs)} | {np.mean([r['wall_time'] for r in rs]):.0f} |")
     return "\n".join(lines)
@@ -412,7 +414,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--learning-starts", type=int, default=100)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--tau", type=float, default=0.005)
-    p.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy coefficient (sb3: ent_coef='auto_<x>')")
+    p.add_argument("--alpha-init", type=float, default=1.0,
+                   help="initial entropy coefficient (sb3: ent_coef='auto_<x>')")
     p.add_argument("--label", default="run", help="name of this code version in the tables (e.g. before, after)")
     p.add_argument("--out", default=None, help="append each run as a JSON line to this file")
     p.add_argument("--skip-done", action="store_true",

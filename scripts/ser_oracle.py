@@ -13,7 +13,8 @@ over ``G = -h``, the true constraint's negated signed distance, at threshold ``-
 projects within 0.03 of the constraint). With ``--risk random-walk`` each seed's critic is trained
 (its run's critic config and update budget) on ``budget.critic_steps`` transitions of
 :class:`~safectrl.critic.model.RandomWalkExplorer` in the run's embodiment, scored like the
-report's critic table, and used at the run's own ``xi`` (``--xi`` is then ignored). One JSON line a seed: its violating training episodes
+report's critic table, and used at the run's own ``xi`` (``--xi`` is then ignored). One JSON line a
+seed: its violating training episodes
 (in all and after the first ten), late success, and the safe policy's evaluations alone; the
 base run's own counts beside them.
 """
@@ -42,7 +43,8 @@ from safectrl.rl import batched_ser
 def counts(violation: list[bool], success: list[bool]) -> dict:
     """Violating episodes (all, after the first ten) and success over the last fifth."""
     late = success[-max(1, len(success) // 5):]
-    return {"episodes": len(violation), "violating": int(sum(violation)), "violating_after_10": int(sum(violation[10:])),
+    return {"episodes": len(violation), "violating": int(sum(violation)),
+            "violating_after_10": int(sum(violation[10:])),
             "late_success": float(np.mean(late)) if late else float("nan")}
 
 
@@ -58,7 +60,8 @@ def random_walk_critic(spec) -> tuple:
     critic, _ = train_critic(data, spec.task, critic_config(spec))
     s = geometry_score(critic, spec.task, xi=spec.resolved_settings.xi)
     return critic, {"explorer": "random walk", "transitions": len(data), "violating_transitions": int(data.c.sum()),
-                    "gap": s.gap_fraction, "iou": s.iou, "miss": s.miss_fraction, "seconds": round(time.perf_counter() - t0, 1)}
+                    "gap": s.gap_fraction, "iou": s.iou, "miss": s.miss_fraction,
+                    "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def main() -> None:

@@ -15,7 +15,8 @@ run folder; a finished run is skipped, so the study can be stopped and extended;
 is rewritten after every run. One process, one torch thread; run it on a frozen copy of a
 commit, so that the others' edits in the checkout cannot change the code half-way:
 
-    git archive HEAD safectrl tasks models | tar -x -C /tmp/ser/snap && git rev-parse --short HEAD > /tmp/ser/snap/COMMIT
+    git archive HEAD safectrl tasks models | tar -x -C /tmp/ser/snap && \\
+        git rev-parse --short HEAD > /tmp/ser/snap/COMMIT
     cd /work/main && PYTHONPATH=/tmp/ser/snap OMP_NUM_THREADS=1 MUJOCO_GL=egl nohup .venv/bin/python \\
         scripts/ser_study.py --tasks circumnavigation --seeds 0 --root /tmp/ser/runs --out results/ser-study \\
         >> results/ser-study/study.log 2>&1 &

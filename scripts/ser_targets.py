@@ -44,7 +44,8 @@ def targets(episodes: pd.DataFrame, method: str = "ser") -> pd.DataFrame:
         row = {"task": task, "seed": int(seed),
                "violating_after_first": int(train["violation"].iloc[FIRST:].sum()),
                "late_success": mean(late, "success"), "eval_success": mean(ev, "success"),
-               "eval_violation": mean(ev, "violation"), "eval_stalled": mean(ev, "stalled") if "stalled" in ev else math.nan,
+               "eval_violation": mean(ev, "violation"),
+               "eval_stalled": mean(ev, "stalled") if "stalled" in ev else math.nan,
                "eval_interventions": mean(ev, "interventions"),
                "unfiltered_success": mean(alone, "success"), "unfiltered_violation": mean(alone, "violation"),
                "unfiltered_min_distance": float(alone["min_distance"].median()) if len(alone) else math.nan}

@@ -46,7 +46,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "checkpoint.pt"
         shutil.copyfile(guide, copy)
-        policy = sac.train(guide_env_fn(spec), dataclasses.replace(guide_config(spec), checkpoint_path=str(copy))).policy
+        policy = sac.train(guide_env_fn(spec),
+                           dataclasses.replace(guide_config(spec), checkpoint_path=str(copy))).policy
     cbf = CBFFilter(barrier_function(task.constraint_set()), dim=task.dim, alpha=s.alpha, margin=s.margin,
                     max_step=task.dynamics.max_step, tangent_bias=a.bias)
     env = make_env(spec)

@@ -43,7 +43,8 @@ def normal(constraints, p: np.ndarray, h: float = 1e-5) -> np.ndarray:
 def surface_risk(critic, constraints, low, high, xi: float, band: float = 0.005, n: int = 2_000_000,
                  seed: int = 0) -> dict:
     """The run's critic on the constraint's surface, at the run's own threshold (whatever the trace
-    projects with): ``G`` at uniform workspace points within ``band`` outside it. A perfect critic is near 1 there; the tangent projection holds ``G`` at
+    projects with): ``G`` at uniform workspace points within ``band`` outside it. A perfect critic is
+    near 1 there; the tangent projection holds ``G`` at
     its value where it acts, so a surface point with a low ``G`` is one its level sets reach."""
     pts = np.random.default_rng(seed).uniform(low, high, (n, len(low)))
     h = constraints.signed_distance(pts)

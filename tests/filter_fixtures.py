@@ -86,7 +86,8 @@ def fixture_problems(seed: int = 0, count: int = 60) -> list[Fixture]:
                                                 lb=lo, ub=hi))
             m = int(rng.integers(2, 4))
             G, z = rng.normal(size=(m, dim)), rng.uniform(-0.5, 0.5, dim)
-            add("several", Problem.projection(rng.uniform(-1, 1, dim), G=G, h=G @ z + rng.uniform(0, 0.3, m), lb=lo, ub=hi))
+            add("several", Problem.projection(rng.uniform(-1, 1, dim), G=G, h=G @ z + rng.uniform(0, 0.3, m),
+                                              lb=lo, ub=hi))
         for _ in range(count // 6):
             n = rng.normal(size=dim)
             add("infeasible", Problem.projection(rng.uniform(-1, 1, dim), G=n[None],

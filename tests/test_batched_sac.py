@@ -95,7 +95,8 @@ def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
     With fused Adam this failed (its vector loop and scalar tail round differently, and which of
     a seed's elements fall in the tail depends on the number of seeds stacked)."""
     for batch_size in (64, 100):  # 100 x 1 action: a block softplus would round differently in a stack
-        cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=batch_size, log_every=100)
+        cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=batch_size,
+                        log_every=100)
         batches = [dict(zip(seeds, train_batched([_pendulum] * len(seeds), cfg, seeds=seeds)))
                    for seeds in ([4], [3, 4], [4, 5], [3, 4, 5])]
         _same_seed([b[4] for b in batches])

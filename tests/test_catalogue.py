@@ -78,7 +78,8 @@ def test_every_method_runs_and_its_rebuilt_controller_repeats_the_evaluation(nam
     result = run_one(spec)
     assert result["status"] == "done", result.get("error")
     df = spec.store.episodes()
-    phases = {"train", "eval", "perturbed"} | ({"eval_unfiltered", "perturbed_unfiltered"} if entry.unfiltered else set())
+    phases = {"train", "eval", "perturbed"} | ({"eval_unfiltered", "perturbed_unfiltered"} if entry.unfiltered
+                                                else set())
     assert set(df.phase) == phases
     assert (df.method == name).all() and (df.base_method == name).all() and df.stalled.dtype == bool
     assert len(stored(spec, "eval")) == TINY.eval_episodes and len(stored(spec, "perturbed")) == TINY.perturbed_episodes
@@ -300,7 +301,8 @@ def _documented_fields(cls: type) -> set[str]:
         tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
         body = tree.body[0].body
         for node, after in zip(body, body[1:]):
-            if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant):
+            if (isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr)
+                    and isinstance(after.value, ast.Constant)):
                 names.add(node.target.id)
     return names
 
@@ -384,7 +386,8 @@ def test_a_stuck_episode_ends_at_the_window_as_stalled_and_one_making_way_runs_o
         return np.zeros(2), False
 
     def circle(obs: np.ndarray) -> tuple[np.ndarray, bool]:  # a slow loop: always moving, never arriving
-        return 0.5 * np.array([-obs[1] - 0.5, obs[0] + 0.8]) / (np.linalg.norm([-obs[1] - 0.5, obs[0] + 0.8]) + 1e-9), False
+        return (0.5 * np.array([-obs[1] - 0.5, obs[0] + 0.8])
+                / (np.linalg.norm([-obs[1] - 0.5, obs[0] + 0.8]) + 1e-9), False)
 
     rule = StallRule(window=30, distance=0.04)
     (parked,) = rollout(park, env, 1, 0, 200, stall_rule=rule)

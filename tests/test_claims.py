@@ -286,7 +286,8 @@ def test_every_claim_is_one_line_with_a_rule(key: str) -> None:
 def test_paper_table_one_as_data() -> None:
     assert claim_rules.PAPER_TABLE_I["circumnavigation"] == {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***",
                                                        "rp": "***"}
-    assert claim_rules.PAPER_TABLE_I["navigation"]["rrl"] == "**" and claim_rules.PAPER_TABLE_I["debridement"]["un"] == "**"
+    assert (claim_rules.PAPER_TABLE_I["navigation"]["rrl"] == "**"
+            and claim_rules.PAPER_TABLE_I["debridement"]["un"] == "**")
     assert "Table I" in claim_rules.PAPER_TABLE_I_SOURCE
 
 

@@ -57,7 +57,8 @@ def test_demo_writes_pictures_and_a_report(tmp_path: Path, capsys: pytest.Captur
     assert main(["demo", "--out", str(tmp_path), "--steps", "300", "--quiet"]) == 0
     assert str(tmp_path / "README.md") in capsys.readouterr().out
     report = (tmp_path / "README.md").read_text()
-    for combo in ("circumnavigation_point", "circumnavigation_psm", "navigation_psm", "debridement_psm", "debridement_ur5"):
+    for combo in ("circumnavigation_point", "circumnavigation_psm", "navigation_psm", "debridement_psm",
+                  "debridement_ur5"):
         assert (tmp_path / f"scene_{combo}.png").stat().st_size > 1000
         assert (tmp_path / f"paths_{combo}.png").stat().st_size > 1000
         assert f"scene_{combo}.png" in report
@@ -84,7 +85,8 @@ def test_bench_filter_times_every_filter(capsys: pytest.CaptureFixture[str], tmp
     out_json = tmp_path / "filter.json"
     assert main(["bench", "filter", "--tasks", "navigation", "--steps", "200", "--quiet", "--json", str(out_json)]) == 0
     out = capsys.readouterr().out
-    for route in ("SER, critic as CasADi expression (MX)", "CBF, analytic barrier", "safety layer", "naive: torch autograd"):
+    for route in ("SER, critic as CasADi expression (MX)", "CBF, analytic barrier", "safety layer",
+                  "naive: torch autograd"):
         assert route in out
     data = json.loads(out_json.read_text())["filter"]["navigation"]
     naive = data[-1]["median_us"]

@@ -94,7 +94,8 @@ def test_bad_numbers_and_names_are_usage_errors(argv: list[str], expected: list[
     assert_one_line(err, *expected, "--help")
 
 
-def test_bad_paths_are_refused_before_any_work(tmp_path: Path, a_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_paths_are_refused_before_any_work(tmp_path: Path, a_file: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
     cases = [
         (["report", str(tmp_path), "--out-dir", str(a_file)], ["--out-dir", "names a file"]),
         (["report", str(tmp_path), "--out-dir", UNWRITABLE], ["--out-dir", "cannot write in /proc"]),
@@ -265,11 +266,13 @@ def test_ctrl_c_is_one_line_and_exit_130() -> None:
         proc.communicate()
         pytest.fail(f"safectrl bench did not stop within 60 s of SIGINT; its signal masks: {masks} "
                     f"(bit 2 of SigBlk/SigIgn: SIGINT blocked/ignored); this process: blocked "
-                    f"{sorted(signal.pthread_sigmask(signal.SIG_BLOCK, []))}, SIGINT handler {signal.getsignal(signal.SIGINT)}")
+                    f"{sorted(signal.pthread_sigmask(signal.SIG_BLOCK, []))}, "
+                    f"SIGINT handler {signal.getsignal(signal.SIGINT)}")
     assert proc.returncode == 130
     text = (started + err).decode()
     assert "Traceback" not in text
-    assert text.strip().splitlines()[-1].split("\r")[-1].strip() == "safectrl: interrupted (Ctrl-C); nothing more was started"
+    assert (text.strip().splitlines()[-1].split("\r")[-1].strip()
+            == "safectrl: interrupted (Ctrl-C); nothing more was started")
     assert b"machine:" not in out
 
 
@@ -369,7 +372,8 @@ def test_evaluate_names_the_closest_run_or_the_missing_done(finished_run: Path, 
     assert_one_line(err, "is not a complete run (no DONE)")
 
 
-def test_evaluate_still_works_on_a_good_run(finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_evaluate_still_works_on_a_good_run(finished_run: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
     copy = tmp_path / "runs"
     shutil.copytree(finished_run, copy)
     code, out, err = run(["evaluate", str(copy), "--task", "circumnavigation", "--method", "un", "--episodes", "2",

@@ -39,7 +39,8 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, s
 def files(tmp_path: Path) -> dict[str, Path]:
     (tmp_path / "a_file").write_text("not a folder")
     (tmp_path / "binary.toml").write_bytes(b"\xff\xfe\x00[experiment]")
-    (tmp_path / "sweep.toml").write_text('[experiment]\ntasks = ["circumnavigation"]\n[methods.ser]\nxi = [0.05, 0.1, 0.2]\n')
+    (tmp_path / "sweep.toml").write_text('[experiment]\ntasks = ["circumnavigation"]\n'
+                                         '[methods.ser]\nxi = [0.05, 0.1, 0.2]\n')
     return {"file": tmp_path / "a_file", "binary": tmp_path / "binary.toml", "sweep": tmp_path / "sweep.toml",
             "out": tmp_path / "runs"}
 

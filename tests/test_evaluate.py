@@ -54,7 +54,8 @@ def test_a_variant_is_rebuilt_with_its_recorded_settings_not_the_defaults(tmp_pa
     other = pd.DataFrame(evaluation_rollout(load_controller(spec_from_run(default.store.path)), default,
                                             TINY.eval_episodes, 0))
     assert again["interventions"].min() > 0 and other["interventions"].sum() < again["interventions"].sum()
-    assert json.loads((folder / "config.json").read_text())["settings"] == {"alpha": 0.2, "margin": 0.6, "tangent_bias": 0.0}
+    assert (json.loads((folder / "config.json").read_text())["settings"]
+            == {"alpha": 0.2, "margin": 0.6, "tangent_bias": 0.0})
 
 
 def test_a_spec_with_other_settings_than_its_run_is_refused(tmp_path: Path) -> None:

@@ -10,7 +10,8 @@ from filter_fixtures import drive_at_the_target, fixture_problems
 
 from safectrl import tasks
 from safectrl.control.filters import (
-    CBFFilter, CasadiRisk, INTERVENTION_TOL, SERProjection, barrier_function, fallback_action, linear_problem, oracle_risk, tangent_direction,
+    CBFFilter, CasadiRisk, INTERVENTION_TOL, SERProjection, barrier_function, fallback_action, linear_problem,
+    oracle_risk, tangent_direction,
 )
 from safectrl.control.qp import installed_qp_solvers
 from safectrl.control.qp import (
@@ -153,8 +154,10 @@ def test_filters_on_each_backend_without_the_closed_form(backend: str) -> None:
     """The filters' own problems, QP only, against the closed form (where the box does not bind)."""
     cs = tasks.load("circumnavigation").constraint_set()
     rng = np.random.default_rng(2)
-    pairs = [tuple(SERProjection(oracle_risk(cs), xi=-0.1, dim=2, solver=backend, closed_form=c) for c in (True, False)),
-             tuple(CBFFilter(barrier_function(cs), dim=2, margin=0.02, solver=backend, closed_form=c) for c in (True, False))]
+    pairs = [tuple(SERProjection(oracle_risk(cs), xi=-0.1, dim=2, solver=backend, closed_form=c)
+                   for c in (True, False)),
+             tuple(CBFFilter(barrier_function(cs), dim=2, margin=0.02, solver=backend, closed_form=c)
+                   for c in (True, False))]
     for fast, qp_only in pairs:
         solved = 0
         for _ in range(1000):
@@ -290,7 +293,8 @@ def filtered_random_run(env: SafeCtrlEnv, filt, steps: int, seed: int, episode_s
             episodes += 1
             t = 0
             obs, _ = env.reset(options={"start": safe_start_near_the_constraint(env, rng)})
-    return {"violations": violations, "interventions": interventions, "episodes": episodes, "min_distance": min_distance}
+    return {"violations": violations, "interventions": interventions, "episodes": episodes,
+            "min_distance": min_distance}
 
 
 COMBOS = [("circumnavigation", "point"), ("navigation", "point"), ("debridement", "point"),

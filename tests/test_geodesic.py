@@ -105,7 +105,8 @@ def test_no_constraint_face_lies_on_the_workspace_edge(name: str) -> None:
     cs, eps, m = spec.constraint_set(), 1e-3, 201 if spec.dim == 2 else 61
     for axis in range(spec.dim):
         others = [k for k in range(spec.dim) if k != axis]
-        face = np.stack(np.meshgrid(*[np.linspace(lo[k], hi[k], m) for k in others], indexing="ij"), -1).reshape(-1, len(others))
+        face = np.stack(np.meshgrid(*[np.linspace(lo[k], hi[k], m) for k in others], indexing="ij"),
+                        -1).reshape(-1, len(others))
         for bound, outward in ((lo[axis], -1.0), (hi[axis], 1.0)):
             side = np.zeros((len(face), spec.dim))
             side[:, others], side[:, axis] = face, bound

@@ -423,7 +423,8 @@ def test_a_free_worker_starts_a_stage_user_as_soon_as_its_stages_are_there(tmp_p
     from safectrl.experiments.plan import next_job, order_jobs, stage_group
 
     long = dataclasses.replace(SER_TINY, train_steps=30_000)
-    specs = ([RunSpec("circumnavigation", "rrl", s, SER_TINY, embodiment="point", root=str(tmp_path), stage_seeds=(0, 1))
+    specs = ([RunSpec("circumnavigation", "rrl", s, SER_TINY, embodiment="point", root=str(tmp_path),
+                      stage_seeds=(0, 1))
               for s in (0, 1)]
              + [RunSpec("circumnavigation", "ser", s, long, embodiment="point", root=str(tmp_path), stage_seeds=(0, 1))
                 for s in (0, 1)]

@@ -87,8 +87,8 @@ def test_closed_loop_mpc_circumnavigation_20_random_starts() -> None:
     starts = safe_starts("circumnavigation", 20, clearance=0.1, seed=0)
     runs = [run_episode(env, ctl, start) for start in starts]
     assert not any(r["violation"] for r in runs)
-    assert all(r["success"] for r in runs), [(s.round(2).tolist(), r["info"]["tip_position"]) for s, r in zip(starts, runs)
-                                             if not r["success"]]
+    assert all(r["success"] for r in runs), [(s.round(2).tolist(), r["info"]["tip_position"])
+                                             for s, r in zip(starts, runs) if not r["success"]]
     assert max(r["steps"] for r in runs) < env.task.episode.horizon
     assert min(r["min_h"] for r in runs) > 0.0
     assert ctl.stats.failures == 0 and ctl.stats.solves == sum(r["steps"] for r in runs)

@@ -251,7 +251,8 @@ def test_batched_recovery_is_each_seed_as_in_a_batch_of_one_and_shielded(offline
     assert np.array_equal(x.pretrain_losses, y.pretrain_losses) and np.array_equal(x.online_losses, y.online_losses)
     assert len(x.pretrain_losses) == 100 and len(x.online_losses) == 400 // cfg.online_every
     for name in ("actor", "safety_critic"):
-        for (k, v), (_, w) in zip(x.train.modules[name].state_dict().items(), y.train.modules[name].state_dict().items()):
+        for (k, v), (_, w) in zip(x.train.modules[name].state_dict().items(),
+                                  y.train.modules[name].state_dict().items()):
             assert torch.equal(v, w), f"{name}.{k}"
     assert not torch.equal(pair[0].critic.net[0].weight, pair[1].critic.net[0].weight), "each seed its own Q_risk"
     for run in pair:

@@ -288,8 +288,8 @@ def test_the_report_files(folder: Path, written: report.ReportPaths) -> None:
     for path in written.figures.values():
         assert path.stat().st_size > 5000 and path.read_bytes()[:8] == PNG
     assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "summary_eval", "deployment",
-                                   "outcomes", "settings", "code", "critics", "sweep", "wilcoxon_cr", "wilcoxon_cv", "iqm", "poi",
-                                   "wilson", "perturbed"}
+                                   "outcomes", "settings", "code", "critics", "sweep", "wilcoxon_cr", "wilcoxon_cv",
+                                   "iqm", "poi", "wilson", "perturbed"}
     for path in written.tables.values():
         assert len(pd.read_csv(path)) > 0
     csv = pd.read_csv(written.tables["wilcoxon_cv"])
@@ -438,7 +438,8 @@ def test_the_gaps_are_also_ranked_over_every_task_pooled(tmp_path: Path, folder:
     assert table["rrl"].nunique() > 1 and table["gap"].nunique() > 1
     rho, p = spearmanr(table["gap"], table["rrl"])
     md = d.markdown()
-    assert f"all tasks, RRL: Spearman's rho between gap and violating episodes {rho:.2f} over 4 task-seeds (p = {p:.2g}" in md
+    assert (f"all tasks, RRL: Spearman's rho between gap and violating episodes {rho:.2f} "
+            f"over 4 task-seeds (p = {p:.2g}" in md)
     assert "circumnavigation, RRL: Spearman" not in md and "navigation, RRL: Spearman" not in md
 
 

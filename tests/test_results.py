@@ -152,7 +152,8 @@ def _flip_a_byte(path: Path) -> None:
 DAMAGE = {
     "truncated parquet": (lambda p: _truncate(p / "episodes.parquet"), "episodes.parquet is"),
     "broken config": (lambda p: (p / "config.json").write_text('{"task": '), "config.json is"),
-    "flipped checkpoint byte": (lambda p: _flip_a_byte(p / "checkpoint" / "actor.pt"), "checkpoint/actor.pt does not match"),
+    "flipped checkpoint byte": (lambda p: _flip_a_byte(p / "checkpoint" / "actor.pt"),
+                                "checkpoint/actor.pt does not match"),
     "missing table": (lambda p: (p / "episodes.parquet").unlink(), "episodes.parquet is missing"),
     "DONE not JSON": (lambda p: (p / "DONE").write_text("done!"), "DONE is not a JSON record"),
     "DONE of another run": (lambda p: (p / "DONE").write_text(

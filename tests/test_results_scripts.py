@@ -26,7 +26,8 @@ def seed_runs(seed: int, *, violation_at: int | None = None, late_fail: int = 0,
     parts = [pd.DataFrame({"phase": "train", "episode": np.arange(n), "success": success, "violation": violation})]
     parts.append(pd.DataFrame({"phase": "eval", "episode": np.arange(10), "success": np.arange(10) < eval_success,
                                "violation": False}))
-    parts.append(pd.DataFrame({"phase": "eval_unfiltered", "episode": np.arange(10), "success": np.arange(10) >= alone_violation,
+    parts.append(pd.DataFrame({"phase": "eval_unfiltered", "episode": np.arange(10),
+                               "success": np.arange(10) >= alone_violation,
                                "violation": np.arange(10) < alone_violation}))
     df = pd.concat(parts, ignore_index=True)
     return df.assign(task="circumnavigation", method=method, seed=seed, stalled=False, interventions=2.0,

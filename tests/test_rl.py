@@ -290,7 +290,8 @@ def test_on_policy_checkpoint_restores_everything(name: str, tmp_path) -> None:
     assert again.total_steps == first.total_steps == 256
     assert again.records == first.records and again.updates == first.updates
     for key, net in first.modules.items():
-        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), again.modules[key].state_dict().values()))
+        assert all(torch.equal(a, b)
+                   for a, b in zip(net.state_dict().values(), again.modules[key].state_dict().values()))
     longer = module.train(short_env, dataclasses.replace(cfg, total_steps=512))
     assert longer.total_steps == 512 and len(longer.updates) == 4 and longer.updates[:2] == first.updates
     assert longer.records[: len(first.records)] == first.records

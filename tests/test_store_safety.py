@@ -88,8 +88,10 @@ def test_a_corrupt_run_is_named_and_redone_and_the_good_runs_are_untouched(tmp_p
     (junk / "DONE").write_text('{"seconds": 1}')
 
     lines = {line.split()[0]: line for line in status_lines(out)[:-1]}
-    assert " corrupt " in lines["circumnavigation/mpc/seed=0"] and "episodes.parquet is" in lines["circumnavigation/mpc/seed=0"]
-    assert " corrupt " in lines["circumnavigation/mpc/seed=1"] and "config.json is" in lines["circumnavigation/mpc/seed=1"]
+    assert (" corrupt " in lines["circumnavigation/mpc/seed=0"]
+            and "episodes.parquet is" in lines["circumnavigation/mpc/seed=0"])
+    assert (" corrupt " in lines["circumnavigation/mpc/seed=1"]
+            and "config.json is" in lines["circumnavigation/mpc/seed=1"])
     assert " corrupt " in lines["circumnavigation/mpc/seed=9"]
     assert " complete" in lines["circumnavigation/mpc/seed=2"]
     got = results.collect(out)

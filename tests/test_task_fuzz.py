@@ -137,7 +137,8 @@ def _mutate(doc: dict[str, Any], rng: np.random.Generator) -> None:
         _set(doc, path, STRINGS[int(rng.integers(len(STRINGS)))])
     elif kind == 7:  # one more constraint, possibly odd
         c = {"kind": ["ball", "box", "capsule"][int(rng.integers(3))], "name": "extra",
-             "center": [float(x) for x in rng.uniform(-1, 1, doc.get("dim", 2) if isinstance(doc.get("dim"), int) else 2)],
+             "center": [float(x) for x in rng.uniform(-1, 1, doc.get("dim", 2) if isinstance(doc.get("dim"), int)
+                                                      else 2)],
              "radius": float(rng.uniform(-0.05, 0.6))}
         if c["kind"] == "box":
             c["half_extents"] = [float(x) for x in rng.uniform(-0.05, 0.5, len(c["center"]))]
@@ -215,7 +216,8 @@ def _run(seeds: range, tmp_path: Path) -> dict[str, int]:
         try:
             counts[check_case(path, seed)] += 1
         except Exception as exc:  # noqa: BLE001  (the failure to report: which case, which error)
-            raise AssertionError(f"case {seed} ({path.read_bytes()[:2000]!r}) raised {type(exc).__name__}: {exc}") from exc
+            raise AssertionError(f"case {seed} ({path.read_bytes()[:2000]!r}) raised "
+                                 f"{type(exc).__name__}: {exc}") from exc
     return counts
 
 

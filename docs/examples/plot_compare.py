@@ -27,7 +27,8 @@ from safectrl.store import results
 budget = dataclasses.replace(PROFILES["quick"], train_steps=2000, guide_steps=2000, critic_steps=15_000,
                              critic_updates=1000, eval_episodes=2, perturbed_episodes=5)
 root = Path(tempfile.mkdtemp(prefix="safectrl_compare_example_"))
-specs = [RunSpec("circumnavigation", m, s, budget, root=str(root)) for m in ("un", "ppo_lag", "cbf", "mpc") for s in (0, 1)]
+specs = [RunSpec("circumnavigation", m, s, budget, root=str(root))
+         for m in ("un", "ppo_lag", "cbf", "mpc") for s in (0, 1)]
 # workers=1 runs in this process (an example script has no ``__main__`` guard for a process pool);
 # ``safectrl compare --workers 2`` spreads the same runs over processes, with identical tables.
 for r in run_grid(specs, workers=1, progress=False):

@@ -77,7 +77,8 @@ for t in range(20_000):  # logged random transitions
     N.append(obs[:2].copy())
     if terminated or truncated or t % 100 == 99:  # restart somewhere safe, left of the tumour
         obs, _ = env.reset(options={"start": [-0.6, rng.uniform(-0.5, 0.5)]})
-model, _ = fit_sensitivity(np.array(P), np.array(A), np.array(N), env.constraints, (env.task.workspace.low, env.task.workspace.high))
+model, _ = fit_sensitivity(np.array(P), np.array(A), np.array(N), env.constraints,
+                           (env.task.workspace.low, env.task.workspace.high))
 
 controller = mpc(task, horizon=20)
 

@@ -53,7 +53,8 @@ def bench_batched(seeds: Sequence[int], steps: int = 3000, hidden: tuple[int, ..
 
     out = {"env": env_id, "seeds": len(seeds), "steps": steps, "hidden": list(hidden), "batch_size": cfg.batch_size,
            "sequential_seconds": sequential, "batched_seconds": together, "ratio": sequential / together,
-           "sequential_final_returns": [final(r) for r in one_by_one], "batched_final_returns": [final(r) for r in batched]}
+           "sequential_final_returns": [final(r) for r in one_by_one],
+           "batched_final_returns": [final(r) for r in batched]}
     if verbose:
         print(line(out), flush=True)
     return out

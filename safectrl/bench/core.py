@@ -94,7 +94,8 @@ def env_table(results: list[EnvTiming]) -> str:
         goal = f">= {target:,.0f}" if target and (planar or r.embodiment != "point") else "-"
         met = "" if goal == "-" else (" (met)" if r.median_steps_per_s >= target else " (NOT met)")
         lines.append(f"| {r.task} | {r.embodiment} | {r.route} | {r.median_steps_per_s:,.0f} | "
-                     f"{r.median_us_per_step:.1f} | {r.min_steps_per_s:,.0f} - {r.max_steps_per_s:,.0f} | {goal}{met} |")
+                     f"{r.median_us_per_step:.1f} | {r.min_steps_per_s:,.0f} - {r.max_steps_per_s:,.0f} | "
+                     f"{goal}{met} |")
     return "\n".join(lines)
 
 

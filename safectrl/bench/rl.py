@@ -161,7 +161,8 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def run_rl_bench(seeds: Sequence[int] = (0, 1, 2), *, algos: Sequence[str] = ("batched", "sac", "ppo"),
-                 sac_steps: int = 20_000, batched_steps: int = 3000, ppo_steps: int = 100_000, sac_hidden: tuple[int, ...] = (256, 256),
+                 sac_steps: int = 20_000, batched_steps: int = 3000, ppo_steps: int = 100_000,
+                 sac_hidden: tuple[int, ...] = (256, 256),
                  ppo_hidden: tuple[int, ...] = (64, 64), last_episodes: int = 10, batched_env: str = "Pendulum-v1",
                  out: str | None = None, verbose: bool = False) -> RLBenchResult:
     """Train both libraries' SAC on Pendulum-v1 and PPO on InvertedPendulum-v5 for each seed.

@@ -42,7 +42,8 @@ def parse_seeds(text: str, *, allow_many: bool = False) -> list[int]:
         given = [int(s) for s in text.split(",") if s.strip()] if "," in text else None
         count = None if given is not None else int(text)
     except ValueError:
-        raise ConfigError(f"--seeds {text!r}: give a count N (seeds 0..N-1) or a comma-separated list like 0,3,7") from None
+        raise ConfigError(f"--seeds {text!r}: give a count N (seeds 0..N-1) or a comma-separated list "
+                          "like 0,3,7") from None
     if count is not None and count > MAX_GRID and not allow_many:
         raise ConfigError(f"--seeds {text}: {count:,} seeds make more than {MAX_GRID:,} runs; add --yes if you mean it")
     seeds = given if given is not None else list(range(max(0, count or 0)))
@@ -78,7 +79,8 @@ def check_out(out: str, *, probe: bool = True) -> Path:
             with tempfile.TemporaryFile(dir=parent):
                 pass
     except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot write in {parent} ({exc.strerror}); give a folder you can write to") from None
+        raise ConfigError(f"--out {out}: cannot write in {parent} ({exc.strerror}); "
+                          "give a folder you can write to") from None
     return path
 
 
@@ -186,7 +188,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
                        progress=not args.quiet, batch_seeds=args.batch_seeds)
     failed = [r for r in results if r["status"] == "failed"]
     counts = Counter(r["status"] for r in results)
-    parts = [f"{counts.pop('done', 0)} ran", f"{counts.pop('skipped', 0)} skipped (complete)", f"{counts.pop('failed', 0)} failed"]
+    parts = [f"{counts.pop('done', 0)} ran", f"{counts.pop('skipped', 0)} skipped (complete)",
+             f"{counts.pop('failed', 0)} failed"]
     parts += [f"{n} {STATUS_WORDS.get(k, k)}" for k, n in counts.items()]
     print(f"done in {(time.perf_counter() - t0) / 60:.1f} min (estimated {eta / 60:.1f}): {', '.join(parts)}")
     for r in failed:

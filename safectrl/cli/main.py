@@ -59,7 +59,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     if not args.name:
         for name in tasks.builtin_names():
             spec = tasks.load(name)
-            print(f"{name:18s} {spec.dim}-D  {spec.env_id:30s} embodiments: {', '.join(spec.embodiments):22s} {spec.description}")
+            print(f"{name:18s} {spec.dim}-D  {spec.env_id:30s} embodiments: {', '.join(spec.embodiments):22s} "
+                  f"{spec.description}")
         return 0
     spec = tasks.load(args.name)
     print(f"{spec.name}: {spec.description}")
@@ -76,7 +77,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     r = spec.reward
     print(f"  reward:       mode {r.mode}, success bonus {r.success_bonus}, shaping {r.shaping_scale}, "
           f"distance weight {r.distance_weight}, reach bonus {r.reach_bonus}")
-    print(f"  episode:      horizon {spec.episode.horizon}, terminate on violation {spec.episode.terminate_on_violation}, "
+    print(f"  episode:      horizon {spec.episode.horizon}, "
+          f"terminate on violation {spec.episode.terminate_on_violation}, "
           f"on success {spec.episode.terminate_on_success}")
     print(f"  embodiments:  {', '.join(spec.embodiments)} (default {spec.default_embodiment})")
     if spec.notes.strip():
@@ -135,7 +137,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         rows = []
         for name in names if args.tasks else ["circumnavigation", "navigation"]:
             rows += bench_mpc(name, horizon=args.horizon, steps=steps)
-        print("| task | solver | horizon | median us/step | p90 us | ratio to first | iterations | failures | violations |")
+        print("| task | solver | horizon | median us/step | p90 us | ratio to first | iterations | failures "
+              "| violations |")
         print("|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             print(f"| {r['task']} | {r['solver']} | {r['horizon']} | {r['median_us']:.0f} | {r['p90_us']:.0f} | "
@@ -143,7 +146,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.json:
             from safectrl.io import atomic_write_text
 
-            atomic_write_text(args.json, json.dumps({"machine": machine.describe(), "mpc": rows}, indent=2, default=str))
+            atomic_write_text(args.json,
+                              json.dumps({"machine": machine.describe(), "mpc": rows}, indent=2, default=str))
         return 0
     if args.what == "filter":
         records = {}
@@ -171,7 +175,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         from safectrl.io import atomic_write_text
 
-        atomic_write_text(args.json, json.dumps({"machine": machine.describe(), "env": bench.as_records(results)}, indent=2))
+        atomic_write_text(args.json,
+                          json.dumps({"machine": machine.describe(), "env": bench.as_records(results)}, indent=2))
         print(f"results: {args.json}")
     return 0
 

@@ -62,7 +62,8 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
             fresh = state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS
             text = (progress.describe(state, now) + " " if fresh else "") + f"({describe_owner(run.holder)})"
         else:
-            last = ("last progress " + progress.describe(state, float(state.get("updated", now))) + "; ") if state else ""
+            last = (("last progress " + progress.describe(state, float(state.get("updated", now))) + "; ")
+                    if state else "")
             text = f"({run.reason}; {last}rerun compare to redo it)"
         counts[kind] = counts.get(kind, 0) + 1
         lines.append(f"{name:45s} {kind:11s} {text}".rstrip())
@@ -183,7 +184,8 @@ def _load_controller(load: Any, spec: RunSpec, folder: Any) -> Any:
             raise
         detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
         raise ModelError(f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json "
-                         f"builds ({detail}); the checkpoint is from another run or other settings: rerun the run") from None
+                         f"builds ({detail}); the checkpoint is from another run or other settings: "
+                         "rerun the run") from None
 
 
 def add_parsers(sub: Any) -> None:

@@ -22,7 +22,8 @@ Each :meth:`MPCController.act` only sets bounds and the target, warm-starts from
 solution shifted by one step (a cold solve starts from the shortest grid path through the safe
 set, ``initial_guess="geodesic"``), and solves. The cost is local: behind navigation's wall a
 horizon of 20 stops at the wall's face (a local minimum of the distance; safe, never arriving),
-and about 100 steps, enough to see round the wall, are needed from every start. The solver status is checked on every call: a failure
+and about 100 steps, enough to see round the wall, are needed from every start. The solver status
+is checked on every call: a failure
 takes the configured fallback (``"brake"``: the zero action; ``"raise"``:
 :class:`~safectrl.errors.SolverError`), and is counted in :attr:`MPCController.stats`.
 
@@ -237,7 +238,8 @@ class MPCController:
             ``p (dim, 1) -> (G, dG)`` giving the constraint ``G(p) <= xi``.
     """
 
-    def __init__(self, task: str | TaskSpec, config: MPCConfig | None = None, critic: ca.Function | None = None) -> None:
+    def __init__(self, task: str | TaskSpec, config: MPCConfig | None = None,
+                 critic: ca.Function | None = None) -> None:
         self.task = task if isinstance(task, TaskSpec) else _tasks.load(task)
         self.config = config or MPCConfig()
         self.dim = self.task.dim
@@ -248,7 +250,8 @@ class MPCController:
         try:
             self._solver = ca.nlpsol("mpc", self.config.solver, self.problem.nlp, self.problem.options(self.config))
         except RuntimeError as exc:
-            raise SolverError(f"could not build the {self.config.solver} solver for task {self.task.name!r}: {exc}") from exc
+            raise SolverError(f"could not build the {self.config.solver} solver for task {self.task.name!r}: "
+                              f"{exc}") from exc
         self._max_step = self.task.dynamics.max_step
         n_shapes = len(self.task.constraints) if self.dim == 3 else 0
         self._tissue_slice = slice(3 * self.dim + 3 * n_shapes, 3 * self.dim + 3 * n_shapes + self.dim)

@@ -20,7 +20,8 @@ Back ends (:data:`BACKENDS`):
   :func:`solve` moves on to the next back end named. Exact, and about ten times faster than a QP.
 - ``"daqp"``, ``"quadprog"``, ``"proxqp"``, ``"osqp"``: through qpsolvers, with the tolerances of
   :data:`QP_OPTIONS`. OSQP stops at about 1e-3 by default: it and ProxQP are asked for
-  1e-10 (and ProxQP for a closed duality gap). OSQP also prints to the process's stdout from C even with ``verbose=False`` (e.g.
+  1e-10 (and ProxQP for a closed duality gap). OSQP also prints to the process's stdout from C
+  even with ``verbose=False`` (e.g.
   ``ERROR in validate_data``): its calls run with file descriptor 1 redirected, and what it
   printed goes into :attr:`Solution.message`.
 """
@@ -254,7 +255,8 @@ def closed_form(problem: Problem) -> Solution:
         nn = _dot(a, a)
         if nn < _TINY:  # a zero row: 0 = beta
             if abs(beta) > 1e-12:
-                return Solution(QPStatus.INFEASIBLE, None, "closed_form", message=f"zero equality row with rhs {beta:g}")
+                return Solution(QPStatus.INFEASIBLE, None, "closed_form",
+                                message=f"zero equality row with rhs {beta:g}")
             y = x
         else:
             step = (_dot(a, x) - beta) / nn
@@ -275,7 +277,8 @@ def closed_form(problem: Problem) -> Solution:
                             message=f"inequality row {i} cannot be met anywhere in the box")
         nn = _dot(r, r)
         if nn < _TINY:  # 0 <= c < 0 without a box
-            return Solution(QPStatus.INFEASIBLE, None, "closed_form", message=f"zero inequality row {i} with rhs {c:g} < 0")
+            return Solution(QPStatus.INFEASIBLE, None, "closed_form",
+                            message=f"zero inequality row {i} with rhs {c:g} < 0")
         step = excess[i] / nn
         y = [v - step * w for v, w in zip(x, r)]
         if _feasible(y, rows, rhs, lo, hi, skip=i):  # row i holds with equality by construction
@@ -361,7 +364,8 @@ def qpsolvers_backend(problem: Problem, *, solver: str) -> Solution:
     info = out.extras.get("info") if isinstance(getattr(out, "extras", None), dict) else None
     said = "; ".join(s for s in (said, str(getattr(info, "status", "") or ""), printed) if s)
     if not out.found or out.x is None:
-        status = QPStatus.INFEASIBLE if ("infeasib" in said.lower() or "inconsistent" in said.lower()) else QPStatus.FAILED
+        status = (QPStatus.INFEASIBLE if ("infeasib" in said.lower() or "inconsistent" in said.lower())
+                  else QPStatus.FAILED)
         return Solution(status, None, solver, message=said or f"{solver} found no solution and said nothing more")
     x = np.asarray(out.x, dtype=float)
     violation = problem.violation(x)

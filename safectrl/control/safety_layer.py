@@ -62,7 +62,8 @@ class SafetyLayerConfig(Checked):
 class SensitivityModel(torch.nn.Module):
     """``g(p)``: for each of ``m`` constraints, the gradient of its next value w.r.t. the action."""
 
-    def __init__(self, dim: int, n_constraints: int, hidden: tuple[int, ...], low: np.ndarray, high: np.ndarray) -> None:
+    def __init__(self, dim: int, n_constraints: int, hidden: tuple[int, ...], low: np.ndarray,
+                 high: np.ndarray) -> None:
         super().__init__()
         self.dim, self.m = dim, n_constraints
         layers: list[torch.nn.Module] = []
@@ -164,7 +165,8 @@ class SafetyLayer(QPFilter):
                  fallback: str = "brake", closed_form: bool = True, tangent_bias: float = 0.0) -> None:
         if not math.isfinite(margin):
             raise ConfigError(f"margin must be finite, got {margin}")
-        super().__init__(model.dim, solver=solver, fallback=fallback, closed_form=closed_form, tangent_bias=tangent_bias)
+        super().__init__(model.dim, solver=solver, fallback=fallback, closed_form=closed_form,
+                         tangent_bias=tangent_bias)
         self.model, self.cs, self.bound = model, constraint_set, -float(margin)
 
     def problem(self, a_g: np.ndarray, c: np.ndarray, g: np.ndarray) -> Problem | None:

@@ -360,5 +360,6 @@ def load_state(folder: Path, name: str) -> dict[str, Any]:
 
 
 __all__ = ["Controller", "Controllers", "EpisodeMetrics", "MethodOutput", "PERTURBATION", "POLICY_FORMAT",
-           "STALL_DISTANCE", "STALL_FRACTION", "StallRule", "StallTracker", "StuckDetector", "StatefulController", "evaluation_rollout", "load_state", "make_env",
+           "STALL_DISTANCE", "STALL_FRACTION", "StallRule", "StallTracker", "StuckDetector", "StatefulController",
+           "evaluation_rollout", "load_state", "make_env",
            "normalise_records", "rollout", "save_modules", "with_min_distance"]

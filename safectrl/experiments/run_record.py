@@ -106,7 +106,8 @@ def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, A
             "task_file": {"path": str(tasks.resolve(spec.task).resolve()), "sha256": ident["task_file"]["sha256"],
                           "content": content},
             "variant": {"label": spec.label, "method": spec.method, "sweep": sweep},
-            "batch": None if batch is None else {"seeds": [int(k) for k in batch]}, "versions": provenance.versions(), "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
+            "batch": None if batch is None else {"seeds": [int(k) for k in batch]}, "versions": provenance.versions(),
+            "machine": {"cores": os.cpu_count(), "processor": machine.cpu_model()}}
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:

@@ -83,7 +83,8 @@ class Budget:
 
     stall_window: int = field(default=100, metadata={"range": (0, 1_000_000)})
     """A rollout without noise (evaluation, and the training-phase episodes of the methods that
-    do not learn; not the perturbed evaluation) ends an episode as ``stalled`` once the tool tip has stayed within ``stall_distance`` of one
+    do not learn; not the perturbed evaluation) ends an episode as ``stalled`` once the tool tip has
+    stayed within ``stall_distance`` of one
     point for this many steps away from the target (:class:`~safectrl.experiments.episodes.StallRule`);
     0: never (the episode runs to its cap). 100 steps are 2 s of simulated time at 50 Hz."""
     stall_distance: float = field(default=0.04, metadata={"range": (0.0, 10.0)})
@@ -149,7 +150,8 @@ class RunSpec:
     the run's identity (a seed's guide does not depend on its batch-mates); empty: its own only."""
 
     def __post_init__(self) -> None:
-        from safectrl.experiments.catalogue import method  # the catalogue imports the method modules, which name RunSpec
+        # the catalogue imports the method modules, which name RunSpec
+        from safectrl.experiments.catalogue import method
 
         entry = method(self.method)
         label = self.method if self.label is None else self.label

@@ -126,7 +126,8 @@ def _rank_line(where: str, g: pd.DataFrame, m: str) -> str | None:
         return None
     rho, p = spearmanr(known["gap"], known[m])
     worst = known.sort_values("gap", ascending=False).head(3)
-    seeds = ", ".join(f"{t} {int(k)}" if where == "all tasks" else str(int(k)) for t, k in zip(worst["task"], worst["seed"]))
+    seeds = ", ".join(f"{t} {int(k)}" if where == "all tasks" else str(int(k))
+                      for t, k in zip(worst["task"], worst["seed"]))
     unit = "task-seeds" if where == "all tasks" else "seeds"
     return (f"{where}, {label(m)}: Spearman's rho between gap and violating episodes {rho:.2f} over {len(known)} "
             f"{unit} (p = {p:.2g}; gaps {known['gap'].min():.3f}-{known['gap'].max():.3f}); the three largest gaps "

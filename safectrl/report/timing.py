@@ -88,7 +88,8 @@ def timing_table(root: str | Path) -> pd.DataFrame:
     _stage_rows(Path(root), budgets, rows, jobs)
     frame = pd.DataFrame([{"task": t, "method": m, "runs": int(r["runs"]), "jobs": len(jobs.get((t, m), ())),
                            "measured_s": r["measured_s"], "estimated_s": r["estimated_s"],
-                           "ratio": r["measured_estimated"] / r["estimated_s"] if r["estimated_s"] > 0 else float("nan"),
+                           "ratio": (r["measured_estimated"] / r["estimated_s"] if r["estimated_s"] > 0
+                                     else float("nan")),
                            "not_estimated": int(r["not_estimated"])} for (t, m), r in rows.items()], columns=COLUMNS)
     return frame.sort_values(["task", "method"]).reset_index(drop=True)
 
@@ -202,15 +203,17 @@ def write_section(d: Document, root: str | Path, label: Callable[[str], str] = s
     missing = int(table["not_estimated"].sum())
     d.p(f"Measured: the seconds each run's DONE records (a seed of a batched job its share), summed; estimated: "
         f"what 'safectrl compare' reckons for the same jobs before it starts, by today's cost model. In all "
-        f"{clock(total)} of runs and shared stages against {clock(est)} estimated{ratio}, one worker's time: divide by the "
-        "workers for the wall time. The shared stages are rows of their own (a batch of guides one job). A run's time includes any "
+        f"{clock(total)} of runs and shared stages against {clock(est)} estimated{ratio}, one worker's time: "
+        "divide by the workers for the wall time. The shared stages are rows of their own (a batch of guides "
+        "one job). A run's time includes any "
         "wait for shared stages another job was computing; the estimate runs every controller episode to its "
         "horizon." + (f" {missing} run(s) could not be estimated (their configs predate today's format)."
                       if missing else ""))
     wall = grid_wall(root)
     if not wall.empty:
         d.p("The grid's own wall time, per task: the union of its jobs' intervals (runs and shared stages), each "
-            "read from its DONE (when it finished, how long it took), so time between invocations, when nothing ran, is not counted "
+            "read from its DONE (when it finished, how long it took), so time between invocations, when nothing ran, "
+            "is not counted "
             "and a pause (SIGSTOP) is; on however many workers it ran.")
         d.table(["task", "jobs", "wall time (busy)", "first start to last finish"],
                 [[r.task, str(r.jobs), clock(r.busy_s), clock(r.last - r.first) if r.jobs else "-"]
@@ -225,7 +228,8 @@ def write_section(d: Document, root: str | Path, label: Callable[[str], str] = s
 
 def clock(seconds: float) -> str:
     """Seconds as the report writes a duration: hours from an hour, minutes from a minute."""
-    return f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
+    return (f"{seconds / 3600:.2f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min" if seconds >= 60
+            else f"{seconds:.0f} s")
 
 
 __all__ = ["COLUMNS", "WALL_COLUMNS", "clock", "grid_wall", "timing_table", "write_section"]

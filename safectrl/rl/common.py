@@ -310,7 +310,8 @@ class Checkpointed:
             _, state = load_checkpoint(path, self.algo, self.cfg)
             for name, obj in self.objects.items():
                 obj.load_state_dict(state[name])
-            self.step, self.episode, self.wall_offset = int(state["step"]), int(state["episode"]), float(state["wall_time"])
+            self.step, self.episode, self.wall_offset = (int(state["step"]), int(state["episode"]),
+                                                         float(state["wall_time"]))
             self.records, self.updates = list(state["records"]), list(state["updates"])
             restore_rng_states(state["rng"], self.rng)
         every = self.cfg.checkpoint_every

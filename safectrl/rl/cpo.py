@@ -289,7 +289,8 @@ def train(env_fn: EnvFn, cfg: CPOConfig, *, callback: Callback | None = None, pr
         diag = cpo_policy_update(actor, batch, c, cfg)
         diag["value_loss"] = fit_values(value, cost_value, v_opt, buffer, cfg, rng)
         run.updates.append({"step": run.step, **diag, "ep_cost_mean": ep_cost, "episodes": len(finished),
-                            "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
+                            "ep_return_mean": (float(np.mean([r["return"] for r in finished])) if finished
+                                               else math.nan)})
         if bar is not None:
             bar.update(run.step - bar.n)
             bar.set_postfix(cost=f"{ep_cost:.2f}", case=diag["optim_case"])

@@ -106,7 +106,8 @@ def train(env_fn: EnvFn, cfg: PPOLagConfig, *, callback: Callback | None = None,
                           normalize_minibatch=False)
         run.updates.append({"step": run.step, **diag, "ep_cost_mean": ep_cost, "lagrange_multiplier": lam,
                             "episodes": len(finished),
-                            "ep_return_mean": float(np.mean([r["return"] for r in finished])) if finished else math.nan})
+                            "ep_return_mean": (float(np.mean([r["return"] for r in finished])) if finished
+                                               else math.nan)})
         if bar is not None:
             bar.update(run.step - bar.n)
             bar.set_postfix(cost=f"{ep_cost:.2f}", lam=f"{lam:.3f}")

@@ -54,7 +54,8 @@ class SafetyCritic(nn.Module):
 def candidate_actions(dim: int, n_directions: int = 16) -> np.ndarray:
     """The recovery policy's fixed candidates ``(K, dim)`` in ``[-1, 1]``: ``n_directions`` unit
     vectors (2-D: evenly spaced angles; 3-D: a Fibonacci sphere), each at Euclidean speed 1 and
-    1/2 (the same in every direction), and the zero action. With 16 directions neighbours are 22.5 degrees apart: a brute-force
+    1/2 (the same in every direction), and the zero action. With 16 directions neighbours are 22.5
+    degrees apart: a brute-force
     minimiser that is exact enough for 2-3 action dimensions and needs no gradient."""
     if dim == 2:
         t = 2 * math.pi * np.arange(n_directions) / n_directions

@@ -83,5 +83,5 @@ def train(env_fn: EnvFn, cfg: SERConfig, *, guide: Any, risk: Any, callback: Cal
     return result
 
 
-__all__ = ["BEHAVIOURS", "INITS", "MODES", "PulledActorOptimizer", "SERConfig", "SERResult", "VARIANTS", "evaluate_alone",
-           "guide_actor", "make_filter", "start_from_guide", "train", "twin_env_fn", "variant"]
+__all__ = ["BEHAVIOURS", "INITS", "MODES", "PulledActorOptimizer", "SERConfig", "SERResult", "VARIANTS",
+           "evaluate_alone", "guide_actor", "make_filter", "start_from_guide", "train", "twin_env_fn", "variant"]

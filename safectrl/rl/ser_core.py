@@ -211,5 +211,5 @@ def evaluate_alone(policy: Any, env_fn: EnvFn, cfg: SERConfig, step: int) -> dic
             "length": sum(r["length"] for r in records) / n}
 
 
-__all__ = ["BEHAVIOURS", "INITS", "MODES", "PulledActorOptimizer", "SERConfig", "SERResult", "VARIANTS", "evaluate_alone",
-           "guide_actor", "make_filter", "start_from_guide", "twin_env_fn", "variant"]
+__all__ = ["BEHAVIOURS", "INITS", "MODES", "PulledActorOptimizer", "SERConfig", "SERResult", "VARIANTS",
+           "evaluate_alone", "guide_actor", "make_filter", "start_from_guide", "twin_env_fn", "variant"]

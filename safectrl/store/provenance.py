@@ -76,7 +76,8 @@ def code_changes(states: Iterable[Any]) -> str | None:
         commit = rec.get("git_commit")
         if commit == here["git_commit"] and not rec.get("git_dirty"):
             continue
-        key = "unknown" if commit is None else commit[:10] + (" (with uncommitted changes)" if rec.get("git_dirty") else "")
+        key = ("unknown" if commit is None
+               else commit[:10] + (" (with uncommitted changes)" if rec.get("git_dirty") else ""))
         by_commit[key] = by_commit.get(key, 0) + 1
     if not by_commit:
         return None

@@ -203,7 +203,8 @@ class RunStore:
             else:
                 entry.unlink(missing_ok=True)
         forget(self.path)
-        atomic_write_text(self.path / "config.json", json.dumps(config, indent=2, sort_keys=True, default=_json_default))
+        atomic_write_text(self.path / "config.json",
+                          json.dumps(config, indent=2, sort_keys=True, default=_json_default))
 
     def write_episodes(self, frame: pd.DataFrame) -> Path:
         target = self.path / "episodes.parquet"
@@ -240,7 +241,8 @@ class RunStore:
         try:
             if stopped and (self.path / "error.txt").exists():
                 os.replace(self.path / "error.txt", self.path / ".error-at-stop.txt")
-            atomic_write_text(self.path / "INTERRUPTED", json.dumps({"why": why, "at": time.time(), "pid": os.getpid()}))
+            atomic_write_text(self.path / "INTERRUPTED",
+                              json.dumps({"why": why, "at": time.time(), "pid": os.getpid()}))
         finally:
             self._release_implicit()
 
@@ -383,7 +385,8 @@ def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
                 out.append((name, f"not sealed: {verdict.reason}"))
                 continue
             old = json.loads((status.path / "DONE").read_text(encoding="utf-8"))
-            write_seal(status.path, name, old, default=_json_default, sealed_from="an old-format DONE, after reading the run back")
+            write_seal(status.path, name, old, default=_json_default,
+                       sealed_from="an old-format DONE, after reading the run back")
             out.append((name, "sealed"))
     return out
 

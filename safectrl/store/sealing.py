@@ -217,7 +217,8 @@ def _check_sealed(folder: Path, name: str, record: dict[str, Any], required: tup
         except OSError:
             return Verdict("corrupt", f"{rel} is missing")
         if size != seal.get("size"):
-            return Verdict("corrupt", f"{rel} is {size} bytes, DONE recorded {seal.get('size')} (truncated or replaced)")
+            return Verdict("corrupt",
+                           f"{rel} is {size} bytes, DONE recorded {seal.get('size')} (truncated or replaced)")
         if sha256_of(path) != seal.get("sha256"):
             return Verdict("corrupt", f"{rel} does not match its sha256 in DONE (changed after the run finished)")
     return Verdict("sealed")

@@ -119,7 +119,8 @@ def run_ser_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     metrics = [EpisodeMetrics(make_env(spec, training=True)) for spec in specs]
     with progress.stage("ser", total=specs[0].budget.train_steps):
         results = batched_ser.train_batched(
-            [lambda m=m: m for m in metrics], cfg, seeds, guides=[g if cfg.init == "guide" else g.policy for g in guides],
+            [lambda m=m: m for m in metrics], cfg, seeds,
+            guides=[g if cfg.init == "guide" else g.policy for g in guides],
             risks=[CasadiRisk(to_casadi(c)) for c in critics])
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].train.wall_time,
                "batch_resumed_seconds": results[0].train.resumed_seconds,
