@@ -27,13 +27,15 @@ demo: $(STAMP)
 scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
-## make test: the test suite, slow tests excluded (measured 6:18-8:12 on 2 free cores, 18:59 beside two training processes)
+## make test: ruff's check (under a second), then the test suite, slow tests excluded, the ten slowest listed
+## (the suite measured 6:18-8:12 on 2 free cores, 18:59 beside two training processes)
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/ruff check safectrl tests scripts docs/examples
+	$(BIN)/python -m pytest -n 2 -q --durations=10
 
-## make test-all: every test, slow ones included
+## make test-all: every test, slow ones included, the ten slowest listed (no ruff check)
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q -m ''
+	$(BIN)/python -m pytest -n 2 -q -m '' --durations=10
 
 ## make docs: the Sphinx site, examples executed, warnings as errors
 docs: $(STAMP)

@@ -127,7 +127,7 @@ def table(out: Path) -> str:
         t = [r["train"] for r in rs]
         episodes = sum(x["episodes"] for x in t)
 
-        def phase(name: str) -> str:
+        def phase(name: str, *, rs: list[dict[str, Any]] = rs) -> str:
             ps = [r[name] for r in rs if r.get(name)]
             if not ps:
                 return "-"

@@ -62,7 +62,7 @@ def test_one_batched_step_is_each_seeds_own_gradient_step() -> None:
     for i, m in enumerate(singles):
         draws = iter([noise[0][i], noise[1][i]])
         orig = torch.randn_like
-        torch.randn_like = lambda t, **k: next(draws)  # type: ignore[assignment]
+        torch.randn_like = lambda t, *, draws=draws, **k: next(draws)  # type: ignore[assignment]
         try:
             r = rows[i]
             m.update(ReplayBatch(r[:, :3], r[:, 3:4], r[:, 4], r[:, 5], r[:, 6:9], r[:, 9], r[:, 10]))
@@ -137,7 +137,7 @@ def test_the_optimiser_moves_each_seed_as_alone_whatever_its_place_in_the_stack(
         start = torch.randn(10, per, generator=gen)
         grads = [torch.randn(10, per, generator=gen) * 10 ** torch.randn(10, per, generator=gen) for _ in range(100)]
 
-        def run(rows: slice) -> torch.Tensor:
+        def run(rows: slice, *, start: torch.Tensor = start, grads: list[torch.Tensor] = grads) -> torch.Tensor:
             p = torch.nn.Parameter(start[rows].clone())
             opt = StackedAdam([p], rows.stop - rows.start, 3e-4)
             for g in grads:

@@ -82,7 +82,7 @@ def test_the_batched_pulling_term_is_the_one_seed_optimisers_step() -> None:
         pull.arm(batch.observations, batch.actions, flags[i])
         draws = iter([noise[0][i], noise[1][i]])
         orig = torch.randn_like
-        torch.randn_like = lambda t, **k: next(draws)  # type: ignore[assignment]
+        torch.randn_like = lambda t, *, draws=draws, **k: next(draws)  # type: ignore[assignment]
         try:
             m.update(batch)
         finally:

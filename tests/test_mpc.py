@@ -37,7 +37,7 @@ def run_episode(env: SafeCtrlEnv, ctl: MPCController, start: np.ndarray | None =
     obs, info = env.reset(seed=seed, options=None if start is None else {"start": start})
     ctl.reset()
     min_h, violated, steps = info["constraint_distance"], False, 0
-    for steps in range(1, (max_steps or env.task.episode.horizon) + 1):
+    for steps in range(1, (max_steps or env.task.episode.horizon) + 1):  # noqa: B007  (steps is read after the loop)
         obs, _, terminated, truncated, info = env.step(ctl.act(obs))
         min_h = min(min_h, info["constraint_distance"])
         violated |= info["violation"]

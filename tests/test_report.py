@@ -71,7 +71,7 @@ def run_episodes(env: SafeCtrlEnv, policy: Policy, phase: str, n: int, rng: np.r
         policy.reset()
         ret = cost = 0.0
         min_d, interventions, busy, near = np.inf, 0, 0.0, []
-        for t in range(CAP):
+        for t in range(CAP):  # noqa: B007  (t, the last step, is read after the loop)
             seen = obs + np.r_[noise * rng.standard_normal(2), np.zeros(len(obs) - 2)]
             t0 = time.perf_counter()
             a, intervened = policy(seen)

@@ -24,7 +24,7 @@ def rollout_records(seed: int, episodes: int = 3) -> list[dict]:
         env.reset(seed=seed + e, options={"start": [-0.45, 0.0]})
         ret = cost = 0.0
         min_d = np.inf
-        for t in range(60):
+        for t in range(60):  # noqa: B007  (t, the last step, is read after the loop)
             _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
             ret, cost, steps = ret + r, cost + info["cost"], steps + 1
             min_d = min(min_d, info["constraint_distance"])

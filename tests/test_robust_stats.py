@@ -180,6 +180,6 @@ def test_wilson_table_and_holm_columns(table: pd.DataFrame) -> None:
     assert (row["episodes"], row["violations"]) == (50, 2 + 3 + 4 + 5 + 6)
     assert (row["violation_low"], row["violation_high"]) == pytest.approx(robust.wilson(20, 50))
     tests = robust.with_holm(pd.concat([wilcoxon_table(table, m) for m in ("cr", "cv")], ignore_index=True))
-    for (task, metric), g in tests.groupby(["task", "metric"]):
+    for (_task, _metric), g in tests.groupby(["task", "metric"]):
         assert g["p_holm"].tolist() == pytest.approx(robust.holm(g["p_value"].to_numpy()).tolist())
     assert (tests["stars_holm"] != "n/a").all()

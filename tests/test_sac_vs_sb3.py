@@ -29,8 +29,8 @@ from safectrl.rl import sac
 from safectrl.rl.buffers import ReplayBatch
 
 sb3 = pytest.importorskip("stable_baselines3")
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.logger import configure  # noqa: E402  (after importorskip: skipped without sb3)
+from stable_baselines3.common.type_aliases import ReplayBufferSamples  # noqa: E402  (likewise)
 
 HIDDEN = (32, 32)
 STEPS = 500

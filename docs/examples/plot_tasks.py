@@ -11,6 +11,7 @@ what a tool tip must never enter; the green disk is the target.
 # %%
 # Render each task on its default embodiment, and the planar tasks on the PSM too.
 import matplotlib.pyplot as plt
+import numpy as np
 
 from safectrl import tasks
 from safectrl.envs import SafeCtrlEnv
@@ -32,8 +33,6 @@ fig.tight_layout()
 # %%
 # The signal every method is judged on: ``info["constraint_distance"]`` is the signed distance
 # of the tool tip to the constraint (negative inside), and ``info["cost"]`` is 1 on violation.
-import numpy as np
-
 env = SafeCtrlEnv("circumnavigation")
 env.reset(seed=0)
 distances = []

@@ -172,8 +172,8 @@ class Problem:
         for bound in (lo, hi):
             if bound is not None and (len(bound) != n or any(math.isnan(v) for v in bound)):
                 return f"a bound has {len(bound)} entries or NaN ones; expected {n} numbers"
-        if lo is not None and hi is not None and any(l > u for l, u in zip(lo, hi)):
-            return f"lb > ub at index {next(i for i, (l, u) in enumerate(zip(lo, hi)) if l > u)}"
+        if lo is not None and hi is not None and any(lower > upper for lower, upper in zip(lo, hi)):
+            return f"lb > ub at index {next(i for i, (lower, upper) in enumerate(zip(lo, hi)) if lower > upper)}"
         return None
 
 

@@ -192,7 +192,7 @@ def plot_critics(root: Path, out: Path, xi: Any = None) -> tuple[Path | None, li
     if not drawable:
         return None, notes
     fig = _figure(5.0 * len(drawable), 4.4)
-    for i, (task, spec, critic, level) in enumerate(drawable, start=1):
+    for i, (_task, spec, critic, level) in enumerate(drawable, start=1):
         if spec.dim == 2:
             ax = fig.add_subplot(1, len(drawable), i)
             plot_heatmap(ax, critic, spec, level, resolution=151)

@@ -44,7 +44,9 @@ class Document:
             elif kind == "ul":
                 out.append("\n".join(f"- {line}" for line in v))
             elif kind == "table":
-                cells = lambda r: "| " + " | ".join(c.replace("|", "\\|") for c in r) + " |"
+                def cells(r: list[str]) -> str:
+                    return "| " + " | ".join(c.replace("|", "\\|") for c in r) + " |"
+
                 out.append("\n".join([cells(v[0]), "|" + "---|" * len(v[0])] + [cells(r) for r in v[1]]))
             else:
                 out.append(f"![{v[1]}]({v[0]})\n\n*{v[1]}*")

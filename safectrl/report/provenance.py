@@ -49,7 +49,10 @@ def code_table(runs: Sequence[Any]) -> pd.DataFrame:
         versions = [run.config.get("versions") or {} for run in members]
         code = Counter(_code(v) if v else "not recorded" for v in versions)
         libs = Counter(_libraries(v) or "not recorded" for v in versions)
-        text = lambda c: "; ".join(f"{k} ({n})" for k, n in c.most_common())
+
+        def text(c: Counter[str]) -> str:
+            return "; ".join(f"{k} ({n})" for k, n in c.most_common())
+
         rows.append({"task": task, "method": method, "runs": len(members), "code": text(code),
                      "libraries": next(iter(libs)) if len(libs) == 1 else text(libs)})
     return pd.DataFrame(rows, columns=COLUMNS)

@@ -217,7 +217,7 @@ def poi_table(df: pd.DataFrame, baseline: str = BASELINE, *, metrics: Sequence[s
         for metric in metrics:
             sign = 1.0 if IQM_METRICS[metric][2] else -1.0
 
-            def sample(task: str, m: str) -> np.ndarray:
+            def sample(task: str, m: str, *, sign: float = sign, metric: str = metric) -> np.ndarray:
                 s = seeds[(seeds["task"] == task) & (seeds["method"] == m)]
                 return sign * s[metric].to_numpy(float)
 

@@ -49,7 +49,7 @@ class ReportWriter:
         roots = {self.inp.root, self.inp.root.resolve(), self.out, self.out.resolve()}
         for path in sorted((p for p in roots if p.is_absolute()), key=lambda p: -len(str(p))):
             rel = self.rel(path)
-            text = re.sub(r"(?<![\w.~/-])" + re.escape(str(path)), lambda _: rel, text)
+            text = re.sub(r"(?<![\w.~/-])" + re.escape(str(path)), lambda _, *, rel=rel: rel, text)
         return text
 
     def rel(self, path: Path) -> str:
