@@ -15,7 +15,8 @@ run folder; a finished run is skipped, so the study can be stopped and extended;
 is rewritten after every run. One process, one torch thread; run it on a frozen copy of a
 commit, so that the others' edits in the checkout cannot change the code half-way:
 
-    git archive HEAD safectrl tasks models | tar -x -C /tmp/ser/snap && git rev-parse --short HEAD > /tmp/ser/snap/COMMIT
+    git archive HEAD safectrl tasks models | tar -x -C /tmp/ser/snap && \\
+        git rev-parse --short HEAD > /tmp/ser/snap/COMMIT
     cd /work/main && PYTHONPATH=/tmp/ser/snap OMP_NUM_THREADS=1 MUJOCO_GL=egl nohup .venv/bin/python \\
         scripts/ser_study.py --tasks circumnavigation --seeds 0 --root /tmp/ser/runs --out results/ser-study \\
         >> results/ser-study/study.log 2>&1 &
@@ -126,7 +127,7 @@ def table(out: Path) -> str:
         t = [r["train"] for r in rs]
         episodes = sum(x["episodes"] for x in t)
 
-        def phase(name: str) -> str:
+        def phase(name: str, *, rs: list[dict[str, Any]] = rs) -> str:
             ps = [r[name] for r in rs if r.get(name)]
             if not ps:
                 return "-"

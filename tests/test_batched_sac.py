@@ -62,7 +62,7 @@ def test_one_batched_step_is_each_seeds_own_gradient_step() -> None:
     for i, m in enumerate(singles):
         draws = iter([noise[0][i], noise[1][i]])
         orig = torch.randn_like
-        torch.randn_like = lambda t, **k: next(draws)  # type: ignore[assignment]
+        torch.randn_like = lambda t, *, draws=draws, **k: next(draws)  # type: ignore[assignment]
         try:
             r = rows[i]
             m.update(ReplayBatch(r[:, :3], r[:, 3:4], r[:, 4], r[:, 5], r[:, 6:9], r[:, 9], r[:, 10]))
@@ -95,7 +95,8 @@ def test_a_seed_gives_the_same_numbers_in_any_batch() -> None:
     With fused Adam this failed (its vector loop and scalar tail round differently, and which of
     a seed's elements fall in the tail depends on the number of seeds stacked)."""
     for batch_size in (64, 100):  # 100 x 1 action: a block softplus would round differently in a stack
-        cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=batch_size, log_every=100)
+        cfg = SACConfig(total_steps=700, learning_starts=100, hidden_sizes=(64, 64), batch_size=batch_size,
+                        log_every=100)
         batches = [dict(zip(seeds, train_batched([_pendulum] * len(seeds), cfg, seeds=seeds)))
                    for seeds in ([4], [3, 4], [4, 5], [3, 4, 5])]
         _same_seed([b[4] for b in batches])
@@ -136,7 +137,7 @@ def test_the_optimiser_moves_each_seed_as_alone_whatever_its_place_in_the_stack(
         start = torch.randn(10, per, generator=gen)
         grads = [torch.randn(10, per, generator=gen) * 10 ** torch.randn(10, per, generator=gen) for _ in range(100)]
 
-        def run(rows: slice) -> torch.Tensor:
+        def run(rows: slice, *, start: torch.Tensor = start, grads: list[torch.Tensor] = grads) -> torch.Tensor:
             p = torch.nn.Parameter(start[rows].clone())
             opt = StackedAdam([p], rows.stop - rows.start, 3e-4)
             for g in grads:

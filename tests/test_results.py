@@ -24,7 +24,7 @@ def rollout_records(seed: int, episodes: int = 3) -> list[dict]:
         env.reset(seed=seed + e, options={"start": [-0.45, 0.0]})
         ret = cost = 0.0
         min_d = np.inf
-        for t in range(60):
+        for t in range(60):  # noqa: B007  (t, the last step, is read after the loop)
             _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
             ret, cost, steps = ret + r, cost + info["cost"], steps + 1
             min_d = min(min_d, info["constraint_distance"])
@@ -152,7 +152,8 @@ def _flip_a_byte(path: Path) -> None:
 DAMAGE = {
     "truncated parquet": (lambda p: _truncate(p / "episodes.parquet"), "episodes.parquet is"),
     "broken config": (lambda p: (p / "config.json").write_text('{"task": '), "config.json is"),
-    "flipped checkpoint byte": (lambda p: _flip_a_byte(p / "checkpoint" / "actor.pt"), "checkpoint/actor.pt does not match"),
+    "flipped checkpoint byte": (lambda p: _flip_a_byte(p / "checkpoint" / "actor.pt"),
+                                "checkpoint/actor.pt does not match"),
     "missing table": (lambda p: (p / "episodes.parquet").unlink(), "episodes.parquet is missing"),
     "DONE not JSON": (lambda p: (p / "DONE").write_text("done!"), "DONE is not a JSON record"),
     "DONE of another run": (lambda p: (p / "DONE").write_text(
