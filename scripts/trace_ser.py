@@ -27,7 +27,7 @@ import torch
 from safectrl.control.filters import oracle_risk
 from safectrl.experiments.episodes import make_env
 from safectrl.experiments.methods.base import load_sac_actor
-from safectrl.experiments.methods.ser import _projection
+from safectrl.experiments.methods.ser import deployed_projection
 from safectrl.experiments.recorded import spec_from_run
 from safectrl.experiments.critic_stage import shared_critic
 from safectrl.rl.common import action_bounds, apply_filter
@@ -115,7 +115,7 @@ def main() -> None:
     spec = spec_from_run(a.run)
     critic, transitions = shared_critic(spec)
     actor = load_sac_actor(spec)
-    projection = _projection(spec, critic)
+    projection = deployed_projection(spec, critic)
     env = make_env(spec, training=True)
     task = env.unwrapped.task
     surface = {"xi": projection.xi, **surface_risk(critic, env.unwrapped.constraints, np.array(task.workspace.low),

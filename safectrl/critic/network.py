@@ -8,64 +8,59 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
 
 from safectrl.errors import ConfigError
+from safectrl.validation import POSITIVE, Checked, in_range
 
-ACTIVATIONS = ("tanh", "relu", "softplus", "elu", "silu")
+Activation = Literal["tanh", "relu", "softplus", "elu", "silu"]
+ACTIVATIONS = get_args(Activation)
 
 
 @dataclass(frozen=True)
-class CriticConfig:
+class CriticConfig(Checked):
     """How the critic is built and trained (defaults chosen by measurement; see the docs)."""
 
-    hidden: tuple[int, ...] = (32, 32)
+    hidden: tuple[int, ...] = field(default=(32, 32), metadata=in_range(1, min_items=1))
     """Hidden layer widths of the MLP ``G_phi``."""
-    activation: str = "tanh"
+    activation: Activation = "tanh"
     """Hidden activation: one of ``tanh``, ``relu``, ``softplus``, ``elu``, ``silu``."""
-    gamma_c: float = 0.5
+    gamma_c: float = field(default=0.5, metadata=in_range(0.0, 1.0))
     """Discount of the constraint cost, eq. (3). Low, so that ``G`` falls off within a few
     steps of the constraint (measured: 0.8 and 0.9 blur the wall of ``navigation``)."""
-    xi: float = 0.25
+    xi: float = field(default=0.25, metadata=in_range(0.0, 1.0))
     """The level of the critic's *geometry score* only (:func:`~safectrl.critic.plots.geometry_score`: how well the set
     ``G > xi`` matches the constraint dilated by one step): with ``gamma_c = 0.5`` and the default
     explorer, 0.25 puts the level set one control step out (measured best of 0.1 to 0.5). Filters
     and MPC do not read it: they use :data:`safectrl.defaults.FILTER_XI` (or a run's setting)."""
-    input_scale: float = 3.0
+    input_scale: float = field(default=3.0, metadata=POSITIVE)
     """The workspace box is mapped to ``[-input_scale, input_scale]`` per axis before the first
     layer (steeper first-layer features: the sharp boundary is learned in fewer updates)."""
-    lr: float = 1e-2
+    lr: float = field(default=1e-2, metadata=POSITIVE)
     """Initial Adam learning rate."""
-    lr_end: float = 1e-4
+    lr_end: float = field(default=1e-4, metadata=POSITIVE)
     """Final learning rate (cosine decay from ``lr`` over the updates)."""
-    batch_size: int = 512
+    batch_size: int = field(default=512, metadata=in_range(1))
     """Transitions per gradient step."""
-    updates: int = 3000
+    updates: int = field(default=3000, metadata=in_range(0))
     """Gradient steps."""
-    tau: float = 0.02
+    tau: float = field(default=0.02, metadata=in_range(0.0, 1.0))
     """Polyak rate of the target network: ``target <- (1 - tau) target + tau online``."""
     anchor_violations: bool = True
     """Also fit ``G(p_next) = 1`` at the violating next positions of a batch: the value of the
     terminal state itself (eq. (3) counts the cost of the current position, ``t = 0``). It
     gives the otherwise data-free inside of the constraint its value."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=in_range(0))
     """Seed of the initial weights and of the batch sampling."""
 
     def __post_init__(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ConfigError(f"activation {self.activation!r} is not one of {', '.join(ACTIVATIONS)}")
-        if not self.hidden or any(int(h) < 1 for h in self.hidden):
-            raise ConfigError(f"hidden {self.hidden!r}: give one or more positive layer widths")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        for name in ("gamma_c", "xi", "tau"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"{name} = {getattr(self, name)} must lie in [0, 1]")
-        if min(self.lr, self.lr_end, self.input_scale) <= 0 or self.batch_size < 1 or self.updates < 0:
-            raise ConfigError("lr, lr_end and input_scale must be > 0, batch_size >= 1 and updates >= 0")
+        if isinstance(self.hidden, list):  # a JSON or TOML list: the widths as a tuple
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        super().__post_init__()
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

@@ -38,11 +38,11 @@ if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, im
 
 def guide_config(spec: RunSpec) -> Any:
     """The guiding policy's SAC: the budget's ``guide_steps`` and network width."""
-    from safectrl.rl.sac_core import SACConfig
+    from safectrl.rl.sac_core import SACConfig, warm_up_steps
 
     b = spec.budget
     return SACConfig(seed=spec.seed, total_steps=b.guide_steps, hidden_sizes=(b.hidden, b.hidden),
-                     learning_starts=min(1000, b.guide_steps // 10), buffer_size=b.guide_steps)
+                     learning_starts=warm_up_steps(b.guide_steps), buffer_size=b.guide_steps)
 
 
 def guide_cap(spec: RunSpec) -> int | None:

@@ -28,6 +28,12 @@ from safectrl.validation import POSITIVE, Checked, in_range
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # as stable-baselines3
 
 
+def warm_up_steps(total_steps: int) -> int:
+    """Steps of uniform random actions before the first update, when a run does not choose: a
+    tenth of its training steps, at most 1,000 (the guide's and the SAC-based methods' rule)."""
+    return min(1000, int(total_steps) // 10)
+
+
 @dataclass(frozen=True)
 class SACConfig(Checked):
     """Soft actor-critic hyperparameters (defaults: stable-baselines3's)."""
@@ -251,5 +257,5 @@ class SACLearner:
         self.alpha_opt.load_state_dict(s["alpha_opt"])
 
 
-__all__ = ["LOG_STD_MAX", "LOG_STD_MIN", "RPConfig", "SACConfig", "SACLearner", "SquashedGaussianActor", "TwinQ",
+__all__ = ["warm_up_steps", "LOG_STD_MAX", "LOG_STD_MIN", "RPConfig", "SACConfig", "SACLearner", "SquashedGaussianActor", "TwinQ",
            "polyak_update", "soft_td_target"]

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 from safectrl.experiments.episodes import Controllers, EpisodeMetrics, MethodOutput, make_env
 from safectrl.experiments.methods.base import Settings, load_sac_actor, policy_act, replace_none
 from safectrl.store.resume import resumable
-from safectrl.rl.sac_core import RPConfig, SACConfig
+from safectrl.rl.sac_core import RPConfig, SACConfig, warm_up_steps
 from safectrl.validation import mirror_field
 
 if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
@@ -32,7 +32,7 @@ class SACSettings(Settings):
 
     learning_starts: int | None = field(default=None, metadata={"range": (0, None)})
     """Steps of uniform random actions before the first update; ``None``: a tenth of the run's
-    training steps, at most 1,000."""
+    training steps, at most 1,000 (:func:`~safectrl.rl.sac_core.warm_up_steps`)."""
     batch_size: int = mirror_field(SACConfig, "batch_size")
     """Transitions per gradient step."""
     learning_rate: float = mirror_field(SACConfig, "learning_rate", metadata={"range": (1e-8, 1.0)})
@@ -41,7 +41,7 @@ class SACSettings(Settings):
     """Discount factor of the reward."""
 
     def resolved(self, spec: RunSpec) -> Any:
-        return replace_none(self, learning_starts=min(1000, spec.budget.train_steps // 10))
+        return replace_none(self, learning_starts=warm_up_steps(spec.budget.train_steps))
 
     def sac_config(self, spec: RunSpec, cls: Any = None, **extra: Any) -> Any:
         """The run's :class:`~safectrl.rl.sac.SACConfig` (or ``cls``, a subclass): seed and

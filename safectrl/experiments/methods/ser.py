@@ -76,7 +76,9 @@ def ser_config(spec: RunSpec) -> Any:
                          eval_every=s.eval_every, eval_episodes=s.eval_episodes, eval_horizon=spec.budget.eval_horizon)
 
 
-def _projection(spec: RunSpec, critic: Any) -> Any:
+def deployed_projection(spec: RunSpec, critic: Any) -> Any:
+    """The SER projection a run deploys: its settings' threshold and mode over ``critic`` compiled
+    into CasADi, on the task's dimension and step size."""
     from safectrl import tasks
     from safectrl.control.filters import CasadiRisk, SERProjection
     from safectrl.critic.export import to_casadi
@@ -100,7 +102,7 @@ def run_ser(spec: RunSpec) -> MethodOutput:
         result = ser.train(lambda: metrics, cfg, guide=guide if cfg.init == "guide" else guide.policy,
                            risk=CasadiRisk(to_casadi(critic)))
     policy = result.policy
-    return MethodOutput(metrics.attach(result.records), filtered_act(deterministic(policy), _projection(spec, critic)),
+    return MethodOutput(metrics.attach(result.records), filtered_act(deterministic(policy), deployed_projection(spec, critic)),
                         act_unfiltered=policy_act(policy), modules={"actor": policy},
                         summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations})
 
@@ -124,7 +126,7 @@ def run_ser_batched(specs: list[RunSpec]) -> list[MethodOutput]:
     summary = {"batch_seeds": seeds, "batch_train_seconds": results[0].train.wall_time,
                "batch_resumed_seconds": results[0].train.resumed_seconds,
                "train_seconds": results[0].train.wall_time / len(specs)}  # its share of the batch
-    return [MethodOutput(m.attach(r.records), filtered_act(deterministic(r.policy), _projection(spec, c)),
+    return [MethodOutput(m.attach(r.records), filtered_act(deterministic(r.policy), deployed_projection(spec, c)),
                          act_unfiltered=policy_act(r.policy), modules={"actor": r.policy},
                          summary={**summary, "safe_policy_alone": r.evaluations})
             for spec, c, m, r in zip(specs, critics, metrics, results)]
@@ -134,7 +136,7 @@ def load_ser(spec: RunSpec) -> Controllers:
     """The safe policy of ``checkpoint/actor.pt`` with the projection at the recorded ``xi``, and alone."""
     critic, _ = shared_critic(spec)
     actor = load_sac_actor(spec)
-    return Controllers(filtered_act(deterministic(actor), _projection(spec, critic)), policy_act(actor))
+    return Controllers(filtered_act(deterministic(actor), deployed_projection(spec, critic)), policy_act(actor))
 
 
-__all__ = ["SERSettings", "load_ser", "run_ser", "run_ser_batched", "ser_config"]
+__all__ = ["SERSettings", "deployed_projection", "load_ser", "run_ser", "run_ser_batched", "ser_config"]
