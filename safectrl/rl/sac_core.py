@@ -257,5 +257,5 @@ class SACLearner:
         self.alpha_opt.load_state_dict(s["alpha_opt"])
 
 
-__all__ = ["warm_up_steps", "LOG_STD_MAX", "LOG_STD_MIN", "RPConfig", "SACConfig", "SACLearner", "SquashedGaussianActor", "TwinQ",
-           "polyak_update", "soft_td_target"]
+__all__ = ["LOG_STD_MAX", "LOG_STD_MIN", "RPConfig", "SACConfig", "SACLearner", "SquashedGaussianActor", "TwinQ",
+           "polyak_update", "soft_td_target", "warm_up_steps"]

@@ -102,7 +102,8 @@ def run_ser(spec: RunSpec) -> MethodOutput:
         result = ser.train(lambda: metrics, cfg, guide=guide if cfg.init == "guide" else guide.policy,
                            risk=CasadiRisk(to_casadi(critic)))
     policy = result.policy
-    return MethodOutput(metrics.attach(result.records), filtered_act(deterministic(policy), deployed_projection(spec, critic)),
+    deployed = filtered_act(deterministic(policy), deployed_projection(spec, critic))
+    return MethodOutput(metrics.attach(result.records), deployed,
                         act_unfiltered=policy_act(policy), modules={"actor": policy},
                         summary={"train_seconds": result.train.wall_time, "safe_policy_alone": result.evaluations})
 
