@@ -97,8 +97,9 @@ def test_shared_stages_are_keyed_by_everything_they_depend_on() -> None:
     import dataclasses
 
     from safectrl.critic import CriticConfig
-    from safectrl.experiments.spec import shared_dir
-    from safectrl.experiments.catalogue import critic_payload, guide_payload
+    from safectrl.experiments.stage_store import shared_dir
+    from safectrl.experiments.critic_stage import critic_payload
+    from safectrl.experiments.guide_stage import guide_payload
 
     def folders(budget: Budget) -> tuple:
         spec = RunSpec("circumnavigation", "ser", 0, budget, root="r")
