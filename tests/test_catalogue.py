@@ -442,3 +442,10 @@ def test_the_reports_names_and_order_come_from_the_catalogue() -> None:
     assert {n: methods.label(n) for n in METHODS} == {n: m.label for n, m in METHODS.items()}
     assert methods.method_order()[0] == methods.BASELINE and set(methods.method_order()) == set(METHODS)
     assert methods.label("ser_xi0.05") == "ser_xi0.05", "a variant keeps its own label"
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, 2**64, 1.5, True])
+def test_a_run_spec_refuses_a_seed_out_of_range(seed: object) -> None:
+    with pytest.raises(ConfigError, match="seed"):
+        RunSpec("circumnavigation", "cbf", seed)  # type: ignore[arg-type]
+    assert RunSpec("circumnavigation", "cbf", np.int64(7)).seed == 7

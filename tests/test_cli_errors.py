@@ -150,12 +150,23 @@ def test_a_task_file_that_is_not_toml_is_one_line(tmp_path: Path, capsys: pytest
         (["--seeds", "1000000"], ["--yes"]),
         (["--tasks", "navigaton"], ["navigation"]),
         (["--methods", "sre"], ["sre"]),
+        (["--methods", ""], ["--methods", "at least one"]),
+        (["--tasks", ""], ["--tasks", "at least one"]),
+        (["--seeds", ""], ["--seeds"]),
+        (["--seeds", str(2**64)], ["--seeds", "too many", "1,000,000"]),
+        (["--seeds", f"0,{2**32}"], ["experiment.seeds[1]", "4294967295"]),
+        (["--seeds", str(2**64), "--yes"], ["--seeds", "too many", "1,000,000"]),
+        (["EMPTY"], ["holds no table"]),
+        (["NO_TASKS"], ["experiment.tasks", "no tasks"]),
     ],
 )
 def test_compare_refusals_are_one_line_through_main(argv: list[str], expected: list[str], tmp_path: Path, a_file: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """The compare command's own checks (cli/compare.py), seen through main's error handling."""
-    argv = [str(a_file) if a == "FILE" else a for a in argv]
+    (tmp_path / "empty.toml").write_text("")
+    (tmp_path / "no_tasks.toml").write_text("[experiment]\ntasks = []\nseeds = 1\nmethods = ['cbf']\n")
+    files = {"FILE": str(a_file), "EMPTY": str(tmp_path / "empty.toml"), "NO_TASKS": str(tmp_path / "no_tasks.toml")}
+    argv = [files.get(a, a) for a in argv]
     if "--out" not in argv:
         argv += ["--out", str(tmp_path / "runs")]
     t0 = time.perf_counter()

@@ -278,7 +278,7 @@ def test_experiment_file_errors(tmp_path: Path, body: str, words: list[str]) -> 
     ("seeds = []", ["'experiment.seeds'", "empty list"]),
     ("seeds = [1, 1]", ["listed twice"]),
     ("seeds = 10_000_000", ["'experiment.seeds'", "too many"]),
-    ("seeds = [-1]", ["'experiment.seeds[0]'", "value >= 0"]),
+    ("seeds = [-1]", ["'experiment.seeds[0]'", "0 <= value <= 4294967295"]),
     ('embodiment = "kuka"', ["'experiment.embodiment'", "one of 'point', 'psm', 'ur5', 'panda'"]),
     ('tasks = ["circumnavigation"]\nembodiment = "ur5"', ["does not declare embodiment 'ur5'", "point, psm"]),
     ('reward_mode = "dens"', ["did you mean 'dense'"]),

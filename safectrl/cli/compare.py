@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from safectrl.errors import ConfigError
 
-if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+if TYPE_CHECKING:  # annotations only: the experiments layer is imported when a command runs
     from safectrl.experiments.spec import RunSpec
 
 MAX_GRID = 10_000
@@ -38,12 +38,17 @@ SHOWN_CHANGES = 20
 def parse_seeds(text: str, *, allow_many: bool = False) -> list[int]:
     """``"3"`` -> seeds 0, 1, 2; ``"0,3,7"`` -> those seeds. A count above :data:`MAX_GRID` needs
     ``allow_many`` (``--yes``)."""
+    from safectrl.experiments.experiment_tables import MAX_SEEDS
+
     try:
         given = [int(s) for s in text.split(",") if s.strip()] if "," in text else None
         count = None if given is not None else int(text)
     except ValueError:
         raise ConfigError(f"--seeds {text!r}: give a count N (seeds 0..N-1) or a comma-separated list "
                           "like 0,3,7") from None
+    if count is not None and count > MAX_SEEDS:  # before the seeds are listed: a count of 2**64 is no list
+        raise ConfigError(f"--seeds {text}: a count of {count:,} is too many; expected 1 <= count <= {MAX_SEEDS:,} "
+                          "or a list such as 0,3,7")
     if count is not None and count > MAX_GRID and not allow_many:
         raise ConfigError(f"--seeds {text}: {count:,} seeds make more than {MAX_GRID:,} runs; add --yes if you mean it")
     seeds = given if given is not None else list(range(max(0, count or 0)))
@@ -90,9 +95,11 @@ def _positive(args: argparse.Namespace, name: str) -> None:
         raise ConfigError(f"--{name.replace('_', '-')} {value}: expected a positive number (>= 1)")
 
 
-def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = "", seeds: str = "",
-                 methods_flag: str = "--methods") -> Any:
-    """The experiment the command line asks for (file or profile, with every change), validated."""
+def load_for_cli(args: argparse.Namespace, *, tasks: str | None = None, methods: str | None = None,
+                 seeds: str | None = None, methods_flag: str = "--methods") -> Any:
+    """The experiment the command line asks for (file or profile, with every change), validated.
+    ``None``: the flag was not given (the experiment's own); an empty value is an error, never
+    "everything"."""
     from safectrl.experiments.experiment import load_experiment
     from safectrl.experiments.settings import Override, parse_override
 
@@ -114,13 +121,13 @@ def load_for_cli(args: argparse.Namespace, *, tasks: str = "", methods: str = ""
         value = getattr(args, flag, None)
         if value is not None:
             overrides.append(Override("budget", flag, value, f"--{flag.replace('_', '-')} {value}"))
-    if tasks:
+    if tasks is not None:
         overrides.append(Override("experiment", "tasks", _names(tasks, "--tasks"), f"--tasks {tasks}"))
-    if seeds:
+    if seeds is not None:
         overrides.append(Override("experiment", "seeds", parse_seeds(seeds, allow_many=args.yes), f"--seeds {seeds}"))
     if args.embodiment:
         overrides.append(Override("experiment", "embodiment", args.embodiment, f"--embodiment {args.embodiment}"))
-    select = _names(methods, methods_flag) if methods else None
+    select = _names(methods, methods_flag) if methods is not None else None
     exp = load_experiment(args.experiment or args.profile or "quick", overrides=overrides, select=select,
                           select_source=methods_flag)
     if exp.size > MAX_GRID and not args.yes:
@@ -301,11 +308,11 @@ def add_parsers(sub: Any) -> None:
                                    "\n\nMethods:\n" + describe_methods(METHODS),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_experiment_options(p)
-    p.add_argument("--tasks", default="", help="comma-separated tasks or task files (default: the experiment's)")
-    p.add_argument("--methods", default="",
+    p.add_argument("--tasks", default=None, help="comma-separated tasks or task files (default: the experiment's)")
+    p.add_argument("--methods", default=None,
                    help="comma-separated methods or variant labels (default: the experiment's); a method the "
                         "experiment does not have runs at its defaults")
-    p.add_argument("--seeds", default="", help="a count N (seeds 0..N-1) or a list 0,3,7 (default: the experiment's)")
+    p.add_argument("--seeds", default=None, help="a count N (seeds 0..N-1) or a list 0,3,7 (default: the experiment's)")
     p.add_argument("--workers", type=int, default=2, help="parallel runs (default: 2, this machine's cores)")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local process pool (default) or Ray")

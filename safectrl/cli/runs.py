@@ -16,7 +16,7 @@ from safectrl.cli.args import (
 )
 from safectrl.errors import ConfigError, ModelError
 
-if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
+if TYPE_CHECKING:  # annotations only: the experiments layer is imported when a command runs
     from safectrl.experiments.spec import RunSpec
 
 FOLDER_HINT = "give the --out folder of 'safectrl compare'"

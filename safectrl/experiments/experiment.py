@@ -177,7 +177,11 @@ def load_experiment(path_or_name: str | Path, *, overrides: Sequence[Override | 
     catalogue method's name selects its run, or its variants, or adds it at its settings).
     ``catalogue`` maps method names to config classes (default: the method catalogue's)."""
     path = resolve_experiment(path_or_name)
-    return experiment_from_dict(read_toml(path), source=str(path), folder=path.parent, default_name=path.stem,
+    raw = read_toml(path)
+    if not raw:
+        raise ConfigError(f"{path}: the file holds no table; an experiment file names at least what it runs "
+                          "([experiment] tasks, seeds and methods, or a [methods.<name>] table)")
+    return experiment_from_dict(raw, source=str(path), folder=path.parent, default_name=path.stem,
                                 overrides=overrides, select=select, select_source=select_source, catalogue=catalogue)
 
 

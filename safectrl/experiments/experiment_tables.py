@@ -16,7 +16,7 @@ from safectrl import tasks as task_files
 from safectrl.errors import ConfigError, SafeCtrlError
 from safectrl.experiments.settings import Override, Run, apply_override, expand, is_sweep
 from safectrl.validation import check_key, check_settings, check_value, closest, field_types, is_sequence_type
-from safectrl.experiments.spec import Budget
+from safectrl.experiments.spec import Budget, MAX_SEED
 from safectrl.tasks.spec import RewardMode
 
 SECTIONS = ("experiment", "budget", "methods", "variants")
@@ -40,8 +40,8 @@ class ExperimentTable:
     tasks: tuple[str, ...] = ()
     """Built-in task names or task files (a relative path is relative to the experiment file);
     empty: every built-in task."""
-    seeds: int | tuple[int, ...] = field(default=3, metadata={"range": (0, None)})
-    """A count N (seeds 0..N-1, 1 <= N <= 1,000,000) or a list of seeds (each >= 0)."""
+    seeds: int | tuple[int, ...] = field(default=3, metadata={"range": (0, MAX_SEED)})
+    """A count N (seeds 0..N-1, 1 <= N <= 1,000,000) or a list of seeds (each 0 <= seed <= 2**32 - 1)."""
     methods: tuple[str, ...] | Literal["all"] | None = None
     """The catalogue methods to run at their ``[methods.<name>]`` settings, or ``"all"``; default:
     those with a table, or every method when the file has no table and no variant."""
@@ -85,6 +85,9 @@ def check_tables(raw: Mapping[str, Any], configs: Mapping[str, Any], source: str
                               + f" (valid tables: {', '.join(SECTIONS)})")
     for key in ("experiment", "budget"):
         as_table(raw.get(key), key, source)
+    if (raw.get("experiment") or {}).get("tasks") == []:
+        raise ConfigError(f"{source}: key 'experiment.tasks': an empty list is no tasks; name at least one, or "
+                          "leave the key out (every built-in task)")
     file_methods = tables_of(raw, "methods", source)
     for name in file_methods:
         _known_method(name, configs, source, f"methods.{name}")

@@ -14,6 +14,7 @@ looks its method up when it is made (to check its settings), through
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -23,6 +24,10 @@ from safectrl.experiments.episodes import StallRule
 from safectrl.experiments.settings import settings_dict
 from safectrl.store.results import RunStore, run_name
 from safectrl.validation import check_fields
+
+
+MAX_SEED = 2**32 - 1
+"""The largest seed a run takes: numpy's legacy seeding and the task files' seeds take 32 bits."""
 
 
 @dataclass(frozen=True)
@@ -154,6 +159,10 @@ class RunSpec:
         from safectrl.experiments.catalogue import method
 
         entry = method(self.method)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed {self.seed!r} (run {self.task}/{self.method}): expected an integer "
+                              f"0 <= seed <= {MAX_SEED:,}")
+        object.__setattr__(self, "seed", int(self.seed))
         label = self.method if self.label is None else self.label
         if not isinstance(label, str) or not _LABEL.fullmatch(label):
             raise ConfigError(f"run label {label!r} (method {self.method}): use letters, digits, '_', '.' and '-', "
@@ -191,4 +200,4 @@ class RunSpec:
         return RunStore(self.root, self.task, self.label, self.seed)
 
 
-__all__ = ["BEFORE_RECORDED", "Budget", "RunSpec"]
+__all__ = ["BEFORE_RECORDED", "Budget", "MAX_SEED", "RunSpec"]
