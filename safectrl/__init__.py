@@ -25,7 +25,9 @@ def _register_builtin_envs() -> None:
 
     for name, env_id in BUILTIN_TASKS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": name})
+            # order_enforce off: the env refuses a step before reset itself, with an ActionError
+            gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": name},
+                               order_enforce=False)
 
 
 _register_builtin_envs()

@@ -390,3 +390,28 @@ def test_observations_stay_in_the_observation_space(task: str, embodiment: str) 
 def test_bad_constructor_arguments_are_refused(kwargs: dict, expected: str) -> None:
     with pytest.raises((TaskError, ConfigError), match=expected.replace("(", r"\(")):
         SafeCtrlEnv(**{"task": "circumnavigation", **kwargs})
+
+
+def test_reset_options_and_make_arguments_are_checked_as_a_task_file_is() -> None:
+    """A start inside the target's radius is refused as an option, as in a file; a non-boolean
+    randomize_target is refused (bool('no') is True); a step before reset through gymnasium.make
+    is the toolkit's ActionError; a numpy integer seed is a seed."""
+    import gymnasium
+
+    import safectrl  # noqa: F401  (registers the built-in tasks)
+    from safectrl.errors import ActionError, ConfigError, TaskError
+
+    env = SafeCtrlEnv("circumnavigation", embodiment="point")
+    target = np.array(env.task.target.position)
+    with pytest.raises(TaskError, match="within the target's radius"):
+        env.reset(seed=0, options={"start": target + 0.5 * env.task.target.radius})
+    with pytest.raises(ActionError):
+        env.step(np.zeros(env.dim))  # a refused reset leaves no episode to step
+    obs, _ = env.reset(seed=0, options={"start": target - 0.3})
+    assert np.allclose(obs[:env.dim], target - 0.3)
+    with pytest.raises(ConfigError, match="randomize_target"):
+        gymnasium.make("safectrl/Circumnavigation-v0", randomize_target="no")
+    made = gymnasium.make("safectrl/Circumnavigation-v0")
+    with pytest.raises(ActionError, match="before reset"):
+        made.step(made.action_space.sample())
+    assert np.array_equal(made.reset(seed=np.int64(3))[0], made.reset(seed=3)[0])

@@ -108,6 +108,8 @@ class SafeCtrlEnv(gymnasium.Env):
         spec = self.task
         self.embodiment_name = embodiment or spec.default_embodiment
         _check_arguments(spec, self.embodiment_name, reward_mode, render_mode, width, height)
+        if not isinstance(randomize_target, (bool, np.bool_)):  # bool("no") is True
+            raise ConfigError(f"randomize_target={randomize_target!r}: expected True or False")
         self.reward_mode = reward_mode or spec.reward.mode
         self._geodesic = GeodesicField(spec) if self.reward_mode == "geodesic" else None
         self.randomize_target = bool(randomize_target)
@@ -210,7 +212,7 @@ class SafeCtrlEnv(gymnasium.Env):
         them; each is checked (see the module docstring) before anything is simulated."""
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
             raise ConfigError(f"reset seed {short(seed)}: expected an integer >= 0 or None")
-        super().reset(seed=seed)
+        super().reset(seed=None if seed is None else int(seed))  # gymnasium takes a python int only
         chosen = check_reset_options(options, self.task, self.constraints, self._low, self._high)
         spec = self.task
         start = chosen.get("start")
@@ -225,6 +227,11 @@ class SafeCtrlEnv(gymnasium.Env):
             target = self._draw_target(start)
         else:
             target = np.array(spec.target.position)
+        if chosen and spec.grasp is None and float(np.linalg.norm(target - start)) <= spec.target.radius:
+            self._needs_reset = True  # as a task file would be: an episode that succeeds before it starts
+            raise TaskError(f"reset options: the start {np.round(start, 6).tolist()} lies within the target's radius "
+                            f"({spec.target.radius}) of the target {np.round(target, 6).tolist()}; every step would "
+                            "succeed at once: give a start and a target further apart")
         mujoco.mj_resetData(self.model, self.data)
         self._target = target
         self.data.mocap_pos[self._target_mocap] = self.frame.to_robot(target)
@@ -443,7 +450,8 @@ def register_task(name_or_path: str) -> str:
     env_id = spec.env_id
     existing = gymnasium.registry.get(env_id)
     if existing is None:
-        gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": str(name_or_path)})
+        gymnasium.register(id=env_id, entry_point="safectrl.envs.env:SafeCtrlEnv", kwargs={"task": str(name_or_path)},
+                           order_enforce=False)  # the env refuses a step before reset itself, with an ActionError
     elif _tasks.resolve(existing.kwargs["task"]).resolve() != _tasks.resolve(name_or_path).resolve():
         raise TaskError(f"{env_id} is already registered for {existing.kwargs['task']!r}; give the task in "
                         f"{name_or_path!r} another 'name'")
