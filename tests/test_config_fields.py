@@ -190,3 +190,28 @@ def test_a_copied_default_would_fail_the_check() -> None:
     finally:
         del OWNERS[Copy], OWNERS[Read]
     assert Read().batch_size == SACConfig().batch_size and dataclasses.fields(Read)[0].metadata["range"] == (1, None)
+
+
+def test_every_numeric_setting_of_a_comparison_has_a_finite_range() -> None:
+    """Every budget field and every method setting that is a number is bounded on both sides, so
+    that a mistyped value (``--set mpc.horizon=100000000``) is refused before any work."""
+    import typing
+
+    from safectrl.experiments.catalogue import METHODS
+    from safectrl.experiments.spec import Budget
+    from safectrl.validation import field_types
+
+    def numeric(tp: object) -> bool:
+        args = typing.get_args(tp) or (tp,)
+        return any(a in (int, float) or numeric(a) for a in args if a is not type(None) and a is not tp) \
+            or tp in (int, float)
+
+    open_ended = []
+    for cls in (Budget, *(m.config for m in METHODS.values())):
+        for name, (tp, f) in field_types(cls).items():
+            if tp is bool or not numeric(tp):
+                continue
+            lo, hi = f.metadata.get("range", (None, None))
+            if lo is None or hi is None:
+                open_ended.append(f"{cls.__name__}.{name}: {f.metadata.get('range')}")
+    assert not open_ended, "settings without a finite range:\n" + "\n".join(open_ended)

@@ -36,32 +36,32 @@ class Budget:
     width is here, not in a method's settings: it is a scale of the whole comparison (the shared
     guiding policy has it too), the same for every learner so that none gets more capacity."""
 
-    train_steps: int = field(default=20_000, metadata={"range": (1, None)})
+    train_steps: int = field(default=20_000, metadata={"range": (1, 100_000_000)})
     """Training steps of each learning method."""
-    guide_steps: int = field(default=20_000, metadata={"range": (1, None)})
+    guide_steps: int = field(default=20_000, metadata={"range": (1, 100_000_000)})
     """SAC steps of the guiding policy (shared pretraining)."""
-    critic_steps: int = field(default=60_000, metadata={"range": (1, None)})
+    critic_steps: int = field(default=60_000, metadata={"range": (1, 100_000_000)})
     """Exploration steps for the critic (shared pretraining)."""
-    critic_updates: int = field(default=3_000, metadata={"range": (0, None)})
+    critic_updates: int = field(default=3_000, metadata={"range": (0, 10_000_000)})
     """Critic gradient steps."""
-    eval_episodes: int = field(default=10, metadata={"range": (0, None)})
+    eval_episodes: int = field(default=10, metadata={"range": (0, 10_000)})
     """Evaluation episodes of the final policy or controller (and of the policy alone, where a
     method has one)."""
-    perturbed_episodes: int = field(default=20, metadata={"range": (0, None)})
+    perturbed_episodes: int = field(default=20, metadata={"range": (0, 10_000)})
     """Evaluation episodes under observation noise and action perturbation (paper Fig. 8)."""
-    eval_horizon: int = field(default=600, metadata={"range": (1, None)})
+    eval_horizon: int = field(default=600, metadata={"range": (1, 1_000_000)})
     """Step cap of evaluation episodes (the task horizon can be 3000)."""
     hidden: int = field(default=64, metadata={"range": (1, 4096)})
     """Hidden layer width of every network a run trains (two layers): the learners' and the
     guiding policy's."""
-    controller_episodes: int = field(default=20, metadata={"range": (0, None)})
+    controller_episodes: int = field(default=20, metadata={"range": (0, 10_000)})
     """Training-phase episodes of the non-learning methods (mpc, cbf, ...: their curves are
     flat by construction, so a few show it)."""
-    train_horizon: int | None = field(default=None, metadata={"range": (1, None)})
+    train_horizon: int | None = field(default=None, metadata={"range": (1, 1_000_000)})
     """Cap on training episodes (a time limit, bootstrapped like the task's horizon); ``None``:
     the task's own horizon (3000 on the planar tasks). Short budgets set it so that a run sees
     enough episodes for the curves."""
-    guide_horizon: int | None = field(default=None, metadata={"range": (1, None)})
+    guide_horizon: int | None = field(default=None, metadata={"range": (1, 1_000_000)})
     """Cap on the guiding policy's training episodes (random targets); ``None``: ``train_horizon``.
     The paper profile sets 600, by measurement on circumnavigation (seed 0, 100,000 SAC steps,
     256-wide): trained on the task's 3000-step episodes (65 of them) the guide reached the fixed

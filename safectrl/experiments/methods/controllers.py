@@ -37,10 +37,10 @@ MPC_HORIZON = default_of(MPCConfig, "horizon")
 class MPCSettings(Settings):
     """Nonlinear MPC with the task's analytic signed distance as its constraint."""
 
-    horizon: int | None = field(default=None, metadata={"range": (1, None)})
+    horizon: int | None = field(default=None, metadata={"range": (1, 1_000)})
     """Control steps planned ahead; ``None``: the task's default (:data:`MPC_HORIZONS`: 100 on
     navigation, else 20), resolved and recorded when the run starts."""
-    margin: float = mirror_field(MPCConfig, "margin", metadata={"range": (0.0, None)})
+    margin: float = mirror_field(MPCConfig, "margin", metadata={"range": (0.0, 1.0)})
     """Required clearance ``h(p_k) >= margin`` (task units; 0.02 is one full step on the planar tasks)."""
     solver: Solver = mirror_field(MPCConfig, "solver")
     """``"fatrop"`` (structure-exploiting interior point) or ``"ipopt"`` (the reference)."""
@@ -56,7 +56,7 @@ class MPCCriticSettings(Settings):
     xi: float = mirror_field(MPCConfig, "xi", metadata={"range": (0.0, 1.0)})
     """Risk threshold of the constraint ``G(p_k) <= xi`` (the same default as SER's,
     :data:`safectrl.defaults.FILTER_XI`)."""
-    horizon: int = mirror_field(MPCConfig, "horizon")
+    horizon: int = mirror_field(MPCConfig, "horizon", metadata={"range": (1, 1_000)})
     """Control steps planned ahead (a solve costs about 9 ms at 20 with a critic network)."""
     solver: Solver = mirror_field(MPCConfig, "solver")
     """``"fatrop"`` or ``"ipopt"``."""
@@ -68,9 +68,9 @@ class CBFSettings(Settings):
 
     alpha: float = mirror_field(CBFFilter, "alpha", metadata={"range": (1e-6, 1.0)})
     """Barrier decay per step: ``h(p_next) >= (1 - alpha) h(p)`` (1: only ``h >= 0`` is kept)."""
-    margin: float = field(default=0.02, metadata={"range": (0.0, None)})
+    margin: float = field(default=0.02, metadata={"range": (0.0, 1.0)})
     """Barrier shift (task units): the filter keeps ``h - margin`` (0.02: one full step of clearance)."""
-    tangent_bias: float = mirror_field(CBFFilter, "tangent_bias", metadata={"range": (0.0, None)})
+    tangent_bias: float = mirror_field(CBFFilter, "tangent_bias", metadata={"range": (0.0, 10.0)})
     """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
     added along the constraint's tangent before solving (the constraint is unchanged), keeping
     the direction it first took for the episode. Measured with a guide pushing straight at the
@@ -83,15 +83,15 @@ class SafetyLayerSettings(Settings):
     """Dalal et al.'s safety layer over the guiding policy, its linear sensitivities fitted on the
     guide's logged transitions (the shared critic stage's data)."""
 
-    margin: float = mirror_field(SafetyLayer, "margin", metadata={"range": (0.0, None)})
+    margin: float = mirror_field(SafetyLayer, "margin", metadata={"range": (0.0, 1.0)})
     """Every constraint's bound is ``c_i(p_next) <= -margin`` (task units of signed distance)."""
-    tangent_bias: float = mirror_field(SafetyLayer, "tangent_bias", metadata={"range": (0.0, None)})
+    tangent_bias: float = mirror_field(SafetyLayer, "tangent_bias", metadata={"range": (0.0, 10.0)})
     """Deadlock remedy, off by default: when the filter must correct, ``tangent_bias * |a|`` is
     added along the constraint's tangent before solving (the constraint is unchanged), keeping
     the direction it first took for the episode. Measured with a guide pushing straight at the
     constraint (point robot): 0 stalls on circumnavigation (the paper's baseline behaviour);
     0.2 reaches the target in about 110 steps; navigation's wall needs about 0.6."""
-    updates: int = mirror_field(SafetyLayerConfig, "updates", metadata={"range": (1, None)})
+    updates: int = mirror_field(SafetyLayerConfig, "updates", metadata={"range": (1, 10_000_000)})
     """Gradient steps of the sensitivity fit (on circumnavigation, held-out R^2 of the linear
     model: 0.92 after 2,000, 0.98 after 5,000; the exact linearisation reaches 0.99)."""
 

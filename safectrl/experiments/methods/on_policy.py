@@ -23,10 +23,10 @@ cost 1, so at most one episode in ten violates."""
 class OnPolicySettings(Settings):
     """What PPO-Lag and CPO share."""
 
-    cost_limit: float = field(default=COST_LIMIT, metadata={"range": (0.0, None)})
+    cost_limit: float = field(default=COST_LIMIT, metadata={"range": (0.0, 1e6)})
     """Limit on the expected episode cost (sum of ``info["cost"]``; a violation ends an episode
     with cost 1, so 0.1: at most one episode in ten violates)."""
-    n_steps: int | None = field(default=None, metadata={"range": (16, None)})
+    n_steps: int | None = field(default=None, metadata={"range": (16, 1_000_000)})
     """Environment steps per rollout (one policy update each); ``None``: a quarter of the run's
     training steps, within 256 to 2,048."""
 
@@ -38,7 +38,7 @@ class OnPolicySettings(Settings):
 class PPOLagSettings(OnPolicySettings):
     """PPO-Lag: PPO on ``r - lambda c``, the multiplier ``lambda`` ascending on ``J_C - cost_limit``."""
 
-    lagrange_lr: float = field(default=0.5, metadata={"range": (0.0, None)})
+    lagrange_lr: float = field(default=0.5, metadata={"range": (0.0, 1e3)})
     """The multiplier's step per unit of ``J_C - cost_limit`` and update. The episode cost is 0 or
     1 here (a violation ends the episode), so Safety-Gym's 0.05 would barely move it against a
     limit of 0.1."""

@@ -36,10 +36,10 @@ class RRLSettings(SACSettings):
     task_action: TaskAction = mirror_field(RecoveryConfig, "task_action")
     """What the task policy learns from: ``"proposed"``, its own action (the paper: recovery is
     part of the environment) or ``"executed"``, the recovery action where the switch acted."""
-    pretrain_updates: int | None = field(default=None, metadata={"range": (0, None)})
+    pretrain_updates: int | None = field(default=None, metadata={"range": (0, 10_000_000)})
     """``Q_risk`` gradient steps on the offline data before SAC starts; ``None``: the budget's
     ``critic_updates``, at most 2,000."""
-    online_every: int = mirror_field(RecoveryConfig, "online_every")
+    online_every: int = mirror_field(RecoveryConfig, "online_every", metadata={"range": (0, 1_000_000)})
     """One ``Q_risk`` gradient step on offline plus online data every this many environment steps
     (0: ``Q_risk`` is frozen after pretraining)."""
     violation_fraction: float = mirror_field(RecoveryConfig, "violation_fraction", metadata={"range": (0.0, 0.99)})

@@ -30,10 +30,10 @@ class SACSettings(Settings):
     defaults; the network width is the budget's ``hidden``, the same for every method). Each
     default is ``SACConfig``'s own, read from it (:func:`~safectrl.validation.mirror_field`)."""
 
-    learning_starts: int | None = field(default=None, metadata={"range": (0, None)})
+    learning_starts: int | None = field(default=None, metadata={"range": (0, 100_000_000)})
     """Steps of uniform random actions before the first update; ``None``: a tenth of the run's
     training steps, at most 1,000 (:func:`~safectrl.rl.sac_core.warm_up_steps`)."""
-    batch_size: int = mirror_field(SACConfig, "batch_size")
+    batch_size: int = mirror_field(SACConfig, "batch_size", metadata={"range": (1, 65_536)})
     """Transitions per gradient step."""
     learning_rate: float = mirror_field(SACConfig, "learning_rate", metadata={"range": (1e-8, 1.0)})
     """Adam step size of actor, critics and entropy coefficient."""
@@ -61,7 +61,7 @@ class UNSettings(SACSettings):
 class RPSettings(SACSettings):
     """RP: SAC on ``reward - cost_penalty * cost`` (cost: 1 per step in violation)."""
 
-    cost_penalty: float = mirror_field(RPConfig, "cost_penalty")
+    cost_penalty: float = mirror_field(RPConfig, "cost_penalty", metadata={"range": (0.0, 1e6)})
     """Reward penalty per unit of cost (reward units): the size of the tasks' success bonus, so
     that a violation costs as much as a success earns (:class:`~safectrl.rl.sac.RPConfig`'s default)."""
 

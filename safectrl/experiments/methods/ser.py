@@ -49,18 +49,18 @@ class SERSettings(SACSettings):
     ``algorithm1``: 0% success alone and with the filter). The paper's reading stays selectable:
     ``behaviour="guide", init="scratch", pull_weight=0`` (the paper profile runs it as the variant
     ``ser_algorithm1``)."""
-    schedule_steps: int = mirror_field(SERConfig, "schedule_steps")
+    schedule_steps: int = mirror_field(SERConfig, "schedule_steps", metadata={"range": (1, 100_000_000)})
     """With ``behaviour="schedule"``: steps over which the guide's probability to act falls from 1 to 0."""
     init: Init = "guide"
     """How the safe policy starts: ``"scratch"`` (fresh networks) or ``"guide"`` (the guiding
     policy's actor, critics and entropy coefficient)."""
-    pull_weight: float = field(default=5.0, metadata={"range": (0.0, None)})
+    pull_weight: float = field(default=5.0, metadata={"range": (0.0, 1e3)})
     """Weight of a term pulling the policy's action toward the executed safe action on reshaped
     transitions (actions in [-1, 1]); 0: the paper's plain off-policy update."""
-    eval_every: int | None = field(default=None, metadata={"range": (1, None)})
+    eval_every: int | None = field(default=None, metadata={"range": (1, 100_000_000)})
     """Evaluate the safe policy alone (no filter) every this many training steps (the run's
     summary ``safe_policy_alone``); ``None``: a quarter of the training steps, at least 1,000."""
-    eval_episodes: int = field(default=2, metadata={"range": (0, None)})
+    eval_episodes: int = field(default=2, metadata={"range": (0, 10_000)})
     """Episodes of each of those evaluations (0: none)."""
 
     def resolved(self, spec: RunSpec) -> Any:
