@@ -57,6 +57,8 @@ def test_paper_settings_of_planar_tasks() -> None:
         (lambda t: t.replace("position = [-0.8, 0.0]", "position = [0.0, 0.1]"), "start.position",
          "outside every constraint"),
         (lambda t: t.replace("[embodiments.psm]", "[embodiments.abb]"), "embodiments.abb", "unknown embodiment"),
+        (lambda t: t + '\n[[constraints]]\nkind = "ball"\nname = "tumour"\ncenter = [0.5, 0.7]\nradius = 0.1\n',
+         "constraints[1].name", "already the name of constraints[0]"),
     ],
 )
 def test_bad_task_files_name_file_key_and_expectation(tmp_path: Path, edit, key: str, expected: str) -> None:

@@ -121,7 +121,13 @@ def _validate_dynamics(spec: TaskSpec, fail: Fail, side: float) -> None:
 def _validate_constraints(spec: TaskSpec, fail: Fail) -> None:
     need = {"ball": ("center", "radius"), "box": ("center", "half_extents"), "capsule": ("a", "b", "radius")}
     jump = spec.dynamics.max_step * math.sqrt(spec.dim)  # the longest step the tip can take
+    seen: dict[str, int] = {}
     for i, c in enumerate(spec.constraints):
+        if c.name in seen:  # the cost, the report and the observation name a constraint by it
+            raise fail(f"constraints[{i}].name", f"{c.name!r} is already the name of constraints[{seen[c.name]}]; "
+                                                 "give each constraint a name of its own (one without a name is "
+                                                 "called 'constraint')")
+        seen[c.name] = i
         for attr in need[c.kind]:
             if getattr(c, attr) in ((), 0.0):
                 raise fail(f"constraints[{i}].{attr}", f"required (and non-zero) for kind '{c.kind}'")
