@@ -157,6 +157,7 @@ def test_a_task_file_that_is_not_toml_is_one_line(tmp_path: Path, capsys: pytest
         (["--seeds", f"0,{2**32}"], ["experiment.seeds[1]", "4294967295"]),
         (["--seeds", str(2**64), "--yes"], ["--seeds", "too many", "1,000,000"]),
         (["EMPTY"], ["holds no table"]),
+        (["--out", ""], ["--out ''", "give a folder"]),
         (["--set", "mpc.horizon=100000000", "--plan"], ["mpc.horizon", "1 <= value <= 1000"]),
         (["--train-steps", "99999999999999999999999", "--plan"], ["train_steps", "100000000"]),
         (["NO_TASKS"], ["experiment.tasks", "no tasks"]),

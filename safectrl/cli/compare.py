@@ -71,6 +71,8 @@ def check_out(out: str, *, probe: bool = True) -> Path:
     """``--out``: a folder that exists or can be made, and can be written (tried with a temporary
     file in the nearest existing folder, removed at once; not with ``probe=False``, for a command
     that only reads it)."""
+    if not str(out).strip():
+        raise ConfigError("--out '': give a folder for the runs (new or existing), e.g. --out runs")
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"--out {out}: names a file, not a folder; give a folder (new or existing) for the runs")
