@@ -393,7 +393,7 @@ def test_bad_constructor_arguments_are_refused(kwargs: dict, expected: str) -> N
 
 
 def test_reset_options_and_make_arguments_are_checked_as_a_task_file_is() -> None:
-    """A start inside the target's radius is refused as an option, as in a file; a non-boolean
+    """A start inside a constraint is refused as an option, as in a file; a non-boolean
     randomize_target is refused (bool('no') is True); a step before reset through gymnasium.make
     is the toolkit's ActionError; a numpy integer seed is a seed."""
     import gymnasium
@@ -402,11 +402,12 @@ def test_reset_options_and_make_arguments_are_checked_as_a_task_file_is() -> Non
     from safectrl.errors import ActionError, ConfigError, TaskError
 
     env = SafeCtrlEnv("circumnavigation", embodiment="point")
-    target = np.array(env.task.target.position)
-    with pytest.raises(TaskError, match="within the target's radius"):
-        env.reset(seed=0, options={"start": target + 0.5 * env.task.target.radius})
+    inside = np.array(env.task.constraints[0].center)
+    with pytest.raises(TaskError, match="inside the constraint"):
+        env.reset(seed=0, options={"start": inside})
     with pytest.raises(ActionError):
-        env.step(np.zeros(env.dim))  # a refused reset leaves no episode to step
+        env.step(np.zeros(env.dim))  # a refused first reset leaves no episode to step
+    target = np.array(env.task.target.position)
     obs, _ = env.reset(seed=0, options={"start": target - 0.3})
     assert np.allclose(obs[:env.dim], target - 0.3)
     with pytest.raises(ConfigError, match="randomize_target"):

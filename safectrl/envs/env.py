@@ -227,11 +227,6 @@ class SafeCtrlEnv(gymnasium.Env):
             target = self._draw_target(start)
         else:
             target = np.array(spec.target.position)
-        if chosen and spec.grasp is None and float(np.linalg.norm(target - start)) <= spec.target.radius:
-            self._needs_reset = True  # as a task file would be: an episode that succeeds before it starts
-            raise TaskError(f"reset options: the start {np.round(start, 6).tolist()} lies within the target's radius "
-                            f"({spec.target.radius}) of the target {np.round(target, 6).tolist()}; every step would "
-                            "succeed at once: give a start and a target further apart")
         mujoco.mj_resetData(self.model, self.data)
         self._target = target
         self.data.mocap_pos[self._target_mocap] = self.frame.to_robot(target)
