@@ -28,7 +28,7 @@ scenes: $(STAMP)
 	$(BIN)/safectrl demo --out demo_out
 
 ## make test: ruff's check (under a second), then the test suite, slow tests excluded, the ten slowest listed
-## (the suite measured 6:18-8:12 on 2 free cores, 18:59 beside two training processes)
+## (the suite measured 6:18-8:12 on 2 free cores, 18:59-19:27 beside two training processes)
 test: $(STAMP)
 	$(BIN)/ruff check safectrl tests scripts docs/examples
 	$(BIN)/python -m pytest -n 2 -q --durations=10
