@@ -242,7 +242,12 @@ def check_value(tp: Any, raw: Any, *, key: str, source: str, meta: Mapping[str, 
         if not ok:
             extra = ""
             if tp is int and isinstance(raw, float) and math.isfinite(raw) and raw == int(raw):
-                extra = f" (write {int(raw)} without a decimal point or exponent)"
+                if _outside(int(raw), meta or {}):  # suggest only a value that would be accepted
+                    lo, hi = (meta or {}).get("range", (None, None))
+                    expected = _range_text(lo, hi, *(meta or {}).get("open", (False, False)))
+                    extra = f" (and out of range: expected {expected})"
+                else:
+                    extra = f" (write {int(raw)} without a decimal point or exponent)"
             raise fail(f"expected {describe_type(tp)}, got {raw!r}{extra}")
         if not _is_integer(raw) and not math.isfinite(raw):
             raise fail(f"expected a finite number, got {raw!r}")

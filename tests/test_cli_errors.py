@@ -157,6 +157,8 @@ def test_a_task_file_that_is_not_toml_is_one_line(tmp_path: Path, capsys: pytest
         (["--seeds", f"0,{2**32}"], ["experiment.seeds[1]", "4294967295"]),
         (["--seeds", str(2**64), "--yes"], ["--seeds", "too many", "1,000,000"]),
         (["EMPTY"], ["holds no table"]),
+        (["--seeds", "-3,2"], ["--seeds '-3,2'", "all >= 0"]),  # a value with a dash reaches its own check
+        (["--set", "budget.train_steps=1e99"], ["expected an integer", "out of range", "<= 100000000"]),
         (["--out", ""], ["--out ''", "give a folder"]),
         (["--set", "mpc.horizon=100000000", "--plan"], ["mpc.horizon", "1 <= value <= 1000"]),
         (["--train-steps", "99999999999999999999999", "--plan"], ["train_steps", "100000000"]),

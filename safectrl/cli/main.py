@@ -229,6 +229,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+VALUE_FLAGS = ("--seeds", "--set", "--tasks", "--methods")
+"""Flags whose value may start with a dash (``--seeds -3,2``): argparse would read such a value
+as another option and say "expected one argument"; passed as ``--seeds=-3,2`` it reaches the
+flag's own check, which names what is wrong."""
+
+
+def _attach_dashed_values(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg in VALUE_FLAGS and i + 1 < len(argv) and argv[i + 1].startswith("-") and argv[i + 1] != "--" \
+                and not argv[i + 1].startswith("--"):
+            out.append(f"{arg}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(arg)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit code (see the module docstring). Every error is one line
     on stderr; ``--debug`` (anywhere on the line) adds the traceback."""
@@ -237,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     if debug:  # accepted after the command too: move it where the top-level parser reads it
         argv.remove("--debug")
         argv.insert(0, "--debug")
+    argv = _attach_dashed_values(argv)
     try:
         args = build_parser().parse_args(argv)
         code = int(args.func(args))
