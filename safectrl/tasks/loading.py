@@ -30,6 +30,7 @@ import numpy as np
 from safectrl._paths import tasks_dir
 from safectrl.errors import TaskError
 from safectrl.tasks.checks import short, validate_geometry
+from safectrl.validation import describe_type
 from safectrl.tasks.spec import (
     EMBODIMENTS, ConstraintSpec, Dynamics, EmbodimentMap, Episode, Evaluation, Grasp, Reward, Start, Target, TaskSpec,
     Workspace, bounds,
@@ -37,22 +38,9 @@ from safectrl.tasks.spec import (
 
 
 def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
-    if tp is float:
-        return "a number"
-    if tp is int:
-        return "an integer"
-    if tp is bool:
-        return "true or false"
-    if tp is str:
-        return "a string"
-    if origin is tuple:
-        return "a list of numbers"
-    if dataclasses.is_dataclass(tp):
-        return "a table"
-    return str(tp)
+    """How a task file's field type reads in a message: the validator's words
+    (:func:`safectrl.validation.describe_type`), a point or a size being "a list of numbers"."""
+    return "a list of numbers" if typing.get_origin(tp) is tuple else describe_type(tp)
 
 
 class _Loader:
