@@ -43,6 +43,25 @@ def started(out: Path) -> set[str]:
             if any((folder / f).exists() for f in ("DONE", "config.json", ".owner.json", "progress.json"))}
 
 
+def catch_runs_in_flight(proc: subprocess.Popen, out: Path, workers: int) -> list[int]:
+    """The pids holding runs now, caught inside a run (claimed, setting up or running its episodes)
+    with every worker busy if they overlap. Under load a worker can start late or a run end between
+    two looks, so the look is repeated until a run is seen held across a short wait."""
+    deadline = time.time() + 240
+    while proc.poll() is None and time.time() < deadline:
+        while not in_flight(out) and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
+        busy = time.time() + 30  # then every worker busy (so no job is sent out but not yet begun)
+        while len(in_flight(out)) < workers and proc.poll() is None and time.time() < busy:
+            time.sleep(0.02)
+        first = {o["pid"] for o in in_flight(out)}
+        time.sleep(0.3)
+        holders = [o["pid"] for o in in_flight(out)]
+        if holders and first & set(holders):
+            return holders
+    return []
+
+
 @pytest.mark.parametrize("sig, workers", [(signal.SIGINT, "2"), (signal.SIGTERM, "2"), (signal.SIGTERM, "1")],
                          ids=["SIGINT-pool", "SIGTERM-pool", "SIGTERM-in-process"])
 def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, sig: signal.Signals,
@@ -51,14 +70,7 @@ def test_a_signal_stops_compare_cleanly_and_the_rerun_completes(tmp_path: Path, 
     argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", workers, "--quiet"]
     proc = subprocess.Popen(argv, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # its own process group: pgid == pid
-    deadline = time.time() + 240
-    while not in_flight(out) and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    busy = time.time() + 30  # then every worker busy (so no job is sent out but not yet begun), if they overlap
-    while len(in_flight(out)) < int(workers) and proc.poll() is None and time.time() < busy:
-        time.sleep(0.02)
-    time.sleep(0.3)  # inside a run: claimed, setting up or running its episodes
-    holders = [o["pid"] for o in in_flight(out)]
+    holders = catch_runs_in_flight(proc, out, int(workers))
     assert proc.poll() is None and holders, "a run is in flight"
     pids = [p for p in process_group(proc.pid) if p != proc.pid]
     begun = started(out)
@@ -103,11 +115,7 @@ def test_a_compare_killed_outright_takes_its_workers_with_it(tmp_path: Path) -> 
     argv = [*safectrl_command(), "compare", *GRID, "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(argv, env=environment(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-    deadline = time.time() + 240
-    while not in_flight(out) and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    time.sleep(0.3)
-    holders = [o["pid"] for o in in_flight(out)]
+    holders = catch_runs_in_flight(proc, out, 1)
     assert holders and proc.poll() is None
     workers = [p for p in process_group(proc.pid) if p != proc.pid]
     os.kill(proc.pid, signal.SIGKILL)
