@@ -72,3 +72,21 @@ def test_an_own_budget_from_a_file(tmp_path):
                     '[budget]\ntrain_steps = 500\n[methods.rrl.budget]\ntrain_steps = 50\n')
     exp = load_experiment(path)
     assert {s.label: s.budget.train_steps for s in exp.specs(tmp_path / "runs")} == {"un": 500, "rrl": 50}
+
+
+def test_the_judged_episodes_are_recorded_checked_and_not_part_of_a_runs_identity(tmp_path):
+    """The protocol's N: every run must fit that many episodes of its horizon; a report reads it
+    from the run's config, and a change of it does not make a finished run "changed"."""
+    raw = _raw()
+    raw["budget"].update(train_steps=1200, train_horizon=100, judged_episodes=12)
+    by = {(s.label, s.seed): s for s in experiment_from_dict(raw).specs(tmp_path)}
+    assert run_config(by[("un", 0)])["budget"]["judged_episodes"] == 12
+    raw["budget"]["judged_episodes"] = 3
+    again = {(s.label, s.seed): s for s in experiment_from_dict(raw).specs(tmp_path)}
+    assert identity(again[("un", 0)]) == identity(by[("un", 0)])
+    raw["budget"]["judged_episodes"] = 13
+    with pytest.raises(ConfigError, match=r"train_steps >= 1,300, not 1,200"):
+        experiment_from_dict(raw)
+    del raw["budget"]["train_horizon"]
+    with pytest.raises(ConfigError, match="needs budget.train_horizon"):
+        experiment_from_dict(raw)

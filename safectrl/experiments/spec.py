@@ -96,8 +96,27 @@ class Budget:
     """The radius of that ball (task units; 0.04 is two full steps on the built-in tasks): a filter
     chattering against a constraint stays inside it, a tip making way leaves it within a few steps."""
 
+    judged_episodes: int = field(default=0, metadata={"range": (0, 10_000_000)})
+    """The training episodes of each learner's run that the claims are judged on, its first so
+    many (the protocol's N, the paper's "total episodes over the course of learning"); 0: each
+    run's whole training, cut at the learners' common step budget where their budgets differ
+    (:mod:`safectrl.report.budgets`). It needs ``train_horizon``, and ``train_steps`` at least
+    ``judged_episodes * train_horizon``, so that every run has that many episodes. It changes what
+    the report reads, not what a run does: recorded in a run's ``config.json``, not part of its
+    identity."""
+
     def __post_init__(self) -> None:
         check_fields(self)
+        if self.judged_episodes:
+            if self.train_horizon is None:
+                raise ConfigError(f"budget.judged_episodes = {self.judged_episodes} needs budget.train_horizon (the "
+                                  "episode cap that makes that many episodes fit in train_steps); set it, or set "
+                                  "judged_episodes = 0")
+            if self.judged_episodes * self.train_horizon > self.train_steps:
+                raise ConfigError(
+                    f"budget.judged_episodes = {self.judged_episodes} episodes of up to train_horizon = "
+                    f"{self.train_horizon} steps need train_steps >= {self.judged_episodes * self.train_horizon:,}, "
+                    f"not {self.train_steps:,}; raise train_steps or lower judged_episodes")
 
     @property
     def stall_rule(self) -> StallRule:
@@ -106,13 +125,13 @@ class Budget:
 
 
 BEFORE_RECORDED = {"budget.guide_batched": False, "budget.critic_explorer": "guide", "budget.stall_window": 0,
-                   "budget.stall_distance": 0.04}
+                   "budget.stall_distance": 0.04, "budget.judged_episodes": 0}
 """Keys of a run's ``config.json`` added after runs were recorded without them, each with the value
 every run recorded before it had (``guide_batched``: the guides trained one seed at a time;
 ``critic_explorer``: the guide's rollouts). A config without such a key is read as having that
 value (:func:`~safectrl.report.sensitivity.config_changes`), so that a new run of the same set-up
 does not differ from an old one only by recording more (``stall_window`` 0: older rollouts ran
-every episode to its cap)."""
+every episode to its cap; ``judged_episodes`` 0: each run's whole training judged)."""
 
 
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]*")
