@@ -94,6 +94,24 @@ def test_explore_is_seeded_and_takes_any_policy() -> None:
     assert data.violations >= 1   # from the start (-0.8, 0) straight right runs into the tumour
 
 
+def test_explore_records_its_episodes_without_changing_its_transitions() -> None:
+    """``episodes``: one record per exploration episode, the last one cut by the step budget, so
+    that the lengths sum to the steps; a violating episode is one the transitions end by a
+    violation; and recording changes no transition."""
+    episodes: list[dict] = []
+    data = C.explore("circumnavigation", 2500, seed=4, episodes=episodes)
+    plain = C.explore("circumnavigation", 2500, seed=4)
+    for key in ("p", "a", "p_next", "c", "done"):
+        np.testing.assert_array_equal(getattr(data, key), getattr(plain, key))
+    assert sum(e["length"] for e in episodes) == 2500 and episodes[-1]["step"] == 2500
+    assert [e["episode"] for e in episodes] == list(range(len(episodes)))
+    assert sum(e["violation"] for e in episodes) == int(data.done.sum()) == data.violations > 0
+    ends = np.cumsum([e["length"] for e in episodes]) - 1  # each episode's last transition
+    np.testing.assert_array_equal(data.done[ends], [float(e["violation"]) for e in episodes])
+    assert all(e["length"] <= 100 for e in episodes), "episodes are cut after episode_steps"
+    assert all((e["min_distance"] < 0) == e["violation"] for e in episodes)
+
+
 def test_transitions_validate_shapes() -> None:
     with pytest.raises(ConfigError, match="inconsistent shapes"):
         C.Transitions(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2)), np.zeros(2), np.zeros(3))

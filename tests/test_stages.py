@@ -9,6 +9,7 @@ import hashlib
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch
 
@@ -21,7 +22,7 @@ from safectrl.experiments.critic_stage import TRANSITION_KEYS, critic_config, cr
 from safectrl.experiments.guide_stage import guide_config, guide_env_fn, guide_payload, guiding_policy, guiding_run
 from safectrl.experiments.stage_store import STAGE_FILES, scan_stages, shared_dir, stage_name, verify_stage
 from safectrl.experiments.stages import stages_ready
-from safectrl.store.sealing import DONE_FORMAT
+from safectrl.store.sealing import DONE_FORMAT, write_seal
 from safectrl.rl import sac
 from safectrl.rl.common import load_checkpoint, save_checkpoint
 
@@ -54,7 +55,8 @@ def test_a_damaged_shared_critic_is_named_by_status_then_recomputed_by_compare(
             "--seeds", "1", *SMALL, "--out", str(out), "--workers", "1", "--quiet"]
     assert main(argv) == 0
     guide, critic = stage_folder(out, "guide"), stage_folder(out, "critic")
-    for folder, files in ((guide, {"checkpoint.pt", "episodes.parquet"}), (critic, {"critic.pt", "transitions.npz"})):
+    for folder, files in ((guide, {"checkpoint.pt", "episodes.parquet"}),
+                          (critic, {"critic.pt", "transitions.npz", "episodes.parquet"})):
         done = json.loads((folder / "DONE").read_text())
         assert done["format"] == DONE_FORMAT and set(done["files"]) == files, done
         assert done["run"] == stage_name(folder) and verify_stage(folder).state == "sealed"
@@ -288,6 +290,8 @@ def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it
     reference = explore("circumnavigation", 1500, 1, embodiment="point")
     for key in TRANSITION_KEYS:
         assert np.array_equal(data[key], getattr(reference, key)), key
+    walked = results.load(tmp_path).query("method == 'critic_exploration'")  # the walk's episodes, recorded
+    assert int(walked["length"].sum()) == 1500 and int(walked["violation"].sum()) == int(reference.done.sum()) > 0
     assert np.array_equal(shared_critic(ser)[1]["p"], data["p"]), "read back, not retrained"
 
     guided = RunSpec("circumnavigation", "ser", 1, budget, embodiment="point", root=str(tmp_path))
@@ -302,6 +306,55 @@ def test_a_random_walk_critic_needs_no_guide_and_keys_only_the_runs_that_read_it
     assert identity(dataclasses.replace(un, budget=walk)) == identity(un), "UN reads no critic"
     with pytest.raises(ConfigError, match="critic_explorer"):
         Budget(critic_explorer="walk")  # type: ignore[arg-type]
+
+
+def test_the_critic_stage_records_its_exploration_episodes_and_the_report_reads_them(tmp_path: Path) -> None:
+    """A critic stage computed here writes its exploration's episodes (phase ``pretrain``, method
+    ``critic_exploration``) beside critic.pt, sealed in its DONE: their lengths sum to
+    ``budget.critic_steps``, their violations are the transitions' violating ends, and the
+    report's loader reads them as it reads the guide's. The stage's key is the same as before."""
+    import numpy as np
+
+    from safectrl.report.inputs import load_runs
+
+    spec = RunSpec("circumnavigation", "safety_layer", 0, TINY, root=str(tmp_path))
+    key = shared_dir(spec, "critic", critic_payload(spec, critic_config(spec))).name
+    _, data = shared_critic(spec)
+    critic = stage_folder(tmp_path, "critic")
+    assert critic.name == key
+    done = json.loads((critic / "DONE").read_text())
+    assert "episodes.parquet" in done["files"] and verify_stage(critic).state == "sealed"
+    frame = results.episodes_frame([], task="", method="", seed=0)
+    rows = pd.read_parquet(critic / "episodes.parquet")
+    assert list(rows.columns) == list(frame.columns)
+    assert set(rows["phase"]) == {"pretrain"} and set(rows["method"]) == {"critic_exploration"}
+    assert set(rows["task"]) == {"circumnavigation"} and set(rows["seed"]) == {0}
+    assert int(rows["length"].sum()) == TINY.critic_steps == len(data["c"])
+    assert int(rows["violation"].sum()) == int(data["done"].sum())  # (the random walk's test has violations)
+    assert rows["episode"].tolist() == list(range(len(rows))) and done["summary"]["episodes"] == len(rows)
+    assert rows["env_steps"].iloc[-1] == TINY.critic_steps and (np.diff(rows["env_steps"]) > 0).all()
+
+    # a run beside the stages, so that the report's loader has a good run to read
+    store = results.RunStore(tmp_path, "circumnavigation", "safety_layer", 0)
+    store.start({"task": "circumnavigation", "method": "safety_layer", "seed": 0, "budget": {}})
+    store.write_episodes(results.episodes_frame(
+        [{"phase": "train", "episode": 0, "return": 0.0, "success": False, "violation": False, "length": 5}],
+        task="circumnavigation", method="safety_layer", seed=0))
+    store.finish({})
+    pretrain = load_runs(tmp_path).episodes.query("phase == 'pretrain'")
+    loaded = pretrain[pretrain["method"] == "critic_exploration"]
+    assert len(loaded) == len(rows) and int(loaded["length"].sum()) == TINY.critic_steps
+    assert set(loaded["stage"]) == {critic.name} and set(pretrain.loc[pretrain["method"] == "guide", "stage"]) == {
+        stage_folder(tmp_path, "guide").name}
+
+    # a stage sealed before the exploration was recorded is reused as it is: nothing written
+    (critic / "episodes.parquet").unlink()
+    (critic / "DONE").unlink()
+    write_seal(critic, stage_name(critic), {"seconds": 1.0}, required=STAGE_FILES["critic"])
+    sealed = sha(critic / "DONE")
+    shared_critic(spec)
+    assert sha(critic / "DONE") == sealed and not (critic / "episodes.parquet").exists()
+    assert "critic_exploration" not in set(load_runs(tmp_path).episodes["method"])
 
 
 def test_a_temporary_file_left_by_a_killed_writer_is_removed(tmp_path: Path) -> None:

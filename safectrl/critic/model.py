@@ -147,7 +147,8 @@ class RandomWalkExplorer:
 
 def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "point",
             policy: Any = None, *, random_start: bool = True, revisit: float = 0.8,
-            revisit_spread: float = 0.1, episode_steps: int | None = 100) -> Transitions:
+            revisit_spread: float = 0.1, episode_steps: int | None = 100,
+            episodes: list[dict[str, Any]] | None = None) -> Transitions:
     """Roll out ``SafeCtrlEnv(task, embodiment=..., randomize_target=True)`` for ``steps`` steps.
 
     ``policy`` maps an observation to an action (a callable, or an object with ``act(obs)``); if
@@ -159,6 +160,11 @@ def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "poin
     gather where the critic's boundary is; this changes where the policy is observed, not the
     policy, so ``G`` is still the policy's constraint value. Episodes are cut after
     ``episode_steps`` steps (a time limit: bootstrapped, ``done = 0``), so restarts are frequent.
+
+    ``episodes``, when given, gets one record per exploration episode appended, in the RL
+    learners' record format (``episode, return, cost, success, violation, length, min_distance,
+    step``: the exploration's steps at its end), the last episode too, cut by ``steps``: their
+    lengths sum to ``steps``. Recording draws no random number: the transitions are the same.
     """
     from safectrl.envs.env import SafeCtrlEnv
 
@@ -185,25 +191,51 @@ def explore(task: str | TaskSpec, steps: int, seed: int, embodiment: str = "poin
 
     hits: list[np.ndarray] = []
     obs, age = reset(True), 0
+    episode = _EpisodeTally()
     bar = _progress.stage_bar("explore", steps)
     for t in range(steps):
         if bar is not None and t % 1000 == 0:
             bar.update(t - bar.n)
         a = np.asarray(act(obs), dtype=float)
         P[t] = obs[:d]
-        obs, _, terminated, truncated, info = env.step(a)
+        obs, reward, terminated, truncated, info = env.step(a)
         A[t], Q[t], C[t] = np.clip(a, -1.0, 1.0), info["tip_position"], info["cost"]
         D[t] = float(terminated and info["violation"])
         if D[t]:
             hits.append(P[t])
         age += 1
+        episode.add(float(reward), info)
         if terminated or truncated or (episode_steps is not None and age >= episode_steps):
+            if episodes is not None:
+                episodes.append(episode.record(len(episodes), age, t + 1))
+            episode = _EpisodeTally()
             obs, age = reset(False), 0
+    if episodes is not None and age:  # the last episode, cut by the step budget
+        episodes.append(episode.record(len(episodes), age, steps))
     env.close()
     if bar is not None:
         bar.update(steps - bar.n)
         bar.close()
     return Transitions(P, A, Q, C, D)
+
+
+class _EpisodeTally:
+    """One exploration episode's sums as it runs (:func:`explore`'s ``episodes``)."""
+
+    def __init__(self) -> None:
+        self.ret, self.cost, self.min_distance = 0.0, 0.0, math.inf
+        self.success = self.violation = False
+
+    def add(self, reward: float, info: dict[str, Any]) -> None:
+        self.ret += reward
+        self.cost += float(info["cost"])
+        self.min_distance = min(self.min_distance, float(info["constraint_distance"]))
+        self.success |= bool(info["is_success"])
+        self.violation |= bool(info["violation"])
+
+    def record(self, index: int, length: int, step: int) -> dict[str, Any]:
+        return {"episode": index, "return": self.ret, "cost": self.cost, "success": self.success,
+                "violation": self.violation, "length": length, "min_distance": self.min_distance, "step": step}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,7 +3,15 @@ policy's, :func:`guide_transitions`, or the random walk's), trained once per tas
 everything it depends on (:func:`critic_payload`) and kept with those transitions (the safety
 layer's and Recovery RL's logged data) in a stage folder of
 :mod:`~safectrl.experiments.stage_store`. A critic stage that does not load is set aside and
-trained again."""
+trained again.
+
+The exploration's episodes (phase ``pretrain``, method ``critic_exploration``: one row per
+exploration episode, the last one cut by ``budget.critic_steps``, so that their lengths sum to
+it) are written beside the critic as ``episodes.parquet``, as the guide's are: what the report's
+pretraining table charges the methods that stand on the critic. The file is not among the
+stage's required files (:data:`~safectrl.experiments.stage_store.STAGE_FILES`) and not in its
+key: a stage sealed before the exploration was recorded is reused as it is, and the report says
+"not recorded" for it."""
 
 from __future__ import annotations
 
@@ -17,9 +25,13 @@ import numpy as np
 import torch
 
 from safectrl.errors import ModelError
+from safectrl.experiments.episodes import normalise_records
 from safectrl.experiments.guide_stage import guide_payload, guiding_policy
-from safectrl.experiments.stage_store import locked, prepare, seal, set_aside, shared_dir, stage_choices, task_sha256
+from safectrl.experiments.stage_store import (
+    STAGE_EPISODES, locked, prepare, seal, set_aside, shared_dir, stage_choices, task_sha256,
+)
 from safectrl.io import atomic_path
+from safectrl.store.results import EPISODE_COLUMNS, episodes_frame, task_label
 
 if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
     from safectrl.experiments.spec import RunSpec
@@ -28,12 +40,13 @@ TRANSITION_KEYS = ("p", "a", "p_next", "c", "done")
 """The arrays of the critic stage's ``transitions.npz``."""
 
 
-def guide_transitions(spec: RunSpec, policy: Any) -> Any:
+def guide_transitions(spec: RunSpec, policy: Any, episodes: list[dict[str, Any]] | None = None) -> Any:
     """The guiding policy's exploration (random targets, a little action noise): the data the
     critic and the safety layer learn from. A function of the run's seed alone: the policy's own
     sampling noise comes from torch's global generator, so it is seeded here (inside a fork of it)
     rather than taken in whatever state the process left it (which depended on whether this run
-    had just trained the guide, or which seeds' job it was in)."""
+    had just trained the guide, or which seeds' job it was in). ``episodes``: as
+    :func:`~safectrl.critic.model.explore`'s, the exploration's episode records appended."""
     from safectrl import tasks
     from safectrl.critic.model import explore
 
@@ -46,21 +59,24 @@ def guide_transitions(spec: RunSpec, policy: Any) -> Any:
     embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec.seed + 17)
-        return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy)
+        return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, policy=noisy,
+                       episodes=episodes)
 
 
-def critic_transitions(spec: RunSpec, policy: Any = None) -> Any:
+def critic_transitions(spec: RunSpec, policy: Any = None, episodes: list[dict[str, Any]] | None = None) -> Any:
     """The exploration the shared critic learns from, by ``budget.critic_explorer``: the guiding
     policy's (:func:`guide_transitions`; ``policy``, or the run's guide when None) or
     :class:`~safectrl.critic.model.RandomWalkExplorer`'s (seeded by the run's seed),
-    ``budget.critic_steps`` transitions in the run's embodiment."""
+    ``budget.critic_steps`` transitions in the run's embodiment. ``episodes``: as
+    :func:`~safectrl.critic.model.explore`'s, the exploration's episode records appended (both
+    explorers have episodes: :func:`~safectrl.critic.model.explore` restarts them)."""
     if spec.budget.critic_explorer == "guide":
-        return guide_transitions(spec, guiding_policy(spec) if policy is None else policy)
+        return guide_transitions(spec, guiding_policy(spec) if policy is None else policy, episodes)
     from safectrl import tasks
     from safectrl.critic.model import explore
 
     embodiment = spec.embodiment or tasks.load(spec.task).default_embodiment
-    return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment)
+    return explore(spec.task, spec.budget.critic_steps, spec.seed, embodiment=embodiment, episodes=episodes)
 
 
 def critic_config(spec: RunSpec) -> Any:
@@ -85,7 +101,8 @@ def critic_payload(spec: RunSpec, cfg: Any) -> dict[str, Any]:
 
 def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
     """The constraint critic learned from the guiding policy's transitions (cached), and those
-    transitions (the safety layer's and Recovery RL's logged data)."""
+    transitions (the safety layer's and Recovery RL's logged data). A critic computed here also
+    writes its exploration's episodes (:func:`_write_exploration_episodes`)."""
     from safectrl.critic.model import load_critic, save_critic, train_critic
 
     # the guide stage is read (and verified) first, as before the random walk existed
@@ -105,14 +122,27 @@ def shared_critic(spec: RunSpec) -> tuple[Any, dict[str, np.ndarray]]:
                 seal(folder, {}, verdict)
                 return critic, data
         t0 = time.perf_counter()
-        transitions = critic_transitions(spec, policy)
+        episodes: list[dict[str, Any]] = []
+        transitions = critic_transitions(spec, policy, episodes)
         critic, _ = train_critic(transitions, spec.task, cfg)
         save_critic(critic, path)
         data = {k: getattr(transitions, k) for k in TRANSITION_KEYS}
         with atomic_path(data_path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **data)
-        seal(folder, {"seconds": time.perf_counter() - t0, "transitions": len(transitions)})
+        _write_exploration_episodes(folder, spec, episodes)
+        seal(folder, {"seconds": time.perf_counter() - t0, "transitions": len(transitions),
+                      "episodes": len(episodes)})
     return critic, data
+
+
+def _write_exploration_episodes(folder: Path, spec: RunSpec, records: list[dict[str, Any]]) -> None:
+    """The exploration's episodes as the stage's ``episodes.parquet`` (atomically, as the guide's):
+    phase ``pretrain``, method :data:`~safectrl.experiments.stage_store.STAGE_EPISODES`'s
+    ``critic_exploration``."""
+    rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS} for r in normalise_records(records, "pretrain")]
+    frame = episodes_frame(rows, task=task_label(spec.task), method=STAGE_EPISODES["critic"], seed=spec.seed)
+    with atomic_path(folder / "episodes.parquet") as tmp:
+        frame.to_parquet(tmp, index=False)
 
 
 def _load_transitions(path: Path) -> dict[str, np.ndarray]:

@@ -28,7 +28,8 @@ from safectrl.store import locking
 from safectrl.experiments.episodes import make_env, normalise_records
 from safectrl.store.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.stage_store import (
-    locked, prepare, reading_link, seal, set_aside, shared_dir, stage_choices, stage_content, task_sha256,
+    STAGE_EPISODES, locked, prepare, reading_link, seal, set_aside, shared_dir, stage_choices, stage_content,
+    task_sha256,
 )
 from safectrl.io import atomic_path
 
@@ -224,6 +225,6 @@ def _write_batched_guide(folder: Path, spec: RunSpec, cfg: Any, result: Any, see
 def _write_guide_episodes(folder: Path, spec: RunSpec, result: Any) -> None:
     rows = [{k: v for k, v in r.items() if k in EPISODE_COLUMNS}
             for r in normalise_records(result.records, "pretrain")]
-    frame = episodes_frame(rows, task=task_label(spec.task), method="guide", seed=spec.seed)
+    frame = episodes_frame(rows, task=task_label(spec.task), method=STAGE_EPISODES["guide"], seed=spec.seed)
     with atomic_path(folder / "episodes.parquet") as tmp:
         frame.to_parquet(tmp, index=False)

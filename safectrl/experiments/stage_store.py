@@ -42,6 +42,11 @@ STAGE_FILES: dict[str, tuple[str, ...]] = {"guide": ("checkpoint.pt", "episodes.
                                            "critic": ("critic.pt", "transitions.npz")}
 """The files each stage's ``DONE`` must list: what a run that reuses the stage reads."""
 
+STAGE_EPISODES: dict[str, str] = {"guide": "guide", "critic": "critic_exploration"}
+"""The ``method`` of each stage's own episode rows (phase ``pretrain``, its ``episodes.parquet``):
+the guide's training episodes, the critic's exploration episodes. Not required files: a critic
+stage sealed before its exploration was recorded has none (the report says "not recorded")."""
+
 PUBLISHED_WITHOUT = ("checkpoint.pt", "transitions.npz")
 """A stage's large files, which publishing leaves out (``scripts/publish_runs.py``): a published
 copy copied back into a grid folder lacks them, which is no damage, and is named as such."""

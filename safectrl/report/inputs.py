@@ -54,7 +54,10 @@ class ReportInput:
 
     root: Path
     episodes: pd.DataFrame
-    """Every episode of the good runs (and of the shared stages, phase ``pretrain``)."""
+    """Every episode of the good runs (and of the shared stages, phase ``pretrain``: the guide's
+    training, method ``guide``, and the critic's exploration, method ``critic_exploration``, each
+    row with its stage folder's name in ``stage``; a stage folder written before it recorded its
+    episodes has none, and :mod:`~safectrl.report.pretraining` says "not recorded" for it)."""
     runs: list[Run]
     left_out: list[tuple[str, str]]
     """(run, why) of every run not in the report: corrupt (a DONE that does not verify), failed,

@@ -315,7 +315,9 @@ class Collected:
     """A comparison folder read for a report: the episodes of the good runs, and the runs left out."""
 
     episodes: pd.DataFrame
-    """Every episode of the complete runs (and, with ``pretrain``, of the shared stages)."""
+    """Every episode of the complete runs (and, with ``pretrain``, of the shared stages: their rows
+    carry their stage folder's name, ``<stage>-<key>``, in a column ``stage``, NA on the runs'
+    rows; a folder without shared stages has no such column)."""
     good: list[RunStatus]
     """Loaded runs (``state`` ``complete``, or ``unverified``: an old DONE that reads back)."""
     corrupt: list[RunStatus]
@@ -335,7 +337,8 @@ def collect(root: str | Path, *, pretrain: bool = True, complete_only: bool = Tr
         for parquet in sorted(root.glob("_shared/*/seed=*/*/episodes.parquet")):
             if (parquet.parent / "DONE").is_file():
                 try:
-                    frames.append(pd.read_parquet(parquet))
+                    frame = pd.read_parquet(parquet)
+                    frames.append(frame.assign(stage=pd.Series(parquet.parent.name, index=frame.index, dtype="string")))
                 except Exception as exc:
                     corrupt.append(RunStatus(parquet.parent, False, False, "corrupt",
                                              f"shared stage's episodes.parquet cannot be read ({type(exc).__name__})"))
@@ -359,7 +362,8 @@ def collect(root: str | Path, *, pretrain: bool = True, complete_only: bool = Tr
 
 def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True) -> pd.DataFrame:
     """Every episode of every complete (verified) run below ``root``, as one table; with
-    ``pretrain`` also the shared stages' own episodes (method ``guide``, phase ``pretrain``).
+    ``pretrain`` also the shared stages' own episodes (phase ``pretrain``, method ``guide`` or
+    ``critic_exploration``, their stage folder in ``stage``: :class:`Collected`).
     Damaged runs are left out (:func:`collect` says which and why)."""
     return collect(root, pretrain=pretrain, complete_only=complete_only).episodes
 
