@@ -287,9 +287,9 @@ def test_the_report_files(folder: Path, written: report.ReportPaths) -> None:
                                     "holm", "iqm", "poi", "wilson", "sweep"}
     for path in written.figures.values():
         assert path.stat().st_size > 5000 and path.read_bytes()[:8] == PNG
-    assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "summary_eval", "deployment",
-                                   "outcomes", "settings", "code", "critics", "sweep", "wilcoxon_cr", "wilcoxon_cv",
-                                   "iqm", "poi", "wilson", "perturbed"}
+    assert set(written.tables) == {"claims", "summary_train", "per_seed_train", "pretraining", "summary_eval",
+                                   "deployment", "outcomes", "settings", "code", "critics", "sweep", "wilcoxon_cr",
+                                   "wilcoxon_cv", "iqm", "poi", "wilson", "perturbed"}
     for path in written.tables.values():
         assert len(pd.read_csv(path)) > 0
     csv = pd.read_csv(written.tables["wilcoxon_cv"])

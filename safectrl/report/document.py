@@ -8,9 +8,10 @@
 
 The page opens with the claims table (:mod:`safectrl.report.claims`) and one figure per task of
 successes against violations over training; then the tables, each with a few sentences under it:
-summary, deployed against policy alone, outcomes and stalls, settings, code and libraries, sweeps,
-the rank-sum tests with Holm's correction beside the paper's Table I and the interval estimates
-(:mod:`safectrl.report.inference`), and the paper's figures. Paths in it are relative to the report.
+summary, pretraining charged (:mod:`safectrl.report.pretraining`), deployed against policy alone,
+outcomes and stalls, settings, code and libraries, sweeps, the rank-sum tests with Holm's
+correction beside the paper's Table I and the interval estimates (:mod:`safectrl.report.inference`),
+and the paper's figures. Paths in it are relative to the report.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from safectrl.report import claims as _claims
 from safectrl.report import critics as _critics
 from safectrl.report import sensitivity as _sensitivity
 from safectrl.report import figures as figs
-from safectrl.report import inference, provenance, robust, timing
+from safectrl.report import inference, pretraining, provenance, robust, timing
 from safectrl.report.figures import cumulative_curve, learning_curve, seeds_text
 from safectrl.report.inputs import ReportInput, load_runs, runs_root
 from safectrl.report.markup import interval, num, pm, seconds
@@ -54,8 +55,8 @@ class ReportPaths:
     html: Path
     markdown: Path
     tables: dict[str, Path] = field(default_factory=dict)
-    """CSV tables by name: claims, summary_train, [summary_eval], per_seed_train, outcomes, [deployment],
-    settings, code, [critics], [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
+    """CSV tables by name: claims, summary_train, per_seed_train, pretraining, [summary_eval], outcomes,
+    [deployment], settings, code, [critics], [sweep], wilcoxon_cr, wilcoxon_cv, iqm, poi, wilson, [perturbed]."""
     figures: dict[str, Path] = field(default_factory=dict)
     """PNG figures by name: tradeoff_<task> (one per task), learning_curves, cumulative_successes,
     cumulative_violations, iqm, poi, holm, wilson, [sweep], [critics], [min_distance]."""
@@ -208,6 +209,7 @@ def _tables(w: ReportWriter) -> None:
     d.items(findings(df))
     w.csv("summary_train", summary)
     w.csv("per_seed_train", per_seed(df))
+    _pretraining(w)
     if not in_phase(df, "eval").empty:
         d.h(2, "Summary (evaluation episodes)")
         ev = summary_table(df, "eval")
@@ -273,6 +275,12 @@ def _tables(w: ReportWriter) -> None:
                 [[r.task, label(r.base_method), r.setting, str(r.value), r.method, str(r.seeds),
                   *(interval(getattr(r, f"{m}_mean"), getattr(r, f"{m}_min"), getattr(r, f"{m}_max"))
                     for m in ("cs", "cv", "cr"))] for r in table.itertuples()])
+
+
+def _pretraining(w: ReportWriter) -> None:
+    table = pretraining.pretraining_table(w.inp)
+    w.csv("pretraining", table)
+    pretraining.write_section(w.doc, table, label, w.inp.root)
 
 
 def _timing(w: ReportWriter) -> None:
