@@ -11,7 +11,7 @@ from scipy.stats import mannwhitneyu, trim_mean
 
 from safectrl.errors import ConfigError
 from safectrl.report import robust
-from safectrl.report.stats import ALL_TASKS, wilcoxon_table
+from safectrl.report.stats import ALL_TASKS, STAR_LEVELS, distinct_episodes, stars, wilcoxon_table
 
 
 def episodes(task: str, method: str, seed: int, *, n: int = 10, successes: int = 0, violations: int = 0,
@@ -129,6 +129,23 @@ def test_wilson_edges() -> None:
     assert robust.wilson(20, 20)[1] == 1.0 and robust.wilson(20, 20)[0] == pytest.approx(1 - 0.1611, abs=1e-4)
     with pytest.raises(ValueError):
         robust.wilson(3, 2)
+
+
+def test_each_star_level_holds_the_p_values_stars_names_by_it() -> None:
+    for mark, (low, high) in STAR_LEVELS.items():
+        assert stars(high) == mark and (low == 0.0 or stars(low) != mark)
+        assert stars(low + (high - low) / 2) == mark
+
+
+def test_distinct_episodes_count_alike_episodes_once() -> None:
+    """The same episode on three seeds (a deterministic method from the same start) is one sample;
+    episodes differing in any outcome column are two; a column the table lacks is not compared."""
+    one = pd.DataFrame({"seed": [0, 1, 2], "success": True, "violation": False, "return": 5.0, "length": 80,
+                        "min_distance": np.nan})
+    assert len(distinct_episodes(one)) == 1
+    assert len(distinct_episodes(one.assign(length=[80, 80, 81]))) == 2
+    assert len(distinct_episodes(one.assign(violation=[False, True, False]))) == 2
+    assert len(distinct_episodes(one.drop(columns="return").assign(seed=[0, 0, 0]))) == 1
 
 
 # ---------------------------------------------------------------------------------------------

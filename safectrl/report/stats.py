@@ -33,6 +33,12 @@ METRICS = {
 """The samples of :func:`wilcoxon_table`, one value per seed."""
 STAR_NOTE = ("ns: 0.05 < p <= 1, *: 0.01 < p <= 0.05, **: 0.001 < p <= 0.01, ***: 0.0001 < p <= 0.001, "
              "****: p <= 0.0001")
+STAR_LEVELS = {"****": (0.0, 1e-4), "***": (1e-4, 1e-3), "**": (1e-3, 1e-2), "*": (1e-2, 0.05), "ns": (0.05, 1.0)}
+"""The paper's star levels, each with the p-values it holds: ``(low, high]`` (``****`` from 0)."""
+DISTINCT_COLUMNS = ("success", "violation", "stalled", "return", "length", "cost", "min_distance", "interventions")
+"""What tells one episode from another (:func:`distinct_episodes`): its outcome, return, length,
+cost, closest approach to the constraint and filter interventions. The episode table records no
+start state, so two episodes alike in all of these count as one sample."""
 
 
 def stars(p: float | None) -> str:
@@ -42,10 +48,7 @@ def stars(p: float | None) -> str:
     p = float(p)
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"p-value {p} is not in [0, 1]")
-    for threshold, mark in ((1e-4, "****"), (1e-3, "***"), (1e-2, "**"), (0.05, "*")):
-        if p <= threshold:
-            return mark
-    return "ns"
+    return next(mark for mark, (_, high) in STAR_LEVELS.items() if p <= high)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -83,6 +86,14 @@ def _stalled_float(df: pd.DataFrame) -> pd.Series:
     if "stalled" not in df:
         return pd.Series(np.nan, index=df.index)
     return df["stalled"].astype("boolean").astype("Float64").astype(float)
+
+
+def distinct_episodes(df: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``df`` that are distinct samples: one of each set of episodes alike in every
+    column of :data:`DISTINCT_COLUMNS` that ``df`` has (a deterministic controller run from the same
+    starts on several seeds gives the same episodes; they are one sample, not one per seed)."""
+    columns = [c for c in DISTINCT_COLUMNS if c in df]
+    return df.drop_duplicates(subset=columns) if columns else df
 
 
 def stalls_recorded(df: pd.DataFrame) -> bool:
