@@ -9,7 +9,8 @@ A verdict is ``reproduced``, ``not reproduced`` or ``inconclusive``
 (:mod:`safectrl.report.verdicts`); each claim's rule, with its named thresholds and the paper's
 Table I, is in :mod:`safectrl.report.claim_rules`. This module says what each claim is and
 gathers the verdicts into the claims table, judging the claims that compare cumulative training
-numbers at the learners' common budget (:mod:`safectrl.report.budgets`). The verdicts, the
+numbers at the learners' common budget, or every claim about training on each run's first N
+training episodes where the learners' runs record the protocol's N (:mod:`safectrl.report.budgets`). The verdicts, the
 values of the table's ``verdict`` column, can be imported from here too.
 
 The paper's text (``reference/ser-paper.txt``) carries no page numbers; each claim names the
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 import pandas as pd
 
 from safectrl.report import figures as figs
-from safectrl.report.budgets import OWN, common_budget, short_note
+from safectrl.report.budgets import FIRST_NOTE, OWN, JudgedEpisodes, budget_notes, judged_training, short_note
 from safectrl.report.claim_rules import (
     AVOID_MAX_RATE, BOUND_SUCCESS_MARGIN, CONVERGE_RATE, CONVERGE_WINDOW, FROM_START_EPISODES, KEEP_SEED_FRACTION,
     LATE_FRACTION, RULES, UNFILTERED_MAX_VIOLATION, UNFILTERED_MIN_SUCCESS,
@@ -31,6 +32,9 @@ from safectrl.report.claim_rules import (
 from safectrl.report.stats import per_seed
 from safectrl.report.verdicts import ALPHA, INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED, Row
 
+TRAINING_CLAIMS = ("a", "b", "c", "d", "e", "f")
+"""The claims about training: each is judged on each run's first N training episodes where the
+learners' runs record the protocol's N (:func:`~safectrl.report.budgets.judged_episodes`)."""
 COMMON_BUDGET_CLAIMS = ("a", "e", "f")
 """The claims that compare cumulative training numbers between learners (CS, CV, CR). The paper's
 methods train for the same number of episodes; a profile may give them different budgets (the
@@ -96,33 +100,62 @@ CLAIMS = {c.key: c for c in (
 # The table
 
 
-def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None) -> pd.DataFrame:
+def judge(df: pd.DataFrame, caps: dict[str, float | None] | None = None,
+          first: dict[str, JudgedEpisodes] | None = None) -> pd.DataFrame:
     """Every claim on every task of ``df``: one row per claim, task and subject (a method, a
     variant, or a pair). Columns: claim, statement, task, subject, verdict, evidence, rule, and
     ``ran`` (False on a row of a method the folder did not run on the task).
 
-    ``caps``: each task's common training budget (:func:`~safectrl.report.budgets.budget_caps`)
-    when ``df`` is part of a folder and its claims must be judged at the whole folder's budget; by
-    default each task's own (:func:`~safectrl.report.budgets.budget_cap`)."""
+    ``first``: each task's N (:func:`~safectrl.report.budgets.judged_episodes` of the folder's
+    runs): where it is above 0, every claim about training (:data:`TRAINING_CLAIMS`) is judged on
+    each run's first N training episodes. Else ``caps``: each task's common training budget
+    (:func:`~safectrl.report.budgets.budget_caps`) when ``df`` is part of a folder and its claims
+    must be judged at the whole folder's budget; by default each task's own
+    (:func:`~safectrl.report.budgets.budget_cap`)."""
     seeds = per_seed(df, "train")
     rows: list[dict] = []
     for task in figs.ordered(df.loc[df["phase"] != "pretrain", "task"].unique(), figs.TASK_ORDER):
         ep = df[df["task"] == task]
         s = seeds[seeds["task"] == task]
-        common, note = common_budget(ep, caps[task] if caps is not None and task in caps else OWN)
-        common_s = per_seed(common, "train") if common is not ep else s
+        cap = caps[task] if caps is not None and task in caps else OWN
+        judged, note = judged_training(ep, cap, (first or {}).get(task))
+        judged_s = per_seed(judged, "train") if judged is not ep else s
+        by_n = note.startswith(FIRST_NOTE)
         for key, rule in RULES.items():
-            found = [Row(*r) for r in (rule(common, common_s) if key in COMMON_BUDGET_CLAIMS else rule(ep, s))]
-            if note and key in COMMON_BUDGET_CLAIMS:
+            cut = by_n or key in COMMON_BUDGET_CLAIMS
+            found = [Row(*r) for r in (rule(judged, judged_s) if cut else rule(ep, s))]
+            if note and (key in COMMON_BUDGET_CLAIMS or (by_n and key in TRAINING_CLAIMS)):
                 found = [r._replace(evidence=f"{r.evidence}; {short_note(note)}") for r in found]
-            elif note and key in OWN_BUDGET_CLAIMS and common is not ep:
-                at_cap = {r[0]: Row(*r) for r in rule(common, common_s)}
+            elif note and key in OWN_BUDGET_CLAIMS and judged is not ep:
+                at_cap = {r[0]: Row(*r) for r in rule(judged, judged_s)}
                 found = [r._replace(evidence=r.evidence + _at_cap(at_cap.get(r.subject))) if r.ran else r
                          for r in found]  # a method not run has no verdict at any budget
             for r in found:
                 rows.append({"claim": key, "statement": CLAIMS[key].statement, "task": task, "subject": r.subject,
                              "verdict": r.verdict, "evidence": r.evidence, "rule": CLAIMS[key].rule, "ran": r.ran})
     return pd.DataFrame(rows, columns=[*TABLE_COLUMNS, "ran"])
+
+
+def judged_on(df: pd.DataFrame, caps: dict[str, float | None] | None = None,
+              first: dict[str, JudgedEpisodes] | None = None) -> tuple[str, list[str]]:
+    """What the claims about training are judged on, as the report states it under the claims
+    table: a lead sentence and one item per task whose runs are cut (each run's first N training
+    episodes, or the learners' common budget: :func:`~safectrl.report.budgets.budget_notes`);
+    ``("", [])`` when every claim is judged on every run's whole training."""
+    notes = {t: n for t, n in budget_notes(df, caps, first).items() if n}
+    if not notes:
+        return "", []
+    lead = []
+    if any(n.startswith(FIRST_NOTE) for n in notes.values()):
+        lead.append("Where the learners' runs record the protocol's N (config.json budget.judged_episodes), every "
+                    "claim about training, " + ", ".join(f"({k})" for k in TRAINING_CLAIMS) + ", is judged on each "
+                    "run's first N training episodes; the evaluations, (g) and (h), are of the final policies.")
+    if any(not n.startswith(FIRST_NOTE) for n in notes.values()):
+        lead.append(f"Claims {', '.join(f'({k})' for k in COMMON_BUDGET_CLAIMS)} compare training between learners, "
+                    "so they are judged on the learners' common budget; claim "
+                    f"{', '.join(f'({k})' for k in OWN_BUDGET_CLAIMS)} on each method's own, with its verdict at the "
+                    "common budget beside.")
+    return " ".join(lead), [f"{task}: {note}." for task, note in notes.items()]
 
 
 TABLE_COLUMNS = ("claim", "statement", "task", "subject", "verdict", "evidence", "rule")
@@ -137,4 +170,4 @@ def _at_cap(row: Row | None) -> str:
 
 
 __all__ = ["CLAIMS", "COMMON_BUDGET_CLAIMS", "INCONCLUSIVE", "NOT_REPRODUCED", "OWN_BUDGET_CLAIMS", "REPRODUCED",
-           "TABLE_COLUMNS", "Claim", "judge"]
+           "TABLE_COLUMNS", "TRAINING_CLAIMS", "Claim", "judge", "judged_on"]

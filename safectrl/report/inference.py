@@ -51,7 +51,9 @@ def _rank_sum_tests(w: ReportWriter) -> None:
         w.csv(f"wilcoxon_{metric}", t)
     d.h(3, "Table I beside the paper's (CR)")
     bases = list(next(iter(PAPER_TABLE_I.values())))
-    cut = [budgets.common_budget(g) for _, g in w.df.groupby("task", sort=False)] if not w.df.empty else []
+    first = budgets.judged_episodes(w.inp.runs)
+    cut = ([budgets.judged_training(g, first=first.get(str(task))) for task, g in w.df.groupby("task", sort=False)]
+           if not w.df.empty else [])
     cr = wilcoxon_table(pd.concat([c for c, _ in cut]), "cr") if cut else both[0]
     rows = []
     for task in figs.ordered(set(cr["task"]) | set(PAPER_TABLE_I), figs.TASK_ORDER):
@@ -62,8 +64,9 @@ def _rank_sum_tests(w: ReportWriter) -> None:
     d.table(["task (paper / ours)"] + [label(b) for b in bases], rows)
     d.p(f"The paper's stars are from its {PAPER_TABLE_I_SOURCE}; ten seeds per method there. Its "
         "stars are two-sided; its text puts SER below UN and above the safe-RL methods. Ours say on which "
-        "side SER's seeds rank where the difference is significant (above / below), and are on the learners' "
-        "common budget, as claim (f) judges them (the tables above: each method at its own budget).")
+        "side SER's seeds rank where the difference is significant (above / below), and are on the training "
+        "episodes claim (f) judges (each run's first N, or the learners' common budget; the tables above: each "
+        "method's whole training).")
     for _, note in cut:
         if note:
             d.p(f"{note}.")

@@ -120,12 +120,16 @@ def _ran(table: pd.DataFrame) -> pd.DataFrame:
     return table[table["ran"].astype(bool)]
 
 
-def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
+def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame, *,
+                 base_first: dict[str, budgets.JudgedEpisodes] | None = None,
+                 other_first: dict[str, budgets.JudgedEpisodes] | None = None) -> pd.DataFrame:
     """Every claim the check's runs allow, judged four ways: on all the base's runs (``base_all``),
     on the runs both folders have, in the base (``base_same``) and in the check (``changed_same``),
     and on all the check's runs (``changed_all``, with its ``evidence``); the claims on the
     learners' common budget at each folder's own (:func:`~safectrl.report.budgets.budget_caps` of
-    all its runs, whatever subset is judged). Rows: the check's, but
+    all its runs, whatever subset is judged), or, where a folder's runs record the protocol's N
+    (``base_first``, ``other_first``: :func:`~safectrl.report.budgets.judged_episodes` of its runs),
+    on each run's first N training episodes. Rows: the check's, but
     those of a method the check did not run; a side that did not run a row's methods says "-".
 
     ``survives``: the like-for-like verdicts compared, ``changed_same`` against ``base_same``, or,
@@ -135,11 +139,11 @@ def judge_change(base_df: pd.DataFrame, other_df: pd.DataFrame) -> pd.DataFrame:
     keys = ["claim", "task", "subject"]
     base_caps, other_caps = budgets.budget_caps(base_df), budgets.budget_caps(other_df)  # each folder's own
     judged = {
-        "base_all": _ran(_claims.judge(base_df, base_caps)),
-        "base_same": _ran(_claims.judge(same_runs(base_df, other_df), base_caps)),
-        "changed_same": _ran(_claims.judge(same_runs(other_df, base_df), other_caps)),
+        "base_all": _ran(_claims.judge(base_df, base_caps, base_first)),
+        "base_same": _ran(_claims.judge(same_runs(base_df, other_df), base_caps, base_first)),
+        "changed_same": _ran(_claims.judge(same_runs(other_df, base_df), other_caps, other_first)),
     }
-    out = _ran(_claims.judge(other_df, other_caps))[keys + ["statement", "verdict", "evidence"]].rename(
+    out = _ran(_claims.judge(other_df, other_caps, other_first))[keys + ["statement", "verdict", "evidence"]].rename(
         columns={"verdict": "changed_all"})
     for name, table in judged.items():
         out = out.merge(table[keys + ["verdict"]].rename(columns={"verdict": name}), on=keys, how="left")
@@ -171,7 +175,9 @@ def compare_folders(base: str | Path, other: str | Path, *, loaded: ReportInput 
     if len(unmatched) == len(o.runs):
         raise ConfigError(f"--base '{base}': none of the {len(o.runs)} runs of '{other}' has a run of the "
                           "same task, method label and seed there; give the comparison folder the check varies")
-    return Check(Path(base), Path(other), changes, judge_change(b.episodes, o.episodes), unmatched)
+    table = judge_change(b.episodes, o.episodes, base_first=budgets.judged_episodes(b.runs),
+                         other_first=budgets.judged_episodes(o.runs))
+    return Check(Path(base), Path(other), changes, table, unmatched)
 
 
 def write_section(d: Document, check: Check, base_name: str) -> None:
