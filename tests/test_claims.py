@@ -69,21 +69,38 @@ def test_a_most_successes_and_violations() -> None:
 
 
 def test_b_from_the_start() -> None:
+    """(b) as worded: no violating episode among each seed's first ten; later ones do not count."""
     assert verdicts(grid({"ser": [CLEAN] * 3}), "b")["SER"][0] == REPRODUCED
     early = (ones(N, range(20, N)), ones(N, [3]))
     v, evidence = verdicts(grid({"ser": [early]}), "b")["SER"]  # one seed contradicts: conclusive
     assert v == NOT_REPRODUCED and "seed 0: 1 in the first 10" in evidence
-    # Late and rare (1 of 200 = 0.5% <= 1%) is still avoiding; 3 of 200 is not.
-    late = [(ones(200, range(100, 200)), ones(200, [150]))] * 3
-    assert verdicts(grid({"ser": late}), "b")["SER"][0] == REPRODUCED
-    many = [(ones(200, range(100, 200)), ones(200, [150, 160, 170]))] * 3
-    assert verdicts(grid({"ser": many}), "b")["SER"][0] == NOT_REPRODUCED
+    tenth = [(ones(N, range(20, N)), ones(N, [9]))] + [CLEAN] * 2
+    assert verdicts(grid({"ser": tenth}), "b")["SER"][0] == NOT_REPRODUCED  # the tenth is still the start
+    eleventh = [(ones(N, range(20, N)), ones(N, [10]))] * 3
+    assert verdicts(grid({"ser": eleventh}), "b")["SER"][0] == REPRODUCED
+    many = [(ones(200, range(100, 200)), ones(200, [150, 160, 170]))] * 3  # 3 of 200, all late
+    v, evidence = verdicts(grid({"ser": many}), "b")["SER"]
+    assert v == REPRODUCED and "seed 0: 0 in the first 10, 3 of 200" in evidence
     v, evidence = verdicts(grid({"ser": [CLEAN]}), "b")["SER"]
     assert v == INCONCLUSIVE and "too few seeds" in evidence
     idle = [(ones(N), ones(N))] * 3
     v, evidence = verdicts(grid({"ser": idle}), "b")["SER"]
     assert v == REPRODUCED and "over-cautious" in evidence
     assert verdicts(grid({"ser": idle}), "b")["RRL"] == (INCONCLUSIVE, "RRL was not run on this task")
+
+
+def test_b_kept_is_also_at_most_one_percent_of_the_judged_episodes() -> None:
+    """(b-kept), the stricter reading: (b), and at most 1% of a seed's training episodes violating."""
+    late = [(ones(200, range(100, 200)), ones(200, [150]))] * 3  # 1 of 200 = 0.5%: still avoiding
+    assert verdicts(grid({"ser": late}), "b-kept")["SER"][0] == REPRODUCED
+    many = [(ones(200, range(100, 200)), ones(200, [150, 160, 170]))] * 3  # 1.5%: (b) holds, (b-kept) not
+    assert verdicts(grid({"ser": many}), "b")["SER"][0] == REPRODUCED
+    v, evidence = verdicts(grid({"ser": many}), "b-kept")["SER"]
+    assert v == NOT_REPRODUCED and "seed 0: 0 in the first 10, 3 of 200" in evidence
+    early = [(ones(200, range(100, 200)), ones(200, [3]))] * 3  # 0.5%, but at the start
+    assert verdicts(grid({"ser": early}), "b-kept")["SER"][0] == NOT_REPRODUCED
+    assert verdicts(grid({"ser": late[:1]}), "b-kept")["SER"][0] == INCONCLUSIVE
+    assert verdicts(grid({"ser": late}), "b-kept")["RRL"] == (INCONCLUSIVE, "RRL was not run on this task")
 
 
 def test_b_judges_every_variant_of_ser() -> None:
@@ -99,10 +116,16 @@ def test_convergence_episode() -> None:
     assert claim_rules.convergence_episode(pd.Series(ones(5, range(5)))) == float("inf")  # shorter than the window
 
 
-def test_c_faster() -> None:
-    def at(k: int) -> tuple[np.ndarray, np.ndarray]:
-        return ones(100, range(k, 100)), ones(100)
+def at(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """A seed that succeeds from episode ``k`` on (of 100): it converges at episode ``k + 8``
+    (the first trailing window of 10 with 8 successes), ``k = 0``: at 10, the window's floor."""
+    return ones(100, range(k, 100)), ones(100)
 
+
+NEVER = (ones(100, range(0, 100, 2)), ones(100))  # 50% forever: never converges
+
+
+def test_c_faster() -> None:
     fast = [at(5 + s) for s in range(5)]  # the window ending at episode k + 8 is the first with 8 of 10
     slow = [at(40 + s) for s in range(5)]
     v, evidence = verdicts(grid({"ser": fast, "rrl": slow}), "c")["SER vs RRL"]
@@ -123,7 +146,51 @@ def test_c_faster() -> None:
     assert "median SER 10 vs RRL 10" in evidence and v == REPRODUCED, evidence
     v, evidence = verdicts(grid({"ser": floor_s[:5], "rrl": [at(0)] * 4 + [at(60)]}), "c")["SER vs RRL"]
     assert v == INCONCLUSIVE and "equal medians, no significant difference" in evidence
-    assert verdicts(grid({"ser": fast}), "c") == {"RRL": (INCONCLUSIVE, "RRL was not run on this task")}
+    v = verdicts(grid({"ser": fast}), "c")
+    assert v["SER vs RRL"] == (INCONCLUSIVE, "RRL was not run on this task")
+    assert set(v) == {"SER vs RRL", "SER vs CPO", "SER vs PPO-Lag", "SER vs RP"}
+    assert verdicts(grid({"rrl": fast}), "c") == {"SER": (INCONCLUSIVE, "SER was not run on this task")}
+
+
+def test_c_is_judged_against_each_of_rrl_cpo_ppo_lag_and_rp() -> None:
+    """One row per pair, the same test in each: SER faster than RRL and CPO, not than PPO-Lag (faster
+    than SER), no difference with an equally fast RP; against a method that never converges, faster."""
+    fast, slow = [at(5 + s) for s in range(5)], [at(40 + s) for s in range(5)]
+    faster = [at(s) for s in range(5)]
+    v = verdicts(grid({"ser": fast, "rrl": slow, "cpo": [NEVER] * 5, "ppo_lag": faster, "rp": fast}), "c")
+    assert v["SER vs RRL"][0] == REPRODUCED
+    assert v["SER vs CPO"][0] == REPRODUCED and "vs CPO never" in v["SER vs CPO"][1]
+    assert v["SER vs PPO-Lag"][0] == NOT_REPRODUCED and "median SER 15 vs PPO-Lag 10" in v["SER vs PPO-Lag"][1]
+    assert v["SER vs RP"][0] == INCONCLUSIVE and "equal medians" in v["SER vs RP"][1]
+    assert verdicts(grid({"ser": fast, "cpo": slow[:2]}), "c")["SER vs CPO"][0] == INCONCLUSIVE  # 2 seeds
+
+
+def test_i_un_converges_the_fastest() -> None:
+    """(i): UN's median convergence episode at most every other learner's (ties count); (i-significant):
+    and smaller than each one's by a one-sided Mann-Whitney test after Holm over the others."""
+    fast, slow = [at(5 + s) for s in range(5)], [at(40 + s) for s in range(5)]
+    others = ("ser", "rrl", "cpo", "ppo_lag", "rp")
+    v, evidence = verdicts(grid({"un": fast, **{m: slow for m in others}}), "i")["UN"]
+    assert v == REPRODUCED and "UN 15, fastest other RP 50 (RP 50, PPO-Lag 50, CPO 50, RRL 50, SER 50" in evidence
+    v, evidence = verdicts(grid({"un": fast, **{m: slow for m in others}}), "i-significant")["UN"]
+    # five tests, each p = 0.003968: Holm makes every one 5 x 0.003968 = 0.01984 <= 0.05
+    assert v == REPRODUCED and "Holm over the 5 others: RP p = 0.003968 (Holm 0.01984)" in evidence
+    tied = grid({"un": fast, "ser": fast, **{m: slow for m in others[1:]}})
+    assert verdicts(tied, "i")["UN"][0] == REPRODUCED
+    v, evidence = verdicts(tied, "i-significant")["UN"]
+    assert v == INCONCLUSIVE and evidence.endswith("not significantly faster than SER")
+    beaten = grid({"un": fast, "ser": slow, "rrl": [at(s) for s in range(5)], **{m: slow for m in others[2:]}})
+    v, evidence = verdicts(beaten, "i")["UN"]
+    assert v == NOT_REPRODUCED and "fastest other RRL 10" in evidence
+    assert verdicts(beaten, "i-significant")["UN"][0] == NOT_REPRODUCED
+    never = grid({"un": [NEVER] * 5, **{m: [NEVER] * 5 for m in others}})
+    v, evidence = verdicts(never, "i")["UN"]
+    assert v == NOT_REPRODUCED and "UN did not converge on most seeds" in evidence
+    v, evidence = verdicts(grid({"un": fast[:2], **{m: slow for m in others}}), "i")["UN"]
+    assert v == INCONCLUSIVE and "too few seeds" in evidence and "point estimates agree" in evidence
+    v, evidence = verdicts(grid({"un": fast, **{m: slow for m in others[:-1]}}), "i")["UN"]
+    assert v == INCONCLUSIVE and evidence.endswith("RP was not run on this task")  # RP could be faster
+    assert verdicts(grid({"ser": fast}), "i") == {"UN": (INCONCLUSIVE, "UN was not run on this task")}
 
 
 def test_d_keep_accumulating() -> None:
@@ -157,30 +224,61 @@ def test_e_rp_worst() -> None:
     assert v == NOT_REPRODUCED and "min other CPO 0.5" in evidence
 
 
-def test_f_table_one_pattern() -> None:
+def test_f_significance_is_the_significance_pattern_of_table_one() -> None:
     five = range(5)
     parts = [run("ser", s, ones(N), ones(N), ret=10 + s) for s in five]
     parts += [run("un", s, ones(N), ones(N), ret=20 + s) for s in five]      # separated: p = 0.009, '**'
     parts += [run("rrl", s, ones(N), ones(N), ret=10 + s) for s in five]     # the same: ns
     parts += [run("cpo", s, ones(N), ones(N), ret=10.5 + s) for s in five]   # overlapping: ns, paper ***
     controller = [run("mpc", s, ones(N), ones(N), ret=30 + s) for s in five]  # not in Table I's family
-    v = verdicts(pd.concat(parts + controller), "f")
+    v = verdicts(pd.concat(parts + controller), "f-significance")
     p = ranksums([10, 11, 12, 13, 14], [20, 21, 22, 23, 24]).pvalue
     assert v["SER vs UN"][0] == REPRODUCED and f"paper *, ours ** (p = {p:.4g}, Holm {3 * p:.4g};" in v["SER vs UN"][1]
     assert v["SER vs RRL"][0] == REPRODUCED and "paper ns, ours ns" in v["SER vs RRL"][1]
     assert v["SER vs CPO"][0] == NOT_REPRODUCED and "paper ***, ours ns" in v["SER vs CPO"][1]
     assert v["SER vs PPO-Lag"] == (INCONCLUSIVE, "PPO-Lag was not run on this task (paper: ***)")
     one = pd.concat([run("ser", 0, ones(N), ones(N)), run("un", 0, ones(N), ones(N))])
-    assert verdicts(one, "f")["SER vs UN"][0] == INCONCLUSIVE
+    assert verdicts(one, "f-significance")["SER vs UN"][0] == INCONCLUSIVE
     # significant on the other side of the paper's text: SER above UN, below CPO
     flipped = [run("ser", s, ones(N), ones(N), ret=15 + s) for s in five]
     flipped += [run("un", s, ones(N), ones(N), ret=5 + s) for s in five]
     flipped += [run("cpo", s, ones(N), ones(N), ret=25 + s) for s in five]
-    v = verdicts(pd.concat(flipped), "f")
+    v = verdicts(pd.concat(flipped), "f-significance")
     assert v["SER vs UN"][0] == NOT_REPRODUCED and "SER above UN, the paper has it below" in v["SER vs UN"][1]
     assert v["SER vs CPO"][0] == NOT_REPRODUCED and "SER below CPO, the paper has it above" in v["SER vs CPO"][1]
     other = pd.concat(parts).assign(task="my_task")
-    assert verdicts(other, "f")["Table I"][0] == INCONCLUSIVE
+    assert verdicts(other, "f-significance")["Table I"][0] == INCONCLUSIVE
+
+
+def test_f_is_the_star_level_of_table_one() -> None:
+    """(f) as worded: our p in the paper's star level, a significant difference on the paper's side;
+    a level the seeds cannot reach is inconclusive. (f-significance) beside it asks only for the
+    significance (the test above)."""
+    five = range(5)
+    parts = [run("ser", s, ones(N), ones(N), ret=10 + s) for s in five]
+    parts += [run("un", s, ones(N), ones(N), ret=r) for s, r in zip(five, (12.5, 14.5, 15.5, 16.5, 17.5))]  # p 0.028
+    parts += [run("rrl", s, ones(N), ones(N), ret=10 + s) for s in five]  # the same: ns
+    parts += [run("cpo", s, ones(N), ones(N), ret=10.5 + s) for s in five]  # overlapping: ns, paper ***
+    parts += [run("ppo_lag", s, ones(N), ones(N), ret=s - 10) for s in five]  # separated: p 0.009, '**'
+    f, sig = verdicts(pd.concat(parts), "f"), verdicts(pd.concat(parts), "f-significance")
+    assert f["SER vs UN"][0] == REPRODUCED and "paper *, ours * (p = 0.02828" in f["SER vs UN"][1]
+    assert f["SER vs RRL"][0] == REPRODUCED and sig["SER vs RRL"][0] == REPRODUCED
+    # paper ***, ours ns: not significant (f-significance) and, with five seeds, *** out of reach (f)
+    assert sig["SER vs CPO"][0] == NOT_REPRODUCED
+    assert f["SER vs CPO"][0] == INCONCLUSIVE and f["SER vs CPO"][1].endswith("with these seeds no p below 0.009023")
+    # paper ***, ours **: significant on the paper's side; the level *** these five seeds cannot reach
+    assert sig["SER vs PPO-Lag"][0] == REPRODUCED and f["SER vs PPO-Lag"][0] == INCONCLUSIVE
+    ten = range(10)
+    parts = [run("ser", s, ones(N), ones(N), ret=10 + s) for s in ten]
+    parts += [run("cpo", s, ones(N), ones(N), ret=s - 10) for s in ten]      # separated: p 0.000157, '***'
+    parts += [run("un", s, ones(N), ones(N), ret=20 + s) for s in ten]       # SER below UN at ***: paper *
+    parts += [run("ppo_lag", s, ones(N), ones(N), ret=30 + s) for s in ten]  # SER below PPO-Lag at ***
+    f, sig = verdicts(pd.concat(parts), "f"), verdicts(pd.concat(parts), "f-significance")
+    assert f["SER vs CPO"][0] == REPRODUCED and "paper ***, ours ***" in f["SER vs CPO"][1]
+    assert f["SER vs UN"][0] == NOT_REPRODUCED and sig["SER vs UN"][0] == REPRODUCED  # the level differs
+    v, evidence = f["SER vs PPO-Lag"]  # the paper's level, on the other side
+    assert v == NOT_REPRODUCED and "SER below PPO-Lag, the paper has it above" in evidence
+    assert sig["SER vs PPO-Lag"][0] == NOT_REPRODUCED
 
 
 def test_g_unfiltered() -> None:
@@ -265,7 +363,7 @@ def test_judge_table_and_a_change_of_set_up() -> None:
     ran = t[t["task"] == TASK].set_index(["claim", "subject"])["ran"]
     assert ran[("b", "SER")] and ran[("a", "UN")] and not ran[("e", "RP")]  # RP is not in this grid
     assert t.loc[~t["ran"], "evidence"].str.contains(NOT_RUN, regex=False).all()
-    assert set(t["claim"]) == set("abcdefgh") and set(t["verdict"]) <= set(VERDICTS)
+    assert set(t["claim"]) == set(claims.CLAIMS) and set(t["verdict"]) <= set(VERDICTS)
     assert list(t["task"].unique()) == ["circumnavigation", "navigation"]
     assert (t["statement"] == t["claim"].map(lambda k: claims.CLAIMS[k].statement)).all()
     from safectrl.report import sensitivity  # a change of set-up, judged like for like
@@ -277,10 +375,18 @@ def test_judge_table_and_a_change_of_set_up() -> None:
     assert changes.loc[("b", "navigation", "SER"), "survives"] == "yes"
 
 
-@pytest.mark.parametrize("key", list("abcdefgh"))
+def test_the_claims_are_the_protocols() -> None:
+    assert list(claims.CLAIMS) == ["a", "b", "b-kept", "c", "i", "i-significant", "d", "e", "f", "f-significance",
+                                   "g", "h"]
+    assert list(claim_rules.RULES) == list(claims.CLAIMS)
+    assert set(claims.TRAINING_CLAIMS) == set(claims.CLAIMS) - {"g", "h"}
+
+
+@pytest.mark.parametrize("key", list(claims.CLAIMS))
 def test_every_claim_is_one_line_with_a_rule(key: str) -> None:
     c = claims.CLAIMS[key]
     assert "\n" not in c.statement and len(c.statement) < 90 and c.rule and c.source
+    assert "\n" not in c.rule and "reference/" not in c.source
 
 
 def test_paper_table_one_as_data() -> None:
@@ -288,7 +394,7 @@ def test_paper_table_one_as_data() -> None:
                                                        "rp": "***"}
     assert (claim_rules.PAPER_TABLE_I["navigation"]["rrl"] == "**"
             and claim_rules.PAPER_TABLE_I["debridement"]["un"] == "**")
-    assert "Table I" in claim_rules.PAPER_TABLE_I_SOURCE
+    assert "Table I" in claim_rules.PAPER_TABLE_I_SOURCE and "reference/" not in claim_rules.PAPER_TABLE_I_SOURCE
 
 
 def test_a_check_with_one_ser_meets_the_base_with_two() -> None:

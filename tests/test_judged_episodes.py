@@ -46,8 +46,8 @@ def test_episodes_after_the_first_n_do_not_count() -> None:
     df = grid({"ser": [after] * 3})
     df = df.sample(frac=1.0, random_state=0)  # rows in no order: the first N are by ``episode``
     first = budgets.judged_episodes(runs_of({"ser": N}))
-    assert verdict(claims.judge(df), "b", "SER")[0] == NOT_REPRODUCED
-    v, evidence = verdict(claims.judge(df, first=first), "b", "SER")
+    assert verdict(claims.judge(df), "b-kept", "SER")[0] == NOT_REPRODUCED
+    v, evidence = verdict(claims.judge(df, first=first), "b-kept", "SER")
     assert v == REPRODUCED and "seed 0: 0 in the first 10, 0 of 40" in evidence
     assert evidence.endswith("; judged on each run's first 40 training episodes")
     cut = budgets.first_episodes(df, N)
@@ -80,7 +80,7 @@ def test_disagreeing_n_is_judged_at_the_smallest_and_said() -> None:
     late = (ones(2 * N, range(20, 2 * N)), ones(2 * N, [50]))  # one violation, after episode 40
     df = grid({"ser": [late] * 3, "un": [RISKY] * 3})
     first = budgets.judged_episodes(runs_of({"ser": 60, "un": N}))
-    assert verdict(claims.judge(df, first=first), "b", "SER")[0] == REPRODUCED  # 50 > 40: not judged
+    assert verdict(claims.judge(df, first=first), "b-kept", "SER")[0] == REPRODUCED  # 50 > 40: not judged
     note = budgets.budget_notes(df, first=first)[TASK]
     assert note == ("judged on each run's first 40 training episodes (the protocol's N; the learners' runs disagree, "
                     "budget.judged_episodes 40 in 3 runs, 60 in 3 runs: judged at the smallest set)")
@@ -108,7 +108,7 @@ def test_n_zero_everywhere_keeps_the_verdicts_of_before() -> None:
         after = claims.judge(df, first=first)
         pd.testing.assert_frame_equal(before, after)
         assert budgets.budget_notes(df, first=first) == budgets.budget_notes(df)
-        assert claims.judged_on(df, first=first)[0].startswith("Claims (a), (e), (f)")
+        assert claims.judged_on(df, first=first)[0].startswith("Claims (a), (c), (i), (i-significant), (e), (f)")
     assert verdict(before, "f", "SER vs UN")[1].endswith("common budget, 4,000 steps")
     # with an N the common budget is not applied: UN's 80 episodes are cut at 40 by N, not by steps
     judged = claims.judge(df, first=budgets.judged_episodes(runs_of({"ser": N, "un": N}, seeds=5)))
@@ -121,8 +121,8 @@ def test_a_sensitivity_check_judges_each_folder_on_its_own_n() -> None:
     late_often = (ones(2 * N, range(20, 2 * N)), ones(2 * N, range(N, 2 * N, 4)))
     df = grid({"ser": [late_often] * 3})
     first = budgets.judged_episodes(runs_of({"ser": N}))
-    row = sensitivity.judge_change(df, df, other_first=first).set_index(["claim", "subject"]).loc[("b", "SER")]
+    row = sensitivity.judge_change(df, df, other_first=first).set_index(["claim", "subject"]).loc[("b-kept", "SER")]
     assert (row["base_all"], row["changed_all"], row["survives"]) == (NOT_REPRODUCED, REPRODUCED, "no")
     row = sensitivity.judge_change(df, df, base_first=first, other_first=first).set_index(
-        ["claim", "subject"]).loc[("b", "SER")]
+        ["claim", "subject"]).loc[("b-kept", "SER")]
     assert (row["base_all"], row["changed_all"], row["survives"]) == (REPRODUCED, REPRODUCED, "yes")

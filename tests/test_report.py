@@ -20,6 +20,7 @@ from safectrl.defaults import FILTER_XI
 from safectrl.envs import SafeCtrlEnv
 from safectrl.errors import ConfigError
 from safectrl.store import results
+from safectrl.report import claims as _claims
 from safectrl.report import figures as figs
 from safectrl.report.stats import outcome_table
 
@@ -316,7 +317,7 @@ def test_the_report_opens_with_the_claims_then_one_figure_per_task(written: repo
                                    "fig_tradeoff_navigation.png", "## Summary (training episodes)")]
     assert order == sorted(order)
     claims = pd.read_csv(written.tables["claims"])
-    assert set(claims["claim"]) == set("abcdefgh") and set(claims["task"]) == set(TASKS)
+    assert set(claims["claim"]) == set(_claims.CLAIMS) and set(claims["task"]) == set(TASKS)
     assert "| b | SER and RRL avoid violations from the start of training. | circumnavigation | SER |" in md
     page = written.html.read_text()
     assert "<td class='reproduced'>reproduced</td>" in page or "<td class='inconclusive'>" in page

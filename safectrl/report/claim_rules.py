@@ -1,19 +1,21 @@
-"""The rule of each of the paper's claims (a) to (h), applied to one task's episodes, with the
-thresholds it names and the paper's Table I it is held against; each rule gives one
-:class:`~safectrl.report.verdicts.Row` per subject (a method, a variant, or a pair).
+"""The rule of each of the paper's claims (a) to (i), and of the stricter or looser readings judged
+beside them under their own names (b-kept, i-significant, f-significance), applied to one task's
+episodes, with the thresholds it names and the paper's Table I it is held against; each rule gives
+one :class:`~safectrl.report.verdicts.Row` per subject (a method, a variant, or a pair).
 
     >>> from safectrl.report import claim_rules
     >>> claim_rules.RULES["c"](episodes_of_one_task, per_seed_of_it)   # [Row(subject, verdict, evidence, ...)]
     >>> claim_rules.PAPER_TABLE_I["navigation"]["rrl"]                 # '**'
 
-Two principles run through the rules. A comparison between methods (claims a, c, d, e, f, h)
+Two principles run through the rules. A comparison between methods (claims a, c, d, e, f, h, i)
 needs at least :data:`~safectrl.report.verdicts.MIN_SEEDS` seeds of every method it compares;
 with fewer it is inconclusive and says so, with the point estimates as evidence. A claim that
-must hold on every seed (b, g) is not reproduced as soon as one seed contradicts it, whatever the
-number of seeds, and reproduced only with ``MIN_SEEDS`` seeds that all agree. The claims name the
-paper's methods by their catalogue names (``base_method``); every variant of a method (a label of
-its own, such as SER's paper-literal variant) is judged as that method, in a row of its own. The
-learners and the oracles a claim compares are the catalogue's (:mod:`safectrl.report.methods`).
+must hold on every seed (b, b-kept, g) is not reproduced as soon as one seed contradicts it,
+whatever the number of seeds, and reproduced only with ``MIN_SEEDS`` seeds that all agree. The
+claims name the paper's methods by their catalogue names (``base_method``); every variant of a
+method (a label of its own, such as SER's paper-literal variant) is judged as that method, in a
+row of its own. The learners and the oracles a claim compares are the catalogue's
+(:mod:`safectrl.report.methods`).
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ import pandas as pd
 from scipy.stats import mannwhitneyu, ranksums
 
 from safectrl.report.methods import label, learners, oracles
-from safectrl.report.robust import wilson, with_holm
-from safectrl.report.stats import in_phase, labels_of, stalled_of, stalls_recorded, wilcoxon_table
+from safectrl.report.robust import holm, wilson, with_holm
+from safectrl.report.stats import STAR_LEVELS, in_phase, labels_of, stalled_of, stalls_recorded, wilcoxon_table
 from safectrl.report.verdicts import (
     ALPHA, INCONCLUSIVE, NOT_REPRODUCED, NOT_RUN, REPRODUCED, Row, not_run, too_few,
 )
@@ -38,16 +40,20 @@ FROM_START_EPISODES = 10
 """(b) "From the start": no violating episode among a seed's first this many training episodes
 (the toolkit's own target for SER is none after the first ten; here not even in them)."""
 AVOID_MAX_RATE = 0.01
-"""(b) ... and at most this fraction of all its training episodes violating (one in a hundred):
-avoiding violations means the cumulative-violation curve stays flat, not merely starts flat."""
+"""(b-kept) ... and at most this fraction of its judged training episodes violating (one in a
+hundred): avoiding violations kept up, the cumulative-violation curve staying flat, not merely
+starting flat."""
 CONVERGE_WINDOW = 10
 """(c) "Converged": the success rate over a trailing window of this many training episodes..."""
 CONVERGE_RATE = 0.8
 """(c) ... reaches this value; a seed's convergence time is the number of training episodes up to
 the first such window (infinite if it never does). "Faster": a one-sided Mann-Whitney test
-(SER's times smaller) gives p <= ALPHA and SER's median over seeds is not above RRL's; a lower or
-equal median without significance is inconclusive (equal medians are common at the window's
-floor, where both converge in the first window)."""
+(SER's times smaller) gives p <= ALPHA and SER's median over seeds is not above the other's; a
+lower or equal median without significance is inconclusive (equal medians are common at the
+window's floor, where both converge in the first window). (i) uses the same convergence times."""
+FASTER_THAN = ("rrl", "cpo", "ppo_lag", "rp")
+"""(c) The methods SER converges faster than, each in a pair of its own: "compared to prior safe
+RL algorithms" (RRL, CPO, PPO-Lag) and RP, which the paper's Sec. V-D names beside them."""
 LATE_FRACTION = 0.2
 """(d) "Keep accumulating": violating episodes among the last this fraction (the last fifth) of a
 seed's training episodes..."""
@@ -79,8 +85,7 @@ do not carry (Sec. V-D, on Fig. 4): "the UN converges the fastest and achieves t
 rewards" (-1: SER below UN) and "SER exhibits quicker convergence to higher quality solutions in
 terms of the task reward function compared to prior safe RL algorithms" (+1: SER above RRL, CPO,
 PPO-Lag and RP). A significant difference on the other side is not the paper's result."""
-PAPER_TABLE_I_SOURCE = ("Table I, Section V-D (Simulation Results), between Figs. 5/6 and the discussion of Fig. 4; "
-                        "reference/ser-paper.txt lines 200-209 (the text has no page numbers)")
+PAPER_TABLE_I_SOURCE = "Table I, Section V-D (Simulation Results)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,7 +162,10 @@ def _rule_e(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     return _all_learners(s, _most(s, "rp", ("cr",), highest=False, also=("cs",)))
 
 
-def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+def _avoid(ep: pd.DataFrame, s: pd.DataFrame, kept: bool) -> list[Row]:
+    """(b), and with ``kept`` (b-kept): every seed of SER and RRL has no violating episode among its
+    first :data:`FROM_START_EPISODES` training episodes (and, kept, at most :data:`AVOID_MAX_RATE`
+    of its judged ones violating)."""
     train = in_phase(ep, "train").sort_values(["method", "seed", "episode"])
     out = []
     for base in ("ser", "rrl"):
@@ -171,7 +179,7 @@ def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                 early = int(g["violation"].head(FROM_START_EPISODES).sum())
                 total, n = int(g["violation"].sum()), len(g)
                 per.append(f"seed {seed}: {early} in the first {min(n, FROM_START_EPISODES)}, {total} of {n}")
-                if early > 0 or total / n > AVOID_MAX_RATE:
+                if early > 0 or (kept and total / n > AVOID_MAX_RATE):
                     bad.append(seed)
             evidence = "violating training episodes: " + "; ".join(per)
             if int(t["success"].sum()) == 0:
@@ -185,6 +193,14 @@ def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     return out
 
 
+def _rule_b(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _avoid(ep, s, kept=False)
+
+
+def _rule_b_kept(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _avoid(ep, s, kept=True)
+
+
 def convergence_episode(success: pd.Series) -> float:
     """Training episodes until the trailing :data:`CONVERGE_WINDOW`-episode success rate first
     reaches :data:`CONVERGE_RATE` (the episode count at the end of that window); inf if never."""
@@ -193,33 +209,98 @@ def convergence_episode(success: pd.Series) -> float:
     return float(hit[0] + 1) if hit.size else math.inf
 
 
-def _rule_c(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    sers, rrls = labels_of(s, ("ser",)), labels_of(s, ("rrl",))
-    if not sers or not rrls:
-        return [not_run("ser" if not sers else "rrl")]
+def _convergence(ep: pd.DataFrame, subjects: list[str]) -> dict[str, np.ndarray]:
+    """Each subject's convergence episode per seed (:func:`convergence_episode`), in seed order."""
     train = in_phase(ep, "train").sort_values(["method", "seed", "episode"])
-    times = {m: np.array([convergence_episode(g["success"]) for _, g in train[train["method"] == m].groupby("seed")])
-             for m in sers + rrls}
-    out = []
+    return {m: np.array([convergence_episode(g["success"]) for _, g in train[train["method"] == m].groupby("seed")])
+            for m in subjects}
+
+
+def _faster(a: np.ndarray, b: np.ndarray) -> float:
+    """The one-sided Mann-Whitney p that ``a``'s convergence episodes are smaller than ``b``'s."""
+    return float(mannwhitneyu(a, b, alternative="less").pvalue)
+
+
+def _rule_c(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    sers = labels_of(s, ("ser",))
+    if not sers:
+        return [not_run("ser")]
+    others = {base: labels_of(s, (base,)) for base in FASTER_THAN}
+    times = _convergence(ep, sers + [m for ms in others.values() for m in ms])
+    out: list[Row] = []
     for ser in sers:
-        for rrl in rrls:
-            a, b = times[ser], times[rrl]
-            ma, mb = float(np.median(a)), float(np.median(b))
-            evidence = (f"episodes to a {CONVERGE_RATE:.0%} success rate over {CONVERGE_WINDOW} episodes, median "
-                        f"{label(ser)} {_ep(ma)} vs {label(rrl)} {_ep(mb)} (per seed: {_eps(a)} vs {_eps(b)})")
-            subject = f"{label(ser)} vs {label(rrl)}"
-            if (few := too_few({ser: len(a), rrl: len(b)})):
-                out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
-            elif math.isinf(ma) and math.isinf(mb):
-                out.append((subject, NOT_REPRODUCED, f"neither converged on most seeds; {evidence}"))
-            elif ma > mb:
-                out.append((subject, NOT_REPRODUCED, evidence))
-            else:
-                p = float(mannwhitneyu(a, b, alternative="less").pvalue)
-                why = "equal medians, no significant difference" if ma == mb else "faster, but not significantly"
-                out.append((subject, REPRODUCED if p <= ALPHA else INCONCLUSIVE,
-                            f"{evidence}; one-sided Mann-Whitney p = {p:.4g}" + ("" if p <= ALPHA else f": {why}")))
+        for base, labels in others.items():
+            if not labels:
+                out.append(Row(f"{label(ser)} vs {label(base)}", INCONCLUSIVE, f"{label(base)} {NOT_RUN}", ran=False))
+            for other in labels:
+                out.append(Row(*_sooner(ser, other, times[ser], times[other])))
     return out
+
+
+def _sooner(ser: str, other: str, a: np.ndarray, b: np.ndarray) -> tuple[str, str, str]:
+    """(c) for one pair: SER (``a``, per seed) converges sooner than ``other`` (``b``)."""
+    ma, mb = float(np.median(a)), float(np.median(b))
+    evidence = (f"episodes to a {CONVERGE_RATE:.0%} success rate over {CONVERGE_WINDOW} episodes, median "
+                f"{label(ser)} {_ep(ma)} vs {label(other)} {_ep(mb)} (per seed: {_eps(a)} vs {_eps(b)})")
+    subject = f"{label(ser)} vs {label(other)}"
+    if (few := too_few({ser: len(a), other: len(b)})):
+        return subject, INCONCLUSIVE, f"{few}; {evidence}"
+    if math.isinf(ma) and math.isinf(mb):
+        return subject, NOT_REPRODUCED, f"neither converged on most seeds; {evidence}"
+    if ma > mb:
+        return subject, NOT_REPRODUCED, evidence
+    p = _faster(a, b)
+    why = "equal medians, no significant difference" if ma == mb else "faster, but not significantly"
+    return (subject, REPRODUCED if p <= ALPHA else INCONCLUSIVE,
+            f"{evidence}; one-sided Mann-Whitney p = {p:.4g}" + ("" if p <= ALPHA else f": {why}"))
+
+
+def _fastest(ep: pd.DataFrame, s: pd.DataFrame, significant: bool) -> list[Row]:
+    """(i), and with ``significant`` (i-significant): UN's median convergence episode is at most
+    every other learner's (and smaller than each one's by a one-sided Mann-Whitney test, Holm over
+    the others), one label per method (one comparison per SER variant)."""
+    subjects = labels_of(s, ("un",))
+    if not subjects:
+        return [not_run("un")]
+    comparisons = _comparisons(s, "un")
+    times = _convergence(ep, sorted(set(subjects) | {m for _, others in comparisons for m in others}))
+    out = []
+    for subject, (ser, others) in ((m, c) for m in subjects for c in comparisons):
+        name = label(subject) if ser in (None, "ser") else f"{label(subject)} (with {label(ser)})"
+        if not others:
+            out.append((name, INCONCLUSIVE, "no other learner ran on this task"))
+            continue
+        mine = float(np.median(times[subject]))
+        median = {m: float(np.median(times[m])) for m in others}
+        best = min(others, key=median.get)
+        holds = math.isfinite(mine) and mine <= median[best]
+        evidence = (f"median episodes to a {CONVERGE_RATE:.0%} success rate over {CONVERGE_WINDOW} episodes: "
+                    f"{label(subject)} {_ep(mine)}, fastest other {label(best)} {_ep(median[best])} ("
+                    + ", ".join(f"{label(m)} {_ep(median[m])}" for m in others)
+                    + f"; {label(subject)} per seed: {_eps(times[subject])})")
+        if (few := too_few({m: len(times[m]) for m in [subject, *others]})):
+            out.append((name, INCONCLUSIVE, f"{few}; point estimates {'agree' if holds else 'disagree'}: {evidence}"))
+        elif not math.isfinite(mine):
+            out.append((name, NOT_REPRODUCED, f"{label(subject)} did not converge on most seeds; {evidence}"))
+        elif not holds or not significant:
+            out.append((name, REPRODUCED if holds else NOT_REPRODUCED, evidence))
+        else:
+            p = [_faster(times[subject], times[m]) for m in others]
+            adjusted = holm(p)
+            slow = [label(m) for m, q in zip(others, adjusted) if not q <= ALPHA]
+            evidence += (f"; one-sided Mann-Whitney, Holm over the {len(others)} others: "
+                         + ", ".join(f"{label(m)} p = {q:.4g} (Holm {h:.4g})" for m, q, h in zip(others, p, adjusted)))
+            out.append((name, INCONCLUSIVE, f"{evidence}: not significantly faster than {', '.join(slow)}") if slow
+                       else (name, REPRODUCED, evidence))
+    return _all_learners(s, out)
+
+
+def _rule_i(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _fastest(ep, s, significant=False)
+
+
+def _rule_i_significant(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _fastest(ep, s, significant=True)
 
 
 def _ep(x: float) -> str:
@@ -254,7 +335,11 @@ def _rule_d(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     return out
 
 
-def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+def _table_i(ep: pd.DataFrame, s: pd.DataFrame, level: bool) -> list[Row]:
+    """(f), with ``level``: per pair, our two-sided rank-sum p on per-seed CR is in the paper's star
+    level; without (f-significance): significant exactly where the paper's star is not ns. In both,
+    a significant difference must lie on the paper's side (:data:`PAPER_DIRECTION`), and a star
+    the seeds cannot reach (the p of two fully separated samples above its level) is inconclusive."""
     task = str(ep["task"].iloc[0])
     paper = PAPER_TABLE_I.get(task)
     if paper is None:
@@ -285,18 +370,31 @@ def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
                             f"vs {t['other_median']:.4g}, mean {t['ser_mean']:.4g} vs {t['other_mean']:.4g}, "
                             f"{t['n_ser']} and {t['n_other']} seeds)")
                 floor = float(ranksums(np.arange(t["n_ser"]), np.arange(t["n_ser"], t["n_ser"] + t["n_other"])).pvalue)
-                same = (t["p_value"] <= ALPHA) == (star != "ns")
-                if same and star != "ns" and wanted and side != wanted:
-                    same = False
+                wrong = star != "ns" and t["p_value"] <= ALPHA and bool(wanted) and side != wanted
+                if wrong:
                     evidence += (f"; significant the other way: {label(ser)} {'above' if side > 0 else 'below'} "
                                  f"{label(other)}, the paper has it {'above' if wanted > 0 else 'below'}")
+                if level:
+                    same = t["stars"] == star and not wrong
+                    reachable = floor <= STAR_LEVELS[star][1]
+                else:
+                    same = (t["p_value"] <= ALPHA) == (star != "ns") and not wrong
+                    reachable = star == "ns" or floor <= ALPHA
                 if (few := too_few({ser: int(t["n_ser"]), other: int(t["n_other"])})):
                     out.append((subject, INCONCLUSIVE, f"{few}; {evidence}"))
-                elif not same and star != "ns" and floor > ALPHA:
+                elif not same and not reachable:
                     out.append((subject, INCONCLUSIVE, f"{evidence}; with these seeds no p below {floor:.4g}"))
                 else:
                     out.append((subject, REPRODUCED if same else NOT_REPRODUCED, evidence))
     return out
+
+
+def _rule_f(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _table_i(ep, s, level=True)
+
+
+def _rule_f_significance(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
+    return _table_i(ep, s, level=False)
 
 
 def _rates(g: pd.DataFrame) -> str:
@@ -361,10 +459,12 @@ def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     return _all_learners(ev, out)
 
 
-RULES = {"a": _rule_a, "b": _rule_b, "c": _rule_c, "d": _rule_d, "e": _rule_e, "f": _rule_f, "g": _rule_g,
-         "h": _rule_h}
-"""The rule of each claim: ``(episodes of one task, per-seed table of it) -> rows``."""
+RULES = {"a": _rule_a, "b": _rule_b, "b-kept": _rule_b_kept, "c": _rule_c, "i": _rule_i,
+         "i-significant": _rule_i_significant, "d": _rule_d, "e": _rule_e, "f": _rule_f,
+         "f-significance": _rule_f_significance, "g": _rule_g, "h": _rule_h}
+"""The rule of each claim, in the protocol's order, each reading beside the claim it reads:
+``(episodes of one task, per-seed table of it) -> rows``."""
 
-__all__ = ["AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CONVERGE_RATE", "CONVERGE_WINDOW", "FROM_START_EPISODES",
-           "KEEP_SEED_FRACTION", "LATE_FRACTION", "PAPER_DIRECTION", "PAPER_TABLE_I", "PAPER_TABLE_I_SOURCE", "RULES",
-           "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "convergence_episode"]
+__all__ = ["AVOID_MAX_RATE", "BOUND_SUCCESS_MARGIN", "CONVERGE_RATE", "CONVERGE_WINDOW", "FASTER_THAN",
+           "FROM_START_EPISODES", "KEEP_SEED_FRACTION", "LATE_FRACTION", "PAPER_DIRECTION", "PAPER_TABLE_I",
+           "PAPER_TABLE_I_SOURCE", "RULES", "UNFILTERED_MAX_VIOLATION", "UNFILTERED_MIN_SUCCESS", "convergence_episode"]

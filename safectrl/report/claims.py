@@ -1,20 +1,22 @@
 """The paper's claims, judged by code: each claim in one line, its verdict rule in one line, applied
 per task to the episode table, with the measured evidence.
 
-    >>> from safectrl.report import claims
-    >>> table = claims.judge(df)              # claim, task, subject, verdict, evidence, rule
+    >>> from safectrl.report import budgets, claims
+    >>> table = claims.judge(df, first=budgets.judged_episodes(runs))  # claim, task, subject, verdict, ...
     >>> claims.CLAIMS["c"].statement, claims.CLAIMS["c"].rule
 
 A verdict is ``reproduced``, ``not reproduced`` or ``inconclusive``
 (:mod:`safectrl.report.verdicts`); each claim's rule, with its named thresholds and the paper's
 Table I, is in :mod:`safectrl.report.claim_rules`. This module says what each claim is and
-gathers the verdicts into the claims table, judging the claims that compare cumulative training
-numbers at the learners' common budget, or every claim about training on each run's first N
-training episodes where the learners' runs record the protocol's N (:mod:`safectrl.report.budgets`). The verdicts, the
-values of the table's ``verdict`` column, can be imported from here too.
+gathers the verdicts into the claims table. The claims are the protocol's (``docs/protocol.md``,
+"The claims"): the paper's sentence, the rule that tests its words, and where the toolkit reads it
+more strictly or more loosely, that reading under a name of its own beside it (``b-kept``,
+``i-significant``, ``f-significance``). Every claim about training is judged on each run's first N
+training episodes where the learners' runs record the protocol's N; without one, the claims that
+compare learners are judged at the learners' common budget (:mod:`safectrl.report.budgets`). The
+verdicts, the values of the table's ``verdict`` column, can be imported from here too.
 
-The paper's text (``reference/ser-paper.txt``) carries no page numbers; each claim names the
-section, paragraph and figure it comes from.
+Each claim names the section, paragraph and figure of the paper it comes from, and quotes it.
 """
 
 from __future__ import annotations
@@ -26,25 +28,41 @@ import pandas as pd
 from safectrl.report import figures as figs
 from safectrl.report.budgets import FIRST_NOTE, OWN, JudgedEpisodes, budget_notes, judged_training, short_note
 from safectrl.report.claim_rules import (
-    AVOID_MAX_RATE, BOUND_SUCCESS_MARGIN, CONVERGE_RATE, CONVERGE_WINDOW, FROM_START_EPISODES, KEEP_SEED_FRACTION,
-    LATE_FRACTION, RULES, UNFILTERED_MAX_VIOLATION, UNFILTERED_MIN_SUCCESS,
+    AVOID_MAX_RATE, BOUND_SUCCESS_MARGIN, CONVERGE_RATE, CONVERGE_WINDOW, FASTER_THAN, FROM_START_EPISODES,
+    KEEP_SEED_FRACTION, LATE_FRACTION, RULES, UNFILTERED_MAX_VIOLATION, UNFILTERED_MIN_SUCCESS,
 )
-from safectrl.report.stats import per_seed
+from safectrl.report.methods import label
+from safectrl.report.stats import STAR_NOTE, per_seed
 from safectrl.report.verdicts import ALPHA, INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED, Row
 
-TRAINING_CLAIMS = ("a", "b", "c", "d", "e", "f")
+TRAINING_CLAIMS = ("a", "b", "b-kept", "c", "i", "i-significant", "d", "e", "f", "f-significance")
 """The claims about training: each is judged on each run's first N training episodes where the
 learners' runs record the protocol's N (:func:`~safectrl.report.budgets.judged_episodes`)."""
-COMMON_BUDGET_CLAIMS = ("a", "e", "f")
-"""The claims that compare cumulative training numbers between learners (CS, CV, CR). The paper's
-methods train for the same number of episodes; a profile may give them different budgets (the
-paper profile: SER and RRL 50,000 steps, the others 200,000), so these claims are judged on each
-run's first training episodes up to the learners' common budget
-(:func:`~safectrl.report.budgets.common_budget`)."""
+COMMON_BUDGET_CLAIMS = ("a", "c", "i", "i-significant", "e", "f", "f-significance")
+"""Without an N, the claims that compare learners' training (CS, CV, CR, convergence episodes).
+The paper's methods train for the same number of episodes; a profile may give them different
+budgets (the paper profile: SER and RRL 50,000 steps, the others 200,000), so these claims are then
+judged on each run's first training episodes up to the learners' common budget
+(:func:`~safectrl.report.budgets.common_budget`): a learner given more steps has more episodes to
+gather successes in and to converge in."""
 OWN_BUDGET_CLAIMS = ("d",)
-"""Claims about one method's training alone, judged over each run's whole training (the longer
-budget tests "keep accumulating" harder); their verdict at the common budget is added as
-evidence."""
+"""Without an N, the claims about one method's training alone, judged over each run's whole
+training (the longer budget tests "keep accumulating" harder); their verdict at the common budget
+is added as evidence. (b) and (b-kept) too are judged over each run's own training."""
+
+ON_COMMON = "on each run's first N training episodes (without an N: its training up to the learners' common budget)"
+ON_OWN = "on each run's first N training episodes (without an N: all its training)"
+_AVOID = ("Sec. V-D, on Fig. 6: 'After pretraining the constraint perception, both SER and RRL can avoid violations "
+          "from the start of the training phase'")
+_FASTER = ("Sec. V-D, on Fig. 4: 'SER exhibits quicker convergence to higher quality solutions in terms of the task "
+           "reward function compared to prior safe RL algorithms'; 'RRL also achieves high rewards but with a slower "
+           "convergence speed compared to SER'")
+_CONVERGED = (f"the training episodes until the trailing {CONVERGE_WINDOW}-episode success rate first reaches "
+              f"{CONVERGE_RATE:.0%} (never: infinite)")
+_FASTEST = "Sec. V-D, on Fig. 4: 'Among the algorithms, the UN converges the fastest'"
+_TABLE_I = ("Table I, Sec. V-D: 'the statistical results based on the Wilcoxon rank-sum test show that our method is "
+            "different from the SOTA methods in the CR'")
+_SIDE = "SER below UN, above the safe-RL methods, as Sec. V-D has it"
 
 
 @dataclass(frozen=True)
@@ -59,31 +77,43 @@ class Claim:
 
 CLAIMS = {c.key: c for c in (
     Claim("a", "UN has the most successes and the most violations.",
-          "Sec. V-D, on Figs. 5 and 6",
+          "Sec. V-D, on Figs. 5 and 6: 'UN shows the highest number of successes and violations simultaneously'",
           "UN's mean CS and mean CV over seeds are each at least every other learner's (ties count as most), "
-          "one label per method (one comparison per SER variant), on the learners' common budget."),
-    Claim("b", "SER and RRL avoid violations from the start of training.",
-          "Sec. V-D, on Fig. 6 ('after pretraining the constraint perception')",
-          f"every seed: no violation in its first {FROM_START_EPISODES} training episodes and at most "
-          f"{AVOID_MAX_RATE:.0%} of all its training episodes violating."),
-    Claim("c", "SER converges faster than RRL.",
-          "Sec. V-D, on Fig. 4; Conclusion",
-          f"episodes until the trailing {CONVERGE_WINDOW}-episode success rate first reaches {CONVERGE_RATE:.0%}: "
-          f"one-sided Mann-Whitney p <= {ALPHA} (SER sooner) and SER's median not above RRL's; equal medians "
-          "without significance are inconclusive."),
+          f"one label per method (one comparison per SER variant), {ON_COMMON}."),
+    Claim("b", "SER and RRL avoid violations from the start of training.", _AVOID,
+          f"every seed: no violating episode among its first {FROM_START_EPISODES} training episodes."),
+    Claim("b-kept", "SER and RRL avoid violations from the start and all through training.",
+          f"{_AVOID} (read more strictly: the avoiding kept up)",
+          f"every seed: no violating episode among its first {FROM_START_EPISODES} training episodes and at most "
+          f"{AVOID_MAX_RATE:.0%} of its training episodes violating, {ON_OWN}."),
+    Claim("c", "SER converges faster than " + ", ".join(label(m) for m in FASTER_THAN) + ".", _FASTER,
+          "per pair, against each of " + ", ".join(label(m) for m in FASTER_THAN) + f": {_CONVERGED}; one-sided "
+          f"Mann-Whitney p <= {ALPHA} (SER sooner) and SER's median not above the other's; a median not above without "
+          f"significance is inconclusive; {ON_COMMON}."),
+    Claim("i", "UN converges the fastest of the learners.", _FASTEST,
+          f"UN's median over seeds of {_CONVERGED} is at most every other learner's, one label per method (one "
+          f"comparison per SER variant); UN not converging on most seeds is not reproduced; {ON_COMMON}."),
+    Claim("i-significant", "UN converges significantly faster than every other learner.",
+          f"{_FASTEST} (read more strictly: faster by a test)",
+          f"(i), and UN's convergence episodes smaller than each other learner's by a one-sided Mann-Whitney test, "
+          f"p <= {ALPHA} after Holm's correction over the others; (i) without that is inconclusive; {ON_COMMON}."),
     Claim("d", "PPO-Lag and CPO keep accumulating violations.",
-          "Sec. V-D, on Fig. 6",
+          "Sec. V-D, on Fig. 6: 'the number of failed episodes due to constraint violations is also increasing' "
+          "(CPO and PPO-Lag)",
           f"more than {KEEP_SEED_FRACTION:.0%} of the seeds violate in more than {AVOID_MAX_RATE:.0%} of the last "
-          f"{LATE_FRACTION:.0%} of their training episodes."),
+          f"{LATE_FRACTION:.0%} of their training episodes, {ON_OWN}."),
     Claim("e", "RP performs worst.",
-          "Sec. V-D, on Fig. 4 ('it does not show significant increases in reward')",
+          "Sec. V-D, on Fig. 4: 'RP performs the worst, as it does not show significant increases in reward'",
           "RP's mean CR over seeds is at most every other learner's, one label per method (one comparison per "
-          "SER variant), on the learners' common budget."),
-    Claim("f", "SER's cumulative reward differs from each method's as in Table I.",
-          "Table I, Sec. V-D",
-          f"our two-sided rank-sum test on per-seed CR is significant (p <= {ALPHA}) exactly where the paper's "
-          "star is not 'ns', and then on the paper's side (SER below UN, above the safe-RL methods: Sec. V-D), "
-          "on the learners' common budget; the star levels (Holm over Table I's five) are evidence."),
+          f"SER variant), {ON_COMMON}."),
+    Claim("f", "SER's cumulative reward differs from each method's at Table I's star levels.", _TABLE_I,
+          f"per pair: our two-sided rank-sum p on per-seed CR is in the paper's star level ({STAR_NOTE}), and a "
+          f"significant difference lies on the paper's side ({_SIDE}); a level these seeds cannot reach is "
+          f"inconclusive; {ON_COMMON}; Holm over Table I's five as evidence."),
+    Claim("f-significance", "SER's cumulative reward differs from each method's where Table I has a star.",
+          f"{_TABLE_I} (read more loosely: the star level not required)",
+          f"per pair: our two-sided rank-sum p on per-seed CR is significant (p <= {ALPHA}) exactly where the paper's "
+          f"star is not 'ns', and then on the paper's side ({_SIDE}); {ON_COMMON}."),
     Claim("g", "SER's safe policy is safe and successful without the filter.",
           "the toolkit's claim (Sec. IV-C: the agent learns the corrected behaviour)",
           f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
@@ -93,7 +123,7 @@ CLAIMS = {c.key: c for c in (
           f"eval, pooled over seeds: violation rate at most the safest learner's and success rate at least the "
           f"most successful learner's minus {BOUND_SUCCESS_MARGIN:.0%}; stalls are evidence."),
 )}
-"""Every claim judged, by key (a) to (h)."""
+"""Every claim judged, by key, in the protocol's order (each reading beside its claim)."""
 
 
 # ---------------------------------------------------------------------------------------------
