@@ -282,12 +282,24 @@ def test_f_is_the_star_level_of_table_one() -> None:
 
 
 def test_g_unfiltered() -> None:
+    """Every seed must meet the target; the evidence summarises the per-seed rates over seeds (IQM,
+    bootstrap over seeds) and pools only distinct episodes, saying how many."""
     train = grid({"ser": [CLEAN] * 3})
-    good = [run("ser", s, ones(20, range(20)), ones(20), phase="eval_unfiltered") for s in range(3)]
-    assert verdicts(pd.concat([train, *good]), "g")["SER"][0] == REPRODUCED
-    bad = good[:2] + [run("ser", 2, ones(20, range(16)), ones(20), phase="eval_unfiltered")]  # 80% < 90%
+    good = [run("ser", s, ones(20, range(20)), ones(20), ret=np.arange(20) + 100 * s, phase="eval_unfiltered")
+            for s in range(3)]
+    v, evidence = verdicts(pd.concat([train, *good]), "g")["SER"]
+    assert v == REPRODUCED and "per seed over 3 seeds (IQM, 95% bootstrap over seeds): success IQM 1.00" in evidence
+    assert "pooled over its 60 distinct episodes of 60 (Wilson 95%): success 60/60" in evidence
+    bad = good[:2] + [run("ser", 2, ones(20, range(16)), ones(20), ret=np.arange(20) + 200,
+                          phase="eval_unfiltered")]  # 80% < 90%, though 56 of 60 pooled is 93%
     v, evidence = verdicts(pd.concat([train, *bad]), "g")["SER"]
-    assert v == NOT_REPRODUCED and "seeds below the target: [2]" in evidence and "success 56/60" in evidence
+    assert v == NOT_REPRODUCED and "seeds below the target: [2]" in evidence and "success IQM 0.93" in evidence
+    assert "success 56/60" in evidence
+    # the same twenty episodes on every seed are twenty samples, not sixty
+    same = [run("ser", s, ones(20, range(20)), ones(20), ret=np.arange(20), phase="eval_unfiltered")
+            for s in range(3)]
+    v, evidence = verdicts(pd.concat([train, *same]), "g")["SER"]
+    assert v == REPRODUCED and "pooled over its 20 distinct episodes of 60" in evidence
     v, evidence = verdicts(train, "g")["SER"]
     assert v == INCONCLUSIVE and "predate" in evidence
 
@@ -318,6 +330,24 @@ def test_h_the_bound() -> None:
     assert v["MPC"][0] == REPRODUCED
     assert v["CBF"][0] == NOT_REPRODUCED and "stalled 45" in v["CBF"][1] and "over-cautious" in v["CBF"][1]
     assert v["Safety layer"] == (INCONCLUSIVE, "Safety layer was not run on this task")
+
+
+def test_h_rates_are_per_seed_then_averaged_over_seeds() -> None:
+    """UN's seed 0 has 2 evaluation episodes, both successful, its seeds 1 and 2 twenty each, half
+    successful: pooled UN succeeds in 22 of 42 (52%), per seed then averaged in 67%. An MPC at 60%
+    is within the 5-point margin of the pooled rate, not of the per-seed average: not reproduced."""
+    learners = grid({"un": [RISKY] * 3})
+    ev = [run("un", 0, ones(2, range(2)), ones(2), phase="eval")]
+    ev += [run("un", s, ones(20, range(10)), ones(20), phase="eval") for s in (1, 2)]
+    ev += [run(m, s, ones(20), ones(20), phase="eval") for m in ("ser", "rp", "ppo_lag", "cpo", "rrl")
+           for s in range(3)]
+    mpc = [run("mpc", s, ones(20, range(12)), ones(20), ret=np.arange(20), phase="eval") for s in range(3)]
+    v, evidence = verdicts(pd.concat([learners, *ev, *mpc]), "h")["MPC"]
+    assert v == NOT_REPRODUCED and "most successful learner UN 67%" in evidence
+    assert "eval, per seed averaged over 3 seeds: success 60%" in evidence
+    assert "pooled over its 20 distinct episodes of 60" in evidence  # the same episodes on every seed
+    better = [run("mpc", s, ones(20, range(13)), ones(20), phase="eval") for s in range(3)]  # 65% >= 67% - 5
+    assert verdicts(pd.concat([learners, *ev, *better]), "h")["MPC"][0] == REPRODUCED
 
 
 def test_comparisons_use_the_learners_common_budget() -> None:

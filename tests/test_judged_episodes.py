@@ -68,7 +68,7 @@ def test_every_training_claim_is_judged_on_the_first_n_and_the_evaluations_whole
     whole, judged = claims.judge(df), claims.judge(df, first=first)
     assert "CV 5 vs max other PPO-Lag 20" in verdict(whole, "a", "UN")[1]
     assert "CS 35 vs max other PPO-Lag 10; CV 5 vs max other PPO-Lag 0" in verdict(judged, "a", "UN")[1]
-    assert "/60" in verdict(judged, "g", "SER")[1]
+    assert "of 20" not in verdict(judged, "g", "SER")[1] and "of 60" in verdict(judged, "g", "SER")[1]
     training = judged[judged["claim"].isin(claims.TRAINING_CLAIMS) & judged["ran"]]
     assert training["evidence"].str.endswith("judged on each run's first 40 training episodes").all()
     evaluations = judged[~judged["claim"].isin(claims.TRAINING_CLAIMS)]

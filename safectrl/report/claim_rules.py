@@ -27,8 +27,10 @@ import pandas as pd
 from scipy.stats import mannwhitneyu, ranksums
 
 from safectrl.report.methods import label, learners, oracles
-from safectrl.report.robust import holm, wilson, with_holm
-from safectrl.report.stats import STAR_LEVELS, in_phase, labels_of, stalled_of, stalls_recorded, wilcoxon_table
+from safectrl.report.robust import bootstrap_ci, holm, wilson, with_holm
+from safectrl.report.stats import (
+    STAR_LEVELS, distinct_episodes, in_phase, labels_of, per_seed, stalled_of, stalls_recorded, wilcoxon_table,
+)
 from safectrl.report.verdicts import (
     ALPHA, INCONCLUSIVE, NOT_REPRODUCED, NOT_RUN, REPRODUCED, Row, not_run, too_few,
 )
@@ -68,7 +70,7 @@ UNFILTERED_MAX_VIOLATION = 0.05
 BOUND_SUCCESS_MARGIN = 0.05
 """(h) A full-knowledge baseline bounds the learners when its evaluation violation rate is at most
 the safest learner's and its success rate at least the most successful learner's minus this
-margin (pooled over seeds)."""
+margin (each rate per seed, then averaged over seeds)."""
 
 PAPER_TABLE_I = {
     "circumnavigation": {"un": "*", "rrl": "ns", "cpo": "***", "ppo_lag": "***", "rp": "***"},
@@ -397,12 +399,27 @@ def _rule_f_significance(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     return _table_i(ep, s, level=False)
 
 
-def _rates(g: pd.DataFrame) -> str:
-    n, k, v = len(g), int(g["success"].sum()), int(g["violation"].sum())
+def _per_seed_rates(g: pd.DataFrame, phase: str) -> str:
+    """One method's ``phase`` episodes (``g``), the seed the unit: the per-seed success and violation
+    rates' IQM over seeds, each with its 95% bootstrap interval over seeds."""
+    s = per_seed(g, phase)
+    parts = []
+    for name, col in (("success", "success_rate"), ("violations", "violation_rate")):
+        point, low, high = bootstrap_ci([s[col].to_numpy(float)])
+        parts.append(f"{name} IQM {point:.2f} [{low:.2f}, {high:.2f}]")
+    return f"per seed over {len(s)} seeds (IQM, 95% bootstrap over seeds): " + ", ".join(parts)
+
+
+def _pooled(g: pd.DataFrame) -> str:
+    """One method's episodes pooled, but only the distinct ones (:func:`~safectrl.report.stats.distinct_episodes`):
+    their number, successes and violations with Wilson 95% intervals; stalls over all episodes."""
+    d = distinct_episodes(g)
+    n, k, v = len(d), int(d["success"].sum()), int(d["violation"].sum())
     (sl, sh), (vl, vh) = wilson(k, n), wilson(v, n)
     stalls = f"stalled {int(stalled_of(g).sum())}" if stalls_recorded(g) else "stalls not recorded"
-    return (f"success {k}/{n} [{sl:.2f}, {sh:.2f}], violations {v}/{n} [{vl:.2f}, {vh:.2f}], {stalls}"
-            + ("; over-cautious" if k == 0 and v == 0 else ""))
+    return (f"pooled over its {n} distinct episodes of {len(g)} (Wilson 95%): success {k}/{n} [{sl:.2f}, {sh:.2f}], "
+            f"violations {v}/{n} [{vl:.2f}, {vh:.2f}]; {stalls} of {len(g)}"
+            + ("; over-cautious" if not g["success"].any() and not g["violation"].any() else ""))
 
 
 def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
@@ -418,7 +435,7 @@ def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
             continue
         bad = [seed for seed, g in alone.groupby("seed") if g["success"].mean() < UNFILTERED_MIN_SUCCESS
                or g["violation"].mean() > UNFILTERED_MAX_VIOLATION]
-        evidence = "eval_unfiltered, pooled over seeds (Wilson 95%): " + _rates(alone)
+        evidence = f"eval_unfiltered, {_per_seed_rates(alone, 'eval_unfiltered')}; {_pooled(alone)}"
         if bad:
             out.append((label(ser), NOT_REPRODUCED, f"{evidence}; seeds below the target: {bad}"))
         elif (few := too_few({ser: alone["seed"].nunique()})):
@@ -431,6 +448,9 @@ def _rule_g(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
 def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     ev = in_phase(ep, "eval")
     compared = labels_of(ev, learners())
+    per = per_seed(ev, "eval").groupby("method", sort=False)
+    rate = {m: (float(g["success_rate"].mean()), float(g["violation_rate"].mean())) for m, g in per}
+    seeds = per.size()
     out = []
     for base in oracles():
         subjects = labels_of(ev, (base,))
@@ -438,18 +458,17 @@ def _rule_h(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
             out.append(not_run(base))
         for subject in subjects:
             g = ev[ev["method"] == subject]
-            evidence = "eval: " + _rates(g)
+            mine = rate[subject]
+            evidence = (f"eval, per seed averaged over {int(seeds[subject])} seeds: success {mine[0]:.0%}, "
+                        f"violations {mine[1]:.0%}; {_pooled(g)}")
             if not compared:
                 out.append((label(subject), INCONCLUSIVE, f"{evidence}; no learner was evaluated on this task"))
                 continue
-            rate = {m: (ev.loc[ev["method"] == m, "success"].mean(), ev.loc[ev["method"] == m, "violation"].mean())
-                    for m in compared}
             best = max(compared, key=lambda m: rate[m][0])
             safest = min(compared, key=lambda m: rate[m][1])
-            holds = (g["violation"].mean() <= rate[safest][1]
-                     and g["success"].mean() >= rate[best][0] - BOUND_SUCCESS_MARGIN)
+            holds = mine[1] <= rate[safest][1] and mine[0] >= rate[best][0] - BOUND_SUCCESS_MARGIN
             evidence += (f"; most successful learner {label(best)} {rate[best][0]:.0%}, safest {label(safest)} "
-                         f"{rate[safest][1]:.0%} violating")
+                         f"{rate[safest][1]:.0%} violating (per seed, averaged over seeds)")
             few = too_few({m: ev.loc[ev["method"] == m, "seed"].nunique() for m in [subject, *compared]})
             if few:
                 out.append((label(subject), INCONCLUSIVE,

@@ -117,11 +117,13 @@ CLAIMS = {c.key: c for c in (
     Claim("g", "SER's safe policy is safe and successful without the filter.",
           "the toolkit's claim (Sec. IV-C: the agent learns the corrected behaviour)",
           f"every seed's phase eval_unfiltered: success rate >= {UNFILTERED_MIN_SUCCESS:.0%} and violation rate "
-          f"<= {UNFILTERED_MAX_VIOLATION:.0%}."),
+          f"<= {UNFILTERED_MAX_VIOLATION:.0%}; evidence: the per-seed rates' IQM over seeds with a 95% bootstrap "
+          "interval, and Wilson intervals pooled over the distinct episodes only, their number stated."),
     Claim("h", "MPC, CBF and the safety layer, knowing the geometry, bound the learners.",
           "the toolkit's claim (the optimisation baselines as the reference)",
-          f"eval, pooled over seeds: violation rate at most the safest learner's and success rate at least the "
-          f"most successful learner's minus {BOUND_SUCCESS_MARGIN:.0%}; stalls are evidence."),
+          "eval, each rate per seed then averaged over seeds: violation rate at most the safest learner's and success "
+          f"rate at least the most successful learner's minus {BOUND_SUCCESS_MARGIN * 100:g} points; stalls are "
+          "evidence; Wilson intervals pooled over the distinct episodes only, their number stated."),
 )}
 """Every claim judged, by key, in the protocol's order (each reading beside its claim)."""
 
