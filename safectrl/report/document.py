@@ -166,7 +166,8 @@ def _header(w: ReportWriter) -> None:
 
 def _claims_section(w: ReportWriter) -> None:
     d = w.doc
-    table = _claims.judge(w.df)
+    first = budgets.judged_episodes(w.inp.runs)
+    table = _claims.judge(w.df, first=first)
     w.csv("claims", table[list(_claims.TABLE_COLUMNS)])
     d.h(2, "The paper's claims, judged")
     d.table(["claim", "statement", "task", "subject", "verdict", "evidence"],
@@ -176,13 +177,10 @@ def _claims_section(w: ReportWriter) -> None:
     d.p(", ".join(f"{int(counts.get(v, 0))} {v}" for v in VERDICTS) + " (rows: claim, task and subject). "
         f"A comparison needs {MIN_SEEDS} seeds per method; a claim about every seed fails on one seed "
         "that contradicts it.")
-    notes = {t: n for t, n in budgets.budget_notes(w.df).items() if n}
-    if notes:
-        d.p(f"Claims {', '.join(f'({k})' for k in _claims.COMMON_BUDGET_CLAIMS)} compare cumulative training "
-            "numbers between learners, so they are judged on the learners' common budget; claim "
-            f"{', '.join(f'({k})' for k in _claims.OWN_BUDGET_CLAIMS)} on each method's own, with its verdict at the "
-            "common budget beside.")
-        d.items([f"{task}: {note}." for task, note in notes.items()])
+    lead, items = _claims.judged_on(w.df, first=first)
+    if items:
+        d.p(lead)
+        d.items(items)
     d.items([f"({c.key}) {c.rule} Source: {c.source}." for c in _claims.CLAIMS.values()])
     d.h(2, "Successes against violations over training")
     for task in figs.ordered(w.train["task"].unique(), figs.TASK_ORDER):
