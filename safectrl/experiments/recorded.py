@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from safectrl.errors import ConfigError
-from safectrl.experiments.catalogue import METHODS, method
+from safectrl.experiments.catalogue import METHODS, imported, method
 from safectrl.experiments.episodes import Controller, Controllers
 from safectrl.experiments.settings import settings_dict
 from safectrl.validation import check_settings
@@ -37,7 +37,8 @@ def spec_from_run(folder: str | Path) -> RunSpec:
     """The RunSpec a run folder was made with, from its ``config.json``: its label and its
     recorded settings (never today's defaults), rooted where the folder is now
     (``<root>/<task>/<label>/seed=<k>``): a comparison folder moved or copied elsewhere still
-    finds its shared stages."""
+    finds its shared stages. A method of the user's own is imported again from its recorded path
+    (``method_from``): a ConfigError names it when it does not import here."""
     folder = Path(folder)
     cfg = read_config(folder)
     source = str(folder / "config.json")
@@ -46,7 +47,11 @@ def spec_from_run(folder: str | Path) -> RunSpec:
         raw_budget.setdefault(key.removeprefix("budget."), value)
     budget = check_settings(Budget, {k: v for k, v in raw_budget.items() if k not in LEGACY_BUDGET_KEYS},
                             source=source, section="budget")
-    entry = method(cfg["method"])
+    source_of = cfg.get("method_from")  # a method of the user's own: imported again from its path
+    if source_of is None:
+        entry = method(cfg["method"])
+    else:
+        entry = imported(cfg["method"], source_of, where=f"{source} (method {cfg['method']!r})").method
     if "settings" in cfg:
         settings = check_settings(entry.config, cfg["settings"], source=source, section="settings")
     else:
@@ -56,7 +61,7 @@ def spec_from_run(folder: str | Path) -> RunSpec:
     return RunSpec(cfg["task"], entry.name, int(cfg["seed"]), budget, embodiment=cfg.get("embodiment"),
                    reward_mode=cfg.get("reward_mode"), root=str(folder.resolve().parents[2]),
                    label=cfg.get("label", entry.name), settings=settings,
-                   sweep=None if not sweep else (sweep["setting"], sweep["value"]))
+                   sweep=None if not sweep else (sweep["setting"], sweep["value"]), method_from=source_of)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -80,7 +85,7 @@ def recorded_settings(spec: RunSpec) -> dict[str, Any]:
         raise ConfigError(f"{path} is not a run's config; rerun the run")
     if "settings" in cfg:
         return cfg["settings"] if isinstance(cfg["settings"], dict) else {}
-    entry = method(spec.method)
+    entry = method(spec.method, spec.method_from)
     old = check_settings(entry.config, entry.legacy(cfg.get("budget") or {}),
                          source=f"{path} (recorded before settings were)", section="settings")
     return settings_dict(old.resolved(spec))
@@ -111,7 +116,7 @@ def load_controllers(spec: RunSpec) -> Controllers:
     settings must be those the folder records (:func:`check_recorded`: a ConfigError otherwise;
     :func:`~safectrl.experiments.spec.spec_from_run` gives them)."""
     check_recorded(spec)
-    return method(spec.method).load(spec)
+    return method(spec.method, spec.method_from).load(spec)
 
 
 def load_controller(spec: RunSpec, *, unfiltered: bool = False) -> Controller:

@@ -24,7 +24,7 @@ from typing import Any, Iterable
 from safectrl import machine
 from safectrl.errors import ConfigError, SafeCtrlError
 from safectrl.store import provenance
-from safectrl.experiments.catalogue import Method, method
+from safectrl.experiments.catalogue import Method, imported, method
 from safectrl.store.locking import describe_owner
 from safectrl.store.provenance import IDENTITY_VERSIONS
 from safectrl.store.results import task_label
@@ -75,23 +75,35 @@ def _defaults_of(path: str, sha256: str) -> tuple[str, str]:
 def identity(spec: RunSpec) -> dict[str, Any]:
     """What must match for a complete run to be reused: ``method, seed, embodiment, reward_mode``
     (resolved), ``settings`` (resolved), ``task_file.sha256``, the ``budget`` fields the method
-    uses and the :data:`IDENTITY_VERSIONS` of python and the libraries. Keys and nesting are those
-    of ``config.json``."""
+    uses and the :data:`IDENTITY_VERSIONS` of python and the libraries; for a method of the user's
+    own also ``method_from`` (its import path) and ``method_code`` (its package's version and
+    its source files' sha256: :func:`~safectrl.experiments.method_code.code_identity`), so that a
+    run of a changed method is "changed". Keys and nesting are those of ``config.json``."""
     embodiment, reward_mode = _task_defaults(spec.task)
-    entry = method(spec.method)
+    entry = method(spec.method, spec.method_from)
     budget = dataclasses.asdict(spec.budget)
     here = provenance.versions()
-    return {"method": spec.method, "seed": int(spec.seed), "embodiment": spec.embodiment or embodiment,
-            "reward_mode": spec.reward_mode or reward_mode,
+    return {"method": spec.method, **_own_method(spec), "seed": int(spec.seed),
+            "embodiment": spec.embodiment or embodiment, "reward_mode": spec.reward_mode or reward_mode,
             "budget": {k: budget[k] for k in _budget_keys(entry, spec.budget)},
             "settings": settings_dict(spec.resolved_settings), "task_file": {"sha256": task_sha256(spec.task)},
             "versions": {k: here[k] for k in IDENTITY_VERSIONS}}
 
 
+def _own_method(spec: RunSpec) -> dict[str, Any]:
+    """``method_from`` and ``method_code`` of a method of the user's own; nothing for a built-in
+    (whose record stays what it was before such methods existed)."""
+    if spec.method_from is None:
+        return {}
+    found = imported(spec.method, spec.method_from, where=f"run {spec.name}")
+    return {"method_from": spec.method_from, "method_code": dict(found.code)}
+
+
 def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, Any]:
     """Everything a run depends on, as its ``config.json`` records it: ``task, method, label,
     seed, embodiment, reward_mode, budget, settings, task_file{path, sha256, content}, variant{label,
-    method, sweep}, batch, versions{...}, machine{cores, processor}``. ``batch``: the seeds it was
+    method, sweep}, batch, versions{...}, machine{cores, processor}`` and, for a method of the
+    user's own, ``method_from`` and ``method_code`` (after ``method``). ``batch``: the seeds it was
     trained with in one batch (``{"seeds": [...]}``; ``null``: trained alone, by :func:`run_one`);
     not part of its identity (a seed's numbers do not depend on its batch-mates: a batch of one
     is the seed alone)."""
@@ -100,7 +112,8 @@ def run_config(spec: RunSpec, batch: Sequence[int] | None = None) -> dict[str, A
     ident = identity(spec)
     content = dataclasses.asdict(tasks.load(spec.task))
     sweep = None if spec.sweep is None else {"setting": spec.sweep[0], "value": spec.sweep[1]}
-    return {"task": spec.task, "method": spec.method, "label": spec.label, "seed": int(spec.seed),
+    own = {k: ident[k] for k in ("method_from", "method_code") if k in ident}
+    return {"task": spec.task, "method": spec.method, **own, "label": spec.label, "seed": int(spec.seed),
             "embodiment": ident["embodiment"], "reward_mode": ident["reward_mode"],
             "budget": dataclasses.asdict(spec.budget), "settings": ident["settings"],
             "task_file": {"path": str(tasks.resolve(spec.task).resolve()), "sha256": ident["task_file"]["sha256"],
@@ -231,6 +244,9 @@ def describe_changes(states: Iterable[RunState], *, limit: int = 20) -> str:
         lines.append(f"  {s.spec.name}: " + "; ".join(f"{k}: {_short(o)} -> {_short(n)}" for k, o, n in s.diff))
     if len(changed) > limit:
         lines.append(f"  ... and {len(changed) - limit} more")
+    if any(k.startswith(("method_code.", "method_from")) for s in changed for k, _, _ in s.diff):
+        lines.append("(method_code, method_from: the source files or the import path of a method of your own are not "
+                     "those that made those runs; their numbers are the old code's)")
     lines.append("Nothing was run. Use a new --out folder, give the new settings a variant label of their own, "
                  "or pass --redo-changed to rerun those runs (the old ones are moved to _replaced/, not deleted).")
     return "\n".join(lines)

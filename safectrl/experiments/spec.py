@@ -6,6 +6,10 @@ instance of the method's settings class, :mod:`safectrl.experiments.methods`). T
 is ``<root>/<task>/<label>/seed=<k>``; :func:`~safectrl.experiments.runner.run_one` writes it,
 and :func:`~safectrl.experiments.recorded.spec_from_run` reads a finished one back.
 
+A method of a user's own is named by its import path too (:attr:`RunSpec.method_from`): the
+spec imports it when it is made, and again wherever it is unpickled (a pool's or Ray's worker),
+so every process that runs or reads the run finds the same method by the same path.
+
 This module does not import the catalogue: a method module may name :class:`RunSpec`. A spec
 looks its method up when it is made (to check its settings), through
 :func:`~safectrl.experiments.catalogue.method`.
@@ -150,7 +154,8 @@ class RunSpec:
     task: str
     """A built-in task name or a path to a task file."""
     method: str
-    """The method's name in the catalogue (:data:`~safectrl.experiments.catalogue.METHODS`)."""
+    """The method's name: a built-in's in the catalogue (:data:`~safectrl.experiments.catalogue.METHODS`),
+    or a method of the user's own (then :attr:`method_from` says where it comes from)."""
     seed: int
     budget: Budget = field(default_factory=Budget)
     embodiment: str | None = None
@@ -172,12 +177,20 @@ class RunSpec:
     :meth:`~safectrl.experiments.experiment.Experiment.specs`): a run that computes its guide
     with ``budget.guide_batched`` trains the missing guides of these seeds with it. Not part of
     the run's identity (a seed's guide does not depend on its batch-mates); empty: its own only."""
+    method_from: str | None = None
+    """Where a method of the user's own comes from: an import path (``"my_pkg.filters:METHOD"``)
+    or an entry point (``"entry:NAME"``; :func:`~safectrl.experiments.catalogue.imported`);
+    ``None``: a built-in method. Recorded with the method's code, and part of the run's identity,
+    only when set (a built-in run's record is what it was before such methods existed)."""
 
     def __post_init__(self) -> None:
         # the catalogue imports the method modules, which name RunSpec
-        from safectrl.experiments.catalogue import method
+        from safectrl.experiments.catalogue import imported, method
 
-        entry = method(self.method)
+        if self.method_from is None:
+            entry = method(self.method)
+        else:
+            entry = imported(self.method, self.method_from, where=f"run {self.task}/{self.method}").method
         if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or not 0 <= self.seed <= MAX_SEED:
             raise ConfigError(f"seed {self.seed!r} (run {self.task}/{self.method}): expected an integer "
                               f"0 <= seed <= {MAX_SEED:,}")
@@ -198,11 +211,17 @@ class RunSpec:
             name, value = self.sweep
             object.__setattr__(self, "sweep", (name, value))
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled as its fields and made again from them where it is unpickled (a worker
+        process), so that a method of the user's own is imported there from its path."""
+        return (_made_again, ({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},))
+
     def to_dict(self) -> dict[str, Any]:
-        return {"task": self.task, "method": self.method, "label": self.label, "seed": self.seed,
-                "budget": dataclasses.asdict(self.budget), "embodiment": self.embodiment,
-                "reward_mode": self.reward_mode, "root": self.root, "settings": settings_dict(self.resolved_settings),
-                "sweep": None if self.sweep is None else {"setting": self.sweep[0], "value": self.sweep[1]}}
+        out = {"task": self.task, "method": self.method, "label": self.label, "seed": self.seed,
+               "budget": dataclasses.asdict(self.budget), "embodiment": self.embodiment,
+               "reward_mode": self.reward_mode, "root": self.root, "settings": settings_dict(self.resolved_settings),
+               "sweep": None if self.sweep is None else {"setting": self.sweep[0], "value": self.sweep[1]}}
+        return out if self.method_from is None else {**out, "method_from": self.method_from}
 
     @property
     def resolved_settings(self) -> Any:
@@ -217,6 +236,20 @@ class RunSpec:
     @property
     def store(self) -> RunStore:
         return RunStore(self.root, self.task, self.label, self.seed)
+
+
+def _made_again(fields: dict[str, Any]) -> RunSpec:
+    """A pickled :class:`RunSpec` made again from its fields (its method looked up, or imported).
+    When its method does not import here (a worker without the user's package on its path), the
+    spec is still made, unchecked (it was checked where it was pickled), and the catalogue keeps
+    the reason: the job that runs it fails with that reason, not with a crashed worker."""
+    try:
+        return RunSpec(**fields)
+    except ConfigError:
+        spec = object.__new__(RunSpec)
+        for name, value in fields.items():
+            object.__setattr__(spec, name, value)
+        return spec
 
 
 __all__ = ["BEFORE_RECORDED", "Budget", "MAX_SEED", "RunSpec"]
