@@ -26,6 +26,10 @@ settings, variants and sweeps; :func:`load_experiment` validates it as strictly 
     [methods.rrl.budget]              # this label's own budget values (the rest: [budget]'s)
     train_steps = 20_000
 
+    [methods.my_filter]               # a method of your own: where it comes from, then its settings
+    from = "my_pkg.filters:METHOD"    # an import path, or "entry:NAME" (an installed entry point)
+    margin = 0.05
+
 A setting given as a list is a **sweep**: each value becomes a variant labelled
 ``<label>_<setting><value>`` (``ser_xi0.05``, ``ser_pull_pull_weight0.5``; a list value's entries
 are joined with ``x``: ``un_hidden_sizes64x64``), where ``<label>`` is the method's name or the
@@ -39,6 +43,14 @@ the others coming from ``[budget]``. A change from the command line (``--set bud
 ``--train-steps``) applies to every label, its own budget too.
 A learner slower to converge gets more steps, a cheap one fewer, in one comparison: each run
 records the budget it ran with, and a changed one makes its run "changed" as any setting does.
+
+A ``[methods.<name>]`` table with a ``from`` key names a method of the user's own (a
+:class:`~safectrl.experiments.catalogue.Method`, made with :mod:`safectrl.experiments.custom`):
+it is imported and checked when the file is loaded, before anything runs, and then is a method
+like the built-in ones: its settings are validated, overridden with ``--set my_filter.KEY=VALUE``
+and swept, variants name it as their ``method``, and its runs record the path and its code. Its
+name must not be a built-in's. A table that only says ``from`` declares the method without
+running it at its defaults when ``experiment.methods`` does not list it (its variants run).
 
 The ``quick``, ``demo`` and ``paper`` profiles are experiment files shipped in the package
 (``safectrl/experiments/profiles/``); ``load_experiment("quick")`` loads one by name.
@@ -56,7 +68,7 @@ from safectrl.errors import ConfigError
 from safectrl.experiments.catalogue import METHODS
 from safectrl.experiments.experiment_tables import (
     Budgets, ExperimentTable, apply_overrides, as_table, build_runs, check_overrides_used, check_seeds, check_tables,
-    check_tasks, select_runs,
+    check_tasks, own_methods, select_runs,
 )
 from safectrl.experiments.settings import Override, Run, parse_override, settings_dict
 from safectrl.validation import check_settings, closest
@@ -82,6 +94,9 @@ class Experiment:
     budgets: Mapping[str, Budget] = field(default_factory=dict)
     """The labels with a budget of their own (``[methods.<name>.budget]``,
     ``[variants.<label>.budget]``); every other label runs at :attr:`budget`."""
+    sources: Mapping[str, str] = field(default_factory=dict)
+    """Where each method of the user's own comes from (``[methods.<name>] from = ...``), by name:
+    its runs' :attr:`~safectrl.experiments.spec.RunSpec.method_from`."""
 
     def budget_of(self, label: str) -> Budget:
         """The budget the runs of ``label`` are made with."""
@@ -101,7 +116,7 @@ class Experiment:
         return [RunSpec(task, run.method, seed, self.budget_of(run.label), embodiment=self.embodiment,
                         reward_mode=self.reward_mode,
                         root=str(root), label=run.label, settings=run.settings, sweep=_spec_sweep(run.sweep),
-                        stage_seeds=self.seeds)
+                        stage_seeds=self.seeds, method_from=self.sources.get(run.method))
                 for task in self.tasks for run in self.runs for seed in self.seeds]
 
     def settings_table(self) -> dict[str, dict[str, Any]]:
@@ -191,6 +206,8 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
                          catalogue: Mapping[str, Any] | None = None) -> Experiment:
     """Validate an experiment given as parsed TOML (see :func:`load_experiment`)."""
     configs = dict(catalogue) if catalogue is not None else method_configs()
+    raw, sources, own = own_methods(raw, source)  # imported and checked before anything else is read
+    configs.update(own)
     raw, file_methods, variants = check_tables(raw, configs, source, folder)
     given = [parse_override(o) if isinstance(o, str) else o for o in overrides]
     raw, origin = apply_overrides(raw, given, configs, variants)
@@ -204,20 +221,22 @@ def experiment_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", fold
     budgets = Budgets(as_table(raw.get("budget"), "budget", source), source, src,
                       forced={ov.key for ov in given if ov.target == "budget"})
     runs, made_by, methods_now = build_runs(raw, exp, configs, file_methods, variants, budgets, origin,
-                                            src("experiment", "methods"), source)
+                                            src("experiment", "methods"), source, declared=sources)
     if select is not None:
         runs = select_runs(runs, made_by, select, select_source, configs, methods_now, source, origin)
     check_overrides_used(given, configs, variants, runs, made_by)
     if not runs:
         raise ConfigError(f"{source}: the experiment runs nothing: list methods in experiment.methods, or give "
                           f"[methods.<name>] or [variants.<label>] tables")
-    own = {r.label: budgets.own[made_by[r.label]] for r in runs if made_by[r.label] in budgets.own}
+    own_budgets = {r.label: budgets.own[made_by[r.label]] for r in runs if made_by[r.label] in budgets.own}
     if exp.reward_mode == "geodesic":  # before any run starts: the mode is not defined on every task
         from safectrl.tasks.geodesic import check_tasks as check_geodesic_tasks
 
         check_geodesic_tasks([task_files.load(name) for name in tasks], source)
+    used = {r.method for r in runs}
     return Experiment(exp.name or default_name, tasks, seeds, budgets.shared, tuple(runs), exp.embodiment,
-                      exp.reward_mode, source, exp.description, own)
+                      exp.reward_mode, source, exp.description, own_budgets,
+                      {name: path for name, path in sources.items() if name in used})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ and the key."""
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
@@ -43,8 +43,9 @@ class ExperimentTable:
     seeds: int | tuple[int, ...] = field(default=3, metadata={"range": (0, MAX_SEED)})
     """A count N (seeds 0..N-1, 1 <= N <= 1,000,000) or a list of seeds (each 0 <= seed <= 2**32 - 1)."""
     methods: tuple[str, ...] | Literal["all"] | None = None
-    """The catalogue methods to run at their ``[methods.<name>]`` settings, or ``"all"``; default:
-    those with a table, or every method when the file has no table and no variant."""
+    """The methods to run at their ``[methods.<name>]`` settings, or ``"all"`` (the built-in ones
+    and the file's own); default: those with a table, or every built-in method when the file has
+    no table and no variant."""
     reward_mode: RewardMode | None = None
     """Override every task's reward mode (default: each task file's own)."""
     embodiment: Literal["point", "psm", "ur5", "panda"] | None = None
@@ -70,6 +71,33 @@ def tables_of(raw: dict[str, Any], key: str, source: str) -> dict[str, dict[str,
 
 # ---------------------------------------------------------------------------------------------
 # The file's tables, the command line's overrides and the budgets
+
+
+def own_methods(raw: Mapping[str, Any], source: str) -> tuple[dict[str, Any], dict[str, str], dict[str, Any]]:
+    """The file's methods of the user's own: each ``[methods.NAME]`` table with a ``from`` key
+    (``"my_pkg.filters:METHOD"`` or ``"entry:NAME"``), imported and checked here, before any other
+    key is read (:func:`~safectrl.experiments.catalogue.imported`: a path that does not import, an
+    object that is not a Method, a built-in's name are each a ConfigError naming the file, the key
+    and the fix). Returns the file without the ``from`` keys, each such method's path and its
+    settings class, by name."""
+    from safectrl.experiments.catalogue import imported
+
+    tables = tables_of(dict(raw), "methods", source)
+    sources: dict[str, str] = {}
+    configs: dict[str, Any] = {}
+    for name, table in tables.items():
+        if "from" in table:
+            found = imported(name, table["from"], where=f"{source}: key 'methods.{name}.from'")
+            sources[name], configs[name] = table["from"], found.method.config
+    for label, table in tables_of(dict(raw), "variants", source).items():
+        if "from" in table:
+            raise ConfigError(f"{source}: key 'variants.{label}.from': a variant runs a method named by its 'method' "
+                              "key; say where a method of your own comes from in its [methods.<name>] table")
+    if not sources:
+        return dict(raw), sources, configs
+    methods = {name: {k: v for k, v in table.items() if k != "from"} if name in sources else table
+               for name, table in tables.items()}
+    return {**raw, "methods": methods}, sources, configs
 
 
 def check_tables(raw: Mapping[str, Any], configs: Mapping[str, Any], source: str, folder: Path | None
@@ -165,14 +193,15 @@ class Budgets:
 
 def build_runs(raw: dict[str, Any], exp: ExperimentTable, configs: Mapping[str, Any], file_methods: Mapping[str, Any],
                variants: Mapping[str, Any], budgets: Budgets, origin: Mapping[tuple[str, str], str],
-               methods_source: str, source: str) -> tuple[list[Run], dict[str, str], dict[str, dict[str, Any]]]:
+               methods_source: str, source: str, declared: Collection[str] = ()
+               ) -> tuple[list[Run], dict[str, str], dict[str, dict[str, Any]]]:
     """The runs of the file's methods (:func:`_method_names`) and variants, each sweep expanded
     and each label made once; where each label comes from (``methods.<name>`` or
     ``variants.<label>``); and the methods' tables as given (without their budgets), from which
     a selected method not yet run is added."""
     methods_now = {name: budgets.split_off(f"methods.{name}", table)
                    for name, table in tables_of(raw, "methods", source).items()}
-    names = _method_names(exp, configs, file_methods, variants, methods_source, source)
+    names = _method_names(exp, configs, file_methods, variants, methods_source, source, declared)
     runs: list[Run] = []
     made_by: dict[str, str] = {}  # label -> the table it comes from
     for name in names:
@@ -188,10 +217,12 @@ def build_runs(raw: dict[str, Any], exp: ExperimentTable, configs: Mapping[str, 
 
 
 def _method_names(exp: ExperimentTable, configs: Mapping[str, Any], file_methods: Mapping[str, Any],
-                  variants: Mapping[str, Any], methods_source: str, source: str) -> list[str]:
+                  variants: Mapping[str, Any], methods_source: str, source: str,
+                  declared: Collection[str] = ()) -> list[str]:
     """The catalogue methods that run at their ``[methods.<name>]`` settings: ``experiment.methods``
-    (every ``[methods.*]`` table among them), else those with a table, else every method when the
-    file has no variant either."""
+    (every ``[methods.*]`` table among them, but for a method of the user's own whose table only
+    says where it comes from: ``declared``, run by variants only), else those with a table, else
+    every method when the file has no variant either."""
     if exp.methods == "all":
         return list(configs)
     if exp.methods is not None:
@@ -199,7 +230,7 @@ def _method_names(exp: ExperimentTable, configs: Mapping[str, Any], file_methods
         for name in names:
             _known_method(name, configs, methods_source, "experiment.methods")
         for name in file_methods:
-            if name not in names:
+            if name not in names and not (name in declared and not file_methods[name]):
                 raise ConfigError(f"{source}: key 'methods.{name}': settings for a method that experiment.methods does "
                                   f"not list ({', '.join(names) or 'none'}); add {name!r} to it or remove the table")
         return names
