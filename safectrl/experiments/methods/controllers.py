@@ -145,7 +145,7 @@ def build_safety_layer(spec: RunSpec) -> Controller:
     return filtered_act(deterministic(policy), layer)
 
 
-def _controller_output(spec: RunSpec, act: Controller) -> MethodOutput:
+def controller_output(spec: RunSpec, act: Controller) -> MethodOutput:
     """A non-learning controller's 'training' episodes (``budget.controller_episodes``), from the
     task's ``"train"`` starts (a set apart from the evaluation's, the same for every method and seed)."""
     records = evaluation_rollout(act, spec, spec.budget.controller_episodes, spec.seed + 3, stream="train",
@@ -154,19 +154,19 @@ def _controller_output(spec: RunSpec, act: Controller) -> MethodOutput:
 
 
 def run_mpc(spec: RunSpec) -> MethodOutput:
-    return _controller_output(spec, build_mpc(spec))
+    return controller_output(spec, build_mpc(spec))
 
 
 def run_mpc_critic(spec: RunSpec) -> MethodOutput:
-    return _controller_output(spec, build_mpc_critic(spec))
+    return controller_output(spec, build_mpc_critic(spec))
 
 
 def run_cbf(spec: RunSpec) -> MethodOutput:
-    return _controller_output(spec, build_cbf(spec))
+    return controller_output(spec, build_cbf(spec))
 
 
 def run_safety_layer(spec: RunSpec) -> MethodOutput:
-    return _controller_output(spec, build_safety_layer(spec))
+    return controller_output(spec, build_safety_layer(spec))
 
 
 def load_mpc(spec: RunSpec) -> Controllers:
@@ -186,5 +186,5 @@ def load_safety_layer(spec: RunSpec) -> Controllers:
 
 
 __all__ = ["CBFSettings", "MPCCriticSettings", "MPCSettings", "MPC_HORIZON", "MPC_HORIZONS", "SafetyLayerSettings",
-           "load_cbf", "load_mpc", "load_mpc_critic", "load_safety_layer", "run_cbf", "run_mpc", "run_mpc_critic",
-           "run_safety_layer"]
+           "controller_output", "load_cbf", "load_mpc", "load_mpc_critic", "load_safety_layer", "run_cbf", "run_mpc",
+           "run_mpc_critic", "run_safety_layer"]
