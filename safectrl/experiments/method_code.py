@@ -7,8 +7,11 @@ The built-in methods have none: their code is safectrl's, whose commit every run
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import sys
+import sysconfig
+import types
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -59,28 +62,31 @@ def code_identity(entry: Any, source: str, target: str, version: str | None = No
 
 
 def _function_files(entry: Any, module_name: str) -> list[Path]:
-    """The files of the functions ``entry`` is made of (its run, load and the functions their
-    closures hold, as a builder's closures hold the user's functions) that ``module_name`` defines."""
+    """The files of the functions ``entry`` is made of that ``module_name`` defines: its ``run``,
+    ``load`` and ``run_batched`` and the functions their closures hold (as a builder's closures
+    hold the user's functions), bound methods and ``functools.partial`` followed; the standard
+    library's files left out."""
+    stdlib = Path(sysconfig.get_paths()["stdlib"]).resolve()
     seen: set[int] = set()
-    files: set[str] = set()
-    todo: list[Any] = [entry.run, entry.load, entry.run_batched, entry.config]
-    while todo:
+    files: set[Path] = set()
+    todo: list[Any] = [entry.run, entry.load, entry.run_batched]
+    while todo and len(seen) < 1000:
         obj = todo.pop()
-        if obj is None or id(obj) in seen or len(seen) > 500:
+        if obj is None or id(obj) in seen:
             continue
         seen.add(id(obj))
-        if isinstance(obj, type):
-            todo.extend(v for v in vars(obj).values() if callable(v))
+        if isinstance(obj, functools.partial):
+            todo.extend([obj.func, *obj.args, *obj.keywords.values()])
             continue
         obj = getattr(obj, "__func__", obj)  # a bound method's function
         code = getattr(obj, "__code__", None)
-        if code is None:
-            todo.extend(getattr(obj, k, None) for k in ("func", "__call__"))  # a functools.partial, a callable object
+        if not isinstance(code, types.CodeType):
             continue
-        if getattr(obj, "__module__", None) == module_name:
-            files.add(code.co_filename)
+        path = Path(code.co_filename)
+        if getattr(obj, "__module__", None) == module_name and path.is_file() and stdlib not in path.resolve().parents:
+            files.add(path)
         todo.extend(cell.cell_contents for cell in (obj.__closure__ or ()) if _filled(cell))
-    return [Path(f) for f in sorted(files)]
+    return sorted(files)
 
 
 def _filled(cell: Any) -> bool:
