@@ -307,7 +307,10 @@ def add_parsers(sub: Any) -> None:
                        description="Run a grid of comparison runs from an experiment file or a profile. Rerunning "
                                    "skips complete runs made with the same settings and redoes incomplete ones; a "
                                    "complete run made with other settings stops it (see --redo-changed)."
-                                   "\n\nMethods:\n" + describe_methods(METHODS),
+                                   "\n\nMethods:\n" + describe_methods(METHODS)
+                                   + "\n\nA method of your own: [methods.NAME] from = \"my_pkg.module:OBJECT\" (or "
+                                   "\"entry:NAME\", an entry point of group safectrl.methods) in the experiment file; "
+                                   "see the tutorial, \"Compare your own method\".",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_experiment_options(p)
     p.add_argument("--tasks", default=None, help="comma-separated tasks or task files (default: the experiment's)")
