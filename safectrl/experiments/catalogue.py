@@ -38,6 +38,7 @@ import importlib
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 from importlib import metadata
 from typing import Any, Callable
 
@@ -351,17 +352,27 @@ def _target(source: str, where: str) -> tuple[str, str | None]:
         if _PATH.fullmatch(source):
             return source, None
         raise ConfigError(f"{where}: {source!r} is not a method's path; expected {_PATH_FORMS}")
-    found = list(metadata.entry_points(group=ENTRY_POINT_GROUP, name=entry["name"]))
-    if not found:
+    found = _entry_point(entry["name"])
+    if found is None:
         raise ConfigError(f"{where}: no installed package declares the entry point {entry['name']!r} in group "
                           f"{ENTRY_POINT_GROUP!r}; install the package that does, or name the method by its import "
                           "path ('package.module:OBJECT')")
-    point = found[0]
-    if not _PATH.fullmatch(point.value):
-        raise ConfigError(f"{where}: the entry point {entry['name']!r} is {point.value!r}, not "
+    value, version = found
+    if not _PATH.fullmatch(value):
+        raise ConfigError(f"{where}: the entry point {entry['name']!r} is {value!r}, not "
                           "'package.module:OBJECT'; fix the package's entry point")
-    dist = getattr(point, "dist", None)
-    return point.value, getattr(dist, "version", None)
+    return value, version
+
+
+@lru_cache(maxsize=64)
+def _entry_point(name: str) -> tuple[str, str | None] | None:
+    """The value (an import path) of the entry point ``name`` of :data:`ENTRY_POINT_GROUP` and the
+    version of the distribution that declares it; None if none does. Looked up once per process
+    (a run's identity asks for it often, and reading every distribution's metadata is slow)."""
+    found = list(metadata.entry_points(group=ENTRY_POINT_GROUP, name=name))
+    if not found:
+        return None
+    return found[0].value, getattr(getattr(found[0], "dist", None), "version", None)
 
 
 def _load(target: str, source: str, where: str) -> Any:
