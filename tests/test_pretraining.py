@@ -139,3 +139,20 @@ def test_charges_take_one_task() -> None:
         pretraining.charges(ep)
     one = pretraining.charges(ep[ep["task"] == "b"])
     assert one.loc[("un", 0), "training_violations"] == 1 and one.loc[("un", 0), "including_pretraining_steps"] == 1
+
+
+def test_claims_a_and_b_state_training_only_and_including_pretraining(grid: Path) -> None:
+    """The protocol charges pretraining in the evidence of (a) and (b): SER's violating episodes of
+    its guide and critic exploration per seed, and each learner's CV with them."""
+    from safectrl.report import claims
+
+    inp = load_runs(grid)
+    table = pretraining.pretraining_table(inp)
+    ser = rows_by_method(table)["ser"]
+    rows = claims.judge(inp.episodes)
+    (b,) = rows[(rows["claim"] == "b") & (rows["subject"] == "SER")]["evidence"]
+    assert b.startswith("training only, violating episodes: seed 0:")
+    assert f"including pretraining, violating episodes of the stages it stands on: seed 0: " \
+           f"{int(ser['pretraining_violations'])}" in b
+    (a,) = rows[(rows["claim"] == "a") & (rows["subject"] == "UN")]["evidence"]
+    assert f"CV including pretraining (mean over seeds): SER {int(ser['including_pretraining_violations'])}" in a
