@@ -30,7 +30,7 @@ scenes: $(STAMP)
 ## make test: ruff's check (under a second), then the test suite, slow tests excluded, the ten slowest listed
 ## (the suite measured 6:18-8:12 on 2 free cores, 18:59-19:27 beside two training processes)
 test: $(STAMP)
-	$(BIN)/ruff check safectrl tests scripts docs/examples
+	$(BIN)/ruff check safectrl tests scripts studies docs/examples
 	$(BIN)/python -m pytest -n 2 -q --durations=10
 
 ## make test-all: every test, slow ones included, the ten slowest listed (no ruff check)

@@ -1,5 +1,5 @@
-"""Budgets by measurement (issue 12, point 1): the convergence table of comparison folders made
-with ``scripts/budgets.toml`` (one per network width), and the budget each implies.
+"""Budgets by measurement: the convergence table of comparison folders (such as those made with
+``studies/budgets/budgets.toml``, one per network width), and the budget each implies.
 
     .venv/bin/python scripts/budgets.py results/budgets/w64 results/budgets/w128 [--margin 1.5]
 

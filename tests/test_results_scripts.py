@@ -1,12 +1,13 @@
-"""The results page's scripts on constructed tables whose answer is known: scripts/ser_targets.py
-(SER's targets per seed, each failed alone by one seed) and scripts/results_table.py's claims
-matrix."""
+"""The results page's scripts and studies on constructed tables whose answer is known:
+scripts/ser_targets.py (SER's targets per seed, each failed alone by one seed),
+scripts/results_table.py's claims matrix, the SER study's report input and the registered SAC
+verdicts."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from scripts_loader import load_script
+from scripts_loader import load_script, load_study
 
 
 def script():
@@ -66,7 +67,7 @@ def test_the_claims_matrix_reads_the_claims_table(tmp_path) -> None:
 
 
 def test_ser_study_report_input_reads_the_committed_runs(tmp_path) -> None:
-    """scripts/ser_study.py --report reads each committed run (summary JSON + episodes) as the
+    """studies/ser-study/ser_study.py --report reads each committed run (summary JSON + episodes) as the
     report reads a run folder: its label, catalogue method, settings and budget, and exactly its
     own episodes; a folder without runs is an error, not an empty report."""
     import json
@@ -75,7 +76,7 @@ def test_ser_study_report_input_reads_the_committed_runs(tmp_path) -> None:
 
     import pytest
 
-    study = load_script("ser_study")
+    study = load_study("ser-study", "ser_study")
     src = Path(__file__).resolve().parents[1] / "results" / "ser-study"
     for rel in ("navigation/policy_init_guide_pull/seed=1", "navigation/rrl/seed=0"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -116,28 +117,29 @@ def test_the_matrix_is_written_in_place_of_the_pages(tmp_path) -> None:
 
 
 def test_the_preregistered_sac_verdicts_count_learned_runs_and_wait_for_every_seed(tmp_path) -> None:
-    """scripts/sac_prereg_verdict.py: 'learned' is late success >= 0.5; Fisher's two-sided test on
+    """studies/sac-vs-sb3/sac_prereg_verdict.py: 'learned' is late success >= 0.5; Fisher's two-sided test on
     the counts; incomplete while a seed is missing; other labels and steps are not read."""
     import json
 
-    verdict = load_script("sac_prereg_verdict")
+    verdict = load_study("sac-vs-sb3", "sac_prereg_verdict")
     lines = []
     for seed in range(100, 120):
         for learner, late in (("safectrl", 0.0 if seed < 116 else 1.0), ("safectrl_decoupled", 0.6),
                               ("sb3", 1.0 if seed < 118 else 0.49), ("sb3_pcg64", 0.5)):
-            lines.append({"label": "prereg15", "task": "circumnavigation", "steps": 30_000, "learner": learner,
+            lines.append({"label": "index-generator", "task": "circumnavigation", "steps": 30_000, "learner": learner,
                           "seed": seed, "late_success": late})
     lines.append({**lines[0], "label": "other"})  # not the registered runs
     path = tmp_path / "runs.jsonl"
     path.write_text("\n".join(json.dumps(r) for r in lines))
-    rows = {(r["a"], r["b"]): r for r in verdict.verdicts(verdict.read_runs([path], "prereg15"), "prereg15")}
+    label = "index-generator"
+    rows = {(r["a"], r["b"]): r for r in verdict.verdicts(verdict.read_runs([path], label), label)}
     ours = rows[("safectrl", "safectrl_decoupled")]
     assert (ours["learned_a"], ours["learned_b"], ours["complete"]) == (4, 20, True)
     assert ours["differs"] and ours["p"] < 1e-5
     theirs = rows[("sb3", "sb3_pcg64")]
     assert (theirs["learned_a"], theirs["learned_b"], theirs["differs"]) == (18, 20, False)
     path.write_text("\n".join(json.dumps(r) for r in lines[4:]))  # seed 100 missing
-    assert not verdict.verdicts(verdict.read_runs([path], "prereg15"), "prereg15")[0]["complete"]
+    assert not verdict.verdicts(verdict.read_runs([path], label), label)[0]["complete"]
 
 
 def test_same_episodes_finds_a_changed_a_missing_and_an_equal_run(tmp_path) -> None:

@@ -190,12 +190,12 @@ def test_sac_loop_stores_what_stable_baselines3_stores(monkeypatch: pytest.Monke
     random numbers, stores sb3's transitions: the same warm-up, action, observation copies,
     reward, final observation at a truncation, and the terminated/truncated split, step for step
     (float32 rounding aside)."""
-    from scripts_loader import SCRIPTS, load_script
+    from scripts_loader import STUDIES, load_study
 
     from safectrl.rl import batched_sac
 
-    monkeypatch.syspath_prepend(str(SCRIPTS))
-    as_batch_of_one = load_script("sac_hybrids").AsBatchOfOne
+    monkeypatch.syspath_prepend(str(STUDIES / "sac-vs-sb3"))  # sac_hybrids imports sac_vs_sb3 beside it
+    as_batch_of_one = load_study("sac-vs-sb3", "sac_hybrids").AsBatchOfOne
     ref, _ = reference_run(seed=1)
     holder: dict[str, Any] = {}
     original_envs = batched_sac.seeded_envs

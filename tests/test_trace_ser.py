@@ -1,4 +1,4 @@
-"""``scripts/trace_ser.py``'s columns, checked where their answer is known: with the analytic
+"""``studies/traces/trace_ser.py``'s columns, checked where their answer is known: with the analytic
 oracle as the risk, the tangent projection commands no motion along the true constraint's
 normal, and a point embodiment moves exactly as commanded."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from scripts_loader import load_script
+from scripts_loader import load_study
 
 from safectrl.control.filters import SERProjection, oracle_risk
 from safectrl.envs.env import SafeCtrlEnv
@@ -17,7 +17,7 @@ from safectrl.rl.sac_core import SquashedGaussianActor
 
 @pytest.fixture(scope="module")
 def trace():
-    return load_script("trace_ser")
+    return load_study("traces", "trace_ser")
 
 
 def test_oracle_projection_commands_no_inward_motion(trace) -> None:

@@ -74,7 +74,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "schedule_pull": dict(behaviour="schedule", init="scratch", pull_weight=5.0),
 }
 """Named variants (field overrides of :class:`SERConfig`); ``"algorithm1"`` is the paper's
-literal reading. The study (``scripts/ser_study.py``) measures them."""
+literal reading. The SER study (``studies/ser-study/``) measures them."""
 
 
 def variant(name: str, **overrides: Any) -> SERConfig:

@@ -3,10 +3,12 @@ learned from the guide's exploration: the analytic risk (which of SER's violatin
 episodes the critic causes), or a critic learned the same way from the library's random-walk
 explorer instead (the paper prefers the guide's exploration "as opposed to random exploration").
 
-    python scripts/ser_oracle.py /work/grid/paper debridement --seeds 0 1 2 --xi -0.03 \
-        --out scripts/ser_oracle_runs.jsonl
+    python studies/ser-oracle/ser_oracle.py GRID debridement --seeds 0 1 2 --xi -0.03 \
+        --out studies/ser-oracle/debridement-analytic-and-random-walk.jsonl
 
-Each seed's run ``<root>/<task>/ser/seed=<k>`` gives the settings (its recorded spec) and its
+``GRID``: a comparison folder of the paper profile that still holds its shared stages' large files
+(the grid's working folder; ``results/paper`` lacks the guides' checkpoints). Each seed's run
+``GRID/<task>/ser/seed=<k>`` gives the settings (its recorded spec) and its
 shared guide (which must be in the folder: nothing is trained but SER's safe policy). The
 projection is SER's (same mode, same loop, the seeds trained together as the grid trains them),
 over ``G = -h``, the true constraint's negated signed distance, at threshold ``--xi`` (so ``-0.03``

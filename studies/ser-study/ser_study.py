@@ -1,5 +1,5 @@
-"""SER's variants beside UN and RRL on the three tasks (issue 11, point 4): which reading of the
-paper learns its task, with the filter and without it.
+"""SER's variants beside UN and RRL on the three tasks: which reading of the paper learns its
+task, with the filter and without it.
 
 Every run goes through the comparison runner (``safectrl.experiments.runner.run_one``) with a
 ``RunSpec`` label and settings (``SERSettings`` of the variant, ``rl.ser.VARIANTS``), so it
@@ -13,15 +13,18 @@ Per run, ``<out>/<task>/<label>/seed=<k>.json`` (a small summary of its episode 
 config's settings and its wall time) and ``episodes.parquet`` beside it are copied out of the
 run folder; a finished run is skipped, so the study can be stopped and extended; ``<out>/table.md``
 is rewritten after every run. One process, one torch thread; run it on a frozen copy of a
-commit, so that the others' edits in the checkout cannot change the code half-way:
+commit, so that edits in the checkout cannot change the code half-way:
 
-    git archive HEAD safectrl tasks models | tar -x -C /tmp/ser/snap && \\
-        git rev-parse --short HEAD > /tmp/ser/snap/COMMIT
-    cd /work/main && PYTHONPATH=/tmp/ser/snap OMP_NUM_THREADS=1 MUJOCO_GL=egl nohup .venv/bin/python \\
-        scripts/ser_study.py --tasks circumnavigation --seeds 0 --root /tmp/ser/runs --out results/ser-study \\
+    mkdir -p SNAP && git archive HEAD safectrl tasks models | tar -x -C SNAP && \\
+        git rev-parse --short HEAD > SNAP/COMMIT
+    PYTHONPATH=SNAP OMP_NUM_THREADS=1 MUJOCO_GL=egl nohup .venv/bin/python \\
+        studies/ser-study/ser_study.py --tasks circumnavigation --seeds 0 --root RUNS \\
         >> results/ser-study/study.log 2>&1 &
-    .venv/bin/python scripts/ser_study.py --table --out results/ser-study   # the table only
-    .venv/bin/python scripts/ser_study.py --report --out results/ser-study  # its report, from these files
+    .venv/bin/python studies/ser-study/ser_study.py --table    # the table only
+    .venv/bin/python studies/ser-study/ser_study.py --report   # its report, from these files
+
+(``SNAP``: a folder for the frozen code; ``RUNS``: the runner's folder with the large files, kept
+out of the repository; the study's small files go to ``--out``, ``results/ser-study`` unless told.)
 
 ``--report`` writes ``<out>/report/`` (the comparison report: claims, tables, figures) from the
 committed episodes and summaries alone, so that it follows the report's current rules without
@@ -50,6 +53,8 @@ from safectrl.report import write_input
 from safectrl.report.inputs import ReportInput, Run, fill_old_formats
 from safectrl.rl import ser
 
+OUT = Path(__file__).resolve().parents[2] / "results" / "ser-study"
+"""Where the study's small files are committed (``--out``'s default)."""
 BUDGET = Budget(train_steps=20_000, guide_steps=80_000, critic_steps=60_000, critic_updates=3_000, eval_episodes=10,
                 perturbed_episodes=10, eval_horizon=600, hidden=64, train_horizon=600, controller_episodes=5)
 """The study's budget: ``bench.SER_CHECK_BUDGET``'s (20,000 training steps, a guide of 80,000
@@ -140,8 +145,12 @@ def table(out: Path) -> str:
             f"{sum(x['violations'] for x in t)} ({sum(x['violations_after_10'] for x in t)}) | "
             f"{percent(float(np.mean([x['success_rate_last_fifth'] for x in t])))} | {sum(x['stalls'] for x in t)} | "
             f"{phase('eval')} | {phase('eval_unfiltered')} | {np.mean(seconds):.0f} |")
-    budget = ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(BUDGET).items())
-    return (f"# SER study (scripts/ser_study.py)\n\nBudget: {budget}.\nRates are means over seeds; counts are sums; "
+    recorded = {json.dumps(r["budget"], sort_keys=True) for r in rows}
+    # the budget the runs recorded (the code's Budget gains fields the study's runs did not have)
+    budget_fields = rows[0]["budget"] if len(recorded) == 1 else dataclasses.asdict(BUDGET)
+    budget = ", ".join(f"{k}={v}" for k, v in budget_fields.items())
+    return (f"# SER study (studies/ser-study/ser_study.py)\n\nBudget: {budget}.\n"
+            "Rates are means over seeds; counts are sums; "
             "train s: the method's own training (SER: without the shared guide and critic).\n\n"
             + "\n".join(lines) + "\n")
 
@@ -160,8 +169,9 @@ def report_input(out: Path) -> ReportInput:
     if not runs:
         raise SystemExit(f"{out}: no study runs (<task>/<variant>/seed=<k>.json)")
     episodes, notes = fill_old_formats(pd.concat(frames, ignore_index=True))
-    notes.append("Built from the study's committed files (scripts/ser_study.py --report): SER's variants, UN and "
-                 "RRL; the filters over the guide (scripts/filters_over_guide.toml) ran in the runner's folder only, "
+    notes.append("Built from the study's committed files (studies/ser-study/ser_study.py --report): SER's variants, UN "
+                 "and RRL; the filters over the guide (studies/ser-study/filters_over_guide.toml) ran in the runner's "
+                 "folder only, "
                  "and their numbers are on the results page. The study records no DONE files, so the wall-time "
                  "table is empty.")
     return ReportInput(out, episodes, runs, [], notes)
@@ -172,8 +182,8 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--labels", nargs="+", default=list(LABELS), choices=LABELS)
-    parser.add_argument("--root", default="/tmp/ser/runs", help="the runner's folder (large files)")
-    parser.add_argument("--out", default="results/ser-study", help="one small JSON per run, table.md")
+    parser.add_argument("--root", help="the runner's folder (large files; needed to run, not for --table or --report)")
+    parser.add_argument("--out", default=str(OUT), help="one small JSON per run, table.md (default: results/ser-study)")
     parser.add_argument("--table", action="store_true", help="only rewrite the table from the JSONs")
     parser.add_argument("--report", action="store_true", help="only rewrite <out>/report/ from the committed runs")
     args = parser.parse_args()
@@ -182,6 +192,8 @@ def main() -> None:
         paths = write_input(report_input(out), out / "report")
         print(f"report: {paths.html}")
         return
+    if not args.table and not args.root:
+        parser.error("--root is needed to run the study (the runner's folder, outside the repository)")
     out.mkdir(parents=True, exist_ok=True)
     if not args.table:
         for seed in args.seeds:

@@ -1,4 +1,4 @@
-"""safectrl's SAC against stable-baselines3's SAC on safectrl's own tasks (issue 12, point 0).
+"""safectrl's SAC against stable-baselines3's SAC on safectrl's own tasks.
 
 Both learners train on ``SafeCtrlEnv(task)`` built directly (point embodiment, the task's own
 horizon unless ``--horizon`` caps it), with the same networks, hyperparameters (stable-baselines3's
@@ -14,9 +14,9 @@ then a per-(task, learner) summary. ``--out`` appends every run as one JSON line
 measurement interrupted half-way keeps what it measured); ``--report FILE ...`` prints the tables
 of earlier ``--out`` files (``--label`` tells runs of different code versions apart).
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python scripts/sac_vs_sb3.py \\
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python studies/sac-vs-sb3/sac_vs_sb3.py \\
         --tasks circumnavigation navigation --seeds 0 1 2 3 4 --steps 30000 --hidden 64 64 \\
-        --label after --out scripts/sac_vs_sb3_after.jsonl
+        --label after --out studies/sac-vs-sb3/runs/after.jsonl
 """
 
 from __future__ import annotations

@@ -4,15 +4,16 @@ Each was registered in ``docs/benchmarks.md`` before any of its runs. A run *lea
 late success (the last fifth of its episodes) is at least 0.5; each question is a two-sided
 Fisher exact test on the learned counts over the registered seeds, at alpha 0.05, per task.
 
-- ``prereg15``: seeds 100-119, circumnavigation, 30,000 steps, 64 wide, four learners:
+- ``index-generator``: seeds 100-119, circumnavigation, 30,000 steps, 64 wide, four learners:
   (1) ``safectrl`` against ``safectrl_decoupled`` (does drawing the minibatch indices from a
   Mersenne Twister help ours?); (2) ``sb3`` against ``sb3_pcg64`` (does drawing them from PCG64
   hurt stable-baselines3's?). Beside them, not registered: ``safectrl`` against ``sb3``.
 - ``oneloop``: seeds 200-219, circumnavigation and navigation, 30,000 steps, 64 wide: ``safectrl``
   (SAC's one loop, a batch of one) against ``sb3``.
 
-    .venv/bin/python scripts/sac_prereg_verdict.py --label prereg15 scripts/sac_prereg15_runs_*.jsonl
-    .venv/bin/python scripts/sac_prereg_verdict.py --label oneloop scripts/sac_oneloop_runs_*.jsonl
+    cd studies/sac-vs-sb3
+    ../../.venv/bin/python sac_prereg_verdict.py --label index-generator runs/index-generator-*.jsonl
+    ../../.venv/bin/python sac_prereg_verdict.py --label oneloop runs/oneloop-*.jsonl
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ LEARNED = 0.5
 ALPHA = 0.05
 STEPS = 30_000
 REGISTERED = {
-    "prereg15": {"seeds": tuple(range(100, 120)), "tasks": ("circumnavigation",),
+    "index-generator": {"seeds": tuple(range(100, 120)), "tasks": ("circumnavigation",),
                  "questions": (("safectrl", "safectrl_decoupled", "registered"), ("sb3", "sb3_pcg64", "registered"),
                                ("safectrl", "sb3", "not registered"))},
     "oneloop": {"seeds": tuple(range(200, 220)), "tasks": ("circumnavigation", "navigation"),

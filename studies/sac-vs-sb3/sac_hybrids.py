@@ -1,4 +1,4 @@
-"""Bisection of the safectrl-SAC vs stable-baselines3-SAC gap (issue 12, point 0): hybrids.
+"""Bisection of the safectrl-SAC vs stable-baselines3-SAC gap: hybrids.
 
 - ``sb3loop_ours``: stable-baselines3's ``learn`` loop (its VecEnv, buffer, warm-up, RNG streams),
   with ``train()`` replaced by our ``SACLearner.update`` on our networks, and the rollout actions
@@ -8,8 +8,8 @@
 - ``safectrl_eps``: ours with sb3's ``+1e-6`` in the tanh correction of the log-density.
 - ``sb3`` and ``safectrl``: the two originals (as in ``sac_vs_sb3.py``).
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python scripts/sac_hybrids.py --variant sb3loop_ours \\
-        --seed 1 --steps 16000 --out scripts/sac_hybrids_runs.jsonl
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python studies/sac-vs-sb3/sac_hybrids.py --variant sb3loop_ours \\
+        --seed 1 --steps 16000 --out studies/sac-vs-sb3/runs/hybrids.jsonl
 """
 
 from __future__ import annotations

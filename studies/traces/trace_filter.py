@@ -2,7 +2,10 @@
 the barrier's value, the guide's action (its normal and tangential parts), the filtered action,
 the solve's status and the tangential bias's direction, every ``--every`` steps.
 
-    python scripts/trace_filter.py /work/grid/paper/navigation/cbf/seed=1 --bias 0.6
+    python studies/traces/trace_filter.py GRID/navigation/cbf/seed=1 --bias 0.6
+
+(``GRID``: the paper grid's working folder, which holds the guides' checkpoints that
+``results/paper`` leaves out.)
 
 The guide is the run's own (its shared stage, found by the run's recorded spec; ``--guide``: another
 ``checkpoint.pt``). Its checkpoint is copied to a temporary file and loaded from there (a finished

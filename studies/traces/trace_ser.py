@@ -2,7 +2,10 @@
 at every step: where the tip is, the critic's risk G(p), whether the projection acted, and how
 far the tip moved toward the constraint against how far the executed command asked it to.
 
-    python scripts/trace_ser.py /work/grid/paper/debridement/ser/seed=0 --episodes 200
+    python studies/traces/trace_ser.py GRID/debridement/ser/seed=0 --episodes 200
+
+(``GRID``: the paper grid's working folder, which holds the shared guides' and critics' files that
+``results/paper`` leaves out.)
 
 Why: on debridement SER's training episodes violate after clean first tens. Two suspects: the
 learned critic, and the PSM (a servo-driven arm whose tip ends each step near, not at, the

@@ -8,7 +8,7 @@
    transitions (relative to their share of the buffer), for our PCG64 ``Generator.integers`` and
    numpy's Mersenne Twister ``randint``.
 
-    .venv/bin/python scripts/sac_index_streams.py
+    .venv/bin/python studies/sac-vs-sb3/sac_index_streams.py
 """
 
 from __future__ import annotations
