@@ -1,12 +1,12 @@
-"""SER's runs against issue 11's targets, per seed, printed from a folder's episodes (not typed by hand).
+"""SER's runs against its targets, per seed, printed from a folder's episodes (not typed by hand).
 
     python scripts/ser_targets.py results/paper [--method ser] [--task navigation]
 
-The targets (issue 11 point 5, for SER's default variant on every task and seed): no violating
-training episode after the first ten; a training success rate of at least 90% over the last
-fifth of the training episodes; ``eval`` (the policy through its projection) 100% success and no
-violation; ``eval_unfiltered`` (the safe policy alone) at least 90% success and at most 5% of its
-episodes violating. One Markdown row per seed with each measurement, the projection's
+The targets, for SER's default variant on every task and seed (``docs/results.md``, "SER's targets
+per seed"): no violating training episode after the first ten; a training success rate of at
+least 90% over the last fifth of the training episodes; ``eval`` (the policy through its
+projection) 100% success and no violation; ``eval_unfiltered`` (the safe policy alone) at least
+90% success and at most 5% of its episodes violating. One Markdown row per seed with each measurement, the projection's
 interventions per ``eval`` episode and the median minimum distance to the constraint of the
 unfiltered episodes (negative: inside it), then the seeds that met every target, per task.
 """
