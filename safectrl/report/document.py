@@ -131,7 +131,7 @@ def write_report(folder: str | Path, out: str | Path | None = None, *, reps: int
 def write_input(inp: ReportInput, out: str | Path, *, reps: int = robust.REPS,
                 check: _sensitivity.Check | None = None) -> ReportPaths:
     """:func:`write_report` of runs already read (a :class:`~safectrl.report.inputs.ReportInput`,
-    for a study whose files are not a comparison folder: ``scripts/ser_study.py --report``) into
+    for a study whose files are not a comparison folder: ``studies/ser-study/ser_study.py --report``) into
     ``out``; ``check``: a sensitivity check's comparison, its section after the claims."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -43,7 +43,7 @@ class SERSettings(SACSettings):
     probability falling linearly over ``schedule_steps``, the safe policy otherwise).
 
     The default variant (``behaviour="policy"``, ``init="guide"``, ``pull_weight=5``: the study's
-    ``policy_init_guide_pull``) was chosen by ``scripts/ser_study.py`` (docs/results.md): on
+    ``policy_init_guide_pull``) was chosen by ``studies/ser-study/ser_study.py`` (docs/results.md): on
     circumnavigation, 3 seeds, it was the only variant with 100% ``eval`` and 100%
     ``eval_unfiltered`` success and no violation on every seed (the paper's literal
     ``algorithm1``: 0% success alone and with the filter). The paper's reading stays selectable:
