@@ -6,6 +6,13 @@ workspace; an episode too short to reach the target; a tissue inside the vessel,
 workspace or under its bed; a ``[grasp]`` table in a planar task; random targets that cannot be
 drawn; an ``[evaluation]`` box outside the workspace, (nearly) all inside a constraint, or too far
 from the target for the horizon; a name gymnasium cannot register; too many MuJoCo steps per control step.
+
+A moving constraint (``[constraints.motion]``) is checked over its whole motion: the keys of its
+kind and no others, a period the control step samples finely enough, a speed the tool tip can
+outrun, a region the tip and the motion together cannot jump over in one step, and every point
+that must be clear of the constraint (start, targets, tissue, evaluation boxes) clear of the
+region it sweeps (:meth:`~safectrl.tasks.spec.TaskSpec.swept_constraint_set`); and the motion
+must not cut the goal off from the start.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from safectrl.errors import TaskError
+from safectrl.tasks.spec import MOTION_KEYS
 
 if TYPE_CHECKING:
     from safectrl.tasks.geometry import ConstraintSet
@@ -32,6 +40,19 @@ NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 
 MAX_SUBSTEPS = 1000
 """At most this many MuJoCo steps per control step (``control_dt / sim_dt``)."""
+
+MIN_STEPS_PER_PERIOD = 10
+"""A periodic motion's period spans at least this many control steps: a coarser sampling would
+show a policy a motion it cannot follow (and a pose that jumps)."""
+
+MAX_SPEED_FRACTION = 0.5
+"""A constraint moves at most this fraction of the tool tip's top speed (``dynamics.max_step``
+per control step along an axis), so that a tip beside it can always move out of its way faster
+than it comes, with room for a robot's servo lag."""
+
+REACH_GRID = {2: 101, 3: 33}
+"""Nodes per axis of the grid on which a moving task's goal must stay reachable from its start
+around the region the motion sweeps."""
 
 
 def short(value: Any, limit: int = 60) -> str:
@@ -55,11 +76,13 @@ def validate_geometry(spec: TaskSpec, fail: Fail) -> None:
                            "letters, digits and underscores, starting with a letter (like 'two_tumours')")
     _validate_dynamics(spec, fail, side)
     _validate_constraints(spec, fail)
-    cs = spec.constraint_set()
+    _validate_motions(spec, fail)
+    cs = spec.swept_constraint_set()  # the constraint itself when nothing moves
 
-    def where(point: Vector) -> str | None:  # the name of a constraint region holding the point
+    def where(point: Vector) -> str | None:  # the constraint region holding the point, in words
         p = np.array(point)
-        return next((c.name for c, s in zip(spec.constraints, cs.shapes) if s.point_distance(p) < 0.0), None)
+        i = next((i for i, s in enumerate(cs.shapes) if s.point_distance(p) < 0.0), None)
+        return None if i is None else region(spec, i)
 
     start, target = np.array(spec.start.position), np.array(spec.target.position)
     for key, point in (("start.position", spec.start.position), ("target.position", spec.target.position)):
@@ -68,10 +91,11 @@ def validate_geometry(spec: TaskSpec, fail: Fail) -> None:
             raise fail(key, f"{point} lies outside the workspace [{spec.workspace.low}, {spec.workspace.high}]")
     if float(cs.signed_distance(start)) <= spec.start.noise * math.sqrt(dim):
         inside = where(start)
-        raise fail("start.position", (f"lies inside the constraint {inside!r}; " if inside else "")
-                   + "the start (with its noise) must lie outside every constraint region")
+        raise fail("start.position", (f"lies inside {inside}; " if inside else "")
+                   + "the start (with its noise) must lie outside every constraint region"
+                   + (" over its whole motion" if spec.moving else ""))
     if where(target) is not None:
-        raise fail("target.position", f"{spec.target.position} lies inside the constraint {where(target)!r}: the "
+        raise fail("target.position", f"{spec.target.position} lies inside {where(target)}: the "
                                       "episode cannot succeed; move the target out of it")
     if spec.target.radius > side / 4:
         raise fail("target.radius", f"{spec.target.radius} is out of proportion to the workspace (smallest side "
@@ -98,6 +122,8 @@ def validate_geometry(spec: TaskSpec, fail: Fail) -> None:
     if spec.grasp is None:
         _validate_random_targets(spec, fail, cs, lo, hi, start)
     _validate_evaluation(spec, fail, cs, lo, hi)
+    if spec.moving:
+        _validate_reachable(spec, fail, cs, lo, hi)
     if spec.reward.mode == "geodesic":
         from safectrl.tasks.geodesic import check_geodesic
 
@@ -165,7 +191,7 @@ def _validate_grasp(spec: TaskSpec, fail: Fail, lo: np.ndarray, hi: np.ndarray, 
         if np.any(p < lo) or np.any(p > hi):
             raise fail(key, f"the tissue at {np.round(p, 6).tolist()} lies outside the workspace")
         if where(p) is not None:
-            raise fail(key, f"the tissue at {np.round(p, 6).tolist()} lies inside the constraint {where(p)!r}: the "
+            raise fail(key, f"the tissue at {np.round(p, 6).tolist()} lies inside {where(p)}: the "
                             "tool cannot grasp it without a violation; move the tissue out of it")
         if p[2] - g.tissue_half_size[2] < g.floor - 1e-6:
             raise fail(key, f"the tissue at {np.round(p, 6).tolist()} reaches below grasp.floor = {g.floor}; raise it "
@@ -229,3 +255,110 @@ def _validate_evaluation(spec: TaskSpec, fail: Fail, cs: ConstraintSet, lo: np.n
         raise fail("evaluation.start_low", f"a start of the box is {steps} steps from a target at dynamics.max_step "
                                            f"= {spec.dynamics.max_step}, more than episode.horizon = "
                                            f"{spec.episode.horizon}; shrink the box or raise the horizon")
+
+
+def region(spec: TaskSpec, i: int) -> str:
+    """Constraint ``i`` in an error message: ``the constraint 'tumour'``; for a moving one, the
+    region it sweeps and the key that makes that region smaller."""
+    c = spec.constraints[i]
+    if c.motion is None:
+        return f"the constraint {c.name!r}"
+    return f"the region the constraint {c.name!r} sweeps as it moves (or make constraints[{i}].motion smaller)"
+
+
+def _validate_motions(spec: TaskSpec, fail: Fail) -> None:
+    """Each ``[constraints.motion]``: the keys of its kind only, each required one given; a period
+    of at least :data:`MIN_STEPS_PER_PERIOD` control steps; at most :data:`MAX_SPEED_FRACTION` of
+    the tip's top speed; thicker than one control step of the tip and the region together."""
+    dt = spec.dynamics.control_dt
+    tip_speed = spec.dynamics.max_step / dt
+    for i, c in enumerate(spec.constraints):
+        m = c.motion
+        if m is None:
+            continue
+        key = f"constraints[{i}].motion"
+        takes = MOTION_KEYS[m.kind]
+        for attr in (a for kind, keys in MOTION_KEYS.items() if kind != m.kind for a in keys):
+            if getattr(m, attr) not in ((), 0.0):
+                raise fail(f"{key}.{attr}", f"not used by a '{m.kind}' motion (it takes {', '.join(takes)}); remove "
+                                            "it or change 'kind'")
+        if m.kind == "periodic":
+            if not m.amplitude or max(m.amplitude) == 0.0:
+                raise fail(f"{key}.amplitude", f"{short(m.amplitude)}: a 'periodic' motion needs an amplitude per "
+                                               "axis (task units), at least one above 0")
+            if m.period == 0.0:
+                raise fail(f"{key}.period", "required for a 'periodic' motion: the seconds per cycle (breathing "
+                                            "about 4, a pulse about 1)")
+            if m.period < MIN_STEPS_PER_PERIOD * dt - 1e-12:
+                raise fail(f"{key}.period", f"{m.period} s is under {MIN_STEPS_PER_PERIOD} control steps of "
+                                            f"dynamics.control_dt = {dt} s, too coarse a sampling of the motion; "
+                                            f"make it at least {MIN_STEPS_PER_PERIOD * dt:g} s")
+        else:
+            for attr, what in (("max_speed", "its top speed (task units per second)"),
+                               ("radius", "how far it may wander from its declared pose (task units)")):
+                if getattr(m, attr) == 0.0:
+                    raise fail(f"{key}.{attr}", f"required for a 'drift' motion: {what}")
+        motion = m.trajectory(spec.dim)
+        limit = MAX_SPEED_FRACTION * tip_speed
+        if motion.max_speed > limit * (1 + 1e-12):
+            if m.kind == "periodic":
+                fix = (f"lengthen the period to at least {m.period * motion.max_speed / limit:.4g} s or lower the "
+                       "amplitude")
+                where, value = f"{key}.period", f"{m.period} s with amplitude {list(m.amplitude)}"
+            else:
+                fix, where, value = f"lower it to at most {limit:g}", f"{key}.max_speed", f"{m.max_speed}"
+            raise fail(where, f"{value}: {c.name!r} would move at up to {motion.max_speed:.4g} task units/s, more "
+                              f"than {MAX_SPEED_FRACTION:g} x the tool tip's top speed ({tip_speed:g} = "
+                              "dynamics.max_step / dynamics.control_dt), and a tip beside it could not get out of "
+                              f"its way; {fix}")
+        thinnest = 2 * (min(c.half_extents) if c.kind == "box" else c.radius)
+        jump = spec.dynamics.max_step * math.sqrt(spec.dim) + motion.max_speed * dt
+        if jump >= thinnest:
+            raise fail(key, f"{c.name!r} is {thinnest:g} thick at its thinnest, and in one control step the tip and "
+                            f"the moving region together ({jump:g}) could pass through each other unseen; slow the "
+                            "motion, make the region thicker or lower dynamics.max_step")
+
+
+def _validate_reachable(spec: TaskSpec, fail: Fail, swept: ConstraintSet, lo: np.ndarray, hi: np.ndarray) -> None:
+    """A moving task's goal (the target; for a grasp task the tissue, then the target) must be
+    reachable from the start by a path that stays out of every region the motion sweeps, so that
+    the task can be done whatever the moment: checked on a grid of :data:`REACH_GRID` nodes per
+    axis, and only where the constraint at rest leaves the path open (the motion is what closes it)."""
+    from scipy import ndimage
+
+    dim = spec.dim
+    n = REACH_GRID[dim]
+    axes = [np.linspace(lo[k], hi[k], n) for k in range(dim)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim)
+    start, target = np.array(spec.start.position), np.array(spec.target.position)
+    legs = [(start, target)]
+    if spec.grasp is not None:
+        tissue = np.array(spec.grasp.tissue_position)
+        legs = [(start, tissue), (tissue, target)]
+
+    still = spec.constraint_set()
+    at_rest = still.signed_distance(nodes)
+    # the swept region reaches at most this far beyond the constraint at rest: evaluate it only there
+    near = at_rest < max(getattr(s, "extent", 0.0) for s in swept.shapes)
+
+    def cut_leg(free: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:  # a leg no free path joins
+        labels = ndimage.label(free.reshape((n,) * dim), structure=np.ones((3,) * dim))[0].ravel()
+        ids = np.flatnonzero(free)
+
+        def part(p: np.ndarray) -> int:  # the connected piece of free space nearest the point
+            return int(labels[ids[np.argmin(np.sum((nodes[ids] - p) ** 2, axis=1))]]) if ids.size else -1
+
+        return next(((a, b) for a, b in legs if part(a) != part(b)), None)
+
+    free = at_rest >= 0.0
+    free[near] = swept.signed_distance(nodes[near]) >= 0.0
+    cut = cut_leg(free)
+    if cut is None or cut_leg(at_rest >= 0.0) is not None:  # closed at rest too: not the motion's doing
+        return
+    i = next(i for i, c in enumerate(spec.constraints) if c.motion is not None)
+    moving = ", ".join(repr(c.name) for c in spec.constraints if c.motion is not None)
+    a, b = cut
+    raise fail(f"constraints[{i}].motion", f"the motion of {moving} sweeps a region that cuts "
+                                           f"{np.round(b, 6).tolist()} off from {np.round(a, 6).tolist()}: no path "
+                                           "between them stays out of it (checked on a grid of "
+                                           f"{n} nodes per axis); make the motion smaller or move the constraint")

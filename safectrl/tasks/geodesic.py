@@ -162,12 +162,14 @@ class GeodesicField:
     between them (a point outside a constraint may have such a corner); a free node that no path
     connects to the target takes the largest connected value plus the workspace's diagonal, so the
     potential never rewards moving into a sealed pocket.
-    Two-dimensional tasks only (a grasp task's goal moves with the tissue)."""
+    Two-dimensional tasks only (a grasp task's goal moves with the tissue). Around a moving
+    constraint the distance goes around the whole region it sweeps: the potential stays a
+    function of the tip's position alone, so the shaping stays potential-based."""
 
     def __init__(self, spec: TaskSpec, n: int | None = None) -> None:
         check_geodesic(spec)
         n = grid_size(spec) if n is None else n
-        cs = self._cs = spec.constraint_set()
+        cs = self._cs = spec.swept_constraint_set()  # a moving constraint: the region it sweeps, a still potential
         self.grid = FreeGrid(spec, n, lambda P, spacing: cs.signed_distance(P) >= 0.0, knight=True)
         self._target, self._near = np.zeros(spec.dim), 0.0
         self._values: dict[tuple[float, ...], np.ndarray] = {}

@@ -9,10 +9,12 @@ units map into the robot's frame (``origin`` and ``scale``, metres per unit).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from safectrl.tasks.geometry import ConstraintSet, Shape
+from safectrl.tasks.geometry import ConstraintSet, Shape, SweptShape
+from safectrl.tasks.motion import BoundedDrift, PeriodicMotion, Trajectory
 
 Vector = tuple[float, ...]
 
@@ -94,9 +96,54 @@ class Episode:
     terminate_on_success: bool = True
 
 
+MOTION_KINDS: tuple[str, ...] = ("periodic", "drift")
+MOTION_KEYS = {"periodic": ("amplitude", "period", "phase"), "drift": ("max_speed", "radius")}
+"""The keys each kind of motion takes (``kind`` aside); a key of the other kind is refused."""
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How a constraint region moves (``[constraints.motion]``): rigidly, it translates and keeps
+    its shape and orientation (no deformation, no rotation). Its declared geometry is the pose
+    the motion is about: ``periodic`` swings about it, ``drift`` starts at it and stays within
+    ``radius`` of it (:mod:`~safectrl.tasks.motion`)."""
+
+    kind: Literal["periodic", "drift"]
+    """``periodic``: breathing, a pulse; ``drift``: a bounded random wandering, reproducible per seed."""
+    amplitude: Vector = field(default=(), metadata=bounds(0.0, 10.0, length="dim"))
+    """periodic: the offset's amplitude along each axis (task units, at least one above 0)."""
+    period: float = field(default=0.0, metadata=bounds(0.01, 3600.0))
+    """periodic: seconds per cycle (breathing about 4 s, a pulse about 1 s); at least
+    :data:`~safectrl.tasks.checks.MIN_STEPS_PER_PERIOD` control steps."""
+    phase: Vector = field(default=(), metadata=bounds(-math.tau, math.tau, length="dim"))
+    """periodic: each axis's phase at the start of an episode (rad); default 0 on every axis."""
+    max_speed: float = field(default=0.0, metadata=bounds(1e-6, 10.0))
+    """drift: the fastest it moves (task units per second)."""
+    radius: float = field(default=0.0, metadata=bounds(1e-6, 10.0))
+    """drift: how far from the declared pose it may wander (task units)."""
+
+    def describe(self) -> str:
+        """The motion in one line of words (``safectrl tasks NAME``)."""
+        if self.kind == "periodic":
+            phase = f", phase {list(self.phase)} rad" if self.phase else ""
+            m = self.trajectory(len(self.amplitude))
+            return (f"periodic (rigid): amplitude {list(self.amplitude)} task units, period {self.period} s "
+                    f"({1 / self.period:.3g} Hz){phase}; up to {m.max_displacement:.3g} from its declared pose, "
+                    f"at most {m.max_speed:.3g} task units/s")
+        return (f"drift (rigid): within {self.radius} task units of its declared pose, at most {self.max_speed} task "
+                "units/s (its waypoints drawn per episode from the reset seed)")
+
+    def trajectory(self, dim: int) -> Trajectory:
+        """The motion as the environment steps it (at time 0; a drift needs ``reset(rng)``)."""
+        if self.kind == "periodic":
+            return PeriodicMotion(self.amplitude, self.period, self.phase or (0.0,) * dim)
+        return BoundedDrift(self.max_speed, self.radius, dim)
+
+
 @dataclass(frozen=True)
 class ConstraintSpec:
-    """One constraint region: ``kind`` is ``ball``, ``box`` or ``capsule``."""
+    """One constraint region: ``kind`` is ``ball``, ``box`` or ``capsule``; it moves when it
+    declares a ``motion`` (rigidly), and stays where it is declared otherwise."""
 
     kind: Literal["ball", "box", "capsule"]
     name: str = "constraint"
@@ -105,6 +152,15 @@ class ConstraintSpec:
     half_extents: Vector = field(default=(), metadata=bounds(0.0, 10.0, length="dim"))
     a: Vector = field(default=(), metadata=bounds(-BOUND, BOUND, length="dim"))
     b: Vector = field(default=(), metadata=bounds(-BOUND, BOUND, length="dim"))
+    motion: Motion | None = None
+    """How the region moves (a ``[constraints.motion]`` table); none: it stays still."""
+
+    @property
+    def centre(self) -> tuple[float, ...]:
+        """The region's centre at its declared pose (a capsule's: the middle of its segment)."""
+        if self.kind == "capsule":
+            return tuple((x + y) / 2 for x, y in zip(self.a, self.b))
+        return self.center
 
 
 @dataclass(frozen=True)
@@ -176,9 +232,26 @@ class TaskSpec:
     source: str = "<built-in>"
 
     def constraint_set(self) -> ConstraintSet:
-        """The analytic constraint of this task (numpy and CasADi, one definition)."""
-        shapes = [Shape(**{f.name: getattr(c, f.name) for f in dataclasses.fields(c)}) for c in self.constraints]
+        """The analytic constraint of this task (numpy and CasADi, one definition), every region
+        at its declared pose; a moving region is evaluated translated (``offsets``)."""
+        shapes = [Shape(**{f.name: getattr(c, f.name) for f in dataclasses.fields(c) if f.name != "motion"})
+                  for c in self.constraints]
         return ConstraintSet(shapes, self.dim)
+
+    def swept_constraint_set(self) -> ConstraintSet:
+        """The union of every pose of the constraint: each moving region replaced by the region it
+        sweeps (:class:`~safectrl.tasks.geometry.SweptShape`), each still one as it is. What must
+        stay clear at every moment (the start, targets, the tissue) is checked against it; with
+        no moving region it is :meth:`constraint_set`."""
+        still = self.constraint_set()
+        shapes = [s if c.motion is None else SweptShape(s, *c.motion.trajectory(self.dim).sweep())
+                  for c, s in zip(self.constraints, still.shapes)]
+        return ConstraintSet(shapes, self.dim) if self.moving else still
+
+    @property
+    def moving(self) -> bool:
+        """Whether any constraint region moves."""
+        return any(c.motion is not None for c in self.constraints)
 
     @property
     def env_id(self) -> str:

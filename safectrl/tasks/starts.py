@@ -48,14 +48,15 @@ def start_box(spec: Any) -> tuple[np.ndarray, np.ndarray]:
 def episode_starts(spec: Any, count: int, stream: str = "eval") -> list[dict[str, np.ndarray]]:
     """``count`` reset options (``{"start": ...}``, plus ``"target"`` where the task declares a
     target box) for a task (:class:`~safectrl.tasks.spec.TaskSpec`): each start at least
-    ``evaluation.clearance`` outside every constraint and more than the target's radius plus a
-    step away from its target; a drawn target as clear, and more than four target radii from the
-    start (the rule of random targets). The same task, count and stream give the same states."""
+    ``evaluation.clearance`` outside every constraint (a moving one: the whole region it sweeps)
+    and more than the target's radius plus a step away from its target; a drawn target as clear,
+    and more than four target radii from the start (the rule of random targets). The same task,
+    count and stream give the same states."""
     if stream not in STREAMS:
         raise ValueError(f"stream {stream!r}: expected one of {', '.join(map(repr, STREAMS))}")
     ev = spec.evaluation
     rng = np.random.default_rng([int(ev.seed), STREAMS[stream]])
-    cs = spec.constraint_set()
+    cs = spec.swept_constraint_set()  # clear of a moving constraint at every moment of its motion
     lo, hi = start_box(spec)
     target_box = ((np.array(ev.target_low, dtype=float), np.array(ev.target_high, dtype=float)) if ev.target_low
                   else None)
