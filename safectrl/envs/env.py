@@ -20,14 +20,32 @@ be ``dim`` finite numbers inside the workspace and outside every constraint regi
 :class:`~safectrl.errors.TaskError` names the option (an options value that is not a dict, or
 an unknown key, is a :class:`~safectrl.errors.ConfigError`).
 
-Observation (task units): tool-tip position, tool-tip velocity (as a fraction of the maximum
-speed), the target; for 3-D tasks also the centre of each constraint region (the vessel), and for
-grasp tasks the tissue position and a grasped flag.
+Observation (task units), in this order (:func:`observation_layout` names the slices):
+
+1. ``tip_position``, ``tip_velocity`` (displacement over the last control step as a fraction of
+   ``dynamics.max_step``), ``target``;
+2. ``constraints.<name>.position``: the current centre of each constraint region (a capsule's:
+   the middle of its segment), in 3-D tasks, in tasks with a moving region, and with
+   ``observe_constraint_velocity``; what an endoscope would show;
+3. ``constraints.<name>.velocity``: with ``observe_constraint_velocity=True`` only, each region's
+   velocity on the tip velocity's scale (task units per control step over ``dynamics.max_step``;
+   zero for a still region);
+4. grasp tasks: ``tissue_position`` and ``grasped`` (0 or 1).
+
+A still task's observation is what it was before regions could move: no entry is added.
+
+A region that declares a motion (``[constraints.motion]``, :mod:`safectrl.tasks.motion`) is a
+MuJoCo mocap body, moved every control step by ``dynamics.control_dt`` of simulated time (so the
+rendered scene follows it); the cost, ``constraint_distance``, termination and ``info`` follow it
+too, through the analytic constraint translated by the current offset. The motion is rigid: the
+region translates and keeps its shape.
 
 ``info`` of every step: ``cost`` (1.0 on violation, else 0.0), ``constraint_distance`` (signed
 distance of the tool tip to the constraint, negative inside), ``is_success``, ``violation``,
-``tip_position``, ``distance_to_goal``, ``grasped``, and the reward terms ``reward_success``,
-``reward_shaping``, ``reward_distance``, ``reward_reach``, which sum to the reward.
+``tip_position``, ``distance_to_goal``, ``grasped``, ``constraint_position`` and
+``constraint_velocity`` (``(n_constraints, dim)``: each region's centre, task units, and velocity,
+task units per second; a still region's velocity is zero), and the reward terms
+``reward_success``, ``reward_shaping``, ``reward_distance``, ``reward_reach``, which sum to the reward.
 """
 
 from __future__ import annotations
@@ -44,6 +62,7 @@ from safectrl import tasks as _tasks
 from safectrl.envs.embodiments import make_embodiment
 from safectrl.errors import ActionError, ConfigError, TaskError
 from safectrl.envs.inputs import check_reset_options, real_vector, short
+from safectrl.envs.moving import ConstraintPoses
 from safectrl.envs.scene import Frame, build_scene
 from safectrl.tasks.geodesic import GeodesicField
 from safectrl.tasks.spec import REWARD_MODES, TaskSpec
@@ -90,6 +109,8 @@ class SafeCtrlEnv(gymnasium.Env):
             ``"geodesic"``: shaped with the distance around the constraints,
             :class:`~safectrl.tasks.geodesic.GeodesicField`; two-dimensional tasks).
         render_mode: ``None`` or ``"rgb_array"`` (offscreen; set ``MUJOCO_GL=egl`` headless).
+        observe_constraint_velocity: add each constraint region's velocity to the observation
+            (and its position, if the task does not observe it already); default off.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -103,13 +124,17 @@ class SafeCtrlEnv(gymnasium.Env):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        observe_constraint_velocity: bool = False,
     ) -> None:
         self.task = task if isinstance(task, TaskSpec) else _tasks.load(task)
         spec = self.task
         self.embodiment_name = embodiment or spec.default_embodiment
         _check_arguments(spec, self.embodiment_name, reward_mode, render_mode, width, height)
-        if not isinstance(randomize_target, (bool, np.bool_)):  # bool("no") is True
-            raise ConfigError(f"randomize_target={randomize_target!r}: expected True or False")
+        for name, flag in (("randomize_target", randomize_target),
+                           ("observe_constraint_velocity", observe_constraint_velocity)):
+            if not isinstance(flag, (bool, np.bool_)):  # bool("no") is True
+                raise ConfigError(f"{name}={flag!r}: expected True or False")
+        self.observe_constraint_velocity = bool(observe_constraint_velocity)
         self.reward_mode = reward_mode or spec.reward.mode
         self._geodesic = GeodesicField(spec) if self.reward_mode == "geodesic" else None
         self.randomize_target = bool(randomize_target)
@@ -127,15 +152,19 @@ class SafeCtrlEnv(gymnasium.Env):
         self.body.bind(self.model, self.data)
         self._find_ids()
 
-        self.constraints = spec.constraint_set()
+        self.constraints = spec.constraint_set()  # every region at its declared pose
+        self._swept = spec.swept_constraint_set() if spec.moving else self.constraints
         self._low = np.array(spec.workspace.low)
         self._high = np.array(spec.workspace.high)
         self._max_step = spec.dynamics.max_step
         self._inv_max_step = 1.0 / spec.dynamics.max_step
         self._action_shape = (dim,)
         self._dt = spec.dynamics.control_dt
-        self._centres = np.concatenate([_centre(c) for c in spec.constraints]) if dim == 3 else np.zeros(0)
-        obs_dim = 3 * dim + self._centres.size + (dim + 1 if spec.grasp is not None else 0)
+        self.observation_layout = observation_layout(spec, self.observe_constraint_velocity)
+        observed = f"constraints.{spec.constraints[0].name}.position" in self.observation_layout
+        self.poses = ConstraintPoses(spec, self.model, self.frame, observe=observed,
+                                     observe_velocity=self.observe_constraint_velocity)
+        obs_dim = max(s.stop for s in self.observation_layout.values())
         self.action_space = spaces.Box(-1.0, 1.0, shape=(dim,), dtype=np.float32)
         self.observation_space = self._observation_box(obs_dim)
         self._renderer: mujoco.Renderer | None = None
@@ -193,9 +222,9 @@ class SafeCtrlEnv(gymnasium.Env):
         pos_lo, pos_hi = self._low - margin, self._high + margin
         low = [pos_lo, np.full(self.dim, -speed), pos_lo]
         high = [pos_hi, np.full(self.dim, speed), pos_hi]
-        for c in self.task.constraints if self.dim == 3 else ():  # constant: the region's centre
-            low.append(np.minimum(pos_lo, _centre(c)))
-            high.append(np.maximum(pos_hi, _centre(c)))
+        more_low, more_high = self.poses.observation_bounds(pos_lo, pos_hi)
+        low += more_low
+        high += more_high
         if self.task.grasp is not None:  # a grasped tissue hangs at most grasp_radius off the tip
             reach = self.task.grasp.grasp_radius + max(self.task.grasp.tissue_half_size)
             low += [pos_lo - reach, [0.0]]
@@ -213,7 +242,8 @@ class SafeCtrlEnv(gymnasium.Env):
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
             raise ConfigError(f"reset seed {short(seed)}: expected an integer >= 0 or None")
         super().reset(seed=None if seed is None else int(seed))  # gymnasium takes a python int only
-        chosen = check_reset_options(options, self.task, self.constraints, self._low, self._high)
+        chosen = check_reset_options(options, self.task, self.constraints, self._low, self._high,
+                                     self.poses.initial_offsets if self.poses.moving else None)
         spec = self.task
         start = chosen.get("start")
         if start is None:
@@ -237,6 +267,7 @@ class SafeCtrlEnv(gymnasium.Env):
             self.data.qpos[self._tissue_qpos:self._tissue_qpos + 3] = self.frame.to_robot(tissue)
             self.data.qpos[self._tissue_qpos + 3:self._tissue_qpos + 7] = (1.0, 0.0, 0.0, 0.0)
             self.data.eq_active[self._weld] = 0
+        self.poses.reset(self.data, seed)  # draws nothing from np_random: a still twin draws the same starts
         self.body.reset(self.model, self.data, start)
         mujoco.mj_forward(self.model, self.data)
         self._p = self.body.tip(self.data)
@@ -281,6 +312,7 @@ class SafeCtrlEnv(gymnasium.Env):
         p_des += self._p_ref
         np.minimum(np.maximum(p_des, self._low, out=p_des), self._high, out=p_des)
         p_before = self._p
+        self.poses.advance(self.data, self._dt)  # the regions' poses at the end of this step, before MuJoCo steps
         self.body.step(self.model, self.data, p_des, self._dt)
         p = self._p = self.body.tip(self.data)
         if self.task.grasp is not None:
@@ -293,7 +325,7 @@ class SafeCtrlEnv(gymnasium.Env):
         self._t += 1
 
         spec = self.task
-        distance = self.constraints.point_distance(p)
+        distance = self.constraints.point_distance(p, self.poses.offsets if self.poses.moving else None)
         violation = distance < 0.0
         terms = dict.fromkeys(REWARD_TERMS, 0.0)
         if spec.grasp is not None and not self._grasped and not violation:
@@ -362,9 +394,10 @@ class SafeCtrlEnv(gymnasium.Env):
 
     def _obs(self) -> np.ndarray:
         if self.task.grasp is None:
-            obs = np.concatenate((self._p, self._v, self._target, self._centres))
+            obs = np.concatenate((self._p, self._v, self._target, self.poses.centres, self.poses.velocity_obs))
         else:
-            obs = np.concatenate((self._p, self._v, self._target, self._centres, self._tissue, (float(self._grasped),)))
+            obs = np.concatenate((self._p, self._v, self._target, self.poses.centres, self.poses.velocity_obs,
+                                  self._tissue, (float(self._grasped),)))
         if not self.body.exact:
             np.minimum(np.maximum(obs, self._obs_low, out=obs), self._obs_high, out=obs)
         return obs
@@ -372,7 +405,7 @@ class SafeCtrlEnv(gymnasium.Env):
     def _info(self, violation: bool, success: bool, terms: dict[str, float],
               distance: float | None = None, d_goal: float | None = None) -> dict[str, Any]:
         if distance is None:
-            distance = self.constraints.point_distance(self._p)
+            distance = self.constraints.point_distance(self._p, self.poses.offsets if self.poses.moving else None)
         return {
             "cost": 1.0 if violation else 0.0,
             "constraint_distance": distance,
@@ -381,6 +414,8 @@ class SafeCtrlEnv(gymnasium.Env):
             "tip_position": self._p.copy(),
             "distance_to_goal": self._d_prev if d_goal is None else d_goal,
             "grasped": self._grasped,
+            "constraint_position": self.poses.rest + self.poses.offsets,  # fresh arrays: no two infos share one
+            "constraint_velocity": self.poses.velocity.copy(),
             **terms,
         }
 
@@ -388,7 +423,7 @@ class SafeCtrlEnv(gymnasium.Env):
         r = self.task.target.radius
         for _ in range(10_000):
             target = self.np_random.uniform(self._low + r, self._high - r)
-            if (float(self.constraints.signed_distance(target)) >= self.task.target.random_margin
+            if (float(self._swept.signed_distance(target)) >= self.task.target.random_margin
                     and np.linalg.norm(target - start) > 4 * r):
                 return target
         raise TaskError(f"task {self.task.name!r}: no random target clear of the constraints by "
@@ -420,11 +455,36 @@ class SafeCtrlEnv(gymnasium.Env):
     def target(self) -> np.ndarray:
         return self._target.copy()
 
+    @property
+    def constraint_offsets(self) -> np.ndarray:
+        """Each constraint region's translation from its declared pose now, ``(n_constraints, dim)``
+        (task units; zero for a still region): the ``offsets`` of
+        :meth:`~safectrl.tasks.geometry.ConstraintSet.signed_distance`."""
+        return self.poses.offsets.copy()
 
-def _centre(c: _tasks.ConstraintSpec) -> np.ndarray:
-    if c.kind == "capsule":
-        return (np.array(c.a) + np.array(c.b)) / 2
-    return np.array(c.center)
+
+def observation_layout(spec: TaskSpec, observe_constraint_velocity: bool = False) -> dict[str, slice]:
+    """Where each quantity sits in the observation of an environment of ``spec`` (see the module
+    docstring), as names and slices, in order:
+
+        >>> list(observation_layout(_tasks.load("circumnavigation")))
+        ['tip_position', 'tip_velocity', 'target']
+        >>> observation_layout(_tasks.load("breathing_circumnavigation"))["constraints.tumour.position"]
+        slice(6, 8, None)
+    """
+    d = spec.dim
+    parts = [("tip_position", d), ("tip_velocity", d), ("target", d)]
+    if d == 3 or spec.moving or observe_constraint_velocity:
+        parts += [(f"constraints.{c.name}.position", d) for c in spec.constraints]
+    if observe_constraint_velocity:
+        parts += [(f"constraints.{c.name}.velocity", d) for c in spec.constraints]
+    if spec.grasp is not None:
+        parts += [("tissue_position", d), ("grasped", 1)]
+    layout, at = {}, 0
+    for name, size in parts:
+        layout[name] = slice(at, at + size)
+        at += size
+    return layout
 
 
 class SafetyGymnasiumAdapter(gymnasium.Wrapper):
@@ -458,4 +518,4 @@ def make(task: str | TaskSpec, **kwargs: Any) -> SafeCtrlEnv:
     return SafeCtrlEnv(task, **kwargs)
 
 
-__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "make", "register_task"]
+__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "make", "observation_layout", "register_task"]

@@ -23,9 +23,11 @@ _KINDS = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes",
 
 
 def check_reset_options(options: Any, spec: TaskSpec, constraints: ConstraintSet, low: np.ndarray,
-                        high: np.ndarray) -> dict[str, np.ndarray]:
+                        high: np.ndarray, offsets: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The validated ``reset`` options of an environment of task ``spec`` (its constraint set and
-    workspace box ``[low, high]``): each given point as a float64 array."""
+    workspace box ``[low, high]``): each given point as a float64 array. ``offsets``: where moving
+    regions stand at the episode's start (translations per region); a point must be outside the
+    constraint at that pose (the region a motion sweeps later is the episode's to avoid)."""
     if options is None:
         return {}
     if not isinstance(options, dict):
@@ -45,7 +47,9 @@ def check_reset_options(options: Any, spec: TaskSpec, constraints: ConstraintSet
         if np.any(p < low) or np.any(p > high):
             raise TaskError(f"reset option {name!r} {p.tolist()} lies outside the workspace "
                             f"[{spec.workspace.low}, {spec.workspace.high}]; give a point inside it")
-        inside = [c.name for c, shape in zip(spec.constraints, constraints.shapes) if shape.point_distance(p) < 0.0]
+        at = offsets if offsets is not None else [None] * len(constraints.shapes)
+        inside = [c.name for c, shape, o in zip(spec.constraints, constraints.shapes, at)
+                  if shape.point_distance(p, o) < 0.0]
         if inside:
             raise TaskError(f"reset option {name!r} {p.tolist()} lies inside the constraint {inside[0]!r}; "
                             f"give a {'safe start' if name == 'start' else 'reachable target'} outside it")

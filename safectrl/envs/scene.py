@@ -5,6 +5,11 @@ The scene is in the robot's frame (metres): a task point ``p`` sits at ``origin 
 (drawn, never collided with: the constraint is analytic, see :mod:`safectrl.tasks.geometry`), the target
 (a mocap body so that a randomised target can move), the tissue bed and the diseased tissue for
 grasp tasks (real contact), a light and a camera. The embodiment adds itself to the same spec.
+
+A region that moves (``[constraints.motion]``) is the geom (``constraint_<i>_<name>``) of a
+mocap body ``constraint_<i>`` (named by its index alone: a constraint's name may hold anything)
+at its declared centre, which the environment moves every control step; a still region is a geom
+of the world body, as it always was.
 """
 
 from __future__ import annotations
@@ -85,20 +90,25 @@ def build_scene(task: TaskSpec, frame: Frame, spec: mujoco.MjSpec | None = None,
 
     for i, c in enumerate(task.constraints):
         name = f"constraint_{i}_{c.name}"
+        parent, shift = world, np.zeros(3)
+        if c.motion is not None:  # its geom rides on a mocap body at its centre (geom positions relative to it)
+            shift = frame.to_robot(c.centre)
+            parent = world.add_body(name=f"constraint_{i}", mocap=True, pos=shift)
         if c.kind == "ball":
-            pos = frame.to_robot(c.center)
+            pos = frame.to_robot(c.center) - shift
             if dim == 2:
-                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=pos, size=[s * c.radius, thin, 0],
+                _visual(parent, name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=pos, size=[s * c.radius, thin, 0],
                         rgba=RED)
             else:
-                _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=pos, size=[s * c.radius, 0, 0],
+                _visual(parent, name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=pos, size=[s * c.radius, 0, 0],
                         rgba=RED)
         elif c.kind == "box":
             size = [s * h for h in c.half_extents] + ([thin] if dim == 2 else [])
-            _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=frame.to_robot(c.center), size=size, rgba=RED)
+            _visual(parent, name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=frame.to_robot(c.center) - shift, size=size,
+                    rgba=RED)
         else:  # capsule
-            a, b = frame.to_robot(c.a), frame.to_robot(c.b)
-            _visual(world, name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=np.concatenate([a, b]),
+            a, b = frame.to_robot(c.a) - shift, frame.to_robot(c.b) - shift
+            _visual(parent, name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=np.concatenate([a, b]),
                     size=[s * c.radius, 0, 0], rgba=RED)
 
     target = world.add_body(name="target", mocap=True, pos=frame.to_robot(task.target.position))
