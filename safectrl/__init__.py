@@ -17,6 +17,8 @@ BUILTIN_TASKS = {
     "circumnavigation": "safectrl/Circumnavigation-v0",
     "navigation": "safectrl/Navigation-v0",
     "debridement": "safectrl/Debridement-v0",
+    "breathing_circumnavigation": "safectrl/BreathingCircumnavigation-v0",  # constraints that move
+    "pulsing_debridement": "safectrl/PulsingDebridement-v0",
 }
 
 

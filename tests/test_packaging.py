@@ -24,7 +24,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_wheel_contains_models_and_tasks(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
-    for task in ("circumnavigation", "navigation", "debridement"):
+    for task in ("circumnavigation", "navigation", "debridement", "breathing_circumnavigation", "pulsing_debridement"):
         assert f"safectrl/_data/tasks/{task}.toml" in names
     assert "safectrl/_data/models/psm/psm.urdf" in names
     for profile in ("demo", "quick", "paper"):  # --profile reads them from the package
@@ -41,7 +41,8 @@ def test_installed_wheel_loads_every_task_outside_the_checkout(wheel: Path, tmp_
         from safectrl import tasks
         assert safectrl.__file__.startswith(TARGET), safectrl.__file__
         names = tasks.builtin_names()
-        assert names == ["circumnavigation", "debridement", "navigation"], names
+        assert names == ["breathing_circumnavigation", "circumnavigation", "debridement", "navigation",
+                         "pulsing_debridement"], names
         for name in names:
             spec = tasks.load(name)
             assert spec.source.startswith(TARGET), spec.source
@@ -53,4 +54,4 @@ def test_installed_wheel_loads_every_task_outside_the_checkout(wheel: Path, tmp_
     run = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
                          env={"PYTHONPATH": str(target), "MUJOCO_GL": "egl", "PATH": "/usr/bin:/bin"})
     assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "ok 3"
+    assert run.stdout.strip() == "ok 5"

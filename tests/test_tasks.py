@@ -11,7 +11,9 @@ import pytest
 from safectrl import tasks
 from safectrl.errors import TaskError
 
-BUILTIN = ["circumnavigation", "debridement", "navigation"]
+BUILTIN = ["breathing_circumnavigation", "circumnavigation", "debridement", "navigation", "pulsing_debridement"]
+STILL = ["circumnavigation", "debridement", "navigation"]
+"""The paper's three tasks, whose constraints do not move."""
 
 
 def _write(tmp_path: Path, name: str, text: str) -> Path:
@@ -29,8 +31,9 @@ def test_builtin_tasks_load() -> None:
     for name in BUILTIN:
         spec = tasks.load(name)
         assert spec.name == name
-        assert spec.constraint_set().point_distance(np.array(spec.start.position)) > 0
+        assert spec.swept_constraint_set().point_distance(np.array(spec.start.position)) > 0
         assert spec.notes.strip(), "every task documents the values the paper leaves open"
+        assert spec.moving == (name not in STILL)
 
 
 def test_paper_settings_of_planar_tasks() -> None:
@@ -227,7 +230,7 @@ def test_every_builtin_passes_the_whole_task_checks_with_room() -> None:
         spec = tasks.load(name)
         side = min(h - lo for lo, h in zip(spec.workspace.low, spec.workspace.high))
         assert spec.target.radius < side / 10 and spec.dynamics.max_step < side / 10
-        assert spec.constraint_set().point_distance(np.array(spec.target.position)) > 0.1
+        assert spec.swept_constraint_set().point_distance(np.array(spec.target.position)) > 0.1
 
 
 @pytest.mark.parametrize(
@@ -267,7 +270,7 @@ def test_evaluation_starts_are_one_set_per_task_clear_of_the_constraints_and_a_l
         points = np.array([o["start"] for o in starts])
         assert len({tuple(p) for p in points}) == 20, name  # a box, not a point: every start its own
         assert np.all(points >= lo) and np.all(points <= hi), name
-        assert np.all(spec.constraint_set().signed_distance(points) >= spec.evaluation.clearance), name
+        assert np.all(spec.swept_constraint_set().signed_distance(points) >= spec.evaluation.clearance), name
         again = episode_starts(spec, 5)
         np.testing.assert_array_equal(np.array([o["start"] for o in again]), points[:5])
         train = np.array([o["start"] for o in episode_starts(spec, 5, "train")])
