@@ -57,10 +57,12 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     from safectrl import tasks
 
     if not args.name:
-        for name in tasks.builtin_names():
-            spec = tasks.load(name)
-            print(f"{name:18s} {spec.dim}-D  {spec.env_id:30s} embodiments: {', '.join(spec.embodiments):22s} "
-                  f"{spec.description}")
+        specs = [tasks.load(name) for name in tasks.builtin_names()]
+        wide, wide_id = max(len(s.name) for s in specs), max(len(s.env_id) for s in specs)
+        for spec in specs:
+            moving = ", ".join(f"{c.name} ({c.motion.kind})" for c in spec.constraints if c.motion is not None)
+            print(f"{spec.name:{wide}s} {spec.dim}-D  {spec.env_id:{wide_id}s} embodiments: "
+                  f"{', '.join(spec.embodiments):22s} " + (f"moving: {moving}. " if moving else "") + spec.description)
         return 0
     spec = tasks.load(args.name)
     print(f"{spec.name}: {spec.description}")
@@ -74,6 +76,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
         params = {k: v for k, v in (("center", c.center), ("radius", c.radius), ("half_extents", c.half_extents),
                                     ("a", c.a), ("b", c.b)) if v not in ((), 0.0)}
         print(f"  constraint:   {c.name} ({c.kind}) {params}")
+        if c.motion is not None:
+            print(f"  motion:       {c.name} {c.motion.describe()}")
     r = spec.reward
     print(f"  reward:       mode {r.mode}, success bonus {r.success_bonus}, shaping {r.shaping_scale}, "
           f"distance weight {r.distance_weight}, reach bonus {r.reach_bonus}")
