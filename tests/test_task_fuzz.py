@@ -3,9 +3,10 @@ environment that resets and steps, or are refused with a :class:`TaskError`, nev
 
 The mutations are seeded (the same cases every run): delete a key, change a value's type, put in
 an extreme number, swap two values, add an unknown key, change a list's length, scale or negate
-a number, change a string, add or remove constraints, and byte-level damage (random bytes,
-truncation, flipped bytes). Each case is written as a TOML file (by the small writer below) and
-loaded from disk, as a user's file would be.
+a number, change a string, add or remove constraints (some with a motion), and byte-level damage
+(random bytes, truncation, flipped bytes). The moving built-in tasks are among the sources, so
+their ``[constraints.motion]`` keys are mutated like any other. Each case is written as a TOML
+file (by the small writer below) and loaded from disk, as a user's file would be.
 """
 
 from __future__ import annotations
@@ -23,11 +24,11 @@ from safectrl import tasks
 from safectrl.envs.env import SafeCtrlEnv
 from safectrl.errors import TaskError
 
-BUILTIN = ("circumnavigation", "navigation", "debridement")
+BUILTIN = ("circumnavigation", "navigation", "debridement", "breathing_circumnavigation", "pulsing_debridement")
 EXTREMES = [0, -0.0, 1e-300, -1, -1e-7, 1e308, -1e308, math.inf, -math.inf, math.nan, 2**63, -(2**63) - 1,
             10**30, 10**400, 0.5, 1, 3, 1e6, 1e-12, 0.999999, 1.000001]
 STRINGS = ["", "ball", "box", "capsule", "sparse", "shaped", "dense", "point", "psm", "ur5", "panda", "kuka",
-           "x" * 300, "über", "a/b", "../..", "\u0000", "tumour", "name with spaces", "Task_2"]
+           "x" * 300, "über", "a/b", "../..", "\u0000", "tumour", "name with spaces", "Task_2", "periodic", "drift"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,7 +108,8 @@ def _random_value(rng: np.random.Generator) -> Any:
     return int(rng.integers(-5, 5000))
 
 
-def _mutate(doc: dict[str, Any], rng: np.random.Generator) -> None:
+def _mutate(doc: dict[str, Any], rng: np.random.Generator) -> tuple:
+    """One seeded mutation of ``doc``; returns the path it touched."""
     paths = _paths(doc)
     path = paths[int(rng.integers(len(paths)))]
     old = _get(doc, path)
@@ -146,13 +148,21 @@ def _mutate(doc: dict[str, Any], rng: np.random.Generator) -> None:
         elif c["kind"] == "capsule":
             c["b"] = [float(x) for x in rng.uniform(-1, 1, len(c["center"]))]
             c["a"] = c.pop("center")
+        if rng.integers(2):  # a moving one
+            n = len(c.get("center", c.get("a")))
+            c["motion"] = ({"kind": "periodic", "amplitude": [float(x) for x in rng.uniform(0, 0.3, n)],
+                            "period": float(rng.choice([0.05, 1.0, 4.0]))} if rng.integers(2)
+                           else {"kind": "drift", "max_speed": float(rng.uniform(0.0, 0.8)),
+                                 "radius": float(rng.uniform(0.0, 0.3))})
         if isinstance(doc.get("constraints"), list):
             doc["constraints"].append(c)
+            return ("constraints", len(doc["constraints"]) - 1, *(("motion",) if "motion" in c else ()))
     elif kind in (8, 11, 12):  # a nudged point: starts, targets and tissues moved by a little or a lot
         if isinstance(old, list) and old and all(isinstance(x, float) for x in old):
             _set(doc, path, [x + float(rng.normal() * [0.05, 0.5, 5.0][int(rng.integers(3))]) for x in old])
     else:
         _set(doc, path, _random_value(rng))
+    return path
 
 
 def _damage_bytes(data: bytes, rng: np.random.Generator) -> bytes:
@@ -170,22 +180,22 @@ def _damage_bytes(data: bytes, rng: np.random.Generator) -> bytes:
     return rng.bytes(int(rng.integers(0, 300)))  # junk
 
 
-def make_case(seed: int, folder: Path) -> Path:
-    """One mutated task file (seeded), written into ``folder``."""
+def make_case(seed: int, folder: Path) -> tuple[Path, bool]:
+    """One mutated task file (seeded), written into ``folder``, and whether a mutation touched a
+    ``motion`` table (a key of one, or a constraint added with one)."""
     rng = np.random.default_rng(seed)
     name = BUILTIN[seed % len(BUILTIN)]
     source = tasks.resolve(name)
     path = folder / f"case_{seed}.toml"
     if rng.uniform() < 0.15:
         path.write_bytes(_damage_bytes(source.read_bytes(), rng))
-        return path
+        return path, False
     import tomllib
 
     doc = tomllib.loads(source.read_text())
-    for _ in range(int(rng.integers(1, 4))):
-        _mutate(doc, rng)
+    touched = [_mutate(doc, rng) for _ in range(int(rng.integers(1, 4)))]
     path.write_text(dumps(doc), encoding="utf-8")
-    return path
+    return path, any("motion" in t for t in touched)
 
 
 def check_case(path: Path, seed: int) -> str:
@@ -210,11 +220,15 @@ def check_case(path: Path, seed: int) -> str:
 
 
 def _run(seeds: range, tmp_path: Path) -> dict[str, int]:
-    counts = {"refused": 0, "ran": 0}
+    """How many cases were refused and how many ran, in all and among those that mutated a motion."""
+    counts = {"refused": 0, "ran": 0, "motion refused": 0, "motion ran": 0}
     for seed in seeds:
-        path = make_case(seed, tmp_path)
+        path, motion = make_case(seed, tmp_path)
         try:
-            counts[check_case(path, seed)] += 1
+            outcome = check_case(path, seed)
+            counts[outcome] += 1
+            if motion:
+                counts[f"motion {outcome}"] += 1
         except Exception as exc:  # noqa: BLE001  (the failure to report: which case, which error)
             raise AssertionError(f"case {seed} ({path.read_bytes()[:2000]!r}) raised "
                                  f"{type(exc).__name__}: {exc}") from exc
@@ -234,11 +248,14 @@ def test_the_writer_round_trips_the_builtin_tasks(tmp_path: Path) -> None:
 
 def test_mutated_task_files_load_and_step_or_are_task_errors(tmp_path: Path) -> None:
     counts = _run(range(600), tmp_path)
-    # both outcomes are exercised: most mutations break the file, some leave a valid task
+    # both outcomes are exercised: most mutations break the file, some leave a valid task; so are
+    # they among the mutations of a motion (a key of a moving task's, or a moving constraint added)
     assert counts["refused"] > 300 and counts["ran"] > 60, counts
+    assert counts["motion refused"] > 20 and counts["motion ran"] > 5, counts
 
 
 @pytest.mark.slow
 def test_many_more_mutated_task_files(tmp_path: Path) -> None:
     counts = _run(range(600, 5600), tmp_path)
     assert counts["refused"] > 2500 and counts["ran"] > 500, counts
+    assert counts["motion refused"] > 150 and counts["motion ran"] > 40, counts
