@@ -16,7 +16,7 @@ rotation. A task file declares it per constraint (``[constraints.motion]``,
   ``[max_speed / 2, max_speed]``. The draws come from a generator the environment seeds from
   its own seed at each reset, so an episode's drift is reproducible.
 
-Each motion also bounds itself: per-axis extent and speed (the observation's bounds) and the
+Each motion also bounds itself: per-axis extent and top speed (the observation's bounds) and the
 offsets and slack of the region it sweeps (:meth:`sweep`), which the task checks keep the start,
 targets and tissue out of, so that they are safe at every moment of the motion.
 
@@ -49,7 +49,6 @@ class PeriodicMotion:
         self.period = float(period)
         self.omega = 2.0 * math.pi / self.period
         self.axis_extent = np.abs(self.amplitude)
-        self.axis_speed = self.axis_extent * self.omega
         self.max_displacement = float(np.linalg.norm(self.amplitude))
         self.max_speed = self.max_displacement * self.omega
         self.initial_offset = self.amplitude * np.sin(self.phase)
@@ -93,7 +92,6 @@ class BoundedDrift:
         self.radius = float(radius)
         self.max_speed = float(max_speed)
         self.axis_extent = np.full(dim, self.radius)
-        self.axis_speed = np.full(dim, self.max_speed)
         self.max_displacement = self.radius
         self.initial_offset = np.zeros(dim)
         self._rng: np.random.Generator | None = None
