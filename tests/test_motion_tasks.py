@@ -246,3 +246,27 @@ def test_safectrl_tasks_describes_the_motion(capsys: pytest.CaptureFixture[str])
     assert "motion:       vessel periodic (rigid): amplitude [0.0, 0.0, 0.05] task units, period 1.0 s" in out, out
     assert main(["tasks", "circumnavigation"]) == 0
     assert "motion:" not in capsys.readouterr().out
+
+
+def test_the_scene_picture_outlines_the_region_a_motion_sweeps() -> None:
+    """draw_constraints: a dashed zero-level outline of the swept region for a moving constraint
+    (around the drawn tumour, reaching where it goes), nothing more for a still one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safectrl.tasks.plotting import draw_constraints
+
+    fig, axes = plt.subplots(1, 3)
+    for ax, name in zip(axes, ("circumnavigation", "breathing_circumnavigation", "pulsing_debridement")):
+        draw_constraints(ax, tasks.load(name))
+    assert not axes[0].collections
+    extents = []
+    for ax in axes[1:]:
+        (outline,) = ax.collections
+        vertices = np.concatenate([p.vertices for p in outline.get_paths()])
+        extents.append((vertices[:, 1].min(), vertices[:, 1].max()))
+    # the tumour (radius 0.3) rises and sinks by 0.25; the vessel (radius 0.15 at -0.55) by 0.05
+    np.testing.assert_allclose(extents, [(-0.55, 0.55), (-0.75, -0.35)], atol=0.02)
+    plt.close(fig)

@@ -1,4 +1,9 @@
-"""Drawing a task's true constraint (the outline every learned geometry is judged against)."""
+"""Drawing a task's true constraint (the outline every learned geometry is judged against).
+
+A moving constraint is drawn at its declared pose, with the region its motion sweeps outlined
+(dashed: :meth:`~safectrl.tasks.spec.TaskSpec.swept_constraint_set`, the region the start,
+targets and tissue are kept out of); the motion is rigid, so every pose is the drawn shape moved.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +13,11 @@ from safectrl.tasks.spec import TaskSpec
 
 
 def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float = 0.35, fill: bool = True) -> None:
-    """Draw the workspace, the constraint regions and the target of ``spec`` on a 2-D axis.
+    """Draw the workspace, the constraint regions and the target of ``spec`` on a 2-D axis, and
+    the outline of the region each moving constraint sweeps.
 
-    3-D tasks are drawn as their x-z side view (the vessel over the tissue).
+    3-D tasks are drawn as their x-z side view (the vessel over the tissue; a moving region's
+    swept outline is its cut through the region's centre).
     """
     import matplotlib.patches as mpatches
 
@@ -30,6 +37,8 @@ def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float
                 ax.add_patch(mpatches.Circle((a[i], a[j]), c.radius, **style))
             else:
                 ax.plot([a[i], b[i]], [a[j], b[j]], color=color, lw=2, alpha=0.8, solid_capstyle="round")
+    if spec.moving:
+        _outline_swept(ax, spec, i, j, lo, hi, color)
     t = spec.target
     ax.add_patch(mpatches.Circle((t.position[i], t.position[j]), t.radius, fc="tab:green", alpha=0.6))
     ax.plot(spec.start.position[i], spec.start.position[j], "k^", ms=6)
@@ -44,3 +53,17 @@ def draw_constraints(ax, spec: TaskSpec, *, color: str = "tab:red", alpha: float
     ax.set_aspect("equal")
     ax.set_xlabel("xyz"[i] if spec.dim == 3 else "u")
     ax.set_ylabel("xyz"[j] if spec.dim == 3 else "v")
+
+
+def _outline_swept(ax, spec: TaskSpec, i: int, j: int, lo: np.ndarray, hi: np.ndarray, color: str) -> None:
+    """Dashed outline (zero level) of each moving region's swept region, in the drawn plane."""
+    swept = spec.swept_constraint_set()
+    u, v = np.meshgrid(np.linspace(lo[i] - 0.05, hi[i] + 0.05, 241), np.linspace(lo[j] - 0.05, hi[j] + 0.05, 241))
+    for c, shape in zip(spec.constraints, swept.shapes):
+        if c.motion is None:
+            continue
+        points = np.zeros(u.shape + (spec.dim,))
+        points[...] = np.array(c.centre)  # the hidden axis through the region's centre
+        points[..., i], points[..., j] = u, v
+        ax.contour(u, v, shape.signed_distance(points), levels=[0.0], colors=[color], linestyles="--",
+                   linewidths=1.2)
