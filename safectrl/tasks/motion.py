@@ -13,8 +13,9 @@ rotation. A task file declares it per constraint (``[constraints.motion]``,
 - :class:`BoundedDrift`: a slow wandering that never leaves a ball of ``radius`` around the
   declared pose and never moves faster than ``max_speed``: from the declared pose it moves in
   straight lines to waypoints drawn uniformly in the ball, each at a speed drawn in
-  ``[max_speed / 2, max_speed]``. The draws come from a generator the environment seeds from
-  its own seed at each reset, so an episode's drift is reproducible.
+  ``[max_speed / 2, max_speed]``. The draws come from a generator the environment derives from
+  its reset seed, one per episode (:mod:`safectrl.envs.moving`), so an episode's drift is
+  reproducible.
 
 Each motion also bounds itself: per-axis extent and top speed (the observation's bounds) and the
 offsets and slack of the region it sweeps (:meth:`sweep`), which the task checks keep the start,
