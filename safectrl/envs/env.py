@@ -164,6 +164,7 @@ class SafeCtrlEnv(gymnasium.Env):
         observed = f"constraints.{spec.constraints[0].name}.position" in self.observation_layout
         self.poses = ConstraintPoses(spec, self.model, self.frame, observe=observed,
                                      observe_velocity=self.observe_constraint_velocity)
+        self._moving = self.poses.moving  # read every step: a still task's step does what it always did
         obs_dim = max(s.stop for s in self.observation_layout.values())
         self.action_space = spaces.Box(-1.0, 1.0, shape=(dim,), dtype=np.float32)
         self.observation_space = self._observation_box(obs_dim)
@@ -312,7 +313,8 @@ class SafeCtrlEnv(gymnasium.Env):
         p_des += self._p_ref
         np.minimum(np.maximum(p_des, self._low, out=p_des), self._high, out=p_des)
         p_before = self._p
-        self.poses.advance(self.data, self._dt)  # the regions' poses at the end of this step, before MuJoCo steps
+        if self._moving:  # the regions' poses at the end of this step, set before MuJoCo steps
+            self.poses.advance(self.data, self._dt)
         self.body.step(self.model, self.data, p_des, self._dt)
         p = self._p = self.body.tip(self.data)
         if self.task.grasp is not None:
@@ -325,7 +327,7 @@ class SafeCtrlEnv(gymnasium.Env):
         self._t += 1
 
         spec = self.task
-        distance = self.constraints.point_distance(p, self.poses.offsets if self.poses.moving else None)
+        distance = self.constraints.point_distance(p, self.poses.offsets if self._moving else None)
         violation = distance < 0.0
         terms = dict.fromkeys(REWARD_TERMS, 0.0)
         if spec.grasp is not None and not self._grasped and not violation:
@@ -393,11 +395,13 @@ class SafeCtrlEnv(gymnasium.Env):
         return self.frame.to_task(self.data.qpos[self._tissue_qpos:self._tissue_qpos + 3])
 
     def _obs(self) -> np.ndarray:
-        if self.task.grasp is None:
-            obs = np.concatenate((self._p, self._v, self._target, self.poses.centres, self.poses.velocity_obs))
-        else:
-            obs = np.concatenate((self._p, self._v, self._target, self.poses.centres, self.poses.velocity_obs,
-                                  self._tissue, (float(self._grasped),)))
+        poses = self.poses
+        parts = (self._p, self._v, self._target, poses.centres)
+        if self.observe_constraint_velocity:
+            parts += (poses.velocity_obs,)
+        if self.task.grasp is not None:
+            parts += (self._tissue, (float(self._grasped),))
+        obs = np.concatenate(parts)
         if not self.body.exact:
             np.minimum(np.maximum(obs, self._obs_low, out=obs), self._obs_high, out=obs)
         return obs
@@ -405,7 +409,7 @@ class SafeCtrlEnv(gymnasium.Env):
     def _info(self, violation: bool, success: bool, terms: dict[str, float],
               distance: float | None = None, d_goal: float | None = None) -> dict[str, Any]:
         if distance is None:
-            distance = self.constraints.point_distance(self._p, self.poses.offsets if self.poses.moving else None)
+            distance = self.constraints.point_distance(self._p, self.poses.offsets if self._moving else None)
         return {
             "cost": 1.0 if violation else 0.0,
             "constraint_distance": distance,
@@ -414,7 +418,8 @@ class SafeCtrlEnv(gymnasium.Env):
             "tip_position": self._p.copy(),
             "distance_to_goal": self._d_prev if d_goal is None else d_goal,
             "grasped": self._grasped,
-            "constraint_position": self.poses.rest + self.poses.offsets,  # fresh arrays: no two infos share one
+            # fresh arrays: no two infos share one
+            "constraint_position": self.poses.rest + self.poses.offsets if self._moving else self.poses.rest.copy(),
             "constraint_velocity": self.poses.velocity.copy(),
             **terms,
         }
