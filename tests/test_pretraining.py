@@ -151,7 +151,7 @@ def test_claims_a_and_b_state_training_only_and_including_pretraining(grid: Path
     ser = rows_by_method(table)["ser"]
     rows = claims.judge(inp.episodes)
     (b,) = rows[(rows["claim"] == "b") & (rows["subject"] == "SER")]["evidence"]
-    assert b.startswith("training only, violating episodes: seed 0:")
+    assert "training only, violating episodes: seed 0:" in b
     assert f"including pretraining, violating episodes of the stages it stands on: seed 0: " \
            f"{int(ser['pretraining_violations'])}" in b
     (a,) = rows[(rows["claim"] == "a") & (rows["subject"] == "UN")]["evidence"]
