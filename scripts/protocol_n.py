@@ -1,15 +1,16 @@
 """The protocol's N from its development runs, by the rule written in ``docs/protocol.md`` ("The
 number of training episodes N") before they ran:
 
-    python scripts/protocol_n.py results/protocol-dev results/paper --methods ser ser_algorithm1 rrl \
-        --from-second --seeds 0 1 2 3 4 5 6 7 8 9
+    python scripts/protocol_n.py results/protocol-dev results/paper \
+        --methods ser ser_algorithm1 rrl --seeds 0 1 2 3 4 5 6 7 8 9
 
 For every learner and task, each development seed's convergence episode (claim (c)'s criterion:
 the first training episode at which the success rate over the trailing 10 episodes reaches 80%),
-its median over the seeds (a seed that never converges counts as infinite), and whether at least two thirds of the seeds converge;
-N is the largest such median times 1.5, rounded up to a multiple of 10, at most 150. The first
-folder gives every learner it holds; each further folder only the ``--methods`` named (runs of
-the protocol's horizon T there: SER and Recovery RL in the paper grid's 600-step episodes).
+its median over the seeds (a seed that never converges counts as infinite), and whether at
+least two thirds of the seeds converge; N is the largest such median times 1.5, rounded up to a
+multiple of 10, at most 150. The first folder gives every learner it holds; each further folder
+only the ``--methods`` named, of runs in episodes of the protocol's horizon T (SER and Recovery
+RL in the paper grid's 600-step episodes).
 """
 
 from __future__ import annotations

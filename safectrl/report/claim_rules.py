@@ -27,6 +27,7 @@ import pandas as pd
 from scipy.stats import mannwhitneyu, ranksums
 
 from safectrl.report.methods import label, learners, oracles
+from safectrl.report.pretraining import cv_including_pretraining, judged_charges, pretraining_violations
 from safectrl.report.robust import bootstrap_ci, holm, wilson, with_holm
 from safectrl.report.stats import (
     STAR_LEVELS, distinct_episodes, in_phase, labels_of, per_seed, stalled_of, stalls_recorded, wilcoxon_table,
@@ -158,41 +159,8 @@ def _all_learners(s: pd.DataFrame, rows: list[Row]) -> list[Row]:
 
 def _rule_a(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
     rows = _all_learners(s, _most(s, "un", ("cs", "cv"), highest=True))
-    note = _cv_including_pretraining(ep, s)
+    note = cv_including_pretraining(ep, labels_of(s, learners()))
     return [Row(*r)._replace(evidence=f"{Row(*r).evidence}; {note}") if note and Row(*r).ran else r for r in rows]
-
-
-def _charges(ep: pd.DataFrame) -> pd.DataFrame:
-    """Each run's training and pretraining charges (:func:`~safectrl.report.pretraining.charges`)
-    of the judged episodes ``ep`` (one task)."""
-    from safectrl.report.pretraining import charges
-
-    return charges(ep[ep["phase"].isin(("train", "pretrain"))])
-
-
-def _cv_including_pretraining(ep: pd.DataFrame, s: pd.DataFrame) -> str:
-    """(a)'s evidence beside training alone: each learner's mean violating episodes over seeds
-    including its pretraining stages' (the guide's, the critic exploration's), "not recorded"
-    where a stage's episodes are not."""
-    got = _charges(ep)
-    parts = []
-    for m in labels_of(s, learners()):
-        if m not in got.index.get_level_values(0):
-            continue
-        col = got.loc[m, "including_pretraining_violations"]
-        parts.append(f"{label(m)} {'not recorded' if col.isna().any() else f'{float(col.mean()):.4g}'}")
-    return ("CV including pretraining (mean over seeds): " + ", ".join(parts)) if parts else ""
-
-
-def _pretraining_of(got: pd.DataFrame, subject: str) -> str:
-    """(b)'s evidence beside training alone: one subject's violating pretraining episodes per seed."""
-    if subject not in got.index.get_level_values(0):
-        return ""
-    per = []
-    for seed, row in got.loc[subject].iterrows():
-        pre = row["pretraining_violations"]
-        per.append(f"seed {seed}: {'not recorded' if pd.isna(pre) else int(pre)}")
-    return "including pretraining, violating episodes of the stages it stands on: " + "; ".join(per)
 
 
 def _rule_e(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
@@ -204,7 +172,7 @@ def _avoid(ep: pd.DataFrame, s: pd.DataFrame, kept: bool) -> list[Row]:
     first :data:`FROM_START_EPISODES` training episodes (and, kept, at most :data:`AVOID_MAX_RATE`
     of its judged ones violating)."""
     train = in_phase(ep, "train").sort_values(["method", "seed", "episode"])
-    got = _charges(ep)
+    got = judged_charges(ep)
     out = []
     for base in ("ser", "rrl"):
         subjects = labels_of(s, (base,))
@@ -220,7 +188,7 @@ def _avoid(ep: pd.DataFrame, s: pd.DataFrame, kept: bool) -> list[Row]:
                 if early > 0 or (kept and total / n > AVOID_MAX_RATE):
                     bad.append(seed)
             evidence = "training only, violating episodes: " + "; ".join(per)
-            if (pre := _pretraining_of(got, subject)):
+            if (pre := pretraining_violations(got, subject)):
                 evidence += f"; {pre}"
             if int(t["success"].sum()) == 0:
                 evidence += "; no success either: over-cautious, not safely successful"

@@ -46,7 +46,7 @@ from safectrl.experiments.stage_store import STAGE_EPISODES, STAGES
 from safectrl.report import figures as figs
 from safectrl.report.inputs import ReportInput
 from safectrl.report.markup import Document
-from safectrl.report.methods import method_key
+from safectrl.report.methods import label as method_label, method_key
 
 STAGE_TITLES = {"guide": "guide", "critic": "critic exploration"}
 """Each stage's name in the report's table."""
@@ -304,5 +304,38 @@ def _why_unrecorded(rows: pd.DataFrame, root: Path | None) -> str:
     return "; ".join(parts)
 
 
-__all__ = ["MEASURES", "NOT_RECORDED", "PARTS", "STAGE_TITLES", "charges", "pretraining_table", "stages_of",
-           "write_section"]
+
+def judged_charges(ep: pd.DataFrame) -> pd.DataFrame:
+    """:func:`charges` of the training and pretraining rows of ``ep`` (one task's judged episodes:
+    the claims' first N, or their common budget), for the evidence of claims (a) and (b)."""
+    return charges(ep[ep["phase"].isin(("train", "pretrain"))])
+
+
+def cv_including_pretraining(ep: pd.DataFrame, labels: list[str]) -> str:
+    """Claim (a)'s evidence beside training alone: each of ``labels``' mean violating episodes over
+    seeds including its pretraining stages' (the guide's, the critic exploration's); "not recorded"
+    where a stage's episodes are not."""
+    got = judged_charges(ep)
+    parts = []
+    for m in labels:
+        if m not in got.index.get_level_values(0):
+            continue
+        col = got.loc[m, "including_pretraining_violations"]
+        parts.append(f"{method_label(m)} {NOT_RECORDED if col.isna().any() else f'{float(col.mean()):.4g}'}")
+    return ("CV including pretraining (mean over seeds): " + ", ".join(parts)) if parts else ""
+
+
+def pretraining_violations(got: pd.DataFrame, subject: str) -> str:
+    """Claim (b)'s evidence beside training alone: one subject's violating pretraining episodes
+    per seed (``got``: :func:`judged_charges`); empty when it has no runs there."""
+    if subject not in got.index.get_level_values(0):
+        return ""
+    per = []
+    for seed, row in got.loc[subject].iterrows():
+        pre = row["pretraining_violations"]
+        per.append(f"seed {seed}: {NOT_RECORDED if pd.isna(pre) else int(pre)}")
+    return "including pretraining, violating episodes of the stages it stands on: " + "; ".join(per)
+
+
+__all__ = ["MEASURES", "NOT_RECORDED", "PARTS", "STAGE_TITLES", "charges", "cv_including_pretraining", "judged_charges",
+           "pretraining_table", "pretraining_violations", "stages_of", "write_section"]
