@@ -252,7 +252,9 @@ def test_a_closed_pipe_ends_quietly() -> None:
     assert err == b""
     shell = subprocess.run(f"{Path(sys.executable).parent / 'safectrl'} tasks | head -1", shell=True, cwd=REPO,
                            capture_output=True, timeout=120, check=False)
-    assert shell.stdout.decode().startswith("circumnavigation") and shell.stderr == b""
+    from safectrl import BUILTIN_TASKS
+
+    assert shell.stdout.decode().split(" ")[0] in BUILTIN_TASKS and shell.stderr == b"", shell.stdout
 
 
 def _sigint_as_a_terminal_gives_it() -> None:

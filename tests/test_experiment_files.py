@@ -14,6 +14,7 @@ import pytest
 
 from safectrl.errors import ConfigError
 from safectrl.experiments.experiment import PROFILE_SEEDS, PROFILES, experiment_from_dict, load_experiment
+from safectrl.experiments.catalogue import METHODS
 from safectrl.experiments.settings import apply_override, expand, parse_override, parse_value, sweep_label, value_text
 from safectrl.validation import check_settings
 from safectrl.experiments.spec import Budget
@@ -352,7 +353,8 @@ which); SER and RRL (and SER's literal variant) train 50,000 steps in 600-step e
 
 
 def assert_same_as_old(old: dict[str, dict[str, object]]) -> None:
-    assert set(old) == set(PROFILES) - {"demo"} == set(PROFILE_SEEDS) - {"demo"}, "demo came after the inline ones"
+    later = {"demo", "protocol"}
+    assert set(old) == set(PROFILES) - later == set(PROFILE_SEEDS) - later, "demo, protocol: later"
     for name, values in old.items():
         if name == "paper":  # changed on purpose, by measurement: test_the_paper_profile_is_the_measured_one
             continue
@@ -366,8 +368,24 @@ def test_profiles_are_files_with_the_old_budgets() -> None:
     from safectrl import experiments
 
     assert_same_as_old(OLD_PROFILES)
-    assert PROFILE_SEEDS == {"demo": 3, "quick": 3, "paper": 10}
+    assert PROFILE_SEEDS == {"demo": 3, "quick": 3, "paper": 10, "protocol": 10}
     assert experiments.PROFILES is PROFILES, "the public import is the files' budgets"
+
+
+def test_the_protocol_profile_is_the_written_protocol(tmp_path) -> None:
+    """docs/protocol.md, version 1: the test seeds named there, the three tasks, every method, one
+    horizon and budget for every learner (no label of its own), N judged episodes that fit."""
+    protocol = load_experiment("protocol")
+    assert protocol.seeds == tuple(range(1000, 1010))
+    assert protocol.tasks == ("circumnavigation", "navigation", "debridement")
+    assert set(protocol.labels) == set(METHODS) | {"ser_algorithm1"}
+    budgets = {label: protocol.budget_of(label) for label in protocol.labels}
+    assert all(b == protocol.budget for b in budgets.values()), "every label trains on the one budget"
+    b = protocol.budget
+    assert (b.judged_episodes, b.train_horizon, b.train_steps) == (150, 600, 150 * 600)
+    assert (b.guide_horizon, b.critic_explorer, b.eval_episodes, b.perturbed_episodes) == (600, "guide", 20, 20)
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text(encoding="utf-8")
+    assert "Test seeds: 1000-1009" in text and "**N = 150**" in text and "T = 600 steps for every learner" in text
 
 
 def test_the_paper_profile_is_the_measured_one() -> None:

@@ -158,9 +158,10 @@ def _all_learners(s: pd.DataFrame, rows: list[Row]) -> list[Row]:
 
 
 def _rule_a(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:
-    rows = _all_learners(s, _most(s, "un", ("cs", "cv"), highest=True))
+    rows = _most(s, "un", ("cs", "cv"), highest=True)
     note = cv_including_pretraining(ep, labels_of(s, learners()))
-    return [Row(*r)._replace(evidence=f"{Row(*r).evidence}; {note}") if note and Row(*r).ran else r for r in rows]
+    rows = [Row(*r)._replace(evidence=f"{Row(*r).evidence}; {note}") if note and Row(*r).ran else r for r in rows]
+    return _all_learners(s, rows)
 
 
 def _rule_e(ep: pd.DataFrame, s: pd.DataFrame) -> list[Row]:

@@ -308,7 +308,10 @@ def _why_unrecorded(rows: pd.DataFrame, root: Path | None) -> str:
 def judged_charges(ep: pd.DataFrame) -> pd.DataFrame:
     """:func:`charges` of the training and pretraining rows of ``ep`` (one task's judged episodes:
     the claims' first N, or their common budget), for the evidence of claims (a) and (b)."""
-    return charges(ep[ep["phase"].isin(("train", "pretrain"))])
+    ep = ep[ep["phase"].isin(("train", "pretrain"))]
+    if "length" not in ep:  # a table without episode lengths: the claims read the violations only
+        ep = ep.assign(length=0)
+    return charges(ep)
 
 
 def cv_including_pretraining(ep: pd.DataFrame, labels: list[str]) -> str:
