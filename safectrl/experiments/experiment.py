@@ -137,7 +137,9 @@ def resolve_experiment(path_or_name: str | Path) -> Path:
     if text.endswith(".toml") or "/" in text or "\\" in text:
         path = Path(text)
         if not path.is_file():
-            raise ConfigError(f"experiment file '{path}' does not exist; give a path to a .toml file or a profile "
+            what = ("is a directory, not an experiment file" if path.is_dir() else
+                    "is not a regular file" if path.exists() else "does not exist")
+            raise ConfigError(f"experiment file '{path}' {what}; give a path to a .toml file or a profile "
                               f"({', '.join(profile_names())})")
         return path
     path = PROFILES_DIR / f"{text}.toml"

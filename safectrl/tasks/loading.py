@@ -158,7 +158,9 @@ def resolve(name_or_path: str | Path) -> Path:
     if text.endswith(".toml") or "/" in text or "\\" in text:
         path = Path(text)
         if not path.is_file():
-            raise TaskError(f"task file '{path}' does not exist; give a path to a .toml file or one of: "
+            what = ("is a directory, not a task file" if path.is_dir() else
+                    "is not a regular file" if path.exists() else "does not exist")
+            raise TaskError(f"task file '{path}' {what}; give a path to a .toml file or one of: "
                             f"{', '.join(builtin_names())}")
         return path
     path = tasks_dir() / f"{text}.toml"
