@@ -5,6 +5,7 @@ the note ``compare`` prints when it reuses runs another commit of safectrl made
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 from functools import lru_cache
@@ -38,12 +39,17 @@ def versions() -> dict[str, Any]:
         out["safectrl"] = None
     here = Path(__file__).resolve().parent
     commit = dirty = None
+    # GIT_OPTIONAL_LOCKS=0: 'git status' only reads; without it, it refreshes the checkout's index
+    # under index.lock, which a git killed meanwhile (a run's process stopped, a file size limit)
+    # leaves behind, and which makes the user's next git command fail
+    quiet = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}
     try:
-        top = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        top = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             env=quiet)
         if top.returncode == 0:
             commit = top.stdout.strip()
             status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True, timeout=10)
+                                    capture_output=True, text=True, timeout=10, env=quiet)
             dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
     except (OSError, subprocess.SubprocessError):
         pass
