@@ -6,6 +6,12 @@ out is said. Real store folders and real commands (in-process through
 from __future__ import annotations
 
 import importlib
+import os
+import resource
+import shlex
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -49,3 +55,91 @@ def test_a_directory_given_as_a_task_or_experiment_file_is_called_a_directory(
     assert "is a directory" in line and "does not exist" not in line, line
     assert ".toml file" in line, "it says what is expected instead"
     assert not out.exists(), "refused before any work"
+
+
+# ---------------------------------------------------------------------------------------------
+# A failed run's record: the file named only when it is there, and "failed" in status
+
+QUICK_MPC = ["--profile", "quick", "--tasks", "circumnavigation", "--methods", "mpc", "--seeds", "1", "--quiet",
+             "--set", "budget.eval_episodes=1", "--set", "budget.perturbed_episodes=1",
+             "--set", "budget.controller_episodes=1"]
+"""One cheap run: the analytic MPC on circumnavigation, one episode per phase."""
+
+
+def _limited(argv: list[str], max_file_bytes: int) -> subprocess.CompletedProcess[str]:
+    """``safectrl ARGV`` in a process (and its workers) that the kernel refuses any file larger
+    than ``max_file_bytes`` (RLIMIT_FSIZE: a write past it fails with EFBIG, as on a full disk)."""
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, max_file_bytes))
+
+    return subprocess.run([sys.executable, "-m", "safectrl", *argv], capture_output=True, text=True, timeout=600,
+                          preexec_fn=limit, env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+
+
+def _failed_lines(stdout: str) -> list[str]:
+    return [line for line in stdout.splitlines() if "FAILED" in line or ": failed:" in line]
+
+
+@pytest.mark.parametrize("max_file_bytes", [100, 512])
+def test_a_failed_runs_line_names_its_traceback_only_when_it_was_written(max_file_bytes: int, tmp_path: Path) -> None:
+    """100 bytes: not even the error fits, so no error.txt exists and the line says why; 512: the
+    config (4 kB) and the traceback are refused, the error alone is written, and the line says so."""
+    out = tmp_path / "runs"
+    done = _limited(["compare", *QUICK_MPC, "--out", str(out)], max_file_bytes)
+    assert done.returncode == 1, done
+    (line,) = _failed_lines(done.stdout)
+    error = out / "circumnavigation" / "mpc" / "seed=0" / "error.txt"
+    assert "File too large" in line, line
+    if max_file_bytes == 100:
+        assert not error.exists() and str(error) not in line, line
+        assert "no error.txt: it could not be written" in line, line
+    else:
+        assert error.is_file() and f"the error alone in {error}" in line, line
+        assert "its traceback could not be written (File too large)" in line, line
+        assert "File too large" in error.read_text()
+    assert "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_run_whose_traceback_could_not_be_written_is_failed_in_status(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    done = _limited(["train", "--task", "circumnavigation", "--method", "mpc", "--out", str(out), "--quiet"], 512)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done
+    code, status, _ = run(["status", str(out)], capsys)
+    line = next(line for line in status.splitlines() if line.split()[0] == "circumnavigation/mpc/seed=0")
+    assert code == 0 and line.split()[1] == "failed", status
+    assert "its full traceback could not be written (File too large)" in line, line
+    assert status.splitlines()[-1] == "1 failed", status
+
+
+def _can_mount_tmpfs() -> bool:
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=4k tmpfs /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs root and unshare, to mount a small tmpfs privately")
+def test_a_run_that_fails_on_a_full_disk_records_why_in_the_room_it_reserved(tmp_path: Path) -> None:
+    """A real full disk: a 256 kB tmpfs (mounted in a private mount namespace, gone with it) with
+    five pages free: the lock's pid file, the reserved room and the config fit, the episode table
+    does not, nor does the traceback; the error is written into the reserved room."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    out = disk / "runs"
+    command = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "safectrl", "train", "--task", "circumnavigation",
+                                                "--method", "mpc", "--out", str(out), "--quiet"])
+    status = " ".join(shlex.quote(a) for a in [sys.executable, "-m", "safectrl", "status", str(out)])
+    script = (f"mount -t tmpfs -o size=256k tmpfs {shlex.quote(str(disk))} && "
+              f"dd if=/dev/zero of={shlex.quote(str(disk / 'filler'))} bs=4096 count=59 2>/dev/null && "
+              f"{command}; echo \"train exit $?\"; {status}")
+    done = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+    lines = done.stdout.splitlines()
+    assert "train exit 1" in lines, done
+    (failed,) = _failed_lines(done.stdout)
+    assert "No space left on device" in failed and "the error alone in" in failed, failed
+    run_line = next(line for line in lines if line.split()[0] == "circumnavigation/mpc/seed=0")
+    assert run_line.split()[1] == "failed" and "could not be written (No space left on device)" in run_line, lines
+    assert "Traceback" not in done.stderr, done.stderr
+

@@ -176,7 +176,7 @@ def prepare(specs: list[RunSpec], args: argparse.Namespace) -> list[Any]:
 def cmd_compare(args: argparse.Namespace) -> int:
     from safectrl.experiments.plan import estimate_seconds, group_jobs
     from safectrl.experiments.executors import run_grid
-    from safectrl.store.results import run_dir, run_name
+    from safectrl.store.results import run_name
 
     exp = load_for_cli(args, tasks=args.tasks, methods=args.methods, seeds=args.seeds)
     specs = exp.specs(args.out)
@@ -203,8 +203,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(f"done in {(time.perf_counter() - t0) / 60:.1f} min (estimated {eta / 60:.1f}): {', '.join(parts)}")
     for r in failed:
         print(f"  FAILED {run_name(r['task'], r['method'], r['seed'])}: {r.get('error', '')} "
-              f"(traceback in {run_dir(args.out, r['task'], r['method'], r['seed']) / 'error.txt'})")
+              f"({failure_note(r, args.out)})")
     return 1 if failed else 0
+
+
+def failure_note(result: dict[str, Any], root: Any) -> str:
+    """Where a failed run's traceback is, or why there is none: what the run's record says
+    (:class:`~safectrl.store.results.FailureRecord`), a file named only while it exists."""
+    from safectrl.store.results import ERROR_FILE, run_dir
+
+    error = run_dir(root, result["task"], result["method"], result["seed"]) / ERROR_FILE
+    note = result.get("record")
+    if note is None:  # a result of an older worker: say only what is on disk
+        return f"traceback in {error}" if error.is_file() else f"no {ERROR_FILE} was written"
+    if str(error) in note and not error.is_file():
+        return f"{note.split(str(error))[0]}{error}, which is gone now"
+    return note
 
 
 def print_plan(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) -> None:
@@ -255,7 +269,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = run_one(spec, echo_progress=not args.quiet and sys.stderr.isatty())
     print(f"{spec.name}: {result['status']}"
           + (f" in {result.get('seconds', 0):.1f} s" if result["status"] == "done" else "")
-          + (f": {result.get('error')}" if result["status"] == "failed" else ""))
+          + (f": {result.get('error')} ({failure_note(result, args.out)})" if result["status"] == "failed" else ""))
     print(f"run folder: {spec.store.path}")
     return 1 if result["status"] == "failed" else 0
 

@@ -28,9 +28,10 @@ STALE_SECONDS = 300.0
 def status_lines(folder: Any, now: float | None = None) -> list[str]:
     """One line per run of a comparison folder, verified (:func:`safectrl.store.results.scan`):
     complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
-    not verify: the reason, and that compare redoes it if it is part of the grid), failed, running
-    (held by a live process: its stage, steps, elapsed and ETA from its progress file) or
-    interrupted (the signal that stopped it, or its last progress); then one line per shared
+    not verify: the reason, and that compare redoes it if it is part of the grid), failed (where
+    its traceback is, or why it is not), running (held by a live process: its stage, steps,
+    elapsed and ETA from its progress file) or interrupted (the signal that stopped it, or its last
+    progress); then one line per shared
     stage (:func:`safectrl.experiments.stages.scan_stages`), one per batch checkpoint kept for a
     resume (``_resume/*.pt``: its size and age), and the counts."""
     from pathlib import Path
@@ -49,7 +50,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     for run in scan(root):
         name = str(run.path.relative_to(root))
         state = progress.read(run.path / progress.FILENAME)
-        kind = run.state or ("complete" if run.complete else "failed" if run.failed else "interrupted")
+        kind = run.state
         if kind == "complete":
             text = ""
         elif kind == "unverified":
@@ -57,7 +58,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
         elif kind == "corrupt":
             text = f"({run.reason}; compare redoes it if it is part of the grid)"
         elif kind == "failed":
-            text = f"(traceback in {run.path / 'error.txt'})"
+            text = f"({run.reason})"
         elif kind == "running":
             fresh = state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS
             text = (progress.describe(state, now) + " " if fresh else "") + f"({describe_owner(run.holder)})"

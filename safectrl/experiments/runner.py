@@ -104,7 +104,8 @@ def _settle(spec: RunSpec, claim: Any) -> tuple[dict[str, Any] | None, dict[str,
         try:
             state = run_state(spec)
         except SafeCtrlError as exc:  # e.g. the task file is gone: say so, touch nothing
-            return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}"), {}
+            return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}",
+                           record="nothing written: the complete run is left as it is"), {}
         if state.status == "complete":
             unverified = {"unverified": verdict.reason} if verdict.state == "unverified" else {}
             return _result(spec, "skipped", **unverified), {}
@@ -275,8 +276,11 @@ def _complete(spec: RunSpec, out: MethodOutput, t0: float) -> dict[str, Any]:
 
 
 def _failed(spec: RunSpec, exc: Exception, t0: float) -> dict[str, Any]:
-    spec.store.fail(exc)
-    return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0)
+    """The result of a run that raised ``exc``, recorded in its folder; ``record`` says where its
+    traceback is, or why it could not be written (:meth:`~safectrl.store.results.FailureRecord.describe`)."""
+    record = spec.store.fail(exc)
+    return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0,
+                   record=record.describe())
 
 
 __all__ = ["check_spec", "episode_table", "run_job", "run_one"]
