@@ -16,6 +16,9 @@ from pathlib import Path
 
 import pytest
 
+from safectrl.experiments.stage_store import stage_name
+from safectrl.store.results import RunStore
+
 cli = importlib.import_module("safectrl.cli.main")  # the module (safectrl.cli.main is also the function's name)
 
 
@@ -143,3 +146,46 @@ def test_a_run_that_fails_on_a_full_disk_records_why_in_the_room_it_reserved(tmp
     assert run_line.split()[1] == "failed" and "could not be written (No space left on device)" in run_line, lines
     assert "Traceback" not in done.stderr, done.stderr
 
+
+# ---------------------------------------------------------------------------------------------
+# An entry where a run belongs that is not a folder
+
+
+def test_status_names_a_plain_file_where_a_run_or_a_stage_belongs(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    failed = RunStore(out, "circumnavigation", "cbf", 0)  # a real run folder beside it, failed
+    failed.start({"task": "circumnavigation"})
+    try:
+        raise RuntimeError("the solver exploded")
+    except RuntimeError as exc:
+        failed.fail(exc)
+    (out / "circumnavigation" / "mpc").mkdir(parents=True)
+    (out / "circumnavigation" / "mpc" / "seed=0").write_text("not a run\n")
+    stage = out / "_shared" / "circumnavigation" / "seed=0" / "guide-0123456789ab"
+    stage.parent.mkdir(parents=True)
+    stage.write_text("not a stage\n")
+    (out / "circumnavigation" / "mpc" / "seed=1.parquet").write_text("a study's table, not a run's entry\n")
+
+    code, status, err = run(["status", str(out)], capsys)
+    lines = {line.split()[0]: line for line in status.splitlines()[:-1]}
+    assert code == 0 and err == "", err
+    assert lines["circumnavigation/mpc/seed=0"].split()[1] == "unreadable", status
+    assert "a plain file, not a folder" in lines["circumnavigation/mpc/seed=0"] and "move it away" in status
+    assert lines[stage_name(stage)].split()[1] == "unreadable", status
+    assert lines["circumnavigation/cbf/seed=0"].split()[1] == "failed", status
+    assert "seed=1.parquet" not in status, "a file of another name is not a run's entry"
+    assert status.splitlines()[-1] == "1 failed, 1 unreadable; shared stages: 1 unreadable", status
+
+
+def test_compare_refuses_a_grid_whose_run_folder_is_a_plain_file_before_any_work(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    (out / "circumnavigation").mkdir(parents=True)
+    (out / "circumnavigation" / "mpc").write_text("mine\n")  # where the label's folder belongs
+    code, stdout, err = run(["compare", *QUICK_MPC, "--out", str(out)], capsys)
+    line = one_line(err)
+    assert code == 2 and stdout == "", stdout
+    assert f"{out / 'circumnavigation' / 'mpc'} is a plain file" in line and "move" in line, line
+    assert (out / "circumnavigation" / "mpc").read_text() == "mine\n", "nothing deleted"
+    assert sorted(p.name for p in out.rglob("*")) == ["circumnavigation", "mpc"], "nothing written"

@@ -30,8 +30,9 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
     not verify: the reason, and that compare redoes it if it is part of the grid), failed (where
     its traceback is, or why it is not), running (held by a live process: its stage, steps,
-    elapsed and ETA from its progress file) or interrupted (the signal that stopped it, or its last
-    progress); then one line per shared
+    elapsed and ETA from its progress file), interrupted (the signal that stopped it, or its last
+    progress) or unreadable (an entry where a run belongs that is not a folder that can be read:
+    why; never left out silently); then one line per shared
     stage (:func:`safectrl.experiments.stages.scan_stages`), one per batch checkpoint kept for a
     resume (``_resume/*.pt``: its size and age), and the counts."""
     from pathlib import Path
@@ -57,7 +58,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
             text = f"(loaded; {run.reason.replace('FOLDER', str(root))})"
         elif kind == "corrupt":
             text = f"({run.reason}; compare redoes it if it is part of the grid)"
-        elif kind == "failed":
+        elif kind in ("failed", "unreadable"):
             text = f"({run.reason})"
         elif kind == "running":
             fresh = state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS
@@ -75,6 +76,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
                 "unverified": f"({stage.reason})",
                 "corrupt": f"({stage.reason}; the next compare that needs it recomputes it)",
                 "running": f"({describe_owner(stage.holder)})",
+                "unreadable": f"({stage.reason})",
                 }.get(kind, f"({stage.reason}; the next compare that needs it resumes or recomputes it)")
         stage_counts[kind] = stage_counts.get(kind, 0) + 1
         lines.append(f"{stage.path.relative_to(root).as_posix():45s} {kind:11s} {text}".rstrip())

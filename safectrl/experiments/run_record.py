@@ -209,12 +209,39 @@ def check_grid(specs: Iterable[RunSpec]) -> None:
         seen[path] = (spec, ident)
 
 
+def blocked_folder(spec: RunSpec) -> str | None:
+    """Why ``spec``'s run folder cannot be made or written (an entry on its way below the root,
+    or the folder itself, that is not a folder: a plain file where the run belongs), or None."""
+    root, path = Path(spec.root), spec.store.path
+    for part in [*reversed(path.relative_to(root).parents[:-1]), path.relative_to(root)]:
+        entry = root / part
+        if entry.exists() or entry.is_symlink():
+            if not entry.is_dir():
+                kind = "a plain file" if entry.is_file() else "not a folder"
+                return f"{entry} is {kind}, where {'the run' if entry == path else 'its folder'} belongs"
+        else:
+            return None
+    return None
+
+
+def check_folders(specs: Sequence[RunSpec]) -> None:
+    """A ConfigError naming every run of the grid whose folder cannot be made or written
+    (:func:`blocked_folder`), before anything runs: nothing is deleted to make room."""
+    blocked = [why for why in (blocked_folder(s) for s in specs) if why]
+    if blocked:
+        more = f" (and {len(blocked) - 3} more)" if len(blocked) > 3 else ""
+        raise ConfigError(f"{len(blocked)} run(s) cannot be written: {'; '.join(blocked[:3])}{more}. Nothing was "
+                          "run: move those entries away (safectrl deletes nothing it did not write) and rerun")
+
+
 def plan(specs: Iterable[RunSpec]) -> list[RunState]:
-    """Every run's :class:`RunState`, after :func:`check_grid`; a ConfigError (naming both task
-    files) if a complete run was made from another task file of the same name. ``compare`` stops
-    before running anything when a state is ``"changed"`` (see :func:`describe_changes`)."""
+    """Every run's :class:`RunState`, after :func:`check_grid` and :func:`check_folders`; a
+    ConfigError (naming both task files) if a complete run was made from another task file of
+    the same name. ``compare`` stops before running anything when a state is ``"changed"`` (see
+    :func:`describe_changes`)."""
     specs = list(specs)
     check_grid(specs)
+    check_folders(specs)
     states = [run_state(s) for s in specs]
     clashes = [s.clash for s in states if s.clash]
     if clashes:
@@ -259,5 +286,5 @@ def set_aside(spec: RunSpec) -> Path:
     return target
 
 
-__all__ = ["ABSENT", "RunState", "check_grid", "describe_changes", "identity", "identity_diff", "plan",
-           "run_config", "run_state", "set_aside"]
+__all__ = ["ABSENT", "RunState", "blocked_folder", "check_folders", "check_grid", "describe_changes", "identity",
+           "identity_diff", "plan", "run_config", "run_state", "set_aside"]

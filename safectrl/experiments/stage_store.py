@@ -20,6 +20,7 @@ import functools
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 from collections.abc import Callable
@@ -29,7 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator
 
 from safectrl.store import locking
-from safectrl.store.results import RunStatus, task_label
+from safectrl.store.results import RUN_ENTRY, RunStatus, entry_problem, task_label, unreadable
 from safectrl.store.sealing import Verdict, check_legacy_stage, forget, verify_folder, write_seal
 
 if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
@@ -216,12 +217,27 @@ def reading_link(path: Path) -> Iterator[Path]:
         link.unlink(missing_ok=True)
 
 
+STAGE_ENTRY = re.compile(rf"({'|'.join(STAGES)})-[0-9a-f]{{12}}")
+"""The name of a stage's folder, ``<stage>-<key>`` (:func:`shared_dir`)."""
+
+
 def scan_stages(root: str | Path) -> list[RunStatus]:
     """Every shared stage folder below ``root`` with its state: ``complete`` (sealed), ``unverified``
     (an old-format DONE), ``corrupt`` (the reason), ``running`` (held by a live process, in
-    ``holder``) or ``interrupted`` (files but no DONE)."""
+    ``holder``), ``interrupted`` (files but no DONE) or ``unreadable`` (an entry where a stage or a
+    seed's stages belong that is not a folder that can be read: why)."""
     out = []
-    for folder in sorted(p for p in Path(root).glob("_shared/*/seed=*/*") if p.is_dir()):
+    for entry in sorted(Path(root).glob("_shared/*/seed=*")):
+        problem = entry_problem(entry) if RUN_ENTRY.fullmatch(entry.name) else None
+        if problem is not None:
+            out.append(unreadable(entry, problem))
+    for folder in sorted(Path(root).glob("_shared/*/seed=*/*")):
+        problem = entry_problem(folder) if (STAGE_ENTRY.fullmatch(folder.name) or folder.is_dir()) else None
+        if problem is not None:
+            out.append(unreadable(folder, problem))
+            continue
+        if not folder.is_dir():
+            continue
         if not any(not e.name.startswith(".") for e in folder.iterdir()):
             continue  # only a lock
         verdict = verify_stage(folder)

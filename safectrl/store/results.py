@@ -30,6 +30,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import shutil
 import time
 import traceback
@@ -47,9 +48,9 @@ from safectrl.store.sealing import (
 )
 from safectrl.io import atomic_path, atomic_write_text
 
-__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "ERROR_FILE", "REQUIRED_FILES", "Collected",
-           "FailureRecord", "RunStatus", "RunStore", "Verdict", "collect", "episodes_frame", "load", "read_config",
-           "run_dir", "run_name", "scan", "seal_legacy", "task_label"]
+__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "ERROR_FILE", "REQUIRED_FILES", "RUN_ENTRY", "Collected",
+           "FailureRecord", "RunStatus", "RunStore", "Verdict", "collect", "entry_problem", "episodes_frame", "load",
+           "read_config", "run_dir", "run_name", "scan", "seal_legacy", "task_label", "unreadable"]
 
 EPISODE_COLUMNS = {
     "task": "string",
@@ -132,7 +133,8 @@ class FailureRecord:
 class RunStatus:
     """One run folder's state. ``complete``: loaded by the report and skipped by ``compare``
     (sealed, or unverified but readable). ``state``: ``complete``, ``unverified``, ``corrupt``,
-    ``running``, ``failed`` or ``interrupted``; ``reason`` says why (the verdict, the signal, or
+    ``running``, ``failed``, ``interrupted`` or ``unreadable`` (not a folder that can be read:
+    a plain file where the run belongs); ``reason`` says why (the verdict, the signal, or
     who holds it); ``holder``: the pid file of the live process that holds the run, if any."""
 
     path: Path
@@ -402,12 +404,44 @@ def _failure_reason(error: Path) -> str:
     return f"traceback in {error}"
 
 
+RUN_ENTRY = re.compile(r"seed=\d+")
+"""The name of a run's entry in its ``<task>/<label>`` folder (what :func:`scan` expects a folder)."""
+
+
+def unreadable(path: Path, why: str) -> RunStatus:
+    """The status of an entry where a run (or a shared stage) belongs that cannot be read as one."""
+    return RunStatus(path, False, False, "unreadable", why)
+
+
+def entry_problem(path: Path) -> str | None:
+    """Why ``path``, where a run's or a stage's folder belongs, is not a folder that can be read
+    (None: it is one): a plain file, a broken link, something else, or a folder refused."""
+    if path.is_dir():
+        try:
+            with os.scandir(path) as entries:
+                next(entries, None)
+        except OSError as exc:
+            return f"a folder that cannot be read ({_os_reason(exc)})"
+        return None
+    kind = ("a plain file" if path.is_file() else "a link to nothing" if path.is_symlink()
+            else "not a file or folder" if path.exists() else "gone")
+    return f"{kind}, not a folder: nothing there is read, and compare cannot write the run there; move it away"
+
+
 def scan(root: str | Path) -> list[RunStatus]:
     """Every run folder below ``root`` (``<task>/<label>/seed=<k>``, ``_shared`` excluded) with its
-    state, verified: a folder with a DONE that does not verify is ``corrupt``, with the reason."""
+    state, verified: a folder with a DONE that does not verify is ``corrupt``, with the reason;
+    an entry named as a run (``seed=<k>``) that is not a folder that can be read is ``unreadable``,
+    with why (never left out silently)."""
     root = Path(root)
     out = []
-    for path in sorted(p for p in root.glob("*/*/seed=*") if p.is_dir() and p.parts[-3] != "_shared"):
+    for path in sorted(p for p in root.glob("*/*/seed=*") if p.parts[-3] != "_shared"):
+        problem = entry_problem(path) if (RUN_ENTRY.fullmatch(path.name) or path.is_dir()) else None
+        if problem is not None:
+            out.append(unreadable(path, problem))
+            continue
+        if not path.is_dir():
+            continue  # a file of another name (a study's seed=0.parquet): not a run's entry
         if not any(not e.name.startswith(".") for e in path.iterdir()):
             continue  # only a lock: claimed and left before anything was written
         out.append(folder_status(path, path.relative_to(root).as_posix()))
@@ -423,8 +457,9 @@ class Collected:
     good: list[RunStatus]
     """Loaded runs (``state`` ``complete``, or ``unverified``: an old DONE that reads back)."""
     corrupt: list[RunStatus]
-    """Runs (and shared stages) with a DONE that fails verification or a table that fails to load;
-    ``reason`` says why. Left out."""
+    """Runs (and shared stages) with a DONE that fails verification or a table that fails to load,
+    and entries where a run belongs that cannot be read (``unreadable``); ``reason`` says why.
+    Left out."""
     incomplete: list[RunStatus]
     """Failed, interrupted or running runs. Left out."""
 
@@ -445,7 +480,7 @@ def collect(root: str | Path, *, pretrain: bool = True, complete_only: bool = Tr
                                              f"shared stage's episodes.parquet cannot be read ({type(exc).__name__})"))
     for status in scan(root):
         if not status.complete:
-            (corrupt if status.corrupt else incomplete).append(status)
+            (corrupt if status.state in ("corrupt", "unreadable") else incomplete).append(status)
             if complete_only or not (status.path / "episodes.parquet").is_file():
                 continue
         try:
