@@ -189,3 +189,50 @@ def test_compare_refuses_a_grid_whose_run_folder_is_a_plain_file_before_any_work
     assert f"{out / 'circumnavigation' / 'mpc'} is a plain file" in line and "move" in line, line
     assert (out / "circumnavigation" / "mpc").read_text() == "mine\n", "nothing deleted"
     assert sorted(p.name for p in out.rglob("*")) == ["circumnavigation", "mpc"], "nothing written"
+
+
+# ---------------------------------------------------------------------------------------------
+# The runs a report leaves out are said
+
+
+@pytest.fixture(scope="module")
+def one_complete_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("complete") / "runs"
+    assert cli.main(["compare", *QUICK_MPC, "--out", str(out)]) == 0
+    return out
+
+
+def _failed_runs(out: Path, seeds: range) -> None:
+    for seed in seeds:
+        store = RunStore(out, "circumnavigation", "cbf", seed)
+        store.start({"task": "circumnavigation"})
+        try:
+            raise RuntimeError("the solver exploded")
+        except RuntimeError as exc:
+            store.fail(exc)
+
+
+def test_report_names_each_run_it_leaves_out_on_stderr(one_complete_run: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    shutil.copytree(one_complete_run, out)
+    _failed_runs(out, range(2))
+    (out / "circumnavigation" / "mpc" / "seed=5").write_text("not a run\n")
+    code, stdout, err = run(["report", str(out)], capsys)
+    assert code == 0 and "report:" in stdout, err
+    left = err.strip().splitlines()
+    assert len(left) == 3 and all(line.startswith("safectrl: left out of the report: ") for line in left), err
+    assert any("circumnavigation/cbf/seed=0 (failed: traceback in" in line for line in left), err
+    assert any("circumnavigation/mpc/seed=5 (unreadable: a plain file" in line for line in left), err
+    assert "Traceback" not in err
+
+
+def test_report_counts_the_runs_it_leaves_out_when_they_are_many(one_complete_run: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "runs"
+    shutil.copytree(one_complete_run, out)
+    _failed_runs(out, range(12))
+    code, _, err = run(["report", str(out)], capsys)
+    line = one_line(err)
+    assert code == 0, err
+    assert "12 runs or stages (12 failed)" in line and f"'safectrl status {out}'" in line, line

@@ -4,6 +4,7 @@ tables) and ``evaluate`` (a finished run under perturbation)."""
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -119,7 +120,30 @@ def cmd_report(args: argparse.Namespace) -> int:
     paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None, base=args.base)
     print(f"report: {Path(paths.html).resolve()}")
     print(f"        {Path(paths.markdown).resolve()}")
+    for line in left_out_lines(paths.left_out, args.folder):
+        print(line, file=sys.stderr)
     return 0
+
+
+SHOWN_LEFT_OUT = 10
+"""Up to this many runs left out of a report are named one by one on stderr; more are counted."""
+
+
+def left_out_lines(left_out: list[tuple[str, str]], folder: Any) -> list[str]:
+    """What ``report`` says on stderr of the runs it left out (``(run, "state: why")``, as
+    :attr:`~safectrl.report.document.ReportPaths.left_out` has them): one line each, or above
+    :data:`SHOWN_LEFT_OUT` their count by state and the command that lists them."""
+    from safectrl.report.inputs import runs_root
+
+    if len(left_out) <= SHOWN_LEFT_OUT:
+        return [f"safectrl: left out of the report: {name} ({why})" for name, why in left_out]
+    states: dict[str, int] = {}
+    for _, why in left_out:
+        state = why.split(":", 1)[0]
+        states[state] = states.get(state, 0) + 1
+    counts = ", ".join(f"{n} {state}" for state, n in sorted(states.items()))
+    return [f"safectrl: left out of the report: {len(left_out)} runs or stages ({counts}); "
+            f"'safectrl status {runs_root(folder)}' lists each with why"]
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
