@@ -8,7 +8,16 @@ from __future__ import annotations
 
 
 class SafeCtrlError(Exception):
-    """Base class of every error safectrl raises on purpose."""
+    """Base class of every error safectrl raises on purpose.
+
+    ``problem``: what is wrong, in words that name neither the input nor the fix, for a caller
+    that says those itself (a shared stage whose checkpoint does not load is set aside and
+    recomputed: its file is then elsewhere, and "delete it" is not what to do); the message when
+    not given."""
+
+    def __init__(self, *args: object, problem: str | None = None) -> None:
+        super().__init__(*args)
+        self.problem = problem if problem is not None else (str(args[0]) if args else "")
 
 
 class TaskError(SafeCtrlError, ValueError):

@@ -16,8 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from safectrl.experiments.stage_store import stage_name
+from safectrl.experiments import Budget, RunSpec
+from safectrl.experiments.guide_stage import guiding_run
+from safectrl.experiments.stage_store import STAGE_FILES, set_aside, stage_name
 from safectrl.store.results import RunStore
+from safectrl.store.sealing import write_seal
 
 cli = importlib.import_module("safectrl.cli.main")  # the module (safectrl.cli.main is also the function's name)
 
@@ -67,6 +70,9 @@ QUICK_MPC = ["--profile", "quick", "--tasks", "circumnavigation", "--methods", "
              "--set", "budget.eval_episodes=1", "--set", "budget.perturbed_episodes=1",
              "--set", "budget.controller_episodes=1"]
 """One cheap run: the analytic MPC on circumnavigation, one episode per phase."""
+TINY = Budget(train_steps=600, guide_steps=600, critic_steps=4000, critic_updates=200, eval_episodes=1,
+              perturbed_episodes=1, eval_horizon=120, hidden=32, train_horizon=150, controller_episodes=1)
+"""Shared stages in seconds: a 600-step guide."""
 
 
 def _limited(argv: list[str], max_file_bytes: int) -> subprocess.CompletedProcess[str]:
@@ -236,3 +242,44 @@ def test_report_counts_the_runs_it_leaves_out_when_they_are_many(one_complete_ru
     line = one_line(err)
     assert code == 0, err
     assert "12 runs or stages (12 failed)" in line and f"'safectrl status {out}'" in line, line
+
+
+# ---------------------------------------------------------------------------------------------
+# A shared stage set aside names where its files are
+
+
+def test_a_stage_set_aside_names_the_files_where_they_are_now(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """A sealed guide whose checkpoint does not load (truncated, then sealed again, as a copy
+    made of a damaged file would be): set aside and trained again, and the line names the folder
+    it was moved to (which exists, the checkpoint in it), never the reading link it was loaded
+    through (gone) nor "delete it" (safectrl moved it; nothing to delete)."""
+    spec = RunSpec("circumnavigation", "cbf", 0, TINY, root=str(tmp_path))
+    guiding_run(spec)
+    (folder,) = tmp_path.glob("_shared/circumnavigation/seed=0/guide-*")
+    checkpoint = folder / "checkpoint.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[: checkpoint.stat().st_size // 2])
+    write_seal(folder, stage_name(folder), {}, required=STAGE_FILES["guide"])
+    capsys.readouterr()
+    guiding_run(spec)
+    said = [line for line in capsys.readouterr().err.splitlines() if "set aside to" in line]
+    assert len(said) == 1, said
+    line = said[0]
+    assert ".reuse-" not in line and "delete it" not in line, line
+    assert "its checkpoint.pt does not load (it cannot be read" in line, line
+    (aside,) = (tmp_path / "_replaced" / "_shared" / "circumnavigation" / "seed=0").glob(f"{folder.name}-*")
+    assert f"set aside to {aside}; recomputing it" in line, line
+    assert (aside / "checkpoint.pt").stat().st_size < checkpoint.stat().st_size, "the damaged file kept there"
+    assert all(Path(word.rstrip(";:,.)")).exists() for word in line.split() if word.startswith("/")), line
+
+
+def test_a_stage_set_aside_names_a_file_by_its_new_path(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A reason that names a file of the stage by its path (the critic's loader does) names it
+    where it was moved to."""
+    folder = tmp_path / "_shared" / "circumnavigation" / "seed=0" / "critic-0123456789ab"
+    folder.mkdir(parents=True)
+    (folder / "critic.pt").write_bytes(b"garbage")
+    target = set_aside(folder, f"it does not load (critic file '{folder / 'critic.pt'}' is corrupt)")
+    line = one_line(capsys.readouterr().err)
+    assert f"critic file '{target / 'critic.pt'}' is corrupt" in line and (target / "critic.pt").is_file(), line
+    assert str(folder / "critic.pt") not in line

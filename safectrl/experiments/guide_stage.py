@@ -98,8 +98,8 @@ def guiding_run(spec: RunSpec) -> Any:
             try:
                 with reading_link(checkpoint) as link:  # a finished run: loads, trains nothing
                     result = finished_guide(spec, cfg, link)
-            except (ModelError, ConfigError) as exc:
-                set_aside(folder, f"its checkpoint does not load ({exc})")
+            except (ModelError, ConfigError) as exc:  # its problem, not its message: that names the link
+                set_aside(folder, f"its checkpoint.pt does not load ({exc.problem})")
             else:
                 seal(folder, {}, verdict)
                 return result
@@ -127,7 +127,8 @@ def finished_guide(spec: RunSpec, cfg: Any, path: Path) -> Any:
 
     _, state = load_checkpoint(path, "sac", cfg)
     if int(state["step"]) < cfg.total_steps:
-        raise ModelError(f"{path}: a guide stopped at step {int(state['step'])} of {cfg.total_steps}")
+        raise ModelError(f"{path}: a guide stopped at step {int(state['step'])} of {cfg.total_steps}",
+                         problem=f"a guide stopped at step {int(state['step'])} of {cfg.total_steps}")
     env = guide_env_fn(spec)()
     low, high = action_bounds(env.action_space)
     obs_dim, act_dim = flat_obs_dim(env.observation_space), len(low)

@@ -138,12 +138,14 @@ def _say(text: str) -> None:
 
 def set_aside(folder: Path, why: str) -> Path:
     """Under the stage's lock: move its files (not the lock) to
-    ``<root>/_replaced/_shared/<task>/seed=<k>/<stage>-<key>-<UTC time>/``, nothing deleted."""
+    ``<root>/_replaced/_shared/<task>/seed=<k>/<stage>-<key>-<UTC time>/``, nothing deleted, and
+    say so. A file of the stage that ``why`` names by its path is named where it is now."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
     target = folder.parents[3] / "_replaced" / Path(stage_name(folder)).parent / f"{folder.name}-{stamp}"
     target.mkdir(parents=True)
-    for entry in stage_content(folder):
+    for entry in sorted(stage_content(folder), key=lambda e: -len(e.name)):  # the longest name first
         os.replace(entry, target / entry.name)
+        why = why.replace(str(entry), str(target / entry.name))
     forget(folder)
     _say(f"shared stage {stage_name(folder)}: {why}: set aside to {target}; recomputing it")
     return target

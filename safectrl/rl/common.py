@@ -255,17 +255,20 @@ def load_checkpoint(path: str | os.PathLike[str], algo: str | None = None,
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise ModelError(f"checkpoint {path} does not exist") from None
+        raise ModelError(f"checkpoint {path} does not exist", problem="it does not exist") from None
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds on a damaged or foreign file
         lines = str(exc).strip().splitlines()
         why = f"{type(exc).__name__}: {lines[0][:160]}" if lines else type(exc).__name__
         if "weights_only" in str(exc).lower() or "Unsupported global" in str(exc):
             why = f"{type(exc).__name__}: it holds objects other than tensors, which weights_only=True refuses to load"
-        raise ModelError(f"checkpoint {path} cannot be read ({why}); delete it to start the run afresh") from None
+        raise ModelError(f"checkpoint {path} cannot be read ({why}); delete it to start the run afresh",
+                         problem=f"it cannot be read ({why})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: not a safectrl RL checkpoint (format {CHECKPOINT_FORMAT!r})")
+        raise ConfigError(f"{path}: not a safectrl RL checkpoint (format {CHECKPOINT_FORMAT!r})",
+                          problem=f"it is not a safectrl RL checkpoint (format {CHECKPOINT_FORMAT!r})")
     if algo is not None and payload["algo"] != algo:
-        raise ConfigError(f"{path}: a checkpoint of {payload['algo']!r}, not of {algo!r}")
+        raise ConfigError(f"{path}: a checkpoint of {payload['algo']!r}, not of {algo!r}",
+                          problem=f"it is a checkpoint of {payload['algo']!r}, not of {algo!r}")
     stored = json.loads(payload["config"])
     if cfg is not None:
         current = config_to_dict(cfg)
@@ -274,7 +277,8 @@ def load_checkpoint(path: str | os.PathLike[str], algo: str | None = None,
         if diff:
             detail = ", ".join(f"{k}: {stored.get(k)!r} -> {current.get(k)!r}" for k in diff)
             raise ConfigError(f"{path}: cannot resume, the config differs in {detail}; "
-                              "use another checkpoint_path or the same config")
+                              "use another checkpoint_path or the same config",
+                              problem=f"it was made with another config ({detail})")
     return stored, payload["state"]
 
 
