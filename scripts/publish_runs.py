@@ -63,7 +63,7 @@ def plan(src: Path, max_bytes: int) -> tuple[list[tuple[Path, list[str], bool]],
         if status.state != "complete":
             if status.state == "unverified":
                 left_out.append(f"{status.path.relative_to(src)}: an old-format run (seal it first: "
-                                "python -m safectrl.store.results seal)")
+                                "safectrl seal)")
             continue
         files = _listed(status.path)
         big = {n: b for n, b in files.items() if b > max_bytes}

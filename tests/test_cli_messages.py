@@ -12,11 +12,13 @@ import shlex
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
+import torch
 
-from safectrl.experiments import Budget, RunSpec
+from safectrl.experiments import Budget, RunSpec, run_one
 from safectrl.experiments.guide_stage import guiding_run
 from safectrl.experiments.stage_store import STAGE_FILES, set_aside, stage_name
 from safectrl.store.results import RunStore
@@ -283,3 +285,77 @@ def test_a_stage_set_aside_names_a_file_by_its_new_path(tmp_path: Path, capsys: 
     line = one_line(capsys.readouterr().err)
     assert f"critic file '{target / 'critic.pt'}' is corrupt" in line and (target / "critic.pt").is_file(), line
     assert str(folder / "critic.pt") not in line
+
+
+# ---------------------------------------------------------------------------------------------
+# seal reads a run back before it seals it
+
+
+@pytest.fixture(scope="module")
+def learned_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished UN run (a checkpoint of its actor) in a folder of its own."""
+    root = tmp_path_factory.mktemp("learned") / "runs"
+    assert run_one(RunSpec("circumnavigation", "un", 0, TINY, root=str(root)))["status"] == "done"
+    return root
+
+
+def _no_torch_file(path: Path) -> None:
+    with zipfile.ZipFile(path, "w") as archive:  # a sound zip archive (its CRCs pass), but not torch's
+        archive.writestr("notes.txt", "not weights")
+
+
+def _other_shapes(path: Path) -> None:
+    payload = torch.load(path, weights_only=True)
+    payload["state_dict"] = {k: torch.zeros(*(s + 3 for s in v.shape)) for k, v in payload["state_dict"].items()}
+    torch.save(payload, path)
+
+
+UNLOADABLE = {
+    "a zip archive torch cannot load": (_no_torch_file, "cannot be read as a checkpoint"),
+    "not a run checkpoint": (lambda p: torch.save({"format": "other/1", "state_dict": {}}, p),
+                             "is not a safectrl run checkpoint"),
+    "weights of other shapes": (_other_shapes, "do not fit the network"),
+}
+
+
+def _old_format_copy(root: Path, tmp_path: Path) -> tuple[Path, Path]:
+    copy = tmp_path / "runs"
+    shutil.copytree(root, copy)
+    run_folder = copy / "circumnavigation" / "un" / "seed=0"
+    (run_folder / "DONE").write_text('{"seconds": 3.0}')  # as versions before the seal wrote it
+    return copy, run_folder
+
+
+@pytest.mark.parametrize("kind", list(UNLOADABLE))
+def test_seal_refuses_a_run_whose_checkpoint_does_not_load(kind: str, learned_run: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    damage, expected = UNLOADABLE[kind]
+    copy, run_folder = _old_format_copy(learned_run, tmp_path)
+    damage(run_folder / "checkpoint" / "actor.pt")
+    assert RunStore(copy, "circumnavigation", "un", 0).verify().state == "unverified", "the store's own check passes"
+    code, out, err = run(["seal", str(copy)], capsys)
+    assert code == 1, (out, err)
+    (line,) = [line for line in out.splitlines() if line.startswith("circumnavigation/un/seed=0: ")]
+    assert "not sealed:" in line and expected in line and str(run_folder / "checkpoint") in line, line
+    assert "1 of 1 old-format run(s) not sealed" in one_line(err)
+    assert (run_folder / "DONE").read_text() == '{"seconds": 3.0}', "left as it was"
+
+
+def test_seal_seals_a_run_that_reads_back(learned_run: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    copy, run_folder = _old_format_copy(learned_run, tmp_path)
+    code, out, err = run(["seal", str(copy)], capsys)
+    assert code == 0 and err == "" and out.strip() == "circumnavigation/un/seed=0: sealed", (out, err)
+    assert RunStore(copy, "circumnavigation", "un", 0).verify().state == "sealed"
+    code, out, _ = run(["seal", str(copy)], capsys)
+    assert code == 0 and out.startswith("nothing to seal"), out
+
+
+def test_the_store_seal_refuses_a_checkpoint_torch_cannot_load(learned_run: Path, tmp_path: Path) -> None:
+    copy, run_folder = _old_format_copy(learned_run, tmp_path)
+    _no_torch_file(run_folder / "checkpoint" / "actor.pt")
+    done = subprocess.run([sys.executable, "-m", "safectrl.store.results", "seal", str(copy)], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 1, done
+    assert f"not sealed: {run_folder / 'checkpoint' / 'actor.pt'} cannot be loaded by torch" in done.stdout, done
+    assert (run_folder / "DONE").read_text() == '{"seconds": 3.0}'

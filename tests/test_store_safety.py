@@ -156,7 +156,7 @@ def test_a_reused_old_format_run_is_said_unverified(tmp_path: Path, capsys: pyte
     assert len(said) == 1, captured.err
     assert said[0].startswith("1 complete run(s) reused unverified (an old DONE without checksums")
     assert "circumnavigation/mpc/seed=0" in said[0] and "seed=1" not in said[0]
-    assert f"'python -m safectrl.store.results seal {out}'" in said[0]
+    assert f"'safectrl seal {out}'" in said[0]
 
 
 def test_a_signal_while_a_run_is_being_claimed_leaves_no_half_written_pid_file(tmp_path: Path, monkeypatch) -> None:

@@ -3,6 +3,7 @@
     safectrl compare --profile quick   every method on every task, 3 seeds, into runs/
     safectrl status runs           every run: complete, failed, running (stage, ETA) or interrupted
     safectrl report runs           figures, Wilcoxon tests and tables (report.html, report.md)
+    safectrl seal runs             seal the runs an older version left without checksums, each read back
     safectrl evaluate runs --task navigation --method ser --seed 0   a run under perturbation
     safectrl train --task navigation --method un --seed 0
     safectrl tasks                 list the tasks

@@ -146,6 +146,33 @@ def left_out_lines(left_out: list[tuple[str, str]], folder: Any) -> list[str]:
             f"'safectrl status {runs_root(folder)}' lists each with why"]
 
 
+def cmd_seal(args: argparse.Namespace) -> int:
+    """Seal the runs of a folder whose DONE is of the old format, each after reading it back: its
+    files, and its checkpoint loaded as its method loads it
+    (:func:`~safectrl.experiments.recorded.checkpoint_problem`). A run that does not read back is
+    not sealed and is named with why; it is left as it was."""
+    from pathlib import Path
+
+    from safectrl.experiments.recorded import checkpoint_problem
+    from safectrl.store.results import seal_legacy
+
+    existing_folder("results folder", args.folder, FOLDER_HINT)
+    writable_folder("results folder", args.folder)  # the seals are written there
+    outcomes = seal_legacy(Path(args.folder), check=checkpoint_problem)
+    if not outcomes:
+        print(f"nothing to seal: no run in {args.folder} has an old-format DONE")
+        return 0
+    for run, outcome in outcomes:
+        print(f"{run}: {outcome}")
+    refused = [run for run, outcome in outcomes if outcome != "sealed"]
+    if refused:
+        print(f"safectrl: {len(refused)} of {len(outcomes)} old-format run(s) not sealed ({', '.join(refused[:3])}"
+              f"{', ...' if len(refused) > 3 else ''}): each is named above with why, and left as it was",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """A finished run's final policy or controller under observation noise and action perturbation."""
     from pathlib import Path
@@ -229,6 +256,14 @@ def add_parsers(sub: Any) -> None:
                    help="the comparison folder this one is a sensitivity check of: the report then says what "
                         "changed (from the configs) and whether each claim's verdict survives it")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("seal", help="seal the runs sealed by an older version (an old DONE without checksums)",
+                       description="Each run of a comparison folder whose DONE is of the old format (no checksums) "
+                                   "is read back (its config, its table, its checkpoint loaded as its method loads "
+                                   "it) and sealed: its DONE then lists every file's size and sha256. A run that "
+                                   "does not read back is named with why and left as it was.")
+    p.add_argument("folder", help="the comparison folder (the --out of compare)")
+    p.set_defaults(func=cmd_seal)
 
     p = sub.add_parser("evaluate", help="a finished run's policy or controller under perturbation (paper Fig. 8)")
     p.add_argument("folder", help="the comparison folder")

@@ -521,4 +521,4 @@ class _GridNotices:
         roots = sorted({str(s.root) for s in specs})
         self.say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
                  f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
-                 + " and ".join(f"'python -m safectrl.store.results seal {r}'" for r in roots))
+                 + " and ".join(f"'safectrl seal {r}'" for r in roots))

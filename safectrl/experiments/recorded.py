@@ -126,5 +126,47 @@ def load_controller(spec: RunSpec, *, unfiltered: bool = False) -> Controller:
     return found.act_unfiltered
 
 
-__all__ = ["LEGACY_BUDGET_KEYS", "LEGACY_SETTINGS", "check_recorded", "load_controller", "load_controllers",
-           "recorded_settings", "spec_from_run"]
+def checkpoint_problem(folder: str | Path) -> str | None:
+    """Why a finished run's saved weights (``checkpoint/*.pt``) do not load as its method loads
+    them, naming the file; None when they do, or when it saved none. Each file is read as the
+    loaders read it (:func:`~safectrl.experiments.episodes.load_state`: torch with
+    ``weights_only``, the run-checkpoint format, a table of tensors); then, when the run's spec
+    can be rebuilt from its config and every shared stage its method reads is sealed here, its
+    controllers are rebuilt (:func:`load_controllers`: the weights fitted to the network its
+    recorded settings build). Without those stages that last step is left out: it would compute
+    them."""
+    from safectrl.errors import ModelError, SafeCtrlError
+    from safectrl.experiments.episodes import load_state
+    from safectrl.experiments.stages import stages_sealed
+
+    folder = Path(folder)
+    names = sorted(p.stem for p in (folder / "checkpoint").glob("*.pt"))
+    if not names:
+        return None
+    try:
+        for name in names:
+            load_state(folder / "checkpoint", name)
+    except ModelError as exc:
+        return str(exc)
+    try:
+        spec = spec_from_run(folder)
+    except SafeCtrlError:
+        return None  # an old config the loader cannot rebuild from: the files themselves read
+    if not stages_sealed(spec, method(spec.method).stages):
+        return None
+    try:
+        load_controllers(spec)
+    except SafeCtrlError as exc:
+        return str(exc)
+    except RuntimeError as exc:  # torch: weights of other shapes than the recorded settings build
+        text = str(exc)
+        if "Error(s) in loading state_dict" not in text:
+            raise
+        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
+        return (f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json builds "
+                f"({detail})")
+    return None
+
+
+__all__ = ["LEGACY_BUDGET_KEYS", "LEGACY_SETTINGS", "check_recorded", "checkpoint_problem", "load_controller",
+           "load_controllers", "recorded_settings", "spec_from_run"]

@@ -10,7 +10,7 @@ needs it (the catalogue entry's ``stages``). Three modules hold them:
 - :mod:`~safectrl.experiments.guide_stage`: the guiding policy, trained in seed batches;
 - :mod:`~safectrl.experiments.critic_stage`: the critic and the transitions it learns from.
 
-This module answers for the stages together (:func:`stages_ready`).
+This module answers for the stages together (:func:`stages_ready`, :func:`stages_sealed`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from safectrl.experiments.critic_stage import critic_config, critic_payload
 from safectrl.experiments.guide_stage import guide_payload
-from safectrl.experiments.stage_store import STAGE_FILES, shared_dir
+from safectrl.experiments.stage_store import STAGE_FILES, shared_dir, verify_stage
 
 if TYPE_CHECKING:  # annotations only: the catalogue, which RunSpec looks up, imports this module
     from safectrl.experiments.spec import RunSpec
@@ -35,4 +35,12 @@ def stages_ready(spec: RunSpec, stages: Any = ("guide", "critic")) -> bool:
                for f, stage in zip(folders, stages))  # a published copy (without its checkpoint) is not ready
 
 
-__all__ = ["stages_ready"]
+def stages_sealed(spec: RunSpec, stages: Any = ("guide", "critic")) -> bool:
+    """Whether ``spec``'s shared ``stages`` are sealed and verify (:func:`verify_stage`): reading
+    them then computes nothing (a stage that is not would be computed, or recomputed, by the run
+    that reads it)."""
+    payloads = {"guide": lambda: guide_payload(spec), "critic": lambda: critic_payload(spec, critic_config(spec))}
+    return all(verify_stage(shared_dir(spec, stage, payloads[stage]())).state == "sealed" for stage in stages)
+
+
+__all__ = ["stages_ready", "stages_sealed"]

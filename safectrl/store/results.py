@@ -36,7 +36,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import pandas as pd
@@ -49,8 +49,9 @@ from safectrl.store.sealing import (
 from safectrl.io import atomic_path, atomic_write_text
 
 __all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "ERROR_FILE", "REQUIRED_FILES", "RUN_ENTRY", "Collected",
-           "FailureRecord", "RunStatus", "RunStore", "Verdict", "collect", "entry_problem", "episodes_frame", "load",
-           "read_config", "run_dir", "run_name", "scan", "seal_legacy", "task_label", "unreadable"]
+           "FailureRecord", "RunStatus", "RunStore", "Verdict", "checkpoints_load", "collect", "entry_problem",
+           "episodes_frame", "load", "read_config", "run_dir", "run_name", "scan", "seal_legacy", "task_label",
+           "unreadable"]
 
 EPISODE_COLUMNS = {
     "task": "string",
@@ -503,11 +504,14 @@ def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True)
     return collect(root, pretrain=pretrain, complete_only=complete_only).episodes
 
 
-def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
+def seal_legacy(root: str | Path, *, check: Callable[[Path], str | None] | None = None) -> list[tuple[str, str]]:
     """Re-seal the runs below ``root`` whose DONE is of the old format (no checksums), each after
-    reading it back (config, table, checkpoint CRCs) under its lock; returns ``(run, outcome)``
-    for every such run: ``sealed``, or why it was not (corrupt: left for ``compare`` to redo)."""
+    reading it back (config, table, checkpoint CRCs) under its lock, and after ``check(folder)``
+    (default :func:`checkpoints_load`: each checkpoint loads with torch), which returns why the
+    run must not be sealed, or None; returns ``(run, outcome)`` for every such run: ``sealed``, or
+    why it was not (``not sealed: ...``, naming the file: the run is left as it was)."""
     root = Path(root)
+    check = checkpoints_load if check is None else check
     out = []
     for status in scan(root):
         if status.state != "unverified":
@@ -523,11 +527,35 @@ def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
             if verdict.state != "unverified":
                 out.append((name, f"not sealed: {verdict.reason}"))
                 continue
+            problem = check(status.path)
+            if problem:
+                out.append((name, f"not sealed: {problem}"))
+                continue
             old = json.loads((status.path / "DONE").read_text(encoding="utf-8"))
             write_seal(status.path, name, old, default=_json_default,
                        sealed_from="an old-format DONE, after reading the run back")
             out.append((name, "sealed"))
     return out
+
+
+def checkpoints_load(folder: Path) -> str | None:
+    """Why a run's ``checkpoint/*.pt`` do not load with torch (``weights_only=True``, as every
+    loader of safectrl reads them), naming the file; None when they all load (or it has none).
+    A zip archive that passes its CRCs can still be no torch file. Whether the weights fit the
+    run's network is the method's loader's to say (``safectrl seal`` asks it)."""
+    files = sorted((folder / "checkpoint").glob("*.pt"))
+    if not files:
+        return None
+    import torch
+
+    for path in files:
+        try:
+            torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001  (torch raises many kinds on a foreign or damaged file)
+            lines = str(exc).strip().splitlines()
+            return (f"{path} cannot be loaded by torch ({type(exc).__name__}"
+                    + (f": {lines[0][:160]}" if lines else "") + ")")
+    return None
 
 
 def read_config(folder: str | Path) -> dict[str, Any]:
@@ -545,10 +573,13 @@ def read_config(folder: str | Path) -> dict[str, Any]:
     return cfg
 
 
-if __name__ == "__main__":  # python -m safectrl.store.results seal FOLDER
+if __name__ == "__main__":  # python -m safectrl.store.results seal FOLDER (safectrl seal checks more)
     import sys
 
     if len(sys.argv) != 3 or sys.argv[1] != "seal" or not Path(sys.argv[2]).is_dir():
-        sys.exit("usage: python -m safectrl.store.results seal FOLDER  (a comparison folder)")
-    for run, outcome in seal_legacy(sys.argv[2]):
+        sys.exit("usage: python -m safectrl.store.results seal FOLDER  (a comparison folder); "
+                 "'safectrl seal FOLDER' also fits each checkpoint to its method's network")
+    outcomes = seal_legacy(sys.argv[2])
+    for run, outcome in outcomes:
         print(f"{run}: {outcome}")
+    sys.exit(1 if any(outcome != "sealed" for _, outcome in outcomes) else 0)

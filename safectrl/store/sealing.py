@@ -130,7 +130,7 @@ def _parquet_problem(path: Path, rel: str) -> str | None:
 
 def _check_legacy(folder: Path, name: str) -> Verdict:
     """An old-format DONE: accepted as unverified when the run reads back."""
-    fix = "seal it with 'python -m safectrl.store.results seal FOLDER'"
+    fix = "seal it with 'safectrl seal FOLDER'"
     try:
         cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     except FileNotFoundError:
