@@ -359,3 +359,30 @@ def test_the_store_seal_refuses_a_checkpoint_torch_cannot_load(learned_run: Path
     assert done.returncode == 1, done
     assert f"not sealed: {run_folder / 'checkpoint' / 'actor.pt'} cannot be loaded by torch" in done.stdout, done
     assert (run_folder / "DONE").read_text() == '{"seconds": 3.0}'
+
+
+# ---------------------------------------------------------------------------------------------
+# No library warning on a command's stderr
+
+
+def _headless(**env: str) -> dict[str, str]:
+    """This environment without a display, with ``env`` on top (MUJOCO_GL unset unless given)."""
+    base = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
+    return {**base, "OMP_NUM_THREADS": "1", **env}
+
+
+def test_demo_without_a_display_renders_offscreen_with_nothing_on_stderr(tmp_path: Path) -> None:
+    """mujoco's default back end (GLFW) needs a display: it printed two library warnings (four
+    lines) and then failed as an "internal error"; the command line renders offscreen instead."""
+    done = subprocess.run([sys.executable, "-m", "safectrl", "demo", "--steps", "100", "--out", str(tmp_path / "demo"),
+                           "--quiet"], capture_output=True, text=True, timeout=600, env=_headless())
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert (tmp_path / "demo" / "README.md").is_file()
+
+
+def test_rendering_that_cannot_work_is_one_line_naming_the_back_end_and_the_fix(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "safectrl", "demo", "--steps", "100", "--out", str(tmp_path / "demo"),
+                           "--quiet"], capture_output=True, text=True, timeout=600, env=_headless(MUJOCO_GL="glfw"))
+    line = one_line(done.stderr)
+    assert done.returncode == 2 and line.startswith("safectrl: error: cannot render task"), done.stderr
+    assert "MUJOCO_GL=glfw" in line and "set MUJOCO_GL=egl" in line and "DISPLAY" in line, line

@@ -30,7 +30,9 @@ import os
 import sys
 import tempfile
 import traceback
+import warnings
 from pathlib import Path
+from typing import Any
 
 from safectrl.cli.args import (
     Parser,
@@ -260,11 +262,14 @@ def main(argv: list[str] | None = None) -> int:
         argv.remove("--debug")
         argv.insert(0, "--debug")
     argv = _attach_dashed_values(argv)
+    _render_offscreen_without_a_display()
     try:
-        args = build_parser().parse_args(argv)
-        code = int(args.func(args))
-        sys.stdout.flush()  # a closed pipe shows here, inside the handlers, not at exit
-        return code
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            args = build_parser().parse_args(argv)
+            code = int(args.func(args))
+            sys.stdout.flush()  # a closed pipe shows here, inside the handlers, not at exit
+            return code
     except BrokenPipeError:
         stdout_is_a_closed_pipe()
         return EXIT_BROKEN_PIPE
@@ -286,6 +291,24 @@ def main(argv: list[str] | None = None) -> int:
         _say(f"safectrl: internal error (a bug): {type(exc).__name__}: {_first_line(exc)}. The traceback is in "
              f"{path}; rerun with --debug to see it, and please report it")
         return EXIT_BUG
+
+
+def _render_offscreen_without_a_display() -> None:
+    """``MUJOCO_GL=egl`` (offscreen) when there is no display and it is not set, as the grid's
+    workers and the Makefile have it: mujoco's default back end (GLFW) needs a display, and says
+    so in library warnings before it fails. Before the parser is built: that imports mujoco,
+    which reads the variable once."""
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: Any = None, line: str | None = None) -> None:
+    """A warning of a library (or of safectrl) while a command runs, as one line on stderr in the
+    command line's own form (Python's default adds the source line: two lines, or more)."""
+    text = " ".join(str(message).split())
+    text = text if len(text) <= 300 else text[:297] + "..."
+    _say(f"safectrl: warning: {category.__name__}: {text} (from {Path(filename).name}:{lineno})")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -33,6 +33,8 @@ distance of the tool tip to the constraint, negative inside), ``is_success``, ``
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from typing import Any, SupportsFloat
 
 import gymnasium
@@ -42,7 +44,7 @@ from gymnasium import spaces
 
 from safectrl import tasks as _tasks
 from safectrl.envs.embodiments import make_embodiment
-from safectrl.errors import ActionError, ConfigError, TaskError
+from safectrl.errors import ActionError, ConfigError, ModelError, TaskError
 from safectrl.envs.inputs import check_reset_options, real_vector, short
 from safectrl.envs.scene import Frame, build_scene
 from safectrl.tasks.geodesic import GeodesicField
@@ -401,9 +403,29 @@ class SafeCtrlEnv(gymnasium.Env):
             gymnasium.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, *self._size)
+            self._renderer = self._make_renderer()
         self._renderer.update_scene(self.data, camera="view")
         return self._renderer.render()
+
+    def _make_renderer(self) -> mujoco.Renderer:
+        """mujoco's offscreen renderer; no OpenGL context (no display for GLFW, no EGL or OSMesa
+        library) is a ModelError naming the back end and what to set, in one line: the warnings
+        the back end gives on its way to failing are folded into it, not printed."""
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                renderer = mujoco.Renderer(self.model, *self._size)
+            except Exception as exc:  # noqa: BLE001  (mujoco.FatalError, or the GL binding's own error)
+                said = "; ".join(dict.fromkeys(str(w.message).strip() for w in caught))
+                lines = str(exc).strip().splitlines()
+                why = f"{type(exc).__name__}: {lines[0][:200]}" if lines else type(exc).__name__
+                backend = os.environ.get("MUJOCO_GL") or "glfw, mujoco's default"
+                raise ModelError(f"cannot render task {self.task.name!r}: no OpenGL context with MUJOCO_GL={backend} "
+                                 f"({why}{'; ' + said if said else ''}); without a display set MUJOCO_GL=egl "
+                                 "(a GPU's or Mesa's EGL) or MUJOCO_GL=osmesa, with the library installed") from None
+        for w in caught:  # a renderer made: what its back end said is said as it would have been
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        return renderer
 
     def close(self) -> None:
         """Release the offscreen renderer, if one was made."""
