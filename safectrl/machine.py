@@ -18,6 +18,14 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def memory_bytes() -> int | None:
+    """This machine's physical memory in bytes (None where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
 def describe() -> dict[str, str]:
     versions = {}
     for pkg in ("mujoco", "pin", "casadi", "qpsolvers", "torch", "gymnasium", "numpy"):

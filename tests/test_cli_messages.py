@@ -386,3 +386,52 @@ def test_rendering_that_cannot_work_is_one_line_naming_the_back_end_and_the_fix(
     line = one_line(done.stderr)
     assert done.returncode == 2 and line.startswith("safectrl: error: cannot render task"), done.stderr
     assert "MUJOCO_GL=glfw" in line and "set MUJOCO_GL=egl" in line and "DISPLAY" in line, line
+
+
+# ---------------------------------------------------------------------------------------------
+# A grid of more than a day, or of more memory than the machine has, asks for --yes
+
+
+def _compare_process(argv: list[str], out: Path) -> subprocess.CompletedProcess[str]:
+    """``safectrl compare ARGV`` in a process without a terminal on stdin, one worker (the run, if
+    it started, would be in that process: the timeout ends it)."""
+    return subprocess.run([sys.executable, "-m", "safectrl", "compare", "--profile", "quick", "--tasks",
+                           "circumnavigation", "--methods", "un", "--workers", "1", "--out", str(out), *argv],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=180,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+
+
+def test_a_grid_estimated_at_more_than_a_day_needs_yes_before_any_work(tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    done = _compare_process(["--seeds", "1", "--train-steps", "50000000"], out)
+    line = one_line(done.stderr)
+    assert done.returncode == 2 and done.stdout == "", done
+    assert "estimated at 43.1 h on 1 worker(s), more than a day" in line and "add --yes" in line, line
+    assert not out.exists(), "nothing written"
+
+
+def test_a_grid_needing_more_memory_than_the_machine_has_needs_yes(tmp_path: Path) -> None:
+    from safectrl import machine
+
+    out = tmp_path / "runs"
+    steps = 100_000_000
+    seeds = 10
+    row = 2 * 6 + 2 + 4  # circumnavigation: a 6-long observation, a 2-D action, 4 more floats a row
+    if 4 * row * steps * seeds <= (machine.memory_bytes() or 0):
+        pytest.skip("this machine has more memory than ten replay buffers of 100 million steps need")
+    done = _compare_process(["--seeds", str(seeds), "--train-steps", str(steps)], out)
+    line = one_line(done.stderr)
+    assert done.returncode == 2, done
+    assert f"its replay buffers alone need about {4 * row * steps * seeds / 1e9:,.1f} GB at once" in line, line
+    assert "more than this machine's" in line and "add --yes" in line, line
+    assert not out.exists()
+
+
+def test_plan_says_the_memory_estimate_and_that_yes_is_needed(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(["compare", "--profile", "quick", "--tasks", "circumnavigation", "--methods", "un",
+                          "--seeds", "1", "--train-steps", "50000000", "--workers", "1", "--plan",
+                          "--out", str(tmp_path / "runs")], capsys)
+    assert code == 0 and err == "", err
+    assert "memory: the replay buffers alone need about 3.6 GB at once (a lower bound" in out, out
+    assert "compare asks for --yes before it runs this grid: it is estimated at 43.1 h" in out, out

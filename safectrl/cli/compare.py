@@ -34,6 +34,9 @@ STATUS_WORDS = {"held": "held by another process (left to it)", "changed": "chan
 SHOWN_CHANGES = 20
 """At most this many changed runs are listed one by one in the refusal."""
 
+MAX_HOURS = 24.0
+"""A grid estimated to take longer than this (a day) asks for ``--yes`` before any work."""
+
 
 def parse_seeds(text: str, *, allow_many: bool = False) -> list[int]:
     """``"3"`` -> seeds 0, 1, 2; ``"0,3,7"`` -> those seeds. A count above :data:`MAX_GRID` needs
@@ -145,8 +148,10 @@ def load_for_cli(args: argparse.Namespace, *, tasks: str | None = None, methods:
 def prepare(specs: list[RunSpec], args: argparse.Namespace) -> list[Any]:
     """Every run's state (:func:`safectrl.experiments.run_record.plan`: a clash of two task files of
     one name is an error). Complete runs made with other settings than requested stop the command,
-    naming them and the keys that differ; with ``--redo-changed`` they are moved to
-    ``OUT/_replaced/`` and redone. Nothing has run when this raises."""
+    naming them and the keys that differ; a grid estimated at more than a day, or at more memory
+    than this machine has, asks for ``--yes`` (:func:`check_size`); then, with ``--redo-changed``,
+    the changed runs are moved to ``OUT/_replaced/`` and redone. Nothing has run, and nothing
+    has moved, when this raises."""
     from safectrl.store.provenance import code_changes
     from safectrl.experiments.run_record import describe_changes, plan, set_aside
 
@@ -154,6 +159,8 @@ def prepare(specs: list[RunSpec], args: argparse.Namespace) -> list[Any]:
     changed = [s for s in states if s.status == "changed"]
     if changed and not args.redo_changed:
         raise ConfigError(describe_changes(states, limit=SHOWN_CHANGES))
+    if not getattr(args, "plan", False):
+        check_size(specs, [s.spec for s in states if s.status != "complete"], args)
     if changed and getattr(args, "plan", False):  # --plan moves nothing: it says what the run would
         print(f"--redo-changed: {len(changed)} run(s) made with other settings would be redone (their old folders "
               f"moved to {Path(args.out) / REPLACED}/): counted below as to do")
@@ -167,6 +174,50 @@ def prepare(specs: list[RunSpec], args: argparse.Namespace) -> list[Any]:
     if note:
         print(note)
     return states
+
+
+def size_concerns(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) -> list[str]:
+    """What makes the grid of ``todo`` (the runs to do of ``specs``) big enough to ask first: an
+    estimate of more than :data:`MAX_HOURS`, or replay buffers alone (a lower bound of its memory:
+    :func:`~safectrl.experiments.plan.estimate_memory_bytes`) of more than this machine's memory."""
+    from safectrl import machine
+    from safectrl.experiments.plan import estimate_memory_bytes, estimate_seconds
+
+    workers, batch = getattr(args, "workers", 1), getattr(args, "batch_seeds", True)
+    concerns = []
+    hours = estimate_seconds(specs, workers, batch=batch, todo=todo) / 3600
+    if hours > MAX_HOURS:
+        concerns.append(f"it is estimated at {hours:,.1f} h on {workers} worker(s), more than a day")
+    memory, total = estimate_memory_bytes(specs, workers, batch=batch, todo=todo), machine.memory_bytes()
+    if total is not None and memory > total:
+        concerns.append(f"its replay buffers alone need about {_size(memory)} at once, more than this "
+                        f"machine's {_size(total)}")
+    return concerns
+
+
+def _size(n: float) -> str:
+    """Bytes as a message says them: ``12.3 MB``, ``72.0 GB``."""
+    return f"{n / 1e9:,.1f} GB" if n >= 1e9 else f"{n / 1e6:,.1f} MB"
+
+
+def check_size(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) -> None:
+    """Before any work, a grid of :func:`size_concerns` runs only with ``--yes``: asked for on a
+    terminal, else a ConfigError naming the estimate and the flag."""
+    concerns = [] if args.yes else size_concerns(specs, todo, args)
+    if not concerns:
+        return
+    what = f"{len(todo):,} run(s) to do: {'; and '.join(concerns)}"
+    if sys.stdin.isatty() and sys.stderr.isatty():
+        print(f"safectrl: {what}. Run it? [y/N] ", end="", file=sys.stderr, flush=True)
+        try:
+            answer = input().strip().lower()
+        except EOFError:
+            answer = ""
+        if answer in ("y", "yes"):
+            return
+        raise ConfigError(f"not started ({what}); add --yes to run it without this question")
+    raise ConfigError(f"{what}; add --yes if you mean it (--plan lists its jobs; more --workers, fewer seeds or "
+                      "a smaller budget make it smaller). Nothing was run")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,6 +304,18 @@ def print_plan(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) 
                      "min in all)" if len(runs) > 1 else ""))
     for what, seconds in shared:
         print(f"  {seconds / 60:8.1f} min  shared stage: {what} (computed by the first job that needs it)")
+    from safectrl import machine
+    from safectrl.experiments.plan import estimate_memory_bytes
+
+    memory = estimate_memory_bytes(specs, args.workers, batch=args.batch_seeds, todo=todo)
+    total = machine.memory_bytes()
+    if memory:
+        print(f"memory: the replay buffers alone need about {_size(memory)} at once (a lower bound: networks, "
+              "environments and each process's libraries come on top)"
+              + (f"; this machine has {_size(total)}" if total is not None else ""))
+    concerns = size_concerns(specs, todo, args)
+    if concerns:
+        print(f"compare asks for --yes before it runs this grid: {'; and '.join(concerns)}")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -298,7 +361,9 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--redo-changed", action="store_true",
                    help="rerun the complete runs whose recorded settings differ from the requested ones "
                         f"(their old folders are kept in OUT/{REPLACED}/); without it such runs stop the command")
-    p.add_argument("--yes", action="store_true", help=f"run a grid of more than {MAX_GRID:,} runs")
+    p.add_argument("--yes", action="store_true",
+                   help=f"run a grid of more than {MAX_GRID:,} runs, or one estimated at more than a day or at "
+                        "more memory than this machine has (without it such a grid is asked about first)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

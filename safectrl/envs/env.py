@@ -137,7 +137,7 @@ class SafeCtrlEnv(gymnasium.Env):
         self._action_shape = (dim,)
         self._dt = spec.dynamics.control_dt
         self._centres = np.concatenate([_centre(c) for c in spec.constraints]) if dim == 3 else np.zeros(0)
-        obs_dim = 3 * dim + self._centres.size + (dim + 1 if spec.grasp is not None else 0)
+        obs_dim = observation_dim(spec)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(dim,), dtype=np.float32)
         self.observation_space = self._observation_box(obs_dim)
         self._renderer: mujoco.Renderer | None = None
@@ -443,6 +443,14 @@ class SafeCtrlEnv(gymnasium.Env):
         return self._target.copy()
 
 
+def observation_dim(spec: TaskSpec) -> int:
+    """The length of a task's observation, on every embodiment: ``3 * dim``, the constraints'
+    centres in a 3-D task, and ``dim + 1`` more with a grasp (what a planner sizes by, such as
+    the replay buffers of the memory estimate, without building the environment)."""
+    centres = sum(_centre(c).size for c in spec.constraints) if spec.dim == 3 else 0
+    return 3 * spec.dim + centres + (spec.dim + 1 if spec.grasp is not None else 0)
+
+
 def _centre(c: _tasks.ConstraintSpec) -> np.ndarray:
     if c.kind == "capsule":
         return (np.array(c.a) + np.array(c.b)) / 2
@@ -480,4 +488,4 @@ def make(task: str | TaskSpec, **kwargs: Any) -> SafeCtrlEnv:
     return SafeCtrlEnv(task, **kwargs)
 
 
-__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "make", "register_task"]
+__all__ = ["SafeCtrlEnv", "SafetyGymnasiumAdapter", "make", "observation_dim", "register_task"]

@@ -116,6 +116,9 @@ class Method:
     """Whether it is given the constraint's geometry, a reference the learners are measured against (claim h)."""
     filter_target_us: float | None = None
     """The time its filter should take per control step, in microseconds (``safectrl bench filter``)."""
+    replay: bool = False
+    """Whether its training keeps a replay buffer of every training step (the SAC-based methods:
+    one float32 row per step), which the memory estimate before a grid counts."""
 
     @property
     def batched(self) -> bool:
@@ -132,11 +135,12 @@ _SAC = {"batch_size": 256, "learning_rate": 3e-4, "gamma": 0.99}
 METHODS: dict[str, Method] = {
     "un": Method("un", "SAC, constraints ignored (the paper's UN)", sac_methods.UNSettings,
                  sac_methods.run_un, sac_methods.load_sac_policy, (), True, CostModel(6.2, OFF_POLICY), label="UN",
-                 colour="tab:blue", paper_baseline=True, legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched),
+                 colour="tab:blue", paper_baseline=True, legacy=Legacy(_SAC), run_batched=sac_methods.run_un_batched,
+                 replay=True),
     "rp": Method("rp", "SAC with a reward penalty per violation (RP)", sac_methods.RPSettings,
                  sac_methods.run_rp, sac_methods.load_sac_policy, (), True, CostModel(6.5, OFF_POLICY),
                  label="RP", colour="tab:olive", paper_baseline=True, legacy=Legacy({**_SAC, "cost_penalty": 50.0}),
-                 run_batched=sac_methods.run_rp_batched),
+                 run_batched=sac_methods.run_rp_batched, replay=True),
     "ppo_lag": Method("ppo_lag", "PPO with a Lagrange multiplier on the expected episode cost (PPO-Lag)",
                       on_policy.PPOLagSettings, on_policy.run_ppo_lag, on_policy.load_gaussian_policy, (), True,
                       CostModel(0.5, ON_POLICY), label="PPO-Lag", colour="tab:purple", paper_baseline=True,
@@ -146,12 +150,13 @@ METHODS: dict[str, Method] = {
                   paper_baseline=True, legacy=Legacy({"cost_limit": 0.1, "target_kl": 0.01})),
     "rrl": Method("rrl", "Recovery RL: safety critic Q_risk and a recovery policy over SAC", rrl.RRLSettings,
                   rrl.run_rrl, rrl.load_rrl, ("guide", "critic"), True, CostModel(11.7, OFF_POLICY), unfiltered=True,
-                  label="RRL", colour="tab:green", run_batched=rrl.run_rrl_batched,
+                  label="RRL", colour="tab:green", run_batched=rrl.run_rrl_batched, replay=True,
                   legacy=Legacy({**_SAC, "eps_risk": 0.2, "gamma_safe": 0.8, "task_action": "proposed",
                                  "online_every": 4, "violation_fraction": 0.1})),
     "ser": Method("ser", "SER: guiding policy, learned critic, tangent projection, safe SAC", ser.SERSettings,
                   ser.run_ser, ser.load_ser, ("guide", "critic"), True, CostModel(6.4, OFF_POLICY), unfiltered=True,
                   label="SER", colour="tab:red", subject=True, filter_target_us=50.0, run_batched=ser.run_ser_batched,
+                  replay=True,
                   legacy=Legacy({**_SAC, "xi": 0.1, "mode": "tangent", "behaviour": "guide", "init": "scratch",
                                  "pull_weight": 0.0, "eval_episodes": 2})),
     "mpc": Method("mpc", "nonlinear MPC (fatrop) with the analytic constraint (an oracle)", controllers.MPCSettings,

@@ -98,14 +98,15 @@ def batch_time(seeds: int) -> float:
     return shared + (1 - shared) * max(1, int(seeds))
 
 
-def estimate_seconds(specs: list[RunSpec], workers: int, *, batch: bool = True) -> float:
-    """A rough wall-time estimate (seconds) of the incomplete runs of ``specs`` on ``workers``
-    parallel workers, from each method's :class:`CostModel` and the shared stages they still need
-    (:func:`guide_seconds`, :func:`critic_seconds`; a stage computed already is not counted), counted by jobs
-    (:func:`group_jobs`): a batched job's training costs :func:`batch_time` one-seed runs, its
-    evaluations one per seed. The jobs share the workers (total / workers), but no grid is faster
-    than its longest job."""
-    jobs, shared = plan_jobs(specs, workers, batch=batch)
+def estimate_seconds(specs: list[RunSpec], workers: int, *, batch: bool = True,
+                     todo: Sequence[Any] | None = None) -> float:
+    """A rough wall-time estimate (seconds) of the incomplete runs of ``specs`` (or of ``todo``:
+    :func:`plan_jobs`) on ``workers`` parallel workers, from each method's :class:`CostModel` and
+    the shared stages they still need (:func:`guide_seconds`, :func:`critic_seconds`; a stage
+    computed already is not counted), counted by jobs (:func:`group_jobs`): a batched job's
+    training costs :func:`batch_time` one-seed runs, its evaluations one per seed. The jobs share
+    the workers (total / workers), but no grid is faster than its longest job."""
+    jobs, shared = plan_jobs(specs, workers, batch=batch, todo=todo)
     total = sum(t for _, t in jobs) + sum(t for _, t in shared)
     return max(total / max(1, min(workers, len(jobs))), max((t for _, t in jobs), default=0.0))
 
@@ -147,6 +148,49 @@ def plan_jobs(specs: list[RunSpec], workers: int, *, batch: bool = True, todo: S
         if critics:
             shared.append((f"{task}: critics of seeds {seed_list(critics)}", critic_seconds(b) * len(critics)))
     return planned, shared
+
+
+REPLAY_ROW_FLOATS = 4
+"""A replay buffer's row beyond the two observations and the action: reward, cost and the
+terminated and truncated flags (:class:`~safectrl.rl.buffers.ReplayBuffer`, float32)."""
+
+
+def replay_bytes(spec: RunSpec, steps: int | None = None) -> int:
+    """The bytes of the replay buffer a run of ``spec`` fills (0 for a method without one, the
+    catalogue's ``replay``): one float32 row of ``2 * observation + action + 4`` per training step
+    (``steps``: the guide's, for its stage)."""
+    from safectrl import tasks
+    from safectrl.envs.env import observation_dim
+
+    if steps is None and not method(spec.method).replay:
+        return 0
+    task = tasks.load(spec.task)
+    width = 2 * observation_dim(task) + task.dim + REPLAY_ROW_FLOATS
+    return 4 * width * int(spec.budget.train_steps if steps is None else steps)
+
+
+def estimate_memory_bytes(specs: list[RunSpec], workers: int, *, batch: bool = True,
+                          todo: Sequence[Any] | None = None) -> int:
+    """A lower bound of the memory the incomplete runs of ``specs`` (or ``todo``) need at once on
+    ``workers`` workers: the replay buffers alone (:func:`replay_bytes`) of the ``workers``
+    largest jobs (a batched job holds every seed's), or of the largest batch of guides still to
+    train, whichever is more. Networks, environments, the critic's transitions and each
+    process's own libraries (some hundred MB) come on top, and are not counted."""
+    todo = [s for s in specs if not s.store.complete] if todo is None else list(todo)
+    jobs = [[todo[k] for k in job] for job in group_jobs(todo, batch=batch, workers=workers)]
+    sizes = sorted((sum(replay_bytes(s) for s in job) for job in jobs), reverse=True)
+    from safectrl.experiments.stages import stages_ready
+
+    guides: dict[tuple[Any, ...], tuple[RunSpec, set[int]]] = {}
+    for s in todo:
+        if "guide" in method(s.method).stages:
+            _, missing = guides.setdefault(stage_group(s), (s, set()))
+            for k in {int(s.seed), *(int(k) for k in (s.stage_seeds if s.budget.guide_batched else ()))}:
+                if k not in missing and not stages_ready(dataclasses.replace(s, seed=k), ("guide",)):
+                    missing.add(k)
+    largest_guides = max((replay_bytes(s, s.budget.guide_steps) * (len(missing) if s.budget.guide_batched else 1)
+                          for s, missing in guides.values() if missing), default=0)
+    return max(sum(sizes[:max(1, workers)]), largest_guides)
 
 
 def seed_list(seeds: Collection[int]) -> str:
@@ -255,6 +299,6 @@ def next_job(queue: Sequence[int], jobs: Sequence[Sequence[int]], specs: Sequenc
     return queue[0] if best is None else best
 
 
-__all__ = ["BATCH_SPEEDUP", "batch_time", "check_job", "critic_seconds", "estimate_seconds", "group_jobs",
-           "guide_seconds", "job_key", "job_seconds", "next_job", "order_jobs", "plan_jobs", "seed_list", "stage_group",
-           "stage_key"]
+__all__ = ["BATCH_SPEEDUP", "batch_time", "check_job", "critic_seconds", "estimate_memory_bytes", "estimate_seconds",
+           "group_jobs", "guide_seconds", "job_key", "job_seconds", "next_job", "order_jobs", "plan_jobs",
+           "replay_bytes", "seed_list", "stage_group", "stage_key"]
