@@ -308,7 +308,13 @@ def _one_line_warning(message: Warning | str, category: type[Warning], filename:
     command line's own form (Python's default adds the source line: two lines, or more)."""
     text = " ".join(str(message).split())
     text = text if len(text) <= 300 else text[:297] + "..."
-    _say(f"safectrl: warning: {category.__name__}: {text} (from {Path(filename).name}:{lineno})")
+    said = f"safectrl: warning: {category.__name__}: {text} (from {Path(filename).name}:{lineno})"
+    bars = getattr(sys.modules.get("tqdm"), "tqdm", None)  # above a grid's bars, which go on
+    with contextlib.suppress(ValueError, OSError):  # stderr gone: nothing more to do
+        if bars is not None:
+            bars.write(said, file=sys.stderr)
+        else:
+            print(said, file=sys.stderr)
 
 
 def _first_line(exc: BaseException) -> str:
