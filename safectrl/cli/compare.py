@@ -260,8 +260,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def failure_note(result: dict[str, Any], root: Any) -> str:
     """Where a failed run's traceback is, or why there is none: what the run's record says
-    (:class:`~safectrl.store.results.FailureRecord`), a file named only while it exists."""
-    from safectrl.store.results import ERROR_FILE, run_dir
+    (:class:`~safectrl.store.failures.FailureRecord`), a file named only while it exists."""
+    from safectrl.store.failures import ERROR_FILE
+    from safectrl.store.results import run_dir
 
     error = run_dir(root, result["task"], result["method"], result["seed"]) / ERROR_FILE
     note = result.get("record")

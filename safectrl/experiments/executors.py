@@ -72,7 +72,7 @@ def _record_worker_failure(spec: RunSpec, error: str, details: str) -> str:
     traceback, if it has one), under the run's lock (its worker is gone or has let go); a run that
     is complete, marked interrupted or held by another process is left as it is. Returns what
     was written, as a message says it."""
-    from safectrl.store.results import ERROR_FILE
+    from safectrl.store.failures import ERROR_FILE, write_record
 
     store = spec.store
     if store.path.exists() and not store.path.is_dir():
@@ -91,7 +91,7 @@ def _record_worker_failure(spec: RunSpec, error: str, details: str) -> str:
         text = details if details.startswith("Traceback") else (
             f"safectrl: its worker failed outside the run ({error}), so the run left no traceback of its own\n"
             + (f"\n{details}" if details else ""))
-        return store.record_failure(text, error).describe()
+        return write_record(store.path, text, error).describe()
     finally:
         store.release()
 

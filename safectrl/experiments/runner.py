@@ -277,7 +277,7 @@ def _complete(spec: RunSpec, out: MethodOutput, t0: float) -> dict[str, Any]:
 
 def _failed(spec: RunSpec, exc: Exception, t0: float) -> dict[str, Any]:
     """The result of a run that raised ``exc``, recorded in its folder; ``record`` says where its
-    traceback is, or why it could not be written (:meth:`~safectrl.store.results.FailureRecord.describe`)."""
+    traceback is, or why it could not be written (:meth:`~safectrl.store.failures.FailureRecord.describe`)."""
     record = spec.store.fail(exc)
     return _result(spec, "failed", error=f"{type(exc).__name__}: {exc}", seconds=time.perf_counter() - t0,
                    record=record.describe())

@@ -8,7 +8,7 @@ Layout of a comparison folder::
         checkpoint/       the trained policy or controller state, where there is one
         DONE              written last: the size and sha256 of every file above (the seal)
         error.txt         the traceback of a run that raised (and no DONE); when even that cannot be
-                          written (a disk full), the error alone, in the room reserved at its start
+                          written (a disk full), the error alone (:mod:`~safectrl.store.failures`)
         INTERRUPTED       a run stopped by SIGINT/SIGTERM (and no DONE): which signal, when
         progress.json     the stage of a run in flight (removed when it ends)
         .lock .owner.json the run's lock and its holder's pid (:mod:`~safectrl.store.locking`)
@@ -26,7 +26,6 @@ to recover, is in ``docs/safety.rst``.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -42,14 +41,14 @@ import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.store import locking
+from safectrl.store import failures, locking
 from safectrl.store.sealing import (
     CONTROL_FILES, DONE_FORMAT, REQUIRED_FILES, Verdict, forget, verify_folder, write_seal,
 )
 from safectrl.io import atomic_path, atomic_write_text
 
-__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "ERROR_FILE", "REQUIRED_FILES", "RUN_ENTRY", "Collected",
-           "FailureRecord", "RunStatus", "RunStore", "Verdict", "checkpoints_load", "collect", "entry_problem",
+__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "REQUIRED_FILES", "RUN_ENTRY", "Collected",
+           "RunStatus", "RunStore", "Verdict", "checkpoints_load", "collect", "entry_problem",
            "episodes_frame", "load", "read_config", "run_dir", "run_name", "scan", "seal_legacy", "task_label",
            "unreadable"]
 
@@ -102,32 +101,6 @@ def episodes_frame(records: Iterable[dict[str, Any]], *, task: str, method: str,
 
 # ---------------------------------------------------------------------------------------------
 # One run's folder
-
-
-ERROR_FILE = "error.txt"
-"""A failed run's record: its traceback, or (first line ``safectrl: ...``) what could be written."""
-FAILURE_RESERVE = ".error.txt.reserve"
-"""Room for a failure record, taken when a run starts (hidden, so never sealed; removed when it
-ends): a run that fails because the disk is full still records why, written into space it holds."""
-RESERVE_BYTES = 4096
-"""The size of :data:`FAILURE_RESERVE`: one block, enough for the error and the last frames."""
-
-
-@dataclass(frozen=True)
-class FailureRecord:
-    """What :meth:`RunStore.fail` wrote. ``path``: the ``error.txt`` written (None: nothing could
-    be); ``problem``: why the full traceback is not in it (empty when it is)."""
-
-    path: Path | None
-    problem: str = ""
-
-    def describe(self) -> str:
-        """The record as a message names it: where the traceback is, or why it is not anywhere."""
-        if self.path is not None and not self.problem:
-            return f"traceback in {self.path}"
-        if self.path is not None:
-            return f"the error alone in {self.path}: its traceback could not be written ({self.problem})"
-        return f"no error.txt: it could not be written ({self.problem})"
 
 
 @dataclass(frozen=True)
@@ -223,8 +196,8 @@ class RunStore:
     def start(self, config: dict[str, Any]) -> None:
         """Begin (or redo) the run under its lock: remove what a previous attempt left (its DONE,
         error, interruption marker, episodes, checkpoints and temporary files: a run is written
-        once, from an empty folder), reserve room for a failure record (:data:`FAILURE_RESERVE`),
-        then write the config."""
+        once, from an empty folder), reserve room for a failure record
+        (:func:`~safectrl.store.failures.reserve`), then write the config."""
         self.path.mkdir(parents=True, exist_ok=True)
         self._need_claim()
         for entry in self.path.iterdir():
@@ -235,22 +208,9 @@ class RunStore:
             else:
                 entry.unlink(missing_ok=True)
         forget(self.path)
-        self._reserve_failure_record()
+        failures.reserve(self.path)
         atomic_write_text(self.path / "config.json",
                           json.dumps(config, indent=2, sort_keys=True, default=_json_default))
-
-    def _reserve_failure_record(self) -> None:
-        """Write :data:`RESERVE_BYTES` into :data:`FAILURE_RESERVE` (fsynced: its blocks are the
-        run's). Without room even for this the run goes on without a reserve (its config write
-        fails next and says why); :meth:`fail` then tries a new file."""
-        reserve = self.path / FAILURE_RESERVE
-        try:
-            with open(reserve, "wb") as fh:
-                fh.write(b"\n" * RESERVE_BYTES)
-                fh.flush()
-                os.fsync(fh.fileno())
-        except OSError:
-            reserve.unlink(missing_ok=True)
 
     def write_episodes(self, frame: pd.DataFrame) -> Path:
         target = self.path / "episodes.parquet"
@@ -262,56 +222,21 @@ class RunStore:
         """Seal the run: ``DONE`` (written last, atomically) lists the size and sha256 of every file."""
         self._need_claim()
         try:
-            (self.path / FAILURE_RESERVE).unlink(missing_ok=True)
+            failures.release_reserve(self.path)
             write_seal(self.path, self.name, summary, default=_json_default)
         finally:
             self._release_implicit()
 
-    def fail(self, exc: BaseException) -> FailureRecord:
-        """Record that the run raised ``exc``: its traceback in ``error.txt``, then release an
-        implicit claim. Never raises for want of room or of a folder (the caller is reporting
-        another error): when the traceback cannot be written, the error alone is written into the
-        room reserved at :meth:`start`; the record says what was written and why not all."""
+    def fail(self, exc: BaseException) -> failures.FailureRecord:
+        """Record that the run raised ``exc``: its traceback in ``error.txt``
+        (:func:`~safectrl.store.failures.write_record`: never raises for want of room or of a
+        folder, the caller is reporting another error), then release an implicit claim."""
         text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
         headline = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         try:
-            return self.record_failure(text, headline)
+            return failures.write_record(self.path, text, headline)
         finally:
             self._release_implicit()
-
-    def record_failure(self, text: str, headline: str) -> FailureRecord:
-        """Write ``text`` (a traceback, or a description beginning ``safectrl:``) as ``error.txt``;
-        when that is refused, ``headline`` (the error in a line or two) with the reason, in the
-        reserved room (else a new small file). See :meth:`fail`."""
-        target = self.path / ERROR_FILE
-        if self.path.exists() and not self.path.is_dir():
-            return FailureRecord(None, f"{self.path} is a file, not the run's folder")
-        try:
-            self.path.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(target, text)
-        except OSError as exc:
-            problem = _os_reason(exc)
-        else:
-            with contextlib.suppress(OSError):  # the room is not needed any more; left, it is hidden
-                (self.path / FAILURE_RESERVE).unlink(missing_ok=True)
-            return FailureRecord(target)
-        short = (f"safectrl: the error alone: its full traceback could not be written ({problem})\n\n"
-                 f"{headline}\n").encode("utf-8", "replace")[:RESERVE_BYTES]
-        reserve = self.path / FAILURE_RESERVE
-        try:
-            if reserve.is_file():  # rewritten in place: its blocks are already the run's
-                with open(reserve, "r+b") as fh:
-                    fh.write(short)
-                    fh.truncate(len(short))
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(reserve, target)
-            else:
-                with atomic_path(target) as tmp:
-                    tmp.write_bytes(short)
-            return FailureRecord(target, problem)
-        except OSError as exc:
-            return FailureRecord(None, f"{problem}; the error alone neither: {_os_reason(exc)}")
 
     def mark_interrupted(self, why: str, *, stopped: bool = False) -> None:
         """Record that the run was stopped (``INTERRUPTED``: why, when, by which process), under
@@ -326,7 +251,7 @@ class RunStore:
                 return  # another process holds the run now: not ours to mark
             self._implicit = True
         try:
-            (self.path / FAILURE_RESERVE).unlink(missing_ok=True)
+            failures.release_reserve(self.path)
             if stopped and (self.path / "error.txt").exists():
                 os.replace(self.path / "error.txt", self.path / ".error-at-stop.txt")
             atomic_write_text(self.path / "INTERRUPTED",
@@ -345,12 +270,6 @@ class RunStore:
             tmp.unlink(missing_ok=True)
         (self.path / "progress.json").unlink(missing_ok=True)
         (self.path / locking.OWNER_FILE).unlink(missing_ok=True)
-
-
-def _os_reason(exc: OSError) -> str:
-    """An OSError as a message says it: its reason and the file it names."""
-    where = f": {exc.filename}" if exc.filename else ""
-    return f"{exc.strerror or exc}{where}"
 
 
 def _json_default(value: Any) -> Any:
@@ -382,27 +301,14 @@ def folder_status(path: Path, name: str) -> RunStatus:
         return RunStatus(path, False, False, "running", f"held by {locking.describe_owner(owner)}", owner)
     if verdict.state == "corrupt":
         return RunStatus(path, False, False, "corrupt", verdict.reason)
-    if (path / ERROR_FILE).is_file():
-        return RunStatus(path, False, True, "failed", _failure_reason(path / ERROR_FILE))
+    if (path / failures.ERROR_FILE).is_file():
+        return RunStatus(path, False, True, "failed", failures.describe_error_file(path / failures.ERROR_FILE))
     try:
         marker = json.loads((path / "INTERRUPTED").read_text(encoding="utf-8"))
         why = f"stopped by {marker.get('why', 'a signal')}"
     except (OSError, ValueError, AttributeError):
         why = "stopped before it finished (killed, crashed, or still to be redone)"
     return RunStatus(path, False, False, "interrupted", why)
-
-
-def _failure_reason(error: Path) -> str:
-    """What ``error.txt`` holds, as a status names it: ``traceback in <file>``, or (a record that
-    is not a traceback: :meth:`RunStore.record_failure`) its first line and the file."""
-    try:
-        with open(error, encoding="utf-8", errors="replace") as fh:
-            first = fh.readline().strip()
-    except OSError as exc:
-        return f"{error} cannot be read ({_os_reason(exc)})"
-    if first.startswith("safectrl: "):
-        return f"{first.removeprefix('safectrl: ')}; see {error}"
-    return f"traceback in {error}"
 
 
 RUN_ENTRY = re.compile(r"seed=\d+")
@@ -422,7 +328,7 @@ def entry_problem(path: Path) -> str | None:
             with os.scandir(path) as entries:
                 next(entries, None)
         except OSError as exc:
-            return f"a folder that cannot be read ({_os_reason(exc)})"
+            return f"a folder that cannot be read ({failures.os_reason(exc)})"
         return None
     kind = ("a plain file" if path.is_file() else "a link to nothing" if path.is_symlink()
             else "not a file or folder" if path.exists() else "gone")
