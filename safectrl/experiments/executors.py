@@ -35,13 +35,13 @@ from collections.abc import Callable, Iterable
 from multiprocessing.connection import wait as wait_for
 from typing import Any
 
-from safectrl.errors import ConfigError, Interrupted, SafeCtrlError
+from safectrl.errors import ConfigError, Interrupted
 from safectrl.experiments.catalogue import method
 from safectrl.experiments.plan import group_jobs, next_job, order_jobs, stage_group
 from safectrl.store.locking import abandon_claiming, describe_owner
-from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
+from safectrl.experiments.processes import descendants, die_with_parent, exit_words, kill_listed, stop_exit
 from safectrl.store.results import run_name
-from safectrl.experiments.runner import run_job
+from safectrl.experiments.runner import record_outside_failure, run_job
 from safectrl.experiments.spec import RunSpec
 from safectrl.stopping import STOP_SIGNALS, GridStop, check_stop, stop_on_signals, stopped
 
@@ -56,59 +56,15 @@ HELD_POLL = 1.0
 
 def _failed(spec: RunSpec, error: str, details: str = "", *, record: bool = True) -> dict[str, Any]:
     """The result of a run whose worker (not the run itself) failed; with ``record``, the failure
-    is written into the run's folder too (:func:`_record_worker_failure`), so that ``status`` calls
-    it failed as this result does."""
-    written = _record_worker_failure(spec, error, details) if record else "nothing written: the grid was stopping"
+    is written into the run's folder too (:func:`~safectrl.experiments.runner.record_outside_failure`),
+    so that ``status`` calls it failed as this result does."""
+    written = record_outside_failure(spec, error, details) if record else "nothing written: the grid was stopping"
     return {"task": spec.task, "method": spec.label, "base_method": spec.method, "seed": spec.seed,
             "status": "failed", "error": error, "record": written}
 
 
 def _job_failed(specs: list[RunSpec], error: str, details: str = "", *, record: bool = True) -> list[dict[str, Any]]:
     return [_failed(spec, error, details, record=record) for spec in specs]
-
-
-def _record_worker_failure(spec: RunSpec, error: str, details: str) -> str:
-    """Write ``error.txt`` for a run whose worker failed outside it (``details``: the worker's
-    traceback, if it has one), under the run's lock (its worker is gone or has let go); a run that
-    is complete, marked interrupted or held by another process is left as it is. Returns what
-    was written, as a message says it."""
-    from safectrl.store.failures import ERROR_FILE, write_record
-
-    store = spec.store
-    if store.path.exists() and not store.path.is_dir():
-        return f"no {ERROR_FILE}: {store.path} is a file, not the run's folder"
-    if not store.path.is_dir():
-        return f"no {ERROR_FILE}: the run's folder was never made"
-    if store.complete or (store.path / "INTERRUPTED").exists():
-        return f"nothing written: the run is {'complete' if store.complete else 'marked interrupted'}"
-    try:
-        claim = store.claim()
-    except (OSError, SafeCtrlError) as exc:
-        return f"no {ERROR_FILE}: the run's lock cannot be taken ({exc})"
-    if claim is None:
-        return f"nothing written: the run is held by {describe_owner(store.holder())}"
-    try:
-        text = details if details.startswith("Traceback") else (
-            f"safectrl: its worker failed outside the run ({error}), so the run left no traceback of its own\n"
-            + (f"\n{details}" if details else ""))
-        return write_record(store.path, text, error).describe()
-    finally:
-        store.release()
-
-
-def _exit_words(code: int | None) -> str:
-    """A dead worker's exit code as words: ``exit code 1``, or the signal that killed it."""
-    if code is not None and code < 0:
-        name = signal.Signals(-code).name if -code in signal.valid_signals() else f"signal {-code}"
-        hint = " (the out-of-memory killer sends it, among others)" if -code == signal.SIGKILL else ""
-        return f"killed by {name}{hint}"
-    return f"exit code {code}"
-
-
-def _stop_exit(code: int | None) -> bool:
-    """Whether a worker's exit code is that of a stop (SIGINT or SIGTERM, by the signal or by its
-    handler's exit): the grid's stop marks its runs interrupted, not failed."""
-    return code is not None and (-code in STOP_SIGNALS or code - 128 in STOP_SIGNALS)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,8 +177,8 @@ class _Pool:
             if w["conn"] in ready or w["proc"].sentinel in ready:
                 w["proc"].join(1.0)
                 code = w["proc"].exitcode
-                out.append((i, _job_failed(specs, f"worker crashed ({_exit_words(code)})",
-                                           record=not (_stop_exit(code) or stopped()))))
+                out.append((i, _job_failed(specs, f"worker crashed ({exit_words(code)})",
+                                           record=not (stop_exit(code) or stopped()))))
                 w["job"] = None
                 self._drop(w)
         return out

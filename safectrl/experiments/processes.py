@@ -1,11 +1,13 @@
 """Processes: who descends from whom (Linux ``/proc``; elsewhere nothing is known), killing a
 listed family without ever hitting a reused pid, and a child that dies with its parent. The local
-executor's workers use these to leave no process behind."""
+executor's workers use these to leave no process behind, and to say how one ended."""
 
 from __future__ import annotations
 
 import os
 import signal
+
+from safectrl.stopping import STOP_SIGNALS
 
 
 def _proc_table() -> dict[int, tuple[int, int]]:
@@ -64,4 +66,19 @@ def die_with_parent() -> None:
         pass
 
 
-__all__ = ["descendants", "die_with_parent", "kill_listed"]
+def exit_words(code: int | None) -> str:
+    """A dead process's exit code as words: ``exit code 1``, or the signal that killed it."""
+    if code is not None and code < 0:
+        name = signal.Signals(-code).name if -code in signal.valid_signals() else f"signal {-code}"
+        hint = " (the out-of-memory killer sends it, among others)" if -code == signal.SIGKILL else ""
+        return f"killed by {name}{hint}"
+    return f"exit code {code}"
+
+
+def stop_exit(code: int | None) -> bool:
+    """Whether a worker's exit code is that of a stop (SIGINT or SIGTERM, by the signal or by its
+    handler's exit): the grid's stop marks its runs interrupted, not failed."""
+    return code is not None and (-code in STOP_SIGNALS or code - 128 in STOP_SIGNALS)
+
+
+__all__ = ["descendants", "die_with_parent", "exit_words", "kill_listed", "stop_exit"]

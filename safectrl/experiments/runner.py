@@ -32,6 +32,8 @@ from safectrl.experiments.episodes import (
     PERTURBATION, MethodOutput, evaluation_rollout, make_env, normalise_records, save_modules,
 )
 from safectrl.experiments.job_progress import reporting_to_all
+from safectrl.store.failures import ERROR_FILE, write_record
+from safectrl.store.locking import describe_owner
 from safectrl.store.resume import BATCH_CHECKPOINT, checkpoint_file
 from safectrl.store.results import EPISODE_COLUMNS, episodes_frame, task_label
 from safectrl.experiments.run_record import describe_changes, run_config, run_state
@@ -283,4 +285,31 @@ def _failed(spec: RunSpec, exc: Exception, t0: float) -> dict[str, Any]:
                    record=record.describe())
 
 
-__all__ = ["check_spec", "episode_table", "run_job", "run_one"]
+def record_outside_failure(spec: RunSpec, error: str, details: str = "") -> str:
+    """Write ``error.txt`` for a run whose worker failed outside it (``details``: the worker's
+    traceback, if it has one), under the run's lock (its worker is gone or has let go); a run that
+    is complete, marked interrupted or held by another process is left as it is. Returns what
+    was written, as a message says it."""
+    store = spec.store
+    if store.path.exists() and not store.path.is_dir():
+        return f"no {ERROR_FILE}: {store.path} is a file, not the run's folder"
+    if not store.path.is_dir():
+        return f"no {ERROR_FILE}: the run's folder was never made"
+    if store.complete or (store.path / "INTERRUPTED").exists():
+        return f"nothing written: the run is {'complete' if store.complete else 'marked interrupted'}"
+    try:
+        claim = store.claim()
+    except (OSError, SafeCtrlError) as exc:
+        return f"no {ERROR_FILE}: the run's lock cannot be taken ({exc})"
+    if claim is None:
+        return f"nothing written: the run is held by {describe_owner(store.holder())}"
+    try:
+        text = details if details.startswith("Traceback") else (
+            f"safectrl: its worker failed outside the run ({error}), so the run left no traceback of its own\n"
+            + (f"\n{details}" if details else ""))
+        return write_record(store.path, text, error).describe()
+    finally:
+        store.release()
+
+
+__all__ = ["check_spec", "episode_table", "record_outside_failure", "run_job", "run_one"]
