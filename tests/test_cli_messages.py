@@ -6,12 +6,15 @@ out is said. Real store folders and real commands (in-process through
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import resource
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -435,3 +438,37 @@ def test_plan_says_the_memory_estimate_and_that_yes_is_needed(tmp_path: Path,
     assert code == 0 and err == "", err
     assert "memory: the replay buffers alone need about 3.6 GB at once (a lower bound" in out, out
     assert "compare asks for --yes before it runs this grid: it is estimated at 43.1 h" in out, out
+
+
+def test_a_run_whose_worker_is_killed_is_failed_in_the_line_and_in_status(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """A worker killed outright (SIGKILL: what the out-of-memory killer sends) leaves no
+    traceback: the line says how the worker died and names no error.txt that is not there; the
+    grid writes the failure into the run's folder, so status says failed (it said interrupted)."""
+    out = tmp_path / "runs"
+    run_folder = out / "circumnavigation" / "un" / "seed=0"
+    proc = subprocess.Popen([sys.executable, "-m", "safectrl", "compare", *QUICK_MPC, "--methods", "un",
+                             "--train-steps", "50000", "--workers", "2", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+    deadline = time.time() + 240
+    holder = None
+    while holder is None and time.time() < deadline and proc.poll() is None:
+        try:  # the worker holds the run and is training it
+            if (run_folder / "progress.json").is_file():
+                holder = json.loads((run_folder / ".owner.json").read_text())["pid"]
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.1)
+    assert holder is not None and holder != proc.pid, "the run was caught in its worker"
+    os.kill(holder, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 1, (stdout, stderr)
+    (line,) = _failed_lines(stdout)
+    assert "worker crashed (killed by SIGKILL" in line, line
+    error = run_folder / "error.txt"
+    assert error.is_file() and f"no traceback exists; what failed is in {error}" in line, line
+    assert "its worker failed outside the run" in error.read_text()
+    code, status, _ = run(["status", str(out)], capsys)
+    (state,) = [s for s in status.splitlines() if s.split()[0] == "circumnavigation/un/seed=0"]
+    assert state.split()[1] == "failed" and "its worker failed outside the run" in state, state

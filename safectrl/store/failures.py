@@ -35,13 +35,18 @@ class FailureRecord:
 
     path: Path | None
     problem: str = ""
+    traceback: bool = True
+    """Whether what was meant to be written is a traceback (False: a description of a failure
+    that has none, such as a worker's death)."""
 
     def describe(self) -> str:
         """The record as a message names it: where the traceback is, or why it is not anywhere."""
         if self.path is not None and not self.problem:
-            return f"traceback in {self.path}"
+            return (f"traceback in {self.path}" if self.traceback
+                    else f"no traceback exists; what failed is in {self.path}")
+        what = "traceback" if self.traceback else "full record"
         if self.path is not None:
-            return f"the error alone in {self.path}: its traceback could not be written ({self.problem})"
+            return f"the error alone in {self.path}: its {what} could not be written ({self.problem})"
         return f"no {ERROR_FILE}: it could not be written ({self.problem})"
 
 
@@ -78,8 +83,9 @@ def write_record(folder: Path, text: str, headline: str) -> FailureRecord:
     in the reserved room (else a new small file). Never raises for want of room or of a folder:
     the record says what was written and why not all."""
     target = folder / ERROR_FILE
+    kind = not text.startswith("safectrl: ")
     if folder.exists() and not folder.is_dir():
-        return FailureRecord(None, f"{folder} is a file, not the run's folder")
+        return FailureRecord(None, f"{folder} is a file, not the run's folder", kind)
     try:
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(target, text)
@@ -87,8 +93,9 @@ def write_record(folder: Path, text: str, headline: str) -> FailureRecord:
         problem = os_reason(exc)
     else:
         release_reserve(folder)
-        return FailureRecord(target)
-    short = (f"safectrl: the error alone: its full traceback could not be written ({problem})\n\n"
+        return FailureRecord(target, "", kind)
+    short = (f"safectrl: the error alone: its {'full traceback' if kind else 'full record'} could not be written "
+             f"({problem})\n\n"
              f"{headline}\n").encode("utf-8", "replace")[:RESERVE_BYTES]
     room = folder / RESERVE
     try:
@@ -102,9 +109,9 @@ def write_record(folder: Path, text: str, headline: str) -> FailureRecord:
         else:
             with atomic_path(target) as tmp:
                 tmp.write_bytes(short)
-        return FailureRecord(target, problem)
+        return FailureRecord(target, problem, kind)
     except OSError as exc:
-        return FailureRecord(None, f"{problem}; the error alone neither: {os_reason(exc)}")
+        return FailureRecord(None, f"{problem}; the error alone neither: {os_reason(exc)}", kind)
 
 
 def describe_error_file(error: Path) -> str:
