@@ -217,7 +217,7 @@ def test_files_that_are_not_task_toml_are_task_errors(tmp_path: Path, content: b
 
 def test_a_folder_named_like_a_task_file_is_a_task_error(tmp_path: Path) -> None:
     (tmp_path / "folder.toml").mkdir()
-    with pytest.raises(TaskError, match="does not exist"):
+    with pytest.raises(TaskError, match="is a directory, not a task file; give a path to a .toml file"):
         tasks.load(tmp_path / "folder.toml")
 
 
