@@ -266,17 +266,19 @@ def failure_note(result: dict[str, Any], root: Any) -> str:
 
     error = run_dir(root, result["task"], result["method"], result["seed"]) / ERROR_FILE
     note = result.get("record")
-    if note is None:  # a result of an older worker: say only what is on disk
+    if note is None:  # a result that says nothing of its record: say only what is on disk
         return f"traceback in {error}" if error.is_file() else f"no {ERROR_FILE} was written"
     if str(error) in note and not error.is_file():
-        return f"{note.split(str(error))[0]}{error}, which is gone now"
+        return f"{error} was written, but it is gone now"
     return note
 
 
 def print_plan(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) -> None:
-    """``--plan``: each job to run with its estimate, longest first, and the shared stages still to
-    compute; nothing is run or written."""
-    from safectrl.experiments.plan import plan_jobs, seed_list
+    """``--plan``: each job to run with its estimate, longest first, the shared stages still to
+    compute, the memory estimate and whether compare would ask for ``--yes``; nothing is run or
+    written."""
+    from safectrl import machine
+    from safectrl.experiments.plan import estimate_memory_bytes, plan_jobs, seed_list
     from safectrl.store.results import task_label
 
     jobs, shared = plan_jobs(specs, args.workers, batch=args.batch_seeds, todo=todo)
@@ -305,9 +307,6 @@ def print_plan(specs: list[RunSpec], todo: list[Any], args: argparse.Namespace) 
                      "min in all)" if len(runs) > 1 else ""))
     for what, seconds in shared:
         print(f"  {seconds / 60:8.1f} min  shared stage: {what} (computed by the first job that needs it)")
-    from safectrl import machine
-    from safectrl.experiments.plan import estimate_memory_bytes
-
     memory = estimate_memory_bytes(specs, args.workers, batch=args.batch_seeds, todo=todo)
     total = machine.memory_bytes()
     if memory:

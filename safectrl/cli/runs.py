@@ -15,7 +15,7 @@ from safectrl.cli.args import (
     positive_int,
     writable_folder,
 )
-from safectrl.errors import ConfigError, ModelError
+from safectrl.errors import ConfigError
 
 if TYPE_CHECKING:  # annotations only: the experiments layer is imported when a command runs
     from safectrl.experiments.spec import RunSpec
@@ -229,17 +229,17 @@ def _no_such_run(root: Any, name: str) -> str:
 
 def _load_controller(load: Any, spec: RunSpec, folder: Any) -> Any:
     """``load(spec)``, with torch's refusal of weights that do not fit the network (a checkpoint of
-    other shapes than the run's recorded settings build) as a ModelError naming the run."""
+    other shapes than the run's recorded settings build) as a ModelError naming the run
+    (:func:`~safectrl.experiments.recorded.weights_mismatch`)."""
+    from safectrl.experiments.recorded import weights_mismatch
+
     try:
         return load(spec)
     except RuntimeError as exc:
-        text = str(exc)
-        if "Error(s) in loading state_dict" not in text:
+        mismatch = weights_mismatch(exc, folder)
+        if mismatch is None:
             raise
-        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
-        raise ModelError(f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json "
-                         f"builds ({detail}); the checkpoint is from another run or other settings: "
-                         "rerun the run") from None
+        raise mismatch from None
 
 
 def add_parsers(sub: Any) -> None:
@@ -257,7 +257,7 @@ def add_parsers(sub: Any) -> None:
                         "changed (from the configs) and whether each claim's verdict survives it")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("seal", help="seal the runs sealed by an older version (an old DONE without checksums)",
+    p = sub.add_parser("seal", help="seal the runs an older version left without checksums (an old-format DONE)",
                        description="Each run of a comparison folder whose DONE is of the old format (no checksums) "
                                    "is read back (its config, its table, its checkpoint loaded as its method loads "
                                    "it) and sealed: its DONE then lists every file's size and sha256. A run that "

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.experiments.catalogue import METHODS, method
 from safectrl.experiments.episodes import Controller, Controllers
 from safectrl.experiments.settings import settings_dict
@@ -135,7 +135,7 @@ def checkpoint_problem(folder: str | Path) -> str | None:
     controllers are rebuilt (:func:`load_controllers`: the weights fitted to the network its
     recorded settings build). Without those stages that last step is left out: it would compute
     them."""
-    from safectrl.errors import ModelError, SafeCtrlError
+    from safectrl.errors import SafeCtrlError
     from safectrl.experiments.episodes import load_state
     from safectrl.experiments.stages import stages_sealed
 
@@ -158,15 +158,26 @@ def checkpoint_problem(folder: str | Path) -> str | None:
         load_controllers(spec)
     except SafeCtrlError as exc:
         return str(exc)
-    except RuntimeError as exc:  # torch: weights of other shapes than the recorded settings build
-        text = str(exc)
-        if "Error(s) in loading state_dict" not in text:
+    except RuntimeError as exc:
+        mismatch = weights_mismatch(exc, folder)
+        if mismatch is None:
             raise
-        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
-        return (f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json builds "
-                f"({detail})")
+        return str(mismatch)
     return None
 
 
+def weights_mismatch(exc: RuntimeError, folder: str | Path) -> ModelError | None:
+    """torch's refusal of saved weights of other shapes than the network a run's recorded settings
+    build (``load_state_dict``) as a ModelError naming the run's checkpoint folder and the fix;
+    None for any other RuntimeError."""
+    text = str(exc)
+    if "Error(s) in loading state_dict" not in text:
+        return None
+    detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
+    return ModelError(f"{Path(folder) / 'checkpoint'}: the saved weights do not fit the network the run's "
+                      f"config.json builds ({detail}); the checkpoint is from another run or other settings: "
+                      "rerun the run")
+
+
 __all__ = ["LEGACY_BUDGET_KEYS", "LEGACY_SETTINGS", "check_recorded", "checkpoint_problem", "load_controller",
-           "load_controllers", "recorded_settings", "spec_from_run"]
+           "load_controllers", "recorded_settings", "spec_from_run", "weights_mismatch"]
