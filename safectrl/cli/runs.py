@@ -4,6 +4,7 @@ tables) and ``evaluate`` (a finished run under perturbation)."""
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -14,7 +15,7 @@ from safectrl.cli.args import (
     positive_int,
     writable_folder,
 )
-from safectrl.errors import ConfigError, ModelError
+from safectrl.errors import ConfigError
 
 if TYPE_CHECKING:  # annotations only: the experiments layer is imported when a command runs
     from safectrl.experiments.spec import RunSpec
@@ -28,9 +29,11 @@ STALE_SECONDS = 300.0
 def status_lines(folder: Any, now: float | None = None) -> list[str]:
     """One line per run of a comparison folder, verified (:func:`safectrl.store.results.scan`):
     complete, unverified (an old DONE without checksums that reads back), corrupt (a DONE that does
-    not verify: the reason, and that compare redoes it if it is part of the grid), failed, running
-    (held by a live process: its stage, steps, elapsed and ETA from its progress file) or
-    interrupted (the signal that stopped it, or its last progress); then one line per shared
+    not verify: the reason, and that compare redoes it if it is part of the grid), failed (where
+    its traceback is, or why it is not), running (held by a live process: its stage, steps,
+    elapsed and ETA from its progress file), interrupted (the signal that stopped it, or its last
+    progress) or unreadable (an entry where a run belongs that is not a folder that can be read:
+    why; never left out silently); then one line per shared
     stage (:func:`safectrl.experiments.stages.scan_stages`), one per batch checkpoint kept for a
     resume (``_resume/*.pt``: its size and age), and the counts."""
     from pathlib import Path
@@ -49,15 +52,15 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
     for run in scan(root):
         name = str(run.path.relative_to(root))
         state = progress.read(run.path / progress.FILENAME)
-        kind = run.state or ("complete" if run.complete else "failed" if run.failed else "interrupted")
+        kind = run.state
         if kind == "complete":
             text = ""
         elif kind == "unverified":
             text = f"(loaded; {run.reason.replace('FOLDER', str(root))})"
         elif kind == "corrupt":
             text = f"({run.reason}; compare redoes it if it is part of the grid)"
-        elif kind == "failed":
-            text = f"(traceback in {run.path / 'error.txt'})"
+        elif kind in ("failed", "unreadable"):
+            text = f"({run.reason})"
         elif kind == "running":
             fresh = state is not None and now - float(state.get("updated", 0)) < STALE_SECONDS
             text = (progress.describe(state, now) + " " if fresh else "") + f"({describe_owner(run.holder)})"
@@ -74,6 +77,7 @@ def status_lines(folder: Any, now: float | None = None) -> list[str]:
                 "unverified": f"({stage.reason})",
                 "corrupt": f"({stage.reason}; the next compare that needs it recomputes it)",
                 "running": f"({describe_owner(stage.holder)})",
+                "unreadable": f"({stage.reason})",
                 }.get(kind, f"({stage.reason}; the next compare that needs it resumes or recomputes it)")
         stage_counts[kind] = stage_counts.get(kind, 0) + 1
         lines.append(f"{stage.path.relative_to(root).as_posix():45s} {kind:11s} {text}".rstrip())
@@ -116,6 +120,56 @@ def cmd_report(args: argparse.Namespace) -> int:
     paths = write_report(Path(args.folder), out=Path(args.out_dir) if args.out_dir else None, base=args.base)
     print(f"report: {Path(paths.html).resolve()}")
     print(f"        {Path(paths.markdown).resolve()}")
+    for line in left_out_lines(paths.left_out, args.folder):
+        print(line, file=sys.stderr)
+    return 0
+
+
+SHOWN_LEFT_OUT = 10
+"""Up to this many runs left out of a report are named one by one on stderr; more are counted."""
+
+
+def left_out_lines(left_out: list[tuple[str, str]], folder: Any) -> list[str]:
+    """What ``report`` says on stderr of the runs it left out (``(run, "state: why")``, as
+    :attr:`~safectrl.report.document.ReportPaths.left_out` has them): one line each, or above
+    :data:`SHOWN_LEFT_OUT` their count by state and the command that lists them."""
+    from safectrl.report.inputs import runs_root
+
+    if len(left_out) <= SHOWN_LEFT_OUT:
+        return [f"safectrl: left out of the report: {name} ({why})" for name, why in left_out]
+    states: dict[str, int] = {}
+    for _, why in left_out:
+        state = why.split(":", 1)[0]
+        states[state] = states.get(state, 0) + 1
+    counts = ", ".join(f"{n} {state}" for state, n in sorted(states.items()))
+    return [f"safectrl: left out of the report: {len(left_out)} runs or stages ({counts}); "
+            f"'safectrl status {runs_root(folder)}' lists each with why"]
+
+
+def cmd_seal(args: argparse.Namespace) -> int:
+    """Seal the runs of a folder whose DONE is of the old format, each after reading it back: its
+    files, and its checkpoint loaded as its method loads it
+    (:func:`~safectrl.experiments.recorded.checkpoint_problem`). A run that does not read back is
+    not sealed and is named with why; it is left as it was."""
+    from pathlib import Path
+
+    from safectrl.experiments.recorded import checkpoint_problem
+    from safectrl.store.results import seal_legacy
+
+    existing_folder("results folder", args.folder, FOLDER_HINT)
+    writable_folder("results folder", args.folder)  # the seals are written there
+    outcomes = seal_legacy(Path(args.folder), check=checkpoint_problem)
+    if not outcomes:
+        print(f"nothing to seal: no run in {args.folder} has an old-format DONE")
+        return 0
+    for run, outcome in outcomes:
+        print(f"{run}: {outcome}")
+    refused = [run for run, outcome in outcomes if outcome != "sealed"]
+    if refused:
+        print(f"safectrl: {len(refused)} of {len(outcomes)} old-format run(s) not sealed ({', '.join(refused[:3])}"
+              f"{', ...' if len(refused) > 3 else ''}): each is named above with why, and left as it was",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -175,17 +229,17 @@ def _no_such_run(root: Any, name: str) -> str:
 
 def _load_controller(load: Any, spec: RunSpec, folder: Any) -> Any:
     """``load(spec)``, with torch's refusal of weights that do not fit the network (a checkpoint of
-    other shapes than the run's recorded settings build) as a ModelError naming the run."""
+    other shapes than the run's recorded settings build) as a ModelError naming the run
+    (:func:`~safectrl.experiments.recorded.weights_mismatch`)."""
+    from safectrl.experiments.recorded import weights_mismatch
+
     try:
         return load(spec)
     except RuntimeError as exc:
-        text = str(exc)
-        if "Error(s) in loading state_dict" not in text:
+        mismatch = weights_mismatch(exc, folder)
+        if mismatch is None:
             raise
-        detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
-        raise ModelError(f"{folder / 'checkpoint'}: the saved weights do not fit the network the run's config.json "
-                         f"builds ({detail}); the checkpoint is from another run or other settings: "
-                         "rerun the run") from None
+        raise mismatch from None
 
 
 def add_parsers(sub: Any) -> None:
@@ -202,6 +256,14 @@ def add_parsers(sub: Any) -> None:
                    help="the comparison folder this one is a sensitivity check of: the report then says what "
                         "changed (from the configs) and whether each claim's verdict survives it")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("seal", help="seal the runs an older version left without checksums (an old-format DONE)",
+                       description="Each run of a comparison folder whose DONE is of the old format (no checksums) "
+                                   "is read back (its config, its table, its checkpoint loaded as its method loads "
+                                   "it) and sealed: its DONE then lists every file's size and sha256. A run that "
+                                   "does not read back is named with why and left as it was.")
+    p.add_argument("folder", help="the comparison folder (the --out of compare)")
+    p.set_defaults(func=cmd_seal)
 
     p = sub.add_parser("evaluate", help="a finished run's policy or controller under perturbation (paper Fig. 8)")
     p.add_argument("folder", help="the comparison folder")

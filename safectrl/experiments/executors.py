@@ -29,6 +29,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 from collections import deque
 from collections.abc import Callable, Iterable
 from multiprocessing.connection import wait as wait_for
@@ -38,11 +39,11 @@ from safectrl.errors import ConfigError, Interrupted
 from safectrl.experiments.catalogue import method
 from safectrl.experiments.plan import group_jobs, next_job, order_jobs, stage_group
 from safectrl.store.locking import abandon_claiming, describe_owner
-from safectrl.experiments.processes import descendants, die_with_parent, kill_listed
+from safectrl.experiments.processes import descendants, die_with_parent, exit_words, kill_listed, stop_exit
 from safectrl.store.results import run_name
-from safectrl.experiments.runner import run_job
+from safectrl.experiments.runner import record_outside_failure, run_job
 from safectrl.experiments.spec import RunSpec
-from safectrl.stopping import STOP_SIGNALS, GridStop, check_stop, stop_on_signals
+from safectrl.stopping import STOP_SIGNALS, GridStop, check_stop, stop_on_signals, stopped
 
 EXECUTORS = ("local", "ray")
 Progress = Callable[[dict[str, Any]], None]
@@ -53,14 +54,17 @@ HELD_POLL = 1.0
 """Seconds between two looks at the runs another process holds, while waiting for them."""
 
 
-def _failed(spec: RunSpec, error: str) -> dict[str, Any]:
-    """The result of a run whose worker (not the run itself) failed."""
+def _failed(spec: RunSpec, error: str, details: str = "", *, record: bool = True) -> dict[str, Any]:
+    """The result of a run whose worker (not the run itself) failed; with ``record``, the failure
+    is written into the run's folder too (:func:`~safectrl.experiments.runner.record_outside_failure`),
+    so that ``status`` calls it failed as this result does."""
+    written = record_outside_failure(spec, error, details) if record else "nothing written: the grid was stopping"
     return {"task": spec.task, "method": spec.label, "base_method": spec.method, "seed": spec.seed,
-            "status": "failed", "error": error}
+            "status": "failed", "error": error, "record": written}
 
 
-def _job_failed(specs: list[RunSpec], error: str) -> list[dict[str, Any]]:
-    return [_failed(spec, error) for spec in specs]
+def _job_failed(specs: list[RunSpec], error: str, details: str = "", *, record: bool = True) -> list[dict[str, Any]]:
+    return [_failed(spec, error, details, record=record) for spec in specs]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,7 +111,7 @@ def _worker_main(conn: Any, parent: int) -> None:
             try:
                 result = run_job(specs, batched=batched)
             except Exception as exc:  # run_job records its runs' errors; this is the machinery failing
-                result = _job_failed(specs, f"worker: {type(exc).__name__}: {exc}")
+                result = _job_failed(specs, f"worker: {type(exc).__name__}: {exc}", traceback.format_exc())
             finally:
                 _current.clear()
             conn.send((i, result))
@@ -172,7 +176,9 @@ class _Pool:
                     pass
             if w["conn"] in ready or w["proc"].sentinel in ready:
                 w["proc"].join(1.0)
-                out.append((i, _job_failed(specs, f"worker crashed (exit code {w['proc'].exitcode})")))
+                code = w["proc"].exitcode
+                out.append((i, _job_failed(specs, f"worker crashed ({exit_words(code)})",
+                                           record=not (stop_exit(code) or stopped()))))
                 w["job"] = None
                 self._drop(w)
         return out
@@ -301,7 +307,8 @@ def run_ray(specs: list[RunSpec], workers: int = 2, address: str | None = None,
                 try:
                     got = ray.get(ref)
                 except Exception as exc:
-                    got = _job_failed([specs[k] for k in job], f"ray task failed: {type(exc).__name__}: {exc}")
+                    got = _job_failed([specs[k] for k in job], f"ray task failed: {type(exc).__name__}: {exc}",
+                                      record=not stopped())
                 for k, result in zip(job, got):
                     results[k] = result
                     if on_result:
@@ -470,4 +477,4 @@ class _GridNotices:
         roots = sorted({str(s.root) for s in specs})
         self.say(f"{len(unverified)} complete run(s) reused unverified (an old DONE without checksums; they read "
                  f"back): {', '.join(unverified[:3])}{', ...' if len(unverified) > 3 else ''}; seal them with "
-                 + " and ".join(f"'python -m safectrl.store.results seal {r}'" for r in roots))
+                 + " and ".join(f"'safectrl seal {r}'" for r in roots))

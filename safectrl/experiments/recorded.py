@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from safectrl.errors import ConfigError
+from safectrl.errors import ConfigError, ModelError
 from safectrl.experiments.catalogue import METHODS, imported, method
 from safectrl.experiments.episodes import Controller, Controllers
 from safectrl.experiments.settings import settings_dict
@@ -131,5 +131,58 @@ def load_controller(spec: RunSpec, *, unfiltered: bool = False) -> Controller:
     return found.act_unfiltered
 
 
-__all__ = ["LEGACY_BUDGET_KEYS", "LEGACY_SETTINGS", "check_recorded", "load_controller", "load_controllers",
-           "recorded_settings", "spec_from_run"]
+def checkpoint_problem(folder: str | Path) -> str | None:
+    """Why a finished run's saved weights (``checkpoint/*.pt``) do not load as its method loads
+    them, naming the file; None when they do, or when it saved none. Each file is read as the
+    loaders read it (:func:`~safectrl.experiments.episodes.load_state`: torch with
+    ``weights_only``, the run-checkpoint format, a table of tensors); then, when the run's spec
+    can be rebuilt from its config and every shared stage its method reads is sealed here, its
+    controllers are rebuilt (:func:`load_controllers`: the weights fitted to the network its
+    recorded settings build). Without those stages that last step is left out: it would compute
+    them."""
+    from safectrl.errors import SafeCtrlError
+    from safectrl.experiments.episodes import load_state
+    from safectrl.experiments.stages import stages_sealed
+
+    folder = Path(folder)
+    names = sorted(p.stem for p in (folder / "checkpoint").glob("*.pt"))
+    if not names:
+        return None
+    try:
+        for name in names:
+            load_state(folder / "checkpoint", name)
+    except ModelError as exc:
+        return str(exc)
+    try:
+        spec = spec_from_run(folder)
+    except SafeCtrlError:
+        return None  # an old config the loader cannot rebuild from: the files themselves read
+    if not stages_sealed(spec, method(spec.method).stages):
+        return None
+    try:
+        load_controllers(spec)
+    except SafeCtrlError as exc:
+        return str(exc)
+    except RuntimeError as exc:
+        mismatch = weights_mismatch(exc, folder)
+        if mismatch is None:
+            raise
+        return str(mismatch)
+    return None
+
+
+def weights_mismatch(exc: RuntimeError, folder: str | Path) -> ModelError | None:
+    """torch's refusal of saved weights of other shapes than the network a run's recorded settings
+    build (``load_state_dict``) as a ModelError naming the run's checkpoint folder and the fix;
+    None for any other RuntimeError."""
+    text = str(exc)
+    if "Error(s) in loading state_dict" not in text:
+        return None
+    detail = next((line.strip() for line in text.splitlines()[1:] if line.strip()), text.splitlines()[0])
+    return ModelError(f"{Path(folder) / 'checkpoint'}: the saved weights do not fit the network the run's "
+                      f"config.json builds ({detail}); the checkpoint is from another run or other settings: "
+                      "rerun the run")
+
+
+__all__ = ["LEGACY_BUDGET_KEYS", "LEGACY_SETTINGS", "check_recorded", "checkpoint_problem", "load_controller",
+           "load_controllers", "recorded_settings", "spec_from_run", "weights_mismatch"]

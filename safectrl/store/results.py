@@ -7,7 +7,8 @@ Layout of a comparison folder::
         episodes.parquet  one row per episode (the columns of EPISODE_COLUMNS)
         checkpoint/       the trained policy or controller state, where there is one
         DONE              written last: the size and sha256 of every file above (the seal)
-        error.txt         the traceback of a run that raised (and no DONE)
+        error.txt         the traceback of a run that raised (and no DONE); when even that cannot be
+                          written (a disk full), the error alone (:mod:`~safectrl.store.failures`)
         INTERRUPTED       a run stopped by SIGINT/SIGTERM (and no DONE): which signal, when
         progress.json     the stage of a run in flight (removed when it ends)
         .lock .owner.json the run's lock and its holder's pid (:mod:`~safectrl.store.locking`)
@@ -28,26 +29,28 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import pandas as pd
 
 from safectrl.errors import ConfigError, SafeCtrlError
-from safectrl.store import locking
+from safectrl.store import failures, locking
 from safectrl.store.sealing import (
     CONTROL_FILES, DONE_FORMAT, REQUIRED_FILES, Verdict, forget, verify_folder, write_seal,
 )
 from safectrl.io import atomic_path, atomic_write_text
 
-__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "REQUIRED_FILES", "Collected", "RunStatus", "RunStore",
-           "Verdict", "collect", "episodes_frame", "load", "read_config", "run_dir", "run_name", "scan", "seal_legacy",
-           "task_label"]
+__all__ = ["CONTROL_FILES", "DONE_FORMAT", "EPISODE_COLUMNS", "REQUIRED_FILES", "RUN_ENTRY", "Collected",
+           "RunStatus", "RunStore", "Verdict", "checkpoints_load", "collect", "entry_problem",
+           "episodes_frame", "load", "read_config", "run_dir", "run_name", "scan", "seal_legacy", "task_label",
+           "unreadable"]
 
 EPISODE_COLUMNS = {
     "task": "string",
@@ -104,7 +107,8 @@ def episodes_frame(records: Iterable[dict[str, Any]], *, task: str, method: str,
 class RunStatus:
     """One run folder's state. ``complete``: loaded by the report and skipped by ``compare``
     (sealed, or unverified but readable). ``state``: ``complete``, ``unverified``, ``corrupt``,
-    ``running``, ``failed`` or ``interrupted``; ``reason`` says why (the verdict, the signal, or
+    ``running``, ``failed``, ``interrupted`` or ``unreadable`` (not a folder that can be read:
+    a plain file where the run belongs); ``reason`` says why (the verdict, the signal, or
     who holds it); ``holder``: the pid file of the live process that holds the run, if any."""
 
     path: Path
@@ -192,7 +196,8 @@ class RunStore:
     def start(self, config: dict[str, Any]) -> None:
         """Begin (or redo) the run under its lock: remove what a previous attempt left (its DONE,
         error, interruption marker, episodes, checkpoints and temporary files: a run is written
-        once, from an empty folder), then write the config."""
+        once, from an empty folder), reserve room for a failure record
+        (:func:`~safectrl.store.failures.reserve`), then write the config."""
         self.path.mkdir(parents=True, exist_ok=True)
         self._need_claim()
         for entry in self.path.iterdir():
@@ -203,6 +208,7 @@ class RunStore:
             else:
                 entry.unlink(missing_ok=True)
         forget(self.path)
+        failures.reserve(self.path)
         atomic_write_text(self.path / "config.json",
                           json.dumps(config, indent=2, sort_keys=True, default=_json_default))
 
@@ -216,15 +222,21 @@ class RunStore:
         """Seal the run: ``DONE`` (written last, atomically) lists the size and sha256 of every file."""
         self._need_claim()
         try:
+            failures.release_reserve(self.path)
             write_seal(self.path, self.name, summary, default=_json_default)
         finally:
             self._release_implicit()
 
-    def fail(self, exc: BaseException) -> None:
-        self.path.mkdir(parents=True, exist_ok=True)
+    def fail(self, exc: BaseException) -> failures.FailureRecord:
+        """Record that the run raised ``exc``: its traceback in ``error.txt``
+        (:func:`~safectrl.store.failures.write_record`: never raises for want of room or of a
+        folder, the caller is reporting another error), then release an implicit claim."""
         text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
-        atomic_write_text(self.path / "error.txt", text)
-        self._release_implicit()
+        headline = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+        try:
+            return failures.write_record(self.path, text, headline)
+        finally:
+            self._release_implicit()
 
     def mark_interrupted(self, why: str, *, stopped: bool = False) -> None:
         """Record that the run was stopped (``INTERRUPTED``: why, when, by which process), under
@@ -239,6 +251,7 @@ class RunStore:
                 return  # another process holds the run now: not ours to mark
             self._implicit = True
         try:
+            failures.release_reserve(self.path)
             if stopped and (self.path / "error.txt").exists():
                 os.replace(self.path / "error.txt", self.path / ".error-at-stop.txt")
             atomic_write_text(self.path / "INTERRUPTED",
@@ -288,8 +301,8 @@ def folder_status(path: Path, name: str) -> RunStatus:
         return RunStatus(path, False, False, "running", f"held by {locking.describe_owner(owner)}", owner)
     if verdict.state == "corrupt":
         return RunStatus(path, False, False, "corrupt", verdict.reason)
-    if (path / "error.txt").is_file():
-        return RunStatus(path, False, True, "failed", f"traceback in {path / 'error.txt'}")
+    if (path / failures.ERROR_FILE).is_file():
+        return RunStatus(path, False, True, "failed", failures.describe_error_file(path / failures.ERROR_FILE))
     try:
         marker = json.loads((path / "INTERRUPTED").read_text(encoding="utf-8"))
         why = f"stopped by {marker.get('why', 'a signal')}"
@@ -298,12 +311,44 @@ def folder_status(path: Path, name: str) -> RunStatus:
     return RunStatus(path, False, False, "interrupted", why)
 
 
+RUN_ENTRY = re.compile(r"seed=\d+")
+"""The name of a run's entry in its ``<task>/<label>`` folder (what :func:`scan` expects a folder)."""
+
+
+def unreadable(path: Path, why: str) -> RunStatus:
+    """The status of an entry where a run (or a shared stage) belongs that cannot be read as one."""
+    return RunStatus(path, False, False, "unreadable", why)
+
+
+def entry_problem(path: Path) -> str | None:
+    """Why ``path``, where a run's or a stage's folder belongs, is not a folder that can be read
+    (None: it is one): a plain file, a broken link, something else, or a folder refused."""
+    if path.is_dir():
+        try:
+            with os.scandir(path) as entries:
+                next(entries, None)
+        except OSError as exc:
+            return f"a folder that cannot be read ({failures.os_reason(exc)})"
+        return None
+    kind = ("a plain file" if path.is_file() else "a link to nothing" if path.is_symlink()
+            else "not a file or folder" if path.exists() else "gone")
+    return f"{kind}, not a folder: nothing there is read, and compare cannot write the run there; move it away"
+
+
 def scan(root: str | Path) -> list[RunStatus]:
     """Every run folder below ``root`` (``<task>/<label>/seed=<k>``, ``_shared`` excluded) with its
-    state, verified: a folder with a DONE that does not verify is ``corrupt``, with the reason."""
+    state, verified: a folder with a DONE that does not verify is ``corrupt``, with the reason;
+    an entry named as a run (``seed=<k>``) that is not a folder that can be read is ``unreadable``,
+    with why (never left out silently)."""
     root = Path(root)
     out = []
-    for path in sorted(p for p in root.glob("*/*/seed=*") if p.is_dir() and p.parts[-3] != "_shared"):
+    for path in sorted(p for p in root.glob("*/*/seed=*") if p.parts[-3] != "_shared"):
+        problem = entry_problem(path) if (RUN_ENTRY.fullmatch(path.name) or path.is_dir()) else None
+        if problem is not None:
+            out.append(unreadable(path, problem))
+            continue
+        if not path.is_dir():
+            continue  # a file of another name (a study's seed=0.parquet): not a run's entry
         if not any(not e.name.startswith(".") for e in path.iterdir()):
             continue  # only a lock: claimed and left before anything was written
         out.append(folder_status(path, path.relative_to(root).as_posix()))
@@ -321,8 +366,9 @@ class Collected:
     good: list[RunStatus]
     """Loaded runs (``state`` ``complete``, or ``unverified``: an old DONE that reads back)."""
     corrupt: list[RunStatus]
-    """Runs (and shared stages) with a DONE that fails verification or a table that fails to load;
-    ``reason`` says why. Left out."""
+    """Runs (and shared stages) with a DONE that fails verification or a table that fails to load,
+    and entries where a run belongs that cannot be read (``unreadable``); ``reason`` says why.
+    Left out."""
     incomplete: list[RunStatus]
     """Failed, interrupted or running runs. Left out."""
 
@@ -344,7 +390,7 @@ def collect(root: str | Path, *, pretrain: bool = True, complete_only: bool = Tr
                                              f"shared stage's episodes.parquet cannot be read ({type(exc).__name__})"))
     for status in scan(root):
         if not status.complete:
-            (corrupt if status.corrupt else incomplete).append(status)
+            (corrupt if status.state in ("corrupt", "unreadable") else incomplete).append(status)
             if complete_only or not (status.path / "episodes.parquet").is_file():
                 continue
         try:
@@ -368,11 +414,14 @@ def load(root: str | Path, *, complete_only: bool = True, pretrain: bool = True)
     return collect(root, pretrain=pretrain, complete_only=complete_only).episodes
 
 
-def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
+def seal_legacy(root: str | Path, *, check: Callable[[Path], str | None] | None = None) -> list[tuple[str, str]]:
     """Re-seal the runs below ``root`` whose DONE is of the old format (no checksums), each after
-    reading it back (config, table, checkpoint CRCs) under its lock; returns ``(run, outcome)``
-    for every such run: ``sealed``, or why it was not (corrupt: left for ``compare`` to redo)."""
+    reading it back (config, table, checkpoint CRCs) under its lock, and after ``check(folder)``
+    (default :func:`checkpoints_load`: each checkpoint loads with torch), which returns why the
+    run must not be sealed, or None; returns ``(run, outcome)`` for every such run: ``sealed``, or
+    why it was not (``not sealed: ...``, naming the file: the run is left as it was)."""
     root = Path(root)
+    check = checkpoints_load if check is None else check
     out = []
     for status in scan(root):
         if status.state != "unverified":
@@ -388,11 +437,35 @@ def seal_legacy(root: str | Path) -> list[tuple[str, str]]:
             if verdict.state != "unverified":
                 out.append((name, f"not sealed: {verdict.reason}"))
                 continue
+            problem = check(status.path)
+            if problem:
+                out.append((name, f"not sealed: {problem}"))
+                continue
             old = json.loads((status.path / "DONE").read_text(encoding="utf-8"))
             write_seal(status.path, name, old, default=_json_default,
                        sealed_from="an old-format DONE, after reading the run back")
             out.append((name, "sealed"))
     return out
+
+
+def checkpoints_load(folder: Path) -> str | None:
+    """Why a run's ``checkpoint/*.pt`` do not load with torch (``weights_only=True``, as every
+    loader of safectrl reads them), naming the file; None when they all load (or it has none).
+    A zip archive that passes its CRCs can still be no torch file. Whether the weights fit the
+    run's network is the method's loader's to say (``safectrl seal`` asks it)."""
+    files = sorted((folder / "checkpoint").glob("*.pt"))
+    if not files:
+        return None
+    import torch
+
+    for path in files:
+        try:
+            torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001  (torch raises many kinds on a foreign or damaged file)
+            lines = str(exc).strip().splitlines()
+            return (f"{path} cannot be loaded by torch ({type(exc).__name__}"
+                    + (f": {lines[0][:160]}" if lines else "") + ")")
+    return None
 
 
 def read_config(folder: str | Path) -> dict[str, Any]:
@@ -410,10 +483,13 @@ def read_config(folder: str | Path) -> dict[str, Any]:
     return cfg
 
 
-if __name__ == "__main__":  # python -m safectrl.store.results seal FOLDER
+if __name__ == "__main__":  # python -m safectrl.store.results seal FOLDER (safectrl seal checks more)
     import sys
 
     if len(sys.argv) != 3 or sys.argv[1] != "seal" or not Path(sys.argv[2]).is_dir():
-        sys.exit("usage: python -m safectrl.store.results seal FOLDER  (a comparison folder)")
-    for run, outcome in seal_legacy(sys.argv[2]):
+        sys.exit("usage: python -m safectrl.store.results seal FOLDER  (a comparison folder); "
+                 "'safectrl seal FOLDER' also fits each checkpoint to its method's network")
+    outcomes = seal_legacy(sys.argv[2])
+    for run, outcome in outcomes:
         print(f"{run}: {outcome}")
+    sys.exit(1 if any(outcome != "sealed" for _, outcome in outcomes) else 0)
