@@ -25,6 +25,14 @@ TAB10_IN_REPORT_ORDER = {"ser": "tab:red", "un": "tab:blue", "rp": "tab:olive", 
 """The colours the report's figures gave the built-in methods when they were ten listed by hand."""
 
 
+
+@pytest.fixture(autouse=True)
+def built_in_methods_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests are about the built-in catalogue: the methods of one's own that another test of
+    this process imported (``catalogue.known``) are hidden from them."""
+    monkeypatch.setattr(catalogue, "_LATEST", {})
+
+
 def test_the_built_in_methods_keep_their_colours_roles_and_targets() -> None:
     assert methods.method_colours() == TAB10_IN_REPORT_ORDER
     assert methods.method_order() == tuple(TAB10_IN_REPORT_ORDER)

@@ -63,7 +63,7 @@ def make_slide(spec, settings):
     return slide
 
 
-METHOD = filter_method("my_filter", make_slide, settings=SlideSettings)
+METHOD = filter_method("my_filter", make_slide, settings=SlideSettings, label="Slide filter", colour="#123456")
 '''
 
 CONTROLLERS = '''
@@ -267,9 +267,11 @@ def test_a_filter_a_controller_and_a_learner_of_ones_own_are_compared_resumed_ev
     code, text, err = run(["report", str(out)], capsys)
     assert code == 0, err
     md = (out / "report.md").read_text()
-    for name in ("my_filter", "my_controller", "my_learner"):
+    for name in ("Slide filter", "my_controller", "my_learner"):  # the filter by the label it declares
         assert f"| circumnavigation | {name} |" in md, f"{name} is not in the report"
-    assert "| my_filter | my_filter | 1 | distance = 0.08 |" in md  # its settings, as config.json records them
+    assert "| Slide filter | my_filter | 1 | distance = 0.08 |" in md  # its settings, as config.json records them
+    assert "Slide filter" in md, "the report shows a method of one's own by the label it declares"
+
 
 
 def test_a_changed_source_file_makes_its_runs_changed_and_nothing_is_run(

@@ -293,6 +293,18 @@ _FAILED: dict[str, str] = {}
 by name alone to say so rather than "unknown method"."""
 
 
+def known() -> dict[str, Method]:
+    """Every method this process knows: the built-in :data:`METHODS`, then the user's methods it
+    has imported (:func:`imported`), each under its name as last resolved. The report reads
+    labels, colours and roles from here, so a method of one's own is shown as it declares."""
+    out = dict(METHODS)
+    for name, source in _LATEST.items():
+        found = _IMPORTED.get((name, source))
+        if found is not None and name not in out:
+            out[name] = found.method
+    return out
+
+
 def method(name: str, source: str | None = None) -> Method:
     """The method called ``name``: a built-in entry of :data:`METHODS`, or, with ``source`` (an
     import path ``"my_pkg.filters:METHOD"`` or ``"entry:NAME"``), the user's method imported from

@@ -166,11 +166,32 @@ def load_runs(root: str | Path) -> ReportInput:
         task, label, seed = name.split("/")
         runs.append(Run(name, task, label, int(seed.removeprefix("seed=")), config if isinstance(config, dict) else {}))
     episodes, notes = fill_old_formats(got.episodes)
+    notes += _import_own_methods(runs)
     old = [r.name for r in runs if "settings" not in r.config]
     if old:
         notes.append(f"{len(old)} of {len(runs)} runs record no method settings in config.json (written before "
                      "runs recorded them); the settings table says 'not recorded' for them.")
     return ReportInput(root, episodes, runs, left, notes)
+
+
+def _import_own_methods(runs: list[Run]) -> list[str]:
+    """Import the methods of the user's own that runs name (``method_from`` in their configs), so
+    that the report shows each with the label, colour and role it declares; one note per method
+    that does not import here (it is then shown by its name)."""
+    from safectrl.errors import SafeCtrlError
+    from safectrl.experiments.catalogue import imported
+
+    notes, seen = [], set()
+    for run in runs:
+        name, source = run.config.get("method"), run.config.get("method_from")
+        if not isinstance(name, str) or not isinstance(source, str) or (name, source) in seen:
+            continue
+        seen.add((name, source))
+        try:
+            imported(name, source, where=f"run {run.name}")
+        except SafeCtrlError as exc:
+            notes.append(f"method {name!r} from {source!r} does not import here, so it is shown by its name ({exc}).")
+    return notes
 
 
 def fill_old_formats(df: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:

@@ -53,13 +53,13 @@ BASELINE = subject()
 
 def method_order() -> tuple[str, ...]:
     """The report's order of the catalogue's methods: the subject first, then the catalogue's order."""
-    return (BASELINE, *(name for name in catalogue.METHODS if name != BASELINE))
+    return (BASELINE, *(name for name in catalogue.known() if name != BASELINE))
 
 
 def label(method: str) -> str:
     """A method's name in tables and figures, its entry's ``label`` (``"ppo_lag"`` -> ``"PPO-Lag"``);
     a variant label (or an entry without one) is its own name."""
-    entry = catalogue.METHODS.get(method)
+    entry = catalogue.known().get(method)
     return entry.label or method if entry is not None else method
 
 
@@ -101,7 +101,7 @@ def method_colours() -> dict[str, str]:
     """Every catalogue method's colour: its entry's ``colour``, or else the next
     :func:`spare_colour` that no entry names and no earlier method took, in report order; the
     same catalogue always gives the same colours, and no two methods share one."""
-    entries = catalogue.METHODS
+    entries = catalogue.known()
     taken = {m.colour for m in entries.values() if m.colour}
     out, k = {}, 0
     for name in method_order():
@@ -126,7 +126,7 @@ def colour(method: str) -> str:
 
 def line_style(method: str) -> str:
     """Solid for a catalogue method, dashed for a variant (so two lines never look alike)."""
-    return "-" if method in catalogue.METHODS else "--"
+    return "-" if method in catalogue.known() else "--"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,7 +134,8 @@ def line_style(method: str) -> str:
 
 
 def _having(role: Any) -> tuple[str, ...]:
-    return tuple(name for name in method_order() if role(catalogue.METHODS[name]))
+    entries = catalogue.known()
+    return tuple(name for name in method_order() if role(entries[name]))
 
 
 def learners() -> tuple[str, ...]:
@@ -154,7 +155,7 @@ def oracles() -> tuple[str, ...]:
     up against the learners: those that stand on fewer shared stages first (MPC on none, the CBF on
     the guide, the safety layer on the guide and the critic's data: the less of it learned, the
     earlier), then in report order."""
-    return tuple(sorted(_having(lambda m: m.oracle), key=lambda name: len(catalogue.METHODS[name].stages)))
+    return tuple(sorted(_having(lambda m: m.oracle), key=lambda name: len(catalogue.known()[name].stages)))
 
 
 def unfiltered() -> tuple[str, ...]:

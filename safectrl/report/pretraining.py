@@ -66,7 +66,7 @@ StageOf = Mapping[tuple[str, int, str], str]
 def stages_of(base_method: str) -> tuple[str, ...]:
     """The shared stages a catalogue method stands on (its entry's ``stages``); none for a name the
     catalogue does not know."""
-    entry = catalogue.METHODS.get(base_method)
+    entry = catalogue.known().get(base_method)
     return tuple(entry.stages) if entry is not None else ()
 
 
