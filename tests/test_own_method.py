@@ -8,7 +8,6 @@ a built-in's name is one line before any work; built-in runs record what they al
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import pickle
@@ -18,6 +17,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from test_cli_errors import run
 
 from safectrl.errors import ConfigError
 from safectrl.experiments import RunSpec, spec_from_run
@@ -27,7 +27,6 @@ from safectrl.experiments.catalogue import (
 from safectrl.experiments.experiment import load_experiment
 from safectrl.experiments.run_record import identity, identity_diff, run_config
 
-cli = importlib.import_module("safectrl.cli.main")
 REPO = Path(__file__).resolve().parents[1]
 
 FILTERS = '''
@@ -175,15 +174,6 @@ def experiment(path: Path, pkg: str, methods: str, extra: str = "") -> Path:
     text += "\n".join(tables[m] for m in methods.split(","))
     path.write_text(text)
     return path
-
-
-def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    try:
-        code = cli.main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def one_line(err: str, *expected: str) -> None:
